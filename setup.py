@@ -1,0 +1,36 @@
+from setuptools import find_packages, setup
+
+with open("README.md", encoding="utf-8") as f:
+    long_description = f.read()
+
+setup(
+    name="sb3-cbear",
+    version="0.1.0",
+    description="Classification-BEAR, BEAR and HybridBEAR offline RL algorithms for Stable-Baselines3",
+    long_description=long_description,
+    long_description_content_type="text/markdown",
+    packages=find_packages(include=["sb3_cbear", "sb3_cbear.*"]),
+    package_data={"sb3_cbear": ["hyperparams/*.yml", "assets/*.hdf5", "py.typed"]},
+    python_requires=">=3.10",
+    install_requires=[
+        "stable-baselines3>=2.9,<3",
+        "torch>=2.8",
+        "gymnasium>=1.0",
+        "mujoco>=3.0",
+        "numpy>=1.24",
+        "scipy>=1.10",
+        "pandas>=2.0",
+        "h5py>=3.8",
+        "minari>=0.5",
+        "pillow",  # minari imports PIL when it writes a dataset
+        "pyyaml>=6.0",
+        "matplotlib>=3.7",
+        "tensorboard>=2.14",
+        "tqdm",
+        "rich",
+    ],
+    extras_require={
+        "tests": ["pytest>=7", "pytest-timeout"],
+    },
+    entry_points={"console_scripts": ["sb3-cbear=sb3_cbear.cli:main"]},
+)
