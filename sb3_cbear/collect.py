@@ -1,0 +1,390 @@
+"""Behaviour-policy training and recording of offline datasets (SB3 SAC).
+
+``collect(env_id, policy="sac", ...)`` trains Stable-Baselines3 SAC (its defaults, ``MlpPolicy``) with
+checkpoints and periodic evaluation, picks the "medium" checkpoint (the one whose evaluation return is
+nearest 70% of the way from the random return to the best checkpoint's return, the paper's "60-80% of
+expert", §5.1) and records transitions from it: actions sampled stochastically, and with probability
+``epsilon`` a uniform random action instead. ``policy="random"`` records uniform random actions and
+``policy=PATH.zip`` records a saved SB3 SAC model.
+
+Rows are in episode order: ``terminals`` = terminated (no bootstrap), ``timeouts`` = truncated (bootstrap),
+and the last row is always marked as a timeout. Provenance goes into the dataset's metadata.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shlex
+import sys
+import tempfile
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+
+MEDIUM_FRACTION = 0.7  # "medium" = nearest 70% of the way from random to best (paper §5.1: 60-80% of expert)
+
+
+def _package_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("sb3-cbear")
+    except Exception:  # not installed (running from a checkout)
+        return "0.1.0"
+
+
+def _command_line() -> str:
+    return " ".join(shlex.quote(a) for a in [os.path.basename(sys.argv[0])] + sys.argv[1:])
+
+
+def random_return(env_id: str, n_episodes: int = 10, seed: int = 0) -> float:
+    """Mean return of uniform random actions over ``n_episodes`` episodes."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    returns = []
+    for i in range(n_episodes):
+        env.reset(seed=seed + i)
+        done, total = False, 0.0
+        while not done:
+            _, r, term, trunc, _ = env.step(env.action_space.sample())
+            total += float(r)
+            done = term or trunc
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns))
+
+
+def _eval_return(model: Any, env_id: str, n_episodes: int, seed: int) -> float:
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(gym.make(env_id))
+    env.reset(seed=seed)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
+    env.close()
+    return float(mean)
+
+
+@dataclass
+class BehaviourRun:
+    """Result of training the SAC behaviour policy."""
+
+    model: Any
+    behaviour_step: int
+    behaviour_eval_return: float
+    expert_return: float
+    expert_step: int
+    checkpoints: list[tuple[int, float]]
+
+
+def train_sac_behaviour(
+    env_id: str,
+    sac_steps: int,
+    seed: int = 0,
+    eval_interval: int | None = None,
+    eval_episodes: int = 10,
+    rand_return: float | None = None,
+    progress_bar: bool = True,
+    sac_kwargs: dict[str, Any] | None = None,
+    workdir: str | None = None,
+) -> BehaviourRun:
+    """Train SAC for ``sac_steps`` env steps with checkpoints every ``eval_interval`` steps and return the
+    "medium" checkpoint (evaluation return nearest 70% of the way from random to the best checkpoint)."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    if sac_steps < 1:
+        raise ValueError(f"sac_steps must be >= 1, got {sac_steps}")
+    if eval_interval is None:
+        eval_interval = max(1, sac_steps // 20)
+    if rand_return is None:
+        rand_return = random_return(env_id, seed=seed)
+    ckpt_dir = workdir or tempfile.mkdtemp(prefix="sb3_cbear_sac_")
+    checkpoints: list[tuple[int, float, str]] = []
+
+    class _CheckpointEval(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % eval_interval == 0 or self.num_timesteps == sac_steps:
+                ret = _eval_return(self.model, env_id, eval_episodes, seed + 10_000)
+                path = os.path.join(ckpt_dir, f"sac_{self.num_timesteps}.zip")
+                self.model.save(path)
+                checkpoints.append((self.num_timesteps, ret, path))
+                if self.verbose:
+                    print(f"  SAC step {self.num_timesteps}: eval return {ret:.1f}")
+            return True
+
+    env = gym.make(env_id)
+    kwargs = dict(sac_kwargs or {})
+    model = SAC("MlpPolicy", env, seed=seed, verbose=0, **kwargs)
+    model.learn(total_timesteps=sac_steps, callback=_CheckpointEval(), progress_bar=progress_bar)
+    env.close()
+
+    best_step, best_ret, _ = max(checkpoints, key=lambda c: c[1])
+    target = rand_return + MEDIUM_FRACTION * (best_ret - rand_return)
+    step, ret, path = min(checkpoints, key=lambda c: (abs(c[1] - target), c[0]))
+    behaviour = SAC.load(path, device="cpu")
+    return BehaviourRun(
+        model=behaviour,
+        behaviour_step=int(step),
+        behaviour_eval_return=float(ret),
+        expert_return=float(best_ret),
+        expert_step=int(best_step),
+        checkpoints=[(int(s), float(r)) for s, r, _ in checkpoints],
+    )
+
+
+def record(
+    env_id: str,
+    act: Callable[[np.ndarray], np.ndarray] | None,
+    steps: int,
+    epsilon: float = 0.1,
+    seed: int = 0,
+    progress_bar: bool = True,
+) -> dict[str, np.ndarray]:
+    """Record ``steps`` transitions. ``act(obs)`` gives the behaviour action (None: uniform random); with
+    probability ``epsilon`` a uniform random action is taken instead."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+    env = gym.make(env_id)
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise ValueError(f"{env_id}: only continuous (Box) action spaces are supported")
+    rng = np.random.default_rng(seed)
+    env.action_space.seed(seed)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    act_dim = int(np.prod(env.action_space.shape))
+    observations = np.zeros((steps, obs_dim), dtype=np.float32)
+    next_observations = np.zeros((steps, obs_dim), dtype=np.float32)
+    actions = np.zeros((steps, act_dim), dtype=np.float32)
+    rewards = np.zeros(steps, dtype=np.float32)
+    terminals = np.zeros(steps, dtype=bool)
+    timeouts = np.zeros(steps, dtype=bool)
+    low, high = env.action_space.low, env.action_space.high
+
+    bar = None
+    if progress_bar:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, desc=f"recording {env_id}", unit="step")
+    episode = 0
+    obs, _ = env.reset(seed=seed)
+    for t in range(steps):
+        if act is None or rng.random() < epsilon:
+            action = env.action_space.sample()
+        else:
+            action = np.asarray(act(obs), dtype=np.float32).reshape(env.action_space.shape)
+        action = np.clip(action, low, high)
+        next_obs, reward, term, trunc, _ = env.step(action)
+        observations[t] = np.asarray(obs, dtype=np.float32).ravel()
+        next_observations[t] = np.asarray(next_obs, dtype=np.float32).ravel()
+        actions[t] = np.asarray(action, dtype=np.float32).ravel()
+        rewards[t] = reward
+        terminals[t] = term
+        timeouts[t] = trunc and not term
+        if term or trunc:
+            episode += 1
+            obs, _ = env.reset(seed=seed + episode)
+        else:
+            obs = next_obs
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    env.close()
+    if not terminals[-1]:
+        timeouts[-1] = True  # the recording ends here: cut, bootstrap
+    return dict(
+        observations=observations,
+        actions=actions,
+        rewards=rewards,
+        terminals=terminals,
+        timeouts=timeouts,
+        next_observations=next_observations,
+    )
+
+
+def episode_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
+    """Returns of the episodes in row order (an episode ends at a terminal or timeout row)."""
+    ends = np.flatnonzero(np.logical_or(terminals, timeouts))
+    sums = np.add.reduceat(rewards.astype(np.float64), np.r_[0, ends[:-1] + 1]) if len(ends) else []
+    return np.asarray(sums, dtype=np.float64)
+
+
+def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, metadata: dict) -> str:
+    """Write a local Minari dataset from episode buffers (no jax / DataCollector needed)."""
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    ends = np.flatnonzero(np.logical_or(arrays["terminals"], arrays["timeouts"]))
+    buffers = []
+    start = 0
+    for i, end in enumerate(ends):
+        sl = slice(start, end + 1)
+        obs = np.concatenate([arrays["observations"][sl], arrays["next_observations"][end : end + 1]])
+        buffers.append(
+            EpisodeBuffer(
+                id=i,
+                observations=obs,
+                actions=arrays["actions"][sl],
+                rewards=list(arrays["rewards"][sl].astype(np.float64)),
+                terminations=list(arrays["terminals"][sl]),
+                truncations=list(arrays["timeouts"][sl]),
+            )
+        )
+        start = end + 1
+    env = gym.make(env_id)
+    desc = "; ".join(f"{k}={v}" for k, v in metadata.items())
+    minari.create_dataset_from_buffers(
+        dataset_id=dataset_id,
+        buffer=buffers,
+        env=env,
+        algorithm_name=f"sb3-cbear collect ({metadata.get('policy')}, epsilon={metadata.get('epsilon')})",
+        author="sb3-cbear",
+        author_email="sb3-cbear@example.invalid",
+        code_permalink="https://github.com/sb3-cbear/sb3-cbear",
+        description=desc,
+    )
+    env.close()
+    return dataset_id
+
+
+def _save_d4rl(arrays: dict[str, np.ndarray], out: str, metadata: dict) -> str:
+    from sb3_cbear.data import OfflineDataset
+
+    ds = OfflineDataset.from_arrays(
+        observations=arrays["observations"],
+        actions=arrays["actions"],
+        rewards=arrays["rewards"],
+        terminals=arrays["terminals"],
+        timeouts=arrays["timeouts"],
+        next_observations=arrays["next_observations"],
+        metadata=metadata,
+        source=out,
+    )
+    ds.save(out)
+    return out
+
+
+def collect(
+    env_id: str,
+    policy: str = "sac",
+    steps: int = 100_000,
+    epsilon: float = 0.1,
+    out: str | None = None,
+    format: str = "d4rl",
+    seed: int = 0,
+    sac_steps: int = 20_000,
+    progress_bar: bool = True,
+    eval_interval: int | None = None,
+    verbose: int = 1,
+) -> dict[str, Any]:
+    """Train (or load) a behaviour policy and record an offline dataset.
+
+    :param env_id: Gymnasium id (continuous actions).
+    :param policy: ``"sac"`` (train SB3 SAC and record its medium checkpoint), ``"random"`` or a path to a
+        saved SB3 SAC ``.zip``.
+    :param steps: number of transitions to record.
+    :param epsilon: probability of a uniform random action at each step.
+    :param out: output file (``format="d4rl"``: HDF5) or Minari dataset id (``format="minari"``,
+        e.g. ``"pendulum/medium-v0"``; the namespace ``sb3cbear/`` is added when no ``/`` is given).
+    :param format: ``"d4rl"`` or ``"minari"``.
+    :param seed: seed of SAC training, of recording and of the random-return estimate.
+    :param sac_steps: env steps of SAC training (``policy="sac"`` only).
+    :param progress_bar: show progress bars.
+    :param eval_interval: env steps between SAC checkpoints (default ``sac_steps // 20``).
+    :param verbose: print progress lines.
+    :return: the metadata dict written with the dataset, with ``out`` added.
+    """
+    if format not in ("d4rl", "minari"):
+        raise ValueError(f"format must be 'd4rl' or 'minari', got {format!r}")
+    if out is None:
+        name = env_id.split("-")[0].lower()
+        out = f"{name}-{policy if policy in ('sac', 'random') else 'policy'}.hdf5"
+        if format == "minari":
+            out = f"sb3cbear/{name}-medium-v0"
+    try:
+        gym.spec(env_id)
+    except Exception as e:
+        raise ValueError(f"unknown environment id {env_id!r} ({e.__class__.__name__})") from None
+
+    rand_ret = random_return(env_id, seed=seed)
+    metadata: dict[str, Any] = dict(
+        env_id=env_id,
+        command=_command_line(),
+        seed=int(seed),
+        policy=str(policy),
+        epsilon=float(epsilon),
+        random_return=rand_ret,
+        sb3_cbear_version=_package_version(),
+        date=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    )
+    act: Callable[[np.ndarray], np.ndarray] | None
+    if policy == "random":
+        act = None
+        metadata["behavior_eval_return"] = rand_ret
+        metadata["expert_return"] = float("nan")
+    else:
+        if policy == "sac":
+            if verbose:
+                print(f"Training SAC on {env_id} for {sac_steps} env steps (random return {rand_ret:.1f})")
+            run = train_sac_behaviour(
+                env_id, sac_steps, seed=seed, rand_return=rand_ret, progress_bar=progress_bar, eval_interval=eval_interval
+            )
+            model = run.model
+            metadata.update(
+                sac_steps=int(sac_steps),
+                behavior_step=run.behaviour_step,
+                behavior_eval_return=run.behaviour_eval_return,
+                expert_return=run.expert_return,
+                expert_step=run.expert_step,
+                checkpoint_steps=np.array([s for s, _ in run.checkpoints], dtype=np.int64),
+                checkpoint_returns=np.array([r for _, r in run.checkpoints], dtype=np.float64),
+            )
+            if verbose:
+                print(
+                    f"Behaviour: checkpoint at step {run.behaviour_step} (eval return "
+                    f"{run.behaviour_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
+                )
+        else:
+            if not os.path.isfile(policy):
+                raise FileNotFoundError(f"policy file not found: {policy}")
+            from stable_baselines3 import SAC
+
+            try:
+                model = SAC.load(policy, device="cpu")
+            except Exception as e:
+                raise ValueError(f"cannot load {policy} as an SB3 SAC model: {e}") from None
+            metadata["behavior_eval_return"] = _eval_return(model, env_id, 10, seed + 10_000)
+            metadata["expert_return"] = metadata["behavior_eval_return"]
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            a, _ = model.predict(obs, deterministic=False)  # stochastic sampling of the behaviour
+            return a
+
+    arrays = record(env_id, act, steps, epsilon=epsilon, seed=seed, progress_bar=progress_bar)
+    rets = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
+    metadata["dataset_episode_return_mean"] = float(np.mean(rets))
+    metadata["dataset_episodes"] = int(len(rets))
+    exp = metadata["expert_return"]
+    if np.isfinite(exp) and exp != rand_ret:
+        metadata["normalized_behavior_return"] = (metadata["behavior_eval_return"] - rand_ret) / (exp - rand_ret)
+
+    if format == "minari":
+        dataset_id = out if "/" in out else f"sb3cbear/{out}"
+        _save_minari(arrays, env_id, dataset_id, metadata)
+        out = dataset_id
+    else:
+        d = os.path.dirname(os.path.abspath(out))
+        os.makedirs(d, exist_ok=True)
+        _save_d4rl(arrays, out, metadata)
+    if verbose:
+        print(
+            f"Wrote {out}: {steps} transitions, {len(rets)} episodes, mean episode return "
+            f"{metadata['dataset_episode_return_mean']:.1f}"
+        )
+    metadata["out"] = out
+    return metadata
