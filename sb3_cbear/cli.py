@@ -1,0 +1,665 @@
+"""Command-line interface: ``python -m sb3_cbear {train,collect,evaluate,info}`` (console script ``sb3-cbear``).
+
+``python -m sb3_cbear train`` with no other argument trains CBEAR on the embedded Pendulum-v1 dataset,
+evaluates it, prints a results table and says where the model, the logs and the plot went.
+
+Every bad argument or bad file ends in one line on stderr and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from typing import Any, Sequence
+
+PROG = "sb3-cbear"
+ALGO_NAMES = ("cbear", "bear", "hybrid")
+DEFAULT_ENV = "Pendulum-v1"
+# Default gradient-step budget of `train`: measured to finish in a few minutes on 2 CPU cores
+# (CBEAR on the embedded Pendulum dataset; see the report in the commit that set it).
+DEFAULT_TRAIN_STEPS = 10_000
+AUTO = "auto"
+EMBEDDED = "embedded"
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line on stderr (exit code 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Show every option's default, but not for positionals without one or for flags that default to False."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help_str = action.help or ""
+        if "%(default)" in help_str or action.default is argparse.SUPPRESS:
+            return help_str
+        if not action.option_strings and action.default is None:
+            return help_str
+        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+            return help_str if "default" in help_str else help_str + " (default: off)"
+        return help_str + " (default: %(default)s)"
+
+
+# --------------------------------------------------------------------------------------------- helpers
+def _algo_classes() -> dict[str, type]:
+    try:
+        from sb3_cbear import BEAR, CBEAR, HybridBEAR
+    except ImportError as e:  # the algorithms are part of the package; this only fires in a broken install
+        raise CLIError(f"the algorithms could not be imported ({e})") from None
+    return {"cbear": CBEAR, "bear": BEAR, "hybrid": HybridBEAR}
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        try:
+            f = float(text)  # accept 1e5
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid positive integer: {text!r}") from None
+        if f != int(f):
+            raise argparse.ArgumentTypeError(f"invalid positive integer: {text!r}") from None
+        value = int(f)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {value}")
+    return value
+
+
+def _eval_freq(text: str) -> str | int:
+    if text == AUTO:
+        return AUTO
+    return _nonneg_int(text)
+
+
+def _check_env(env_id: str) -> None:
+    import gymnasium as gym
+
+    try:
+        gym.spec(env_id)
+    except Exception:
+        raise CLIError(f"unknown environment id {env_id!r} (a Gymnasium id such as Pendulum-v1 or Hopper-v5)") from None
+
+
+def _make_env(env_id: str, seed: int | None = None) -> Any:
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+
+    _check_env(env_id)
+    env = Monitor(gym.make(env_id))
+    if seed is not None:
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+    return env
+
+
+def _resolve_dataset(spec: str) -> str:
+    if spec == EMBEDDED:
+        from sb3_cbear.assets import default_dataset_path
+
+        return default_dataset_path()
+    return spec
+
+
+def _load_dataset(spec: str) -> Any:
+    from sb3_cbear.data import load_dataset
+
+    path = _resolve_dataset(spec)
+    looks_like_file = os.path.sep in path or path.endswith((".hdf5", ".h5", ".npz", ".pkl", ".pickle"))
+    if looks_like_file and not os.path.exists(path):
+        raise FileNotFoundError(f"dataset not found: {path}")
+    return load_dataset(path)
+
+
+def _dataset_metadata(dataset: Any) -> dict[str, Any]:
+    md = getattr(dataset, "metadata", None)
+    return dict(md) if isinstance(md, dict) else {}
+
+
+def _git_commit() -> str | None:
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        out = subprocess.run(
+            ["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=False
+        )
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _machine() -> dict[str, Any]:
+    import torch
+
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.is_available(),
+    }
+
+
+def _to_jsonable(value: Any) -> Any:
+    import numpy as np
+
+    if isinstance(value, dict):
+        return {str(k): _to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    if isinstance(value, float) and value != value:  # NaN -> null
+        return None
+    return value
+
+
+def _normalized(mean_return: float, dataset: Any) -> float | None:
+    """Normalized score of a return against the dataset's reference returns (None when unknown)."""
+    try:
+        from sb3_cbear.common.evaluation import normalized_score
+    except ImportError:
+        normalized_score = None
+    if normalized_score is not None:
+        for call in (lambda: normalized_score(mean_return, dataset), lambda: normalized_score(mean_return, _dataset_metadata(dataset))):
+            try:
+                score = call()
+                return None if score is None else float(score)
+            except (TypeError, AttributeError, KeyError):
+                continue
+    md = _dataset_metadata(dataset)
+    lo, hi = md.get("random_return"), md.get("expert_return")
+    try:
+        lo, hi = float(lo), float(hi)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    if not (hi == hi and lo == lo) or hi == lo:
+        return None
+    return 100.0 * (mean_return - lo) / (hi - lo)
+
+
+def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    try:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=title, show_header=True, header_style="bold")
+        table.add_column("item")
+        table.add_column("value")
+        for k, v in rows:
+            table.add_row(k, v)
+        Console().print(table)
+    except ImportError:
+        width = max(len(k) for k, _ in rows)
+        print(title)
+        for k, v in rows:
+            print(f"  {k:<{width}}  {v}")
+
+
+# ------------------------------------------------------------------------------------ train callbacks
+def _make_eval_callback(eval_env: Any, dataset: Any, eval_freq: int, n_episodes: int, history: list[dict]) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class PeriodicEval(BaseCallback):
+        """Evaluates every ``eval_freq`` gradient steps; logs ``eval/mean_reward``, ``eval/std_reward`` and
+        ``eval/normalized_score`` through the model's logger and keeps a history for the plot."""
+
+        def _on_step(self) -> bool:
+            if eval_freq > 0 and self.n_calls % eval_freq == 0:
+                self.evaluate()
+            return True
+
+        def evaluate(self) -> None:
+            from sb3_cbear import evaluate_policy
+
+            mean, std = evaluate_policy(self.model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
+            score = _normalized(float(mean), dataset)
+            self.logger.record("eval/mean_reward", float(mean))
+            self.logger.record("eval/std_reward", float(std))
+            if score is not None:
+                self.logger.record("eval/normalized_score", score)
+            history.append(
+                {"step": int(self.model.num_timesteps), "mean_reward": float(mean), "std_reward": float(std), "normalized_score": score}
+            )
+            self.logger.dump(step=self.model.num_timesteps)
+
+    return PeriodicEval()
+
+
+def _make_ood_callback(dataset: Any, eval_freq: int) -> Any | None:
+    try:
+        from sb3_cbear.common.callbacks import OODRateCallback
+    except ImportError:
+        return None
+    for kwargs in ({"probe_size": 256, "eval_freq": eval_freq}, {"eval_freq": eval_freq}):
+        try:
+            return OODRateCallback(dataset, **kwargs)
+        except TypeError:
+            continue
+    return None
+
+
+# ------------------------------------------------------------------------------------------- the plot
+def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict] | None = None, title: str = "") -> str:
+    """Plot return, classifier accuracy and OOD rate against gradient steps (a panel says n/a when its key
+    was never logged). Uses matplotlib's Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    df = pd.DataFrame()
+    if os.path.isfile(progress_csv) and os.path.getsize(progress_csv) > 0:
+        try:
+            df = pd.read_csv(progress_csv)
+        except (pd.errors.EmptyDataError, pd.errors.ParserError):
+            df = pd.DataFrame()
+    xcol = next((c for c in ("time/total_timesteps", "train/n_updates", "time/gradient_steps") if c in df.columns), None)
+
+    def series(key: str) -> tuple[Any, Any] | None:
+        if key not in df.columns:
+            return None
+        sub = df[[key] + ([xcol] if xcol else [])].dropna(subset=[key])
+        if sub.empty:
+            return None
+        x = sub[xcol] if xcol else sub.index
+        return x, sub[key]
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    panels = [
+        ("eval/mean_reward", "evaluation return"),
+        ("train/classifier_accuracy", "classifier accuracy"),
+        ("monitor/ood_rate", "OOD rate"),
+    ]
+    for ax, (key, label) in zip(axes, panels):
+        ax.set_title(label)
+        ax.set_xlabel("gradient steps")
+        data = series(key)
+        if data is None and key == "eval/mean_reward" and eval_history:
+            data = ([h["step"] for h in eval_history], [h["mean_reward"] for h in eval_history])
+        if data is None:
+            ax.text(0.5, 0.5, f"n/a\n({key} not logged)", ha="center", va="center", transform=ax.transAxes)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
+        x, y = data
+        ax.plot(list(x), list(y), marker="o" if len(y) < 30 else None)
+        if key == "eval/mean_reward" and eval_history and "eval/std_reward" in df.columns:
+            std = series("eval/std_reward")
+            if std is not None and len(std[1]) == len(y):
+                import numpy as np
+
+                ax.fill_between(list(x), np.asarray(y) - np.asarray(std[1]), np.asarray(y) + np.asarray(std[1]), alpha=0.2)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
+# ------------------------------------------------------------------------------------------ commands
+def cmd_train(args: argparse.Namespace) -> int:
+    from sb3_cbear.hyperparams import load_hyperparams
+
+    classes = _algo_classes()
+    algo_cls = classes[args.algo]
+    dataset_label = EMBEDDED + " (pendulum-medium.hdf5)" if args.dataset == EMBEDDED else args.dataset
+    dataset = _load_dataset(args.dataset)
+    md = _dataset_metadata(dataset)
+    env_id = args.env
+    if env_id == AUTO:
+        env_id = str(md.get("env_id") or DEFAULT_ENV)
+    _check_env(env_id)
+    hp_file = None if args.hyperparams == AUTO else args.hyperparams
+    hyperparams = load_hyperparams(env_id, args.algo, hp_file)
+    out_dir = args.out if args.out != AUTO else os.path.join("runs", f"{args.algo}-{env_id}-{args.seed}")
+    os.makedirs(out_dir, exist_ok=True)
+    eval_freq = args.eval_freq if args.eval_freq != AUTO else max(1, args.steps // 10)
+
+    from stable_baselines3.common.logger import configure
+
+    env = _make_env(env_id, seed=args.seed)
+    eval_env = _make_env(env_id, seed=args.seed + 1000)
+    kwargs = dict(hyperparams)
+    kwargs.setdefault("verbose", args.verbose)
+    if args.device != AUTO:
+        kwargs["device"] = args.device
+    try:
+        model = algo_cls("MlpPolicy", env, dataset=dataset, seed=args.seed, **kwargs)
+    except TypeError as e:
+        raise CLIError(f"bad hyperparameter for {args.algo}: {e}") from None
+    formats = ["stdout", "csv", "tensorboard"] if args.verbose > 0 else ["csv", "tensorboard"]
+    model.set_logger(configure(out_dir, formats))
+
+    history: list[dict] = []
+    eval_cb = _make_eval_callback(eval_env, dataset, eval_freq, args.eval_episodes, history)
+    callbacks = [eval_cb]
+    ood_cb = _make_ood_callback(dataset, eval_freq) if eval_freq > 0 else None
+    if ood_cb is not None:
+        callbacks.insert(0, ood_cb)
+
+    print(
+        f"Training {algo_cls.__name__} on {env_id} for {args.steps} gradient steps "
+        f"(dataset: {dataset_label}, seed {args.seed}, evaluation every {eval_freq} steps)"
+    )
+    if hyperparams:
+        print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items()))
+    t0 = time.time()
+    model.learn(
+        total_timesteps=args.steps, callback=callbacks, log_interval=args.log_interval, progress_bar=args.progress_bar
+    )
+    train_time = time.time() - t0
+
+    from sb3_cbear import evaluate_policy
+
+    mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
+    mean, std = float(mean), float(std)
+    score = _normalized(mean, dataset)
+    wall = time.time() - t0
+
+    model_path = os.path.join(out_dir, "model.zip")
+    model.save(model_path)
+    csv_path = os.path.join(out_dir, "progress.csv")
+    png_path = os.path.join(out_dir, "learning_curve.png")
+    plot_learning_curve(csv_path, png_path, history, title=f"{algo_cls.__name__} on {env_id} (seed {args.seed})")
+    results = {
+        "algo": args.algo,
+        "algo_class": algo_cls.__name__,
+        "env": env_id,
+        "dataset": dataset_label if args.dataset == EMBEDDED else args.dataset,
+        "dataset_path": _resolve_dataset(args.dataset),
+        "steps": args.steps,
+        "seed": args.seed,
+        "eval_episodes": args.eval_episodes,
+        "final_mean_return": mean,
+        "final_std_return": std,
+        "normalized_score": score,
+        "random_return": md.get("random_return"),
+        "expert_return": md.get("expert_return"),
+        "behavior_eval_return": md.get("behavior_eval_return"),
+        "eval_history": history,
+        "hyperparams": hyperparams,
+        "hyperparams_file": hp_file or __import__("sb3_cbear.hyperparams", fromlist=["x"]).hyperparams_path(env_id),
+        "train_time_s": train_time,
+        "wall_time_s": wall,
+        "git_commit": _git_commit(),
+        "machine": _machine(),
+        "command": " ".join([PROG] + sys.argv[1:]),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    results_path = os.path.join(out_dir, "results.json")
+    with open(results_path, "w", encoding="utf-8") as f:
+        json.dump(_to_jsonable(results), f, indent=2)
+    env.close()
+    eval_env.close()
+
+    _print_table(
+        f"{algo_cls.__name__} on {env_id}",
+        [
+            ("dataset", str(results["dataset"])),
+            ("gradient steps", str(args.steps)),
+            ("seed", str(args.seed)),
+            (f"return ({args.eval_episodes} episodes)", f"{mean:.1f} ± {std:.1f}"),
+            ("normalized score", "n/a" if score is None else f"{score:.1f}"),
+            ("wall time", f"{wall:.0f} s"),
+        ],
+    )
+    print(f"model:   {model_path}")
+    print(f"logs:    {csv_path} (TensorBoard: tensorboard --logdir {out_dir})")
+    print(f"plot:    {png_path}")
+    print(f"results: {results_path}")
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from sb3_cbear.collect import collect
+
+    _check_env(args.env)
+    if args.policy not in ("sac", "random") and not os.path.isfile(args.policy):
+        raise FileNotFoundError(f"policy file not found: {args.policy} (use sac, random or a saved SAC .zip)")
+    out = args.out
+    if out == AUTO:
+        stem = args.env.split("-v")[0].lower()
+        quality = {"sac": "medium", "random": "random"}.get(args.policy, "policy")
+        out = f"sb3cbear/{stem}-{quality}-v0" if args.format == "minari" else f"{stem}-{quality}.hdf5"
+    collect(
+        args.env,
+        policy=args.policy,
+        steps=args.steps,
+        epsilon=args.epsilon,
+        out=out,
+        format=args.format,
+        seed=args.seed,
+        sac_steps=args.sac_steps,
+        progress_bar=args.progress_bar,
+        eval_interval=None if args.eval_interval == 0 else args.eval_interval,
+    )
+    return 0
+
+
+def _detect_algo(path: str) -> str | None:
+    """The algorithm of a saved model, from the policy class recorded in the zip's ``data`` entry."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            data = json.loads(zf.read("data").decode("utf-8"))
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError):
+        return None
+    blob = json.dumps(data.get("policy_class", "")).lower()
+    for token, name in (("hybrid", "hybrid"), ("cbear", "cbear"), ("bear", "bear")):
+        if token in blob:
+            return name
+    return None
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import zipfile
+
+    if not os.path.isfile(args.model):
+        raise FileNotFoundError(f"model not found: {args.model}")
+    if not zipfile.is_zipfile(args.model):
+        raise CLIError(f"{args.model} is not a saved model (.zip)")
+    env_id = args.env
+    if env_id == AUTO:
+        results = os.path.join(os.path.dirname(os.path.abspath(args.model)), "results.json")
+        try:
+            with open(results, encoding="utf-8") as f:
+                env_id = json.load(f)["env"]
+        except (OSError, ValueError, KeyError):
+            raise CLIError("cannot tell the environment of this model: pass --env ID") from None
+    env = _make_env(env_id, seed=args.seed)
+    classes = _algo_classes()
+    order = [args.algo] if args.algo != AUTO else []
+    if not order:
+        guess = _detect_algo(args.model)
+        order = ([guess] if guess else []) + [a for a in ("hybrid", "cbear", "bear") if a != guess]
+    model, errors = None, []
+    for name in order:
+        try:
+            model = classes[name].load(args.model, env=env, device="cpu" if args.device == AUTO else args.device)
+            algo = name
+            break
+        except Exception as e:  # wrong class: try the next one
+            errors.append(f"{name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+    if model is None:
+        raise CLIError(f"cannot load {args.model} as {'/'.join(order)} ({'; '.join(errors)[:300]})")
+    from sb3_cbear import evaluate_policy
+
+    t0 = time.time()
+    mean, std = evaluate_policy(model, env, n_eval_episodes=args.episodes, deterministic=not args.stochastic)
+    rows = [
+        ("model", args.model),
+        ("algorithm", type(model).__name__),
+        ("env", env_id),
+        (f"return ({args.episodes} episodes)", f"{float(mean):.1f} ± {float(std):.1f}"),
+    ]
+    if args.dataset is not None:
+        score = _normalized(float(mean), _load_dataset(args.dataset))
+        rows.append(("normalized score", "n/a" if score is None else f"{score:.1f}"))
+    rows.append(("time", f"{time.time() - t0:.1f} s"))
+    _print_table(f"evaluation of {algo}", rows)
+    env.close()
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    dataset = _load_dataset(args.dataset)
+    print(dataset.summary())
+    return 0
+
+
+# ------------------------------------------------------------------------------------------ parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Offline RL with Classification-BEAR, BEAR and HybridBEAR on Stable-Baselines3.",
+        formatter_class=_Formatter,
+        epilog="Run `sb3-cbear COMMAND --help` for the options of a command. "
+        "`python -m sb3_cbear train` trains CBEAR on the embedded Pendulum-v1 dataset.",
+    )
+    from sb3_cbear.collect import _package_version
+
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_package_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser(
+        "train",
+        help="train an offline agent on a dataset and evaluate it",
+        description="Train CBEAR, BEAR or HybridBEAR on an offline dataset (gradient steps only, the env is "
+        "used for evaluation), with periodic evaluation, CSV + TensorBoard logs, the model zip, a "
+        "learning-curve PNG and a results JSON in --out.",
+        formatter_class=_Formatter,
+    )
+    p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", help="algorithm")
+    p.add_argument("--env", default=AUTO, help=f"Gymnasium env id; auto = the dataset's env_id attribute, else {DEFAULT_ENV}")
+    p.add_argument(
+        "--dataset",
+        default=EMBEDDED,
+        help="D4RL-layout HDF5 / npz file or a Minari dataset id; embedded = the packaged Pendulum-v1 medium dataset",
+    )
+    p.add_argument("--steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS, help="gradient steps")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
+    p.add_argument("--out", default=AUTO, help="output directory; auto = runs/<algo>-<env>-<seed>")
+    p.add_argument(
+        "--hyperparams",
+        default=AUTO,
+        help="YAML file with keys cbear/bear/hybrid; auto = the packaged sb3_cbear/hyperparams/<env>.yml",
+    )
+    p.add_argument("--eval-freq", type=_eval_freq, default=AUTO, help="evaluate every K gradient steps (0: only at the end); auto = steps // 10")
+    p.add_argument("--eval-episodes", type=_positive_int, default=10, help="episodes per evaluation")
+    p.add_argument("--log-interval", type=_positive_int, default=1000, help="dump the logs every K gradient steps")
+    p.add_argument("--device", default=AUTO, help="torch device (cpu, cuda, auto)")
+    p.add_argument("--verbose", type=_nonneg_int, default=1, help="0: quiet, 1: log tables on stdout")
+    p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar (shown by default)")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "collect",
+        help="record an offline dataset from a SAC, saved or random behaviour policy",
+        description="Train SB3 SAC (or load a saved SAC model, or act at random), pick the 'medium' checkpoint "
+        "(evaluation return nearest 70%% of the way from random to the best checkpoint) and record transitions "
+        "with epsilon-random actions. Writes the D4RL HDF5 layout (gzip), or a local Minari dataset.",
+        formatter_class=_Formatter,
+    )
+    p.add_argument("--env", default=DEFAULT_ENV, help="Gymnasium env id (continuous actions)")
+    p.add_argument("--policy", default="sac", help="sac (train SB3 SAC), random, or PATH.zip of a saved SB3 SAC model")
+    p.add_argument("--steps", type=_positive_int, default=100_000, help="transitions to record")
+    p.add_argument("--epsilon", type=_probability, default=0.1, help="probability of a uniform random action at each step")
+    p.add_argument("--out", default=AUTO, help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or sb3cbear/<env>-<quality>-v0")
+    p.add_argument("--format", choices=("d4rl", "minari"), default="d4rl", help="output format")
+    p.add_argument("--sac-steps", type=_positive_int, default=20_000, help="env steps of SAC behaviour training (--policy sac)")
+    p.add_argument("--eval-interval", type=_nonneg_int, default=0, help="env steps between SAC checkpoints; 0 = sac_steps // 20")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
+    p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bars (shown by default)")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="evaluate a saved model",
+        description="Load a saved model (the algorithm is detected from the zip unless --algo is given) and run it.",
+        formatter_class=_Formatter,
+    )
+    p.add_argument("model", help="saved model (.zip)")
+    p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env of results.json next to the model")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes")
+    p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
+    p.add_argument("--dataset", default=None, help="dataset whose reference returns give a normalized score (default: none)")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the evaluation env")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
+    p.add_argument("--device", default=AUTO, help="torch device; auto = cpu")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser(
+        "info",
+        help="print a dataset's summary",
+        description="Load a dataset (HDF5, npz, Minari id, or 'embedded') and print its summary.",
+        formatter_class=_Formatter,
+    )
+    p.add_argument("dataset", help="dataset file, Minari id, or 'embedded'")
+    p.set_defaults(func=cmd_info)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``sb3-cbear`` and ``python -m sb3_cbear``. Returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except (CLIError, ValueError, FileNotFoundError, OSError, KeyError, ImportError) as e:
+        msg = str(e).strip().splitlines()
+        text = msg[0] if msg else type(e).__name__
+        if isinstance(e, KeyError) and not isinstance(e, CLIError):
+            text = f"missing key {text}"
+        print(f"{PROG} {args.command}: error: {text}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

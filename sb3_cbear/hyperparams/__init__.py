@@ -1,0 +1,79 @@
+"""Per-environment hyperparameters (rl-zoo style YAML, one file per environment, one key per algorithm).
+
+``load_hyperparams("Hopper-v5", "cbear")`` reads ``hyperparams/hopper.yml`` and returns its ``cbear``
+mapping (a copy). A user file given with ``path=`` has the same layout: top-level keys ``cbear``, ``bear``,
+``hybrid``. An environment without a file gets ``{}`` (the algorithm's own defaults, which are the papers').
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from typing import Any
+
+import yaml
+
+ALGOS = ("cbear", "bear", "hybrid")
+HYPERPARAMS_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+def env_key(env_id: str) -> str:
+    """File stem for an env id: ``"HalfCheetah-v5"`` -> ``"halfcheetah"``, ``"ns/Pendulum-v1"`` -> ``"pendulum"``."""
+    name = env_id.split("/")[-1].split(":")[-1]
+    name = re.sub(r"-v\d+$", "", name)
+    return re.sub(r"[^a-z0-9]", "", name.lower())
+
+
+def hyperparams_path(env_id: str) -> str | None:
+    """The packaged YAML file for ``env_id``, or None when there is none."""
+    path = os.path.join(HYPERPARAMS_DIR, f"{env_key(env_id)}.yml")
+    return path if os.path.isfile(path) else None
+
+
+def available_envs() -> list[str]:
+    """Stems of the packaged hyperparameter files."""
+    return sorted(f[:-4] for f in os.listdir(HYPERPARAMS_DIR) if f.endswith(".yml"))
+
+
+def read_hyperparams_file(path: str) -> dict[str, Any]:
+    """Read and check a hyperparameter YAML file.
+
+    :raises FileNotFoundError: no such file.
+    :raises ValueError: not YAML, not a mapping, or an unknown top-level key.
+    """
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"hyperparameter file not found: {path}")
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping with keys {', '.join(ALGOS)}, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(ALGOS))
+    if unknown:
+        raise ValueError(f"{path}: unknown top-level key(s) {unknown}; expected some of {list(ALGOS)}")
+    for algo, params in data.items():
+        if params is None:
+            data[algo] = {}
+        elif not isinstance(params, dict):
+            raise ValueError(f"{path}: '{algo}' must be a mapping of hyperparameters, got {type(params).__name__}")
+    return data
+
+
+def load_hyperparams(env_id: str, algo: str, path: str | None = None) -> dict[str, Any]:
+    """Hyperparameters of ``algo`` for ``env_id``: from ``path`` when given, else the packaged file.
+
+    :return: a new dict of constructor keyword arguments (empty when no file exists for the env, or the
+        file has no entry for ``algo``).
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {list(ALGOS)}")
+    if path is None:
+        path = hyperparams_path(env_id)
+        if path is None:
+            return {}
+    data = read_hyperparams_file(path)
+    return dict(data.get(algo) or {})
