@@ -10,7 +10,7 @@ Runs with the PEER venv's python (d3rlpy pins gymnasium==1.0.0; see make_venv.py
 and prints ONE JSON line on stdout (d3rlpy's own logging goes to stderr)::
 
     {"algo", "ms_per_step_blocks", "median_ms", "median_sample_ms", "median_update_ms",
-     "peak_rss_mb", "torch_threads", "batch_size", "obs_dim", "act_dim", "settings",
+     "peak_rss_mb", "base_rss_mb" (RSS before the networks are built), "torch_threads", "batch_size", "obs_dim", "act_dim", "settings",
      "flops_per_step", "floor_ms", "x_floor", "sgemm_gflops", "gemm_shapes"}  # last five with --flops
 
 What is timed: exactly what one iteration of d3rlpy's ``fit`` loop does, i.e.
@@ -172,6 +172,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)  # d3rlpy's sampler uses np.random
+    rss_mb = lambda: round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)  # noqa: E731
 
     # keep stdout for the JSON line only: d3rlpy logs through structlog to stdout
     real_stdout = sys.stdout
@@ -181,6 +182,7 @@ def main(argv=None) -> int:
 
         d3rlpy.seed(a.seed)
         dataset = make_dataset(a.obs_dim, a.act_dim, a.dataset_size, a.episode_length, a.seed)
+        base_rss = rss_mb()  # interpreter + torch + d3rlpy + dataset, before any network exists
         cfg, algo = make_algo(a)
         algo.build_with_dataset(dataset)
 
@@ -229,19 +231,21 @@ def main(argv=None) -> int:
             "settings": settings_of(cfg),
         }
         # peak RSS of the timed run (before the FLOP counting / sgemm timing)
-        result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+        result["peak_rss_mb"] = rss_mb()
+        result["base_rss_mb"] = base_rss
 
         if a.flops:
             sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
             import flops as fl
             from collections import Counter
 
-            total, shapes = 0, Counter()
+            total, shapes, unhandled = 0, Counter(), Counter()
             for _ in range(a.flops_steps):
                 batch = dataset.sample_transition_batch(bs)
                 prof = fl.profile_step(lambda: algo.update(batch))
                 total += prof.flops
                 shapes.update(prof.shapes)
+                unhandled.update(prof.unhandled)
             flops_per_step = total / a.flops_steps
             rate = fl.sgemm_rate(shapes, threads=a.threads, repeats=a.sgemm_repeats)
             floor_ms = flops_per_step / rate * 1e3
@@ -252,6 +256,9 @@ def main(argv=None) -> int:
                 x_floor=round(result["median_ms"] / floor_ms, 3),
                 x_floor_update_only=round(result["median_update_ms"] / floor_ms, 3),
                 gemms_per_step=sum(shapes.values()) / a.flops_steps,
+                # GEMM FLOPs seen by the shape recorder (should equal flops_per_step)
+                gemm_flops_recorded=int(sum(fl.gemm_flops(k) * c for k, c in shapes.items()) / a.flops_steps),
+                unhandled_flop_ops=dict(unhandled),
                 # [kind, batch, m, k, n, a_transposed, b_transposed, count over flops_steps]:
                 # lets speed.py re-time these shapes with flops.sgemm_rate in the main env
                 gemm_shapes=[list(k) + [c] for k, c in sorted(shapes.items())],
