@@ -1,0 +1,533 @@
+"""Monitoring callbacks for the offline algorithms (SB3 ``BaseCallback`` subclasses).
+
+Every callback runs once every ``eval_freq`` gradient steps (one gradient step is one timestep and one
+``callback.on_step()`` for the offline algorithms), records its metric through SB3's logger (so it
+reaches stdout, CSV and TensorBoard with the next ``dump``) and appends ``{"step": ..., key: value}`` to
+``self.history`` for plotting. Metrics are computed under ``torch.no_grad()`` with the policy in eval
+mode; the previous training mode is restored afterwards.
+
+Everything is measured in the spaces the networks are trained in: observations as the replay buffer
+stores them (z-scored with the policy's statistics) and actions scaled to ``[-1, 1]``.
+
+Randomness: each callback draws its probe from its own ``numpy`` generator seeded with ``seed``, and
+the policy samples it needs are drawn inside a forked torch RNG seeded from ``seed``, so adding a
+monitoring callback neither changes the training run's random stream nor depends on it.
+
+The metric math lives in plain functions (:func:`classifier_accuracy`, :func:`ood_rate`,
+:func:`transitivity_rate`) that can be used and tested without a model.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch as th
+from scipy.spatial import cKDTree
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+
+from sb3_cbear.common.evaluation import model_normalized_score
+
+__all__ = [
+    "ClassifierAccuracyCallback",
+    "OODRateCallback",
+    "OfflineEvalCallback",
+    "TransitivityCallback",
+    "classifier_accuracy",
+    "nearest_action_distance",
+    "ood_rate",
+    "transitivity_rate",
+]
+
+
+# --------------------------------------------------------------------------------------------------
+# Metric math (no model needed)
+# --------------------------------------------------------------------------------------------------
+
+
+def _as_numpy(x: Any) -> np.ndarray:
+    if isinstance(x, th.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def classifier_accuracy(probs: Any, q1: Any, q2: Any) -> float:
+    """Fraction of pairs whose classifier ordering matches the Q ordering.
+
+    A pair counts as correct iff ``sign(probs - 0.5) == sign(q1 - q2)`` with both signs non-zero; pairs
+    with ``q1 == q2`` exactly carry no ordering and are left out (``nan`` if every pair is such a tie).
+    A classifier output of exactly 0.5 on an ordered pair counts as wrong.
+
+    :param probs: ``C(s, a1, a2)`` per pair, shape ``(B,)``.
+    :param q1: ``Q(s, a1)``, shape ``(B,)``.
+    :param q2: ``Q(s, a2)``, shape ``(B,)``.
+    """
+    p = _as_numpy(probs).reshape(-1).astype(np.float64)
+    dq = _as_numpy(q1).reshape(-1).astype(np.float64) - _as_numpy(q2).reshape(-1).astype(np.float64)
+    if p.shape != dq.shape:
+        raise ValueError(f"probs and q1 - q2 must have the same length, got {p.shape} and {dq.shape}")
+    ordered = dq != 0.0
+    if not ordered.any():
+        return float("nan")
+    return float(np.mean(np.sign(p[ordered] - 0.5) == np.sign(dq[ordered])))
+
+
+def nearest_action_distance(policy_actions: Any, neighbour_actions: Any) -> np.ndarray:
+    """L2 distance from each policy action to the nearest of its state's neighbourhood actions.
+
+    :param policy_actions: shape ``(P, act_dim)``.
+    :param neighbour_actions: shape ``(P, k, act_dim)``: the actions of the ``k`` neighbourhood rows
+        of each of the ``P`` probe states.
+    :return: shape ``(P,)``.
+    """
+    a = _as_numpy(policy_actions).astype(np.float64)
+    nb = _as_numpy(neighbour_actions).astype(np.float64)
+    if a.ndim == 1:
+        a = a[:, None]
+    if nb.ndim == 2:  # (P, k) with act_dim == 1
+        nb = nb[:, :, None]
+    if nb.ndim != 3 or nb.shape[0] != a.shape[0] or nb.shape[2] != a.shape[1]:
+        raise ValueError(
+            f"neighbour_actions must have shape (P, k, act_dim) = ({a.shape[0]}, k, {a.shape[1]}), got {nb.shape}"
+        )
+    return np.linalg.norm(nb - a[:, None, :], axis=-1).min(axis=1)
+
+
+def ood_rate(policy_actions: Any, neighbour_actions: Any, threshold: float = 0.1) -> float:
+    """Fraction of probe states whose policy action is out of distribution (paper Appendix B.3).
+
+    A state's action is OOD iff its L2 distance to the nearest action of the state's neighbourhood is
+    strictly greater than ``threshold`` (see :func:`nearest_action_distance` for the shapes).
+    """
+    d = nearest_action_distance(policy_actions, neighbour_actions)
+    if d.size == 0:
+        return float("nan")
+    return float(np.mean(d > threshold))
+
+
+def cycle_mask(p12: Any, p23: Any, p31: Any) -> np.ndarray:
+    """Boolean mask of the triplets whose pairwise preferences form a cycle.
+
+    ``p12 = C(s, a1, a2)`` is the probability that ``a1`` beats ``a2``, and so on. A triplet cycles iff
+    ``a1 > a2 > a3 > a1`` (all three ``> 0.5``) or ``a1 < a2 < a3 < a1`` (all three ``< 0.5``). A pair
+    with exactly 0.5 expresses no preference, so a triplet containing one cannot cycle.
+    """
+    p12, p23, p31 = (_as_numpy(p).reshape(-1) for p in (p12, p23, p31))
+    if not (p12.shape == p23.shape == p31.shape):
+        raise ValueError(f"p12, p23, p31 must have the same length, got {p12.shape}, {p23.shape}, {p31.shape}")
+    forward = (p12 > 0.5) & (p23 > 0.5) & (p31 > 0.5)
+    backward = (p12 < 0.5) & (p23 < 0.5) & (p31 < 0.5)
+    return forward | backward
+
+
+def transitivity_rate(p12: Any, p23: Any, p31: Any) -> float:
+    """Fraction of consistent (non-cyclic) triplets (paper Appendix B.1); see :func:`cycle_mask`."""
+    cycles = cycle_mask(p12, p23, p31)
+    if cycles.size == 0:
+        return float("nan")
+    return float(1.0 - np.mean(cycles))
+
+
+# --------------------------------------------------------------------------------------------------
+# Model helpers
+# --------------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _isolated_torch_rng(seed: int, device: th.device) -> Iterator[None]:
+    """Run a block with torch's RNG seeded to ``seed``, restoring the outer RNG state afterwards."""
+    devices: list[int] = []
+    if device.type == "cuda" and th.cuda.is_available():
+        devices = [device.index if device.index is not None else th.cuda.current_device()]
+    with th.random.fork_rng(devices=devices):
+        th.manual_seed(int(seed))
+        yield
+
+
+@contextlib.contextmanager
+def _eval_mode(policy: Any) -> Iterator[None]:
+    """``torch.no_grad()`` with the policy in eval mode; the previous training mode is restored."""
+    was_training = bool(getattr(policy, "training", False))
+    policy.set_training_mode(False)
+    try:
+        with th.no_grad():
+            yield
+    finally:
+        policy.set_training_mode(was_training)
+
+
+def _ensure_buffer(model: Any) -> Any:
+    ensure = getattr(model, "ensure_replay_buffer", None)
+    if callable(ensure):
+        ensure()
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is None:
+        raise RuntimeError(
+            f"{type(model).__name__} has no replay buffer: the monitoring callbacks need the offline dataset"
+        )
+    return buffer
+
+
+def _buffer_size(model: Any, buffer: Any) -> int:
+    size = getattr(buffer, "size", None)
+    n = int(size()) if callable(size) else 0
+    if n <= 0:
+        dataset = getattr(model, "dataset", None)
+        if dataset is not None:
+            n = len(dataset.observations)
+    if n <= 0:
+        raise RuntimeError("the replay buffer is empty: the monitoring callbacks need a non-empty dataset")
+    return n
+
+
+def _gather(model: Any, buffer: Any, idx: np.ndarray, chunk: int = 65536) -> tuple[th.Tensor, th.Tensor]:
+    """Observations (normalized) and actions (scaled to [-1, 1]) of buffer rows ``idx`` on the model's device."""
+    obs_parts, act_parts = [], []
+    for start in range(0, len(idx), chunk):
+        samples = buffer.get_samples(th.as_tensor(idx[start : start + chunk], dtype=th.long))
+        obs_parts.append(samples.observations.to(model.device, dtype=th.float32))
+        act_parts.append(samples.actions.to(model.device, dtype=th.float32))
+    obs = th.cat(obs_parts).reshape(len(idx), -1)
+    actions = th.cat(act_parts).reshape(len(idx), -1)
+    return obs, actions
+
+
+def _draw_indices(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
+    """``size`` row indices in ``[0, n)``: without replacement when the dataset is large enough."""
+    return rng.choice(n, size=size, replace=size > n).astype(np.int64)
+
+
+def _require_classifier(model: Any, who: str) -> Any:
+    classifier = getattr(model.policy, "classifier", None)
+    if classifier is None:
+        raise ValueError(
+            f"{who} needs a pairwise classifier, but {type(model).__name__}'s policy has none "
+            "(only CBEAR and HybridBEAR have one); use OODRateCallback for BEAR"
+        )
+    return classifier
+
+
+def _batched(fn: Any, n: int, batch_size: int) -> th.Tensor:
+    return th.cat([fn(slice(start, min(start + batch_size, n))) for start in range(0, n, batch_size)])
+
+
+class _MonitorCallback(BaseCallback):
+    """Shared plumbing: ``eval_freq`` scheduling, logging and ``history``."""
+
+    key: str = ""
+
+    def __init__(self, eval_freq: int, seed: int = 0, batch_size: int = 4096, verbose: int = 0):
+        super().__init__(verbose=verbose)
+        if eval_freq < 1:
+            raise ValueError(f"eval_freq must be >= 1 gradient step, got {eval_freq}")
+        self.eval_freq = int(eval_freq)
+        self.seed = int(seed)
+        self.batch_size = int(batch_size)
+        self.history: list[dict[str, float]] = []
+        self._n_evals = 0
+
+    def _compute(self) -> float:
+        raise NotImplementedError
+
+    def evaluate(self) -> float:
+        """Compute the metric now, log it and append it to ``history``."""
+        with _eval_mode(self.model.policy):
+            value = float(self._compute())
+        self._n_evals += 1
+        self.logger.record(self.key, value)
+        self.history.append({"step": int(self.num_timesteps), "value": value})
+        if self.verbose >= 1:
+            print(f"{self.key}={value:.4f} at step {self.num_timesteps}")
+        return value
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq == 0:
+            self.evaluate()
+        return True
+
+
+# --------------------------------------------------------------------------------------------------
+# Callbacks
+# --------------------------------------------------------------------------------------------------
+
+
+class ClassifierAccuracyCallback(_MonitorCallback):
+    """Classifier accuracy on a fixed probe of action pairs, logged as ``monitor/classifier_accuracy``.
+
+    The probe is drawn once at training start (after the replay buffer is built) and never changes:
+    ``probe_size`` dataset rows (without replacement when the dataset is large enough) give the states
+    ``s`` and the first actions ``a1`` (the dataset actions). The second action ``a2`` of the first
+    ``probe_size // 2`` pairs is uniform in ``[-1, 1]^act_dim``; for the rest it is one sample of the
+    policy *at training start* (``actor.action(s, deterministic=False)``). Probe pairs are never fed to
+    the training step, unlike the batch accuracy the algorithm logs as ``train/classifier_accuracy``.
+
+    At each evaluation the accuracy is the fraction of pairs where ``sign(C(s, a1, a2) - 0.5)`` equals
+    the sign of ``Q'(s, a1) - Q'(s, a2)``, ``Q'`` being the minimum over the target critic ensemble
+    (pairs with an exact Q tie are left out; see :func:`classifier_accuracy`). The labels follow the
+    current target critic, so the metric tracks whether the classifier keeps up with the critics.
+
+    :param probe_size: number of probe pairs.
+    :param eval_freq: evaluate every ``eval_freq`` gradient steps.
+    :param seed: seed of the probe draw.
+    :raises ValueError: at training start, when the model has no classifier (BEAR).
+    """
+
+    key = "monitor/classifier_accuracy"
+
+    def __init__(self, probe_size: int = 1024, eval_freq: int = 1000, seed: int = 0, verbose: int = 0):
+        super().__init__(eval_freq=eval_freq, seed=seed, verbose=verbose)
+        if probe_size < 2:
+            raise ValueError(f"probe_size must be >= 2, got {probe_size}")
+        self.probe_size = int(probe_size)
+        self.probe_obs: th.Tensor | None = None
+        self.probe_a1: th.Tensor | None = None
+        self.probe_a2: th.Tensor | None = None
+
+    def _init_callback(self) -> None:
+        _require_classifier(self.model, type(self).__name__)
+
+    def _on_training_start(self) -> None:
+        if self.probe_obs is not None:  # learn() called again: keep the same probe
+            return
+        model = self.model
+        buffer = _ensure_buffer(model)
+        rng = np.random.default_rng(self.seed)
+        idx = _draw_indices(rng, _buffer_size(model, buffer), self.probe_size)
+        obs, a1 = _gather(model, buffer, idx)
+        n_random = self.probe_size // 2
+        act_dim = a1.shape[1]
+        random_actions = th.as_tensor(rng.uniform(-1.0, 1.0, size=(n_random, act_dim)), dtype=th.float32)
+        with _eval_mode(model.policy), _isolated_torch_rng(self.seed, model.device):
+            policy_actions = model.policy.actor.action(obs[n_random:], deterministic=False)
+        self.probe_obs, self.probe_a1 = obs, a1
+        self.probe_a2 = th.cat([random_actions.to(model.device), policy_actions.to(th.float32)])
+
+    def _compute(self) -> float:
+        assert self.probe_obs is not None and self.probe_a1 is not None and self.probe_a2 is not None
+        classifier = _require_classifier(self.model, type(self).__name__)
+        critic_target = self.model.policy.critic_target
+        obs, a1, a2 = self.probe_obs, self.probe_a1, self.probe_a2
+        n = obs.shape[0]
+        probs = _batched(lambda s: classifier.prob(obs[s], a1[s], a2[s]).reshape(-1), n, self.batch_size)
+        q1 = _batched(lambda s: critic_target(obs[s], a1[s]).min(dim=0).values.reshape(-1), n, self.batch_size)
+        q2 = _batched(lambda s: critic_target(obs[s], a2[s]).min(dim=0).values.reshape(-1), n, self.batch_size)
+        return classifier_accuracy(probs, q1, q2)
+
+
+class OODRateCallback(_MonitorCallback):
+    """Out-of-distribution action rate (paper Appendix B.3), logged as ``monitor/ood_rate``.
+
+    Probe states are ``probe_size`` dataset rows (drawn once at training start, without replacement
+    when the dataset is large enough). The policy's action at a probe state is OOD iff its L2 distance,
+    in the ``[-1, 1]``-scaled action units the networks use, to the nearest action of the state's
+    neighbourhood exceeds ``threshold`` (θ = 0.1 as in the paper).
+
+    Neighbourhood, exactly: the ``n_neighbors`` dataset rows whose z-scored states are nearest in L2 to
+    the probe's z-scored state, the probe row itself included (so it always holds the probe's own
+    dataset action). States are z-scored per dimension with the mean and (population) standard
+    deviation of all dataset states as the replay buffer stores them; a dimension with standard
+    deviation below 1e-6 is only centred. As the buffer already holds states z-scored with the
+    policy's statistics (the default ``normalize_observations=True``), this is the policy's z-scoring.
+    The neighbours are found once at training start with ``scipy.spatial.cKDTree`` (exact k-nearest
+    neighbours; ties at equal distance broken by the tree); ``n_neighbors`` is capped at the dataset size.
+
+    The rate is the fraction of probe states whose deterministic policy action
+    (``actor.action(s, deterministic=True)``) is OOD; see :func:`ood_rate`. Works for CBEAR, BEAR and
+    HybridBEAR: only the actor is used.
+
+    :param probe_size: number of probe states.
+    :param eval_freq: evaluate every ``eval_freq`` gradient steps.
+    :param threshold: θ, in scaled action units.
+    :param n_neighbors: neighbourhood size k (k = 1: only the probe row's own action).
+    :param seed: seed of the probe draw.
+    """
+
+    key = "monitor/ood_rate"
+
+    def __init__(
+        self,
+        probe_size: int = 1024,
+        eval_freq: int = 1000,
+        threshold: float = 0.1,
+        n_neighbors: int = 10,
+        seed: int = 0,
+        verbose: int = 0,
+    ):
+        super().__init__(eval_freq=eval_freq, seed=seed, verbose=verbose)
+        if probe_size < 1:
+            raise ValueError(f"probe_size must be >= 1, got {probe_size}")
+        if n_neighbors < 1:
+            raise ValueError(f"n_neighbors must be >= 1, got {n_neighbors}")
+        if threshold < 0:
+            raise ValueError(f"threshold must be >= 0, got {threshold}")
+        self.probe_size = int(probe_size)
+        self.threshold = float(threshold)
+        self.n_neighbors = int(n_neighbors)
+        self.probe_obs: th.Tensor | None = None
+        self.probe_indices: np.ndarray | None = None
+        self.neighbour_indices: np.ndarray | None = None
+        self.neighbour_actions: np.ndarray | None = None
+
+    def _on_training_start(self) -> None:
+        if self.probe_obs is not None:
+            return
+        model = self.model
+        buffer = _ensure_buffer(model)
+        n = _buffer_size(model, buffer)
+        all_obs, all_actions = _gather(model, buffer, np.arange(n, dtype=np.int64))
+        states = all_obs.cpu().numpy().astype(np.float64)
+        actions = all_actions.cpu().numpy().astype(np.float32)
+        mean = states.mean(axis=0)
+        std = states.std(axis=0)
+        std = np.where(std < 1e-6, 1.0, std)
+        z = (states - mean) / std
+        rng = np.random.default_rng(self.seed)
+        probe_idx = _draw_indices(rng, n, self.probe_size)
+        k = min(self.n_neighbors, n)
+        _, nbr = cKDTree(z).query(z[probe_idx], k=k)
+        nbr = np.asarray(nbr, dtype=np.int64).reshape(len(probe_idx), k)
+        self.probe_indices = probe_idx
+        self.neighbour_indices = nbr
+        self.neighbour_actions = actions[nbr]  # (P, k, act_dim)
+        self.probe_obs = all_obs[th.as_tensor(probe_idx, device=all_obs.device)]
+
+    def _compute(self) -> float:
+        assert self.probe_obs is not None and self.neighbour_actions is not None
+        actor = self.model.policy.actor
+        obs = self.probe_obs
+        actions = _batched(lambda s: actor.action(obs[s], deterministic=True), obs.shape[0], self.batch_size)
+        return ood_rate(actions.reshape(obs.shape[0], -1), self.neighbour_actions, self.threshold)
+
+
+class TransitivityCallback(_MonitorCallback):
+    """Preference transitivity of the classifier (paper Appendix B.1), logged as ``monitor/transitivity``.
+
+    ``n_triplets`` dataset states are drawn once at training start (with replacement when the dataset
+    is smaller), each with three actions: ``a1`` its dataset action, ``a2`` uniform in ``[-1, 1]^act_dim``
+    (both fixed), and ``a3`` a sample of the *current* policy, redrawn at each evaluation from a torch
+    RNG seeded with ``seed + evaluation index``. The rate is the fraction of triplets whose three
+    pairwise preferences ``C(s, a1, a2)``, ``C(s, a2, a3)``, ``C(s, a3, a1)`` do not form a cycle
+    (``a1 > a2 > a3 > a1`` or the reverse); see :func:`transitivity_rate`.
+
+    This is a real test even though the classifier is antisymmetric by construction
+    (``C(s, a, b) + C(s, b, a) = 1``): antisymmetry only makes the two orders of one pair agree. The three
+    pairs of a triplet are three different inputs of ``f(s, a_i, a_j) - f(s, a_j, a_i)``, and nothing
+    makes that difference decompose as ``g(s, a_i) - g(s, a_j)``, so all three can exceed 0.5.
+
+    :param n_triplets: number of triplets (10,000 in the paper).
+    :param eval_freq: evaluate every ``eval_freq`` gradient steps.
+    :param seed: seed of the triplet draw.
+    :raises ValueError: at training start, when the model has no classifier (BEAR).
+    """
+
+    key = "monitor/transitivity"
+
+    def __init__(self, n_triplets: int = 10_000, eval_freq: int = 5000, seed: int = 0, verbose: int = 0):
+        super().__init__(eval_freq=eval_freq, seed=seed, verbose=verbose)
+        if n_triplets < 1:
+            raise ValueError(f"n_triplets must be >= 1, got {n_triplets}")
+        self.n_triplets = int(n_triplets)
+        self.obs: th.Tensor | None = None
+        self.a1: th.Tensor | None = None
+        self.a2: th.Tensor | None = None
+
+    def _init_callback(self) -> None:
+        _require_classifier(self.model, type(self).__name__)
+
+    def _on_training_start(self) -> None:
+        if self.obs is not None:
+            return
+        model = self.model
+        buffer = _ensure_buffer(model)
+        rng = np.random.default_rng(self.seed)
+        idx = _draw_indices(rng, _buffer_size(model, buffer), self.n_triplets)
+        self.obs, self.a1 = _gather(model, buffer, idx)
+        self.a2 = th.as_tensor(
+            rng.uniform(-1.0, 1.0, size=(self.n_triplets, self.a1.shape[1])), dtype=th.float32, device=self.a1.device
+        )
+
+    def _compute(self) -> float:
+        assert self.obs is not None and self.a1 is not None and self.a2 is not None
+        classifier = _require_classifier(self.model, type(self).__name__)
+        actor = self.model.policy.actor
+        obs, a1, a2 = self.obs, self.a1, self.a2
+        n = obs.shape[0]
+        with _isolated_torch_rng(self.seed + self._n_evals, self.model.device):
+            a3 = _batched(lambda s: actor.action(obs[s], deterministic=False), n, self.batch_size).to(th.float32)
+        p12 = _batched(lambda s: classifier.prob(obs[s], a1[s], a2[s]).reshape(-1), n, self.batch_size)
+        p23 = _batched(lambda s: classifier.prob(obs[s], a2[s], a3[s]).reshape(-1), n, self.batch_size)
+        p31 = _batched(lambda s: classifier.prob(obs[s], a3[s], a1[s]).reshape(-1), n, self.batch_size)
+        return transitivity_rate(p12, p23, p31)
+
+
+class _ScoreRecordingLogger:
+    """Logger proxy: whenever ``eval/mean_reward`` is recorded, also record ``eval/normalized_score``.
+
+    EvalCallback dumps the logger right after recording its results, so the normalized score has to be
+    recorded in the same breath to land in the same row.
+    """
+
+    def __init__(self, logger: Any, owner: OfflineEvalCallback):
+        self._logger = logger
+        self._owner = owner
+
+    def record(self, key: str, value: Any, exclude: Any = None) -> None:
+        self._logger.record(key, value, exclude)
+        if key == "eval/mean_reward":
+            score = self._owner._on_mean_reward(float(value))
+            if score is not None:
+                self._logger.record("eval/normalized_score", score, exclude)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._logger, name)
+
+
+class OfflineEvalCallback(EvalCallback):
+    """SB3's ``EvalCallback`` for offline training, also logging ``eval/normalized_score``.
+
+    Identical to ``EvalCallback`` (``eval_freq`` counts gradient steps), except that:
+
+    - the normalized score of each evaluation's mean return (:func:`sb3_cbear.common.evaluation.normalized_score`
+      with the model's dataset, see :func:`~sb3_cbear.common.evaluation.model_normalized_score`) is
+      recorded as ``eval/normalized_score`` in the same log row as ``eval/mean_reward`` (not recorded
+      when no reference returns are known);
+    - ``self.history`` holds ``{"step", "mean_reward", "normalized_score"}`` per evaluation;
+    - a model trained without an env (offline) does not trip EvalCallback's env-type check.
+    """
+
+    def __init__(
+        self,
+        eval_env: Any,
+        eval_freq: int = 10_000,
+        n_eval_episodes: int = 10,
+        deterministic: bool = True,
+        **kwargs: Any,
+    ):
+        super().__init__(
+            eval_env, eval_freq=eval_freq, n_eval_episodes=n_eval_episodes, deterministic=deterministic, **kwargs
+        )
+        self.history: list[dict[str, float | None]] = []
+
+    @property
+    def logger(self) -> Any:  # type: ignore[override]
+        return _ScoreRecordingLogger(self.model.logger, self)
+
+    def _init_callback(self) -> None:
+        if self.model.get_env() is None:
+            # Offline training without an env: EvalCallback's training/eval env type check does not apply.
+            if self.best_model_save_path is not None:
+                os.makedirs(self.best_model_save_path, exist_ok=True)
+            if self.log_path is not None:
+                os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
+            if self.callback_on_new_best is not None:
+                self.callback_on_new_best.init_callback(self.model)
+            return
+        super()._init_callback()
+
+    def _on_mean_reward(self, mean_reward: float) -> float | None:
+        score = model_normalized_score(self.model, mean_reward, self.eval_env)
+        self.history.append({"step": int(self.num_timesteps), "mean_reward": mean_reward, "normalized_score": score})
+        return score

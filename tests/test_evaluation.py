@@ -1,0 +1,153 @@
+"""sb3_cbear.common.evaluation: D4RL reference returns, normalized score and the evaluate_policy wrapper."""
+
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_cbear.common.evaluation import (
+    D4RL_REFERENCE_RETURNS,
+    env_base_name,
+    evaluate_policy,
+    model_normalized_score,
+    normalized_score,
+    reference_returns_for,
+)
+
+
+class _Dataset:
+    """The part of OfflineDataset the evaluation helper reads."""
+
+    def __init__(self, env_id=None, refs=None):
+        self.metadata = {"env_id": env_id}
+        self._refs = refs
+
+    @property
+    def env_id(self):
+        return self.metadata["env_id"]
+
+    def reference_returns(self):
+        return self._refs
+
+
+class _ConstantPolicy:
+    """A predict()-able model with spaces, acting with a constant action."""
+
+    def __init__(self, env, dataset=None, value=0.0):
+        self.observation_space = env.observation_space
+        self.action_space = env.action_space
+        self.dataset = dataset
+        self.value = value
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        n = len(obs)
+        return np.full((n,) + self.action_space.shape, self.value, dtype=np.float32), None
+
+
+def test_d4rl_table_values():
+    assert D4RL_REFERENCE_RETURNS["halfcheetah"] == (-280.178953, 12135.0)
+    assert D4RL_REFERENCE_RETURNS["hopper"] == (-20.272305, 3234.3)
+    assert D4RL_REFERENCE_RETURNS["walker2d"] == (1.629008, 4592.3)
+
+
+@pytest.mark.parametrize(
+    "env_id, base",
+    [
+        ("HalfCheetah-v5", "halfcheetah"),
+        ("halfcheetah-medium-v2", "halfcheetah"),
+        ("Hopper-v4", "hopper"),
+        ("walker2d-medium-replay-v2", "walker2d"),
+        ("mujoco/walker2d/medium-v0", "walker2d"),
+        ("Walker2d-v5", "walker2d"),
+        ("Pendulum-v1", None),
+        ("", None),
+        (None, None),
+    ],
+)
+def test_env_base_name(env_id, base):
+    assert env_base_name(env_id) == base
+
+
+def test_normalized_score_arithmetic():
+    for name, (low, high) in D4RL_REFERENCE_RETURNS.items():
+        assert normalized_score(low, f"{name}-medium-v2") == pytest.approx(0.0)
+        assert normalized_score(high, f"{name}-medium-v2") == pytest.approx(100.0)
+        mid = 0.5 * (low + high)
+        assert normalized_score(mid, name) == pytest.approx(50.0)
+    # hand-computed: halfcheetah 4800 -> 100 * (4800 + 280.178953) / (12135 + 280.178953)
+    assert normalized_score(4800.0, "HalfCheetah-v5") == pytest.approx(40.9195, abs=1e-3)
+    assert normalized_score(1000.0, "Hopper-v5") == pytest.approx(100 * 1020.272305 / 3254.572305)
+    assert normalized_score(3000.0, "Walker2d-v5") == pytest.approx(100 * (3000 - 1.629008) / (4592.3 - 1.629008))
+
+
+def test_reference_returns_precedence():
+    ds = _Dataset("Pendulum-v1", (-1500.0, -150.0))
+    assert reference_returns_for("Pendulum-v1", ds) == (-1500.0, -150.0)
+    assert reference_returns_for(None, ds) == (-1500.0, -150.0)
+    assert normalized_score(-825.0, "Pendulum-v1", ds) == pytest.approx(50.0)
+    # The D4RL table wins over the dataset's own references on the locomotion tasks.
+    ds_hc = _Dataset("HalfCheetah-v5", (0.0, 1.0))
+    assert reference_returns_for("HalfCheetah-v5", ds_hc) == D4RL_REFERENCE_RETURNS["halfcheetah"]
+    assert reference_returns_for(None, ds_hc) == D4RL_REFERENCE_RETURNS["halfcheetah"]
+    # Nothing known: no score.
+    assert reference_returns_for("Pendulum-v1") is None
+    assert normalized_score(-200.0, "Pendulum-v1") is None
+    assert normalized_score(-200.0, "Pendulum-v1", _Dataset("Pendulum-v1", None)) is None
+    # Degenerate references give no score rather than inf.
+    assert normalized_score(1.0, "Pendulum-v1", _Dataset("Pendulum-v1", (2.0, 2.0))) is None
+
+
+def test_model_normalized_score_falls_back_to_env_id():
+    env = gym.make("Pendulum-v1")
+    assert model_normalized_score(SimpleNamespace(dataset=None), 1.0, env) is None
+    ds = _Dataset(None, (-1500.0, -150.0))
+    assert model_normalized_score(SimpleNamespace(dataset=ds), -150.0, env) == pytest.approx(100.0)
+    # A dataset-less model (e.g. after load) evaluated on a D4RL env id gets the table.
+    fake_env = SimpleNamespace(spec=SimpleNamespace(id="Hopper-v5"))
+    assert model_normalized_score(SimpleNamespace(dataset=None), 3234.3, fake_env) == pytest.approx(100.0)
+
+
+def test_evaluate_policy_matches_sb3():
+    env = gym.make("Pendulum-v1")
+    model = _ConstantPolicy(env)
+    env.reset(seed=0)
+    ours = evaluate_policy(model, env, n_eval_episodes=2, warn=False)
+    env.reset(seed=0)
+    theirs = sb3_evaluate_policy(model, env, n_eval_episodes=2, warn=False)
+    assert isinstance(ours, tuple) and len(ours) == 2
+    assert ours == pytest.approx(theirs)
+    rewards, lengths = evaluate_policy(model, env, n_eval_episodes=2, return_episode_rewards=True, warn=False)
+    assert len(rewards) == 2 and lengths == [200, 200]
+
+
+def test_evaluate_policy_return_normalized():
+    env = gym.make("Pendulum-v1")
+    model = _ConstantPolicy(env, dataset=_Dataset("Pendulum-v1", (-2000.0, 0.0)))
+    mean, std, score = evaluate_policy(model, env, n_eval_episodes=2, warn=False, return_normalized=True)
+    assert score == pytest.approx(100 * (mean + 2000.0) / 2000.0)
+    rewards, lengths, score2 = evaluate_policy(
+        model, DummyVecEnv([lambda: gym.make("Pendulum-v1")]), n_eval_episodes=2, warn=False,
+        return_episode_rewards=True, return_normalized=True,
+    )
+    assert len(rewards) == 2 and score2 == pytest.approx(100 * (np.mean(rewards) + 2000.0) / 2000.0)
+    model.dataset = None
+    assert evaluate_policy(model, env, n_eval_episodes=1, warn=False, return_normalized=True)[2] is None
+
+
+def test_evaluate_policy_space_mismatch():
+    env = gym.make("Pendulum-v1")
+    model = _ConstantPolicy(env)
+    model.observation_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+    with pytest.raises(ValueError, match="Observation spaces do not match") as info:
+        evaluate_policy(model, env, n_eval_episodes=1, warn=False)
+    assert "(4,)" in str(info.value) and "(3,)" in str(info.value)
+
+    model = _ConstantPolicy(env)
+    model.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+    with pytest.raises(ValueError, match="Action spaces do not match") as info:
+        evaluate_policy(model, DummyVecEnv([lambda: gym.make("Pendulum-v1")]), n_eval_episodes=1)
+    assert "(2,)" in str(info.value) and "(1,)" in str(info.value)
