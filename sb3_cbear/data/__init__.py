@@ -1,0 +1,50 @@
+"""Offline data layer: load, validate and serve offline datasets.
+
+``load_dataset`` / ``OfflineDataset`` bring data in (D4RL HDF5, Minari, npz, arrays, SB3 buffers) and
+validate it at the door; ``OfflineReplayBuffer`` serves it to SB3; ``NeighborIndex`` pairs states within
+ε for CBEAR. All validation errors derive from ``DatasetError`` (a ``ValueError``).
+"""
+
+from sb3_cbear.data.buffer import NeighborIndex, OfflineReplayBuffer, scale_actions
+from sb3_cbear.data.dataset import MAX_ABS_VALUE, OfflineDataset
+from sb3_cbear.data.errors import (
+    ActionBoundsError,
+    CorruptFileError,
+    DatasetError,
+    DatasetNotFoundError,
+    DatasetTooLargeError,
+    DatasetWarning,
+    FlagError,
+    LengthMismatchError,
+    MinariEpisodeError,
+    MissingKeyError,
+    NonFiniteError,
+    ShapeError,
+    SpaceMismatchError,
+    UnsafeFileError,
+)
+from sb3_cbear.data.formats import available_memory_bytes, load_dataset
+
+__all__ = [
+    "MAX_ABS_VALUE",
+    "ActionBoundsError",
+    "CorruptFileError",
+    "DatasetError",
+    "DatasetNotFoundError",
+    "DatasetTooLargeError",
+    "DatasetWarning",
+    "FlagError",
+    "LengthMismatchError",
+    "MinariEpisodeError",
+    "MissingKeyError",
+    "NeighborIndex",
+    "NonFiniteError",
+    "OfflineDataset",
+    "OfflineReplayBuffer",
+    "ShapeError",
+    "SpaceMismatchError",
+    "UnsafeFileError",
+    "available_memory_bytes",
+    "load_dataset",
+    "scale_actions",
+]
