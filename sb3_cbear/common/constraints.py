@@ -1,0 +1,221 @@
+"""The two policy constraints of the paper, as small objects the algorithms compose (§4.5).
+
+BEAR's is a distribution constraint (MMD to a VAE behaviour model, with a Lagrange multiplier); CBEAR's is a
+quality constraint (a pairwise classifier trained on Q-value orderings). HybridBEAR uses both. Each object owns its
+model's training step and returns the term the actor adds to its loss, so no algorithm copies another's code.
+The networks and their optimizers live in the policy (so SB3's zip saves them); these objects only hold references.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch as th
+from torch.nn import functional as F
+
+from sb3_cbear.common.networks import BehaviourVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
+from sb3_cbear.common.utils import optimizer_step
+
+
+# --------------------------------------------------------------------------------------------------------------
+# BEAR: maximum mean discrepancy (paper §4.5, Eq. 8; Kumar et al. 2019)
+# --------------------------------------------------------------------------------------------------------------
+def mmd(x: th.Tensor, y: th.Tensor, kernel: Literal["laplacian", "gaussian"], sigma: float) -> th.Tensor:
+    """MMD between two sets of N samples per state, as BEAR's authors compute it.
+
+    MMD(π(·|s), β(·|s)) = ‖E_π[φ(a)] − E_β[φ(a)]‖_H (paper Eq. 8), estimated per state with the kernel trick:
+    sqrt(k(x,x) + k(y,y) − 2 k(x,y) + 1e-6), each k the mean over the N×N sample pairs. Cost O(B·N²·A): linear in
+    the batch size B, quadratic only in the per-state sample count N (bear-reference.md).
+    Laplacian kernel exp(−‖x−y‖₁ / (2σ)); Gaussian exp(−‖x−y‖₂² / (2σ)) (σ, not σ², as the authors wrote it).
+
+    :param x: (B, N, A) policy samples (pre-tanh)
+    :param y: (B, N, A) behaviour samples (pre-tanh)
+    :return: (B,) MMD per state
+    """
+
+    def mean_kernel(a: th.Tensor, b: th.Tensor) -> th.Tensor:
+        diff = a.unsqueeze(2) - b.unsqueeze(1)  # (B, N, N, A)
+        distance = diff.abs().sum(-1) if kernel == "laplacian" else diff.pow(2).sum(-1)
+        return th.exp(-distance / (2.0 * sigma)).mean(dim=(1, 2))
+
+    return th.sqrt(mean_kernel(x, x) + mean_kernel(y, y) - 2.0 * mean_kernel(x, y) + 1e-6)
+
+
+class MMDConstraint:
+    """BEAR's support constraint: MMD(π, β̂) ≤ ε enforced by dual gradient ascent on log α.
+
+    :param vae: the behaviour model β̂ (trained here each step)
+    :param kernel: "laplacian" or "gaussian"
+    :param sigma: kernel bandwidth σ (authors: laplacian 20; their advice for HalfCheetah: gaussian 20)
+    :param n_samples: N policy and N behaviour samples per state (authors 10)
+    :param threshold: ε, the MMD target of the Lagrangian (0.05)
+    :param log_alpha: the Lagrange multiplier's log, a leaf tensor (None: fixed weight, as HybridBEAR uses)
+    :param alpha_optimizer: optimizer of log_alpha
+    :param log_alpha_bounds: clamp of log α after each dual step ((-5, 10), authors)
+    :param max_grad_norm: gradient clipping of the VAE (None: off, as the authors train it)
+    """
+
+    def __init__(
+        self,
+        vae: BehaviourVAE,
+        kernel: Literal["laplacian", "gaussian"] = "laplacian",
+        sigma: float = 20.0,
+        n_samples: int = 10,
+        threshold: float = 0.05,
+        log_alpha: th.Tensor | None = None,
+        alpha_optimizer: th.optim.Optimizer | None = None,
+        log_alpha_bounds: tuple[float, float] = (-5.0, 10.0),
+        max_grad_norm: float | None = None,
+    ) -> None:
+        if kernel not in ("laplacian", "gaussian"):
+            raise ValueError(f"mmd_kernel must be 'laplacian' or 'gaussian', got {kernel!r}")
+        self.vae, self.kernel, self.sigma = vae, kernel, sigma
+        self.n_samples, self.threshold = n_samples, threshold
+        self.log_alpha, self.alpha_optimizer, self.log_alpha_bounds = log_alpha, alpha_optimizer, log_alpha_bounds
+        self.max_grad_norm = max_grad_norm
+        self._vae_params = list(vae.parameters())
+
+    def update_behaviour_model(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """One VAE step on the batch's dataset actions. :return: the VAE loss (detached)."""
+        loss = self.vae.loss(obs, actions)
+        optimizer_step(self.vae.optimizer, loss, self._vae_params, self.max_grad_norm)
+        return loss.detach()
+
+    def distance(self, obs: th.Tensor, policy_pre_tanh: th.Tensor) -> th.Tensor:
+        """MMD per state between the policy's pre-tanh samples and fresh behaviour-model samples.
+
+        The authors compare raw (pre-tanh) actions "to prevent gradient dying out due to saturation"; the VAE's
+        decoder output is also pre-tanh (d3rlpy's 2023+ inverted squash flag compares tanh'd VAE samples with
+        pre-tanh policy samples: a bug we do not copy).
+
+        :param policy_pre_tanh: (B, N, A)
+        :return: (B,)
+        """
+        with th.no_grad():
+            behaviour_pre_tanh = self.vae.sample_pre_tanh(obs, self.n_samples)
+        return mmd(policy_pre_tanh, behaviour_pre_tanh, self.kernel, self.sigma)
+
+    @property
+    def alpha(self) -> th.Tensor:
+        assert self.log_alpha is not None
+        return self.log_alpha.exp()
+
+    def update_multiplier(self, mmd_value: th.Tensor) -> th.Tensor:
+        """Dual ascent: α grows while E[MMD] > ε and shrinks below it. :return: the dual loss (detached)."""
+        assert self.log_alpha is not None and self.alpha_optimizer is not None
+        # Minimising −α·(MMD − ε) over log α is gradient ascent on the Lagrangian's dual (authors' algos.py).
+        loss = -(self.log_alpha.exp() * (mmd_value.detach().mean() - self.threshold))
+        self.alpha_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.alpha_optimizer.step()
+        with th.no_grad():
+            self.log_alpha.clamp_(*self.log_alpha_bounds)
+        return loss.detach()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# CBEAR: the pairwise action-quality classifier (paper §4.2, Eq. 4–6, Algorithm 1, Appendix A.6)
+# --------------------------------------------------------------------------------------------------------------
+def soft_labels(q1: th.Tensor, q2: th.Tensor, temperature: float, label_smoothing: float) -> th.Tensor:
+    """Eq. 5: p = σ((Q1 − Q2) / τ); Eq. 6: ŷ = (1 − α)·p + 0.5·α."""
+    p = th.sigmoid((q1 - q2) / temperature)  # Eq. 5
+    return (1.0 - label_smoothing) * p + 0.5 * label_smoothing  # Eq. 6
+
+
+class ClassifierConstraint:
+    """CBEAR's quality constraint: C_φ learns Q-orderings of action pairs, and the actor maximises C(s, a_π, a_data).
+
+    Pairs (``pairing``), both ways the paper describes:
+
+    - ``"policy"`` (Appendix A.6): for each batch transition (s, a), a′ ~ π(·|s); labels from the target critic,
+      Q1 = Q′(s, a), Q2 = Q′(s, a′). Always defined, exactly one pair per state.
+    - ``"neighbor"`` (§4.2.3, Eq. 4, Algorithm 1 GenerateActionPairs): a partner transition (s₂, a₂, r₂, s₂′) whose
+      z-scored state lies within ε of s; Q_k = r_k + γ·(1 − d_k)·Q′(s_k′, π(s_k′)) (Eq. 4, with the usual terminal
+      mask, which the paper's formula omits). Where no partner exists the policy pair is used: the paper requires
+      "exactly one valid pair per state" (§4.2.3) but does not say what to do without a partner, and Algorithm 1
+      would simply skip the state; we keep the batch whole instead.
+
+    Ensemble reduction: Q′ is the minimum over the target critics (the paper has one Q′; the minimum is the
+    ensemble's usual conservative estimate and is what the critic's own target uses).
+
+    :param classifier: C_φ (its optimizer is ``classifier.optimizer``)
+    :param actor: π_ψ, used for a′ and π(s′) without gradient
+    :param critic_target: Q′
+    :param temperature: τ of Eq. 5 (0.5, §5.1)
+    :param label_smoothing: α of Eq. 6 (0.1, §5.1)
+    :param pairing: "policy" or "neighbor"
+    :param gamma: discount of Eq. 4
+    :param max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
+    """
+
+    def __init__(
+        self,
+        classifier: PairwiseClassifier,
+        actor: TanhGaussianActor,
+        critic_target: QEnsemble,
+        temperature: float = 0.5,
+        label_smoothing: float = 0.1,
+        pairing: Literal["policy", "neighbor"] = "policy",
+        gamma: float = 0.99,
+        max_grad_norm: float | None = 1.0,
+    ) -> None:
+        if pairing not in ("policy", "neighbor"):
+            raise ValueError(f"pairing must be 'policy' or 'neighbor', got {pairing!r}")
+        if temperature <= 0:
+            raise ValueError(f"classifier_temperature must be > 0 (Eq. 5 divides by it), got {temperature}")
+        if not 0.0 <= label_smoothing <= 1.0:
+            raise ValueError(f"label_smoothing must lie in [0, 1] (Eq. 6), got {label_smoothing}")
+        self.classifier, self.actor, self.critic_target = classifier, actor, critic_target
+        self.temperature, self.label_smoothing = temperature, label_smoothing
+        self.pairing, self.gamma, self.max_grad_norm = pairing, gamma, max_grad_norm
+        self._classifier_params = list(classifier.parameters())
+
+    @th.no_grad()
+    def make_pairs(self, batch, partner=None, partner_index: th.Tensor | None = None):
+        """One pair per batch state: (s, a1, a2, Q1, Q2).
+
+        :param batch: ReplayBufferSamples (normalized observations, actions in [-1, 1])
+        :param partner: ReplayBufferSamples of each row's neighbour (``"neighbor"`` pairing), rows without one arbitrary
+        :param partner_index: (B,) partner indices, -1 where none
+        """
+        obs, data_actions = batch.observations, batch.actions
+        batch_size = obs.shape[0]
+        if self.pairing == "neighbor":
+            assert partner is not None and partner_index is not None
+            # One actor call and one target-critic call for all that the labels need:
+            # π(s) for the fallback a′, π(s′) for Eq. 4 at the row and at its partner.
+            actor_obs = th.cat([obs, batch.next_observations, partner.next_observations])
+            policy_actions = self.actor.action(actor_obs, deterministic=False)
+            critic_obs = th.cat([obs, obs, batch.next_observations, partner.next_observations])
+            critic_actions = th.cat([data_actions, policy_actions])
+            q = self.critic_target(critic_obs, critic_actions).min(0).values
+            q_data, q_policy, v_next, v_partner_next = q.split(batch_size)
+            a_policy = policy_actions[:batch_size]
+            # Eq. 4: bootstrapped value of each transition of the pair.
+            q1_neighbor = batch.rewards.squeeze(-1) + self.gamma * (1.0 - batch.dones.squeeze(-1)) * v_next
+            q2_neighbor = partner.rewards.squeeze(-1) + self.gamma * (1.0 - partner.dones.squeeze(-1)) * v_partner_next
+            has_partner = partner_index >= 0
+            a2 = th.where(has_partner.unsqueeze(-1), partner.actions, a_policy)
+            q1 = th.where(has_partner, q1_neighbor, q_data)
+            q2 = th.where(has_partner, q2_neighbor, q_policy)
+            return obs, data_actions, a2, q1, q2
+        a_policy = self.actor.action(obs, deterministic=False)
+        q = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a_policy])).min(0).values
+        q1, q2 = q.chunk(2)
+        return obs, data_actions, a_policy, q1, q2
+
+    def update(self, obs, a1, a2, q1, q2) -> tuple[th.Tensor, th.Tensor]:
+        """One classifier step on soft labels (Eq. 5–6) with binary cross-entropy (the L_C of §4.2.2).
+
+        :return: (loss, accuracy), detached; accuracy = how often C's ordering matches the Q ordering.
+        """
+        target = soft_labels(q1, q2, self.temperature, self.label_smoothing)
+        logits = self.classifier.logits(obs, a1, a2)
+        loss = F.binary_cross_entropy_with_logits(logits, target)  # L_C, §4.2.2
+        optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm)
+        accuracy = ((logits > 0) == (q1 > q2)).float().mean()
+        return loss.detach(), accuracy
+
+    def score(self, obs: th.Tensor, policy_actions: th.Tensor, data_actions: th.Tensor) -> th.Tensor:
+        """C_φ(s, a_policy, a_data) of Eq. 7 (gradient flows to the policy's action). :return: (B,)"""
+        return self.classifier.prob(obs, policy_actions, data_actions)

@@ -1,0 +1,466 @@
+"""What BEAR, CBEAR and HybridBEAR share: the dataset, the replay buffer, an env-free learn loop, the critic ensemble's
+update and target, observation normalization, logging and the divergence guard.
+
+Each algorithm subclass adds its constraint(s) and writes ``_train_step`` (critic, constraint models, actor, target),
+readable top to bottom in its own file.
+"""
+
+from __future__ import annotations
+
+import io
+import pathlib
+import sys
+import time
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.utils import configure_logger
+
+from sb3_cbear.common.policies import OfflinePolicy
+from sb3_cbear.common.utils import optimizer_step, soft_update
+from sb3_cbear.data import OfflineDataset, OfflineReplayBuffer, load_dataset
+
+SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
+
+DatasetSpec = str | pathlib.Path | OfflineDataset | ReplayBuffer
+
+
+class DivergenceError(RuntimeError):
+    """A loss became NaN or infinite: training stops instead of carrying on with broken weights."""
+
+
+class OfflineProgressBarCallback(ProgressBarCallback):
+    """SB3's progress bar, advancing one tick per gradient step; works with no env attached."""
+
+    def _on_step(self) -> bool:
+        self.pbar.update(1)
+        return True
+
+
+class OfflineAlgorithm(OffPolicyAlgorithm):
+    """Base of the offline actor-critic algorithms: trains from a fixed dataset, never steps the env.
+
+    ``learn(total_timesteps)`` counts gradient steps: each one is one timestep and one ``callback.on_step()``, so
+    EvalCallback, CheckpointCallback and the progress bar behave as in online SB3 (``callback.n_calls ==
+    model.num_timesteps``).
+
+    :param policy: policy class or alias ("MlpPolicy")
+    :param env: the environment (optional for training; needed by evaluation callbacks). Its spaces must match the
+        dataset's; without an env the spaces come from the dataset's metadata.
+    :param dataset: a path (.hdf5, .npz), a Minari id, an ``OfflineDataset`` or an SB3 ``ReplayBuffer``; or None and
+        given later with ``load_dataset``
+    :param learning_rate: learning rate (or schedule) of the critic and the constraint models (3e-4, §5.1)
+    :param actor_learning_rate: the actor's (None: ``learning_rate``)
+    :param batch_size: minibatch size (256, §5.1)
+    :param tau: target soft-update rate τ_target (0.005, §5.1)
+    :param gamma: discount γ (0.99, §5.1)
+    :param n_critics: Q-ensemble size
+    :param n_target_samples: actions sampled at s′ for the target (BEAR: 10, then max over samples)
+    :param target_min_weight: λ in λ·min + (1 − λ)·max over the ensemble (BEAR 0.75; 1.0 = clipped double-Q)
+    :param critic_max_grad_norm: gradient clipping of the critic (None: off)
+    :param actor_max_grad_norm: gradient clipping of the actor (None: off)
+    :param normalize_observations: z-score observations with the dataset's statistics (§5.1); saved in the policy
+    :param clip_dataset_actions: clip dataset actions outside the action bounds (with a warning) instead of refusing
+    :param policy_kwargs: extra policy arguments
+    :param tensorboard_log: TensorBoard log folder
+    :param verbose: 0 silent, 1 info
+    :param seed: random seed
+    :param device: "cpu", "cuda" or "auto"
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
+    policy: OfflinePolicy
+    replay_buffer: OfflineReplayBuffer | None
+
+    def __init__(
+        self,
+        policy: str | type[OfflinePolicy],
+        env: GymEnv | str | None = None,
+        dataset: DatasetSpec | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        actor_learning_rate: float | None = None,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        n_critics: int = 2,
+        n_target_samples: int = 1,
+        target_min_weight: float = 1.0,
+        critic_max_grad_norm: float | None = 1.0,
+        actor_max_grad_norm: float | None = 0.5,
+        normalize_observations: bool = True,
+        clip_dataset_actions: bool = False,
+        policy_kwargs: dict[str, Any] | None = None,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        policy_kwargs = dict(policy_kwargs or {})
+        # Network-shape arguments belong to the policy (saved with it, needed to rebuild it at load).
+        policy_kwargs.setdefault("n_critics", n_critics)
+        policy_kwargs.setdefault("actor_learning_rate", actor_learning_rate)
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            learning_rate,
+            buffer_size=1,  # unused: the buffer is sized to the dataset
+            learning_starts=0,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=1,
+            gradient_steps=1,
+            policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+        )
+        self.n_target_samples = n_target_samples
+        self.target_min_weight = target_min_weight
+        self.critic_max_grad_norm = critic_max_grad_norm
+        self.actor_max_grad_norm = actor_max_grad_norm
+        self.normalize_observations = normalize_observations
+        self.clip_dataset_actions = clip_dataset_actions
+        self.dataset: OfflineDataset | DatasetSpec | None = dataset
+        self._obs_stats_fitted = False
+        self._stats_names: list[str] = []
+        if _init_setup_model:
+            if self.env is None:
+                if dataset is None:
+                    raise ValueError(
+                        f"{type(self).__name__} needs an env or a dataset to know the observation and action spaces: "
+                        f"pass env=..., dataset=..., or both"
+                    )
+                self.dataset = self._resolve_dataset(dataset)
+                self.observation_space, self.action_space = self.dataset.infer_spaces()
+                self.n_envs = 1
+            self._setup_model()
+
+    # ----------------------------------------------------------------------------------------------------------
+    # model and data
+    # ----------------------------------------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, self.action_space, self.lr_schedule, **self._policy_arguments()
+        ).to(self.device)
+        self.actor, self.critic, self.critic_target = self.policy.actor, self.policy.critic, self.policy.critic_target
+        self._actor_params = list(self.actor.parameters())
+        self._critic_params = list(self.critic.parameters())
+        self._critic_target_params = list(self.critic_target.parameters())
+        self.replay_buffer = None
+        self._reset_stats()
+        if not hasattr(self, "_logger"):
+            # A silent logger so ``train()`` works before any ``learn()`` (learn configures the real one).
+            self._logger = Logger(folder=None, output_formats=[])
+        if self.dataset is not None:
+            self.load_dataset(self.dataset)
+        self._setup_constraints()
+
+    def _policy_arguments(self) -> dict[str, Any]:
+        """The policy's keyword arguments: the user's plus what the algorithm fixes (its extra networks)."""
+        return dict(self.policy_kwargs)
+
+    def _setup_constraints(self) -> None:
+        """Build the algorithm's constraint objects (they reference the policy's networks)."""
+
+    def _resolve_dataset(self, spec: DatasetSpec) -> OfflineDataset:
+        dataset = load_dataset(spec)
+        if hasattr(self, "observation_space") and hasattr(self, "action_space"):
+            dataset = dataset.check_spaces(self.observation_space, self.action_space, clip_actions=self.clip_dataset_actions)
+        return dataset
+
+    def load_dataset(self, spec: DatasetSpec) -> OfflineDataset:
+        """Attach a dataset (path, Minari id, ``OfflineDataset`` or SB3 ``ReplayBuffer``) to train on.
+
+        Observation statistics are fitted on it unless the model already has fitted ones (a loaded or trained model
+        keeps the normalization it was trained with).
+        """
+        dataset = self._resolve_dataset(spec)
+        self.dataset = dataset
+        if not self._obs_stats_fitted:
+            if self.normalize_observations:
+                mean, std = dataset.observation_mean_std()
+            else:
+                mean, std = np.zeros(dataset.observation_dim, np.float32), np.ones(dataset.observation_dim, np.float32)
+            self.policy.set_observation_statistics(mean, std)
+            self._obs_stats_fitted = True
+        self.replay_buffer = None  # rebuilt lazily with this dataset
+        return dataset
+
+    def load_replay_buffer(
+        self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True, trust_pickle: bool = False
+    ) -> None:
+        """Load an SB3 replay-buffer pickle as the dataset. Pickles can run code: refused unless ``trust_pickle=True``."""
+        self.load_dataset(OfflineDataset.from_replay_buffer_file(path, trust_pickle=trust_pickle, action_space=self.action_space))
+
+    def ensure_replay_buffer(self) -> OfflineReplayBuffer:
+        """The replay buffer of the attached dataset (normalized observations, actions in [-1, 1]), built once."""
+        if self.replay_buffer is None:
+            if self.dataset is None:
+                self._dataset_from_env()
+            assert isinstance(self.dataset, OfflineDataset)
+            self.replay_buffer = OfflineReplayBuffer.from_dataset(
+                self.dataset,
+                self.observation_space,
+                self.action_space,
+                device=self.device,
+                obs_mean=self.policy.obs_mean.cpu().numpy(),
+                obs_std=self.policy.obs_std.cpu().numpy(),
+            )
+            self._on_replay_buffer_ready()
+        return self.replay_buffer
+
+    def _on_replay_buffer_ready(self) -> None:
+        """Hook for structures built once on the buffer (CBEAR's neighbour index)."""
+
+    def _dataset_from_env(self) -> None:
+        env = self.get_env()
+        get_dataset = None
+        if env is not None:
+            get_dataset = getattr(env.unwrapped, "get_dataset", None) if hasattr(env, "unwrapped") else None
+            if get_dataset is None:
+                try:
+                    get_dataset = env.get_attr("get_dataset")[0]
+                except AttributeError:
+                    get_dataset = None
+        if get_dataset is None:
+            raise ValueError(
+                f"{type(self).__name__} has no dataset to train on. Give one with "
+                f"{type(self).__name__}('MlpPolicy', env, dataset='path/to/data.hdf5' or a Minari id), "
+                f"model.load_dataset(spec), model.load_replay_buffer(path, trust_pickle=True), "
+                f"or use an env that offers D4RL's get_dataset()"
+            )
+        arrays = get_dataset()
+        self.load_dataset(
+            OfflineDataset.from_arrays(
+                arrays["observations"],
+                arrays["actions"],
+                arrays["rewards"],
+                arrays["terminals"],
+                timeouts=arrays.get("timeouts"),
+                next_observations=arrays.get("next_observations"),
+                source="env.get_dataset()",
+            )
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        # The dataset is never pickled into the zip; neither are the constraint objects and cached parameter lists,
+        # which only reference networks that policy.pth already holds.
+        return [
+            *super()._excluded_save_params(),
+            "dataset",
+            "actor",
+            "critic",
+            "critic_target",
+            "_actor_params",
+            "_critic_params",
+            "_critic_target_params",
+            "_stats_sum",
+            "_stats_count",
+            "_first_nonfinite_step",
+            *self._constraint_attributes(),
+        ]
+
+    def _constraint_attributes(self) -> list[str]:
+        return []
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", *self.policy.optimizers()], []
+
+    # ----------------------------------------------------------------------------------------------------------
+    # the learn loop: gradient steps only
+    # ----------------------------------------------------------------------------------------------------------
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        # BaseAlgorithm._setup_learn minus the env reset (there is no rollout) and minus the env assertion.
+        self.ensure_replay_buffer()
+        self.start_time = time.time_ns()
+        if self.ep_info_buffer is None or reset_num_timesteps:
+            from collections import deque
+
+            self.ep_info_buffer = deque(maxlen=self._stats_window_size)
+            self.ep_success_buffer = deque(maxlen=self._stats_window_size)
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+            self._episode_num = 0
+        else:
+            total_timesteps += self.num_timesteps
+        self._total_timesteps = total_timesteps
+        self._num_timesteps_at_start = self.num_timesteps
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+        return total_timesteps, self._init_callback(callback, progress_bar)
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        if progress_bar:
+            callback = CallbackList([callback, OfflineProgressBarCallback()])
+        callback.init_callback(self)
+        return callback
+
+    def learn(
+        self: SelfOfflineAlgorithm,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "run",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfOfflineAlgorithm:
+        """Train for ``total_timesteps`` gradient steps on the dataset.
+
+        :param log_interval: gradient steps between ``dump_logs()`` (and divergence checks)
+        """
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        callback.on_training_start(locals(), globals())
+        while self.num_timesteps < total_timesteps:
+            self.train(gradient_steps=1, batch_size=self.batch_size)
+            self.num_timesteps += 1
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            if log_interval and self.num_timesteps % log_interval == 0:
+                self._check_divergence()
+                self.dump_logs()
+        self._check_divergence()
+        callback.on_training_end()
+        return self
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """``gradient_steps`` updates on minibatches of the dataset (also usable without ``learn``)."""
+        buffer = self.ensure_replay_buffer()
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(list(self.policy.optimizers().values()))
+        for _ in range(gradient_steps):
+            indices = buffer.sample_indices(batch_size)
+            stats = self._train_step(buffer.get_samples(indices), indices)
+            self._n_updates += 1
+            self._accumulate(stats)
+
+    def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
+        """One gradient step of every network. :return: scalar tensors to log (no host sync here)."""
+        raise NotImplementedError
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        # Each optimizer follows the schedule from its own starting rate (the actor's may differ).
+        if not isinstance(optimizers, list):
+            optimizers = [optimizers]
+        scale = self.lr_schedule(self._current_progress_remaining) / max(self.lr_schedule(1.0), 1e-12)
+        for optimizer in optimizers:
+            for group in optimizer.param_groups:
+                group["lr"] = group.get("base_lr", group["lr"]) * scale
+        self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
+
+    # ----------------------------------------------------------------------------------------------------------
+    # shared pieces of every train step
+    # ----------------------------------------------------------------------------------------------------------
+    @th.no_grad()
+    def _td_target(self, batch) -> th.Tensor:
+        """y = r + γ·(1 − d)·V(s′) with V from the target ensemble (Algorithm 1 UpdateQNetwork; BEAR's target).
+
+        V(s′) = max over ``n_target_samples`` actions a′ ~ π(·|s′) of λ·min_j Q′_j(s′, a′) + (1 − λ)·max_j Q′_j(s′, a′).
+        With one sample and λ = 1 this is the clipped double-Q target r + γ·min_j Q′_j(s′, a′), a′ ~ π(s′); the paper's
+        Algorithm 1 writes Q′(s′, π(s′)) for a single Q′, and we sample π rather than take its mean because the
+        policy is stochastic (as in SAC and BEAR). Timeouts bootstrap, terminals do not (``dones`` excludes timeouts).
+        """
+        next_obs = batch.next_observations
+        n = self.n_target_samples
+        if n == 1:
+            q = self.critic_target(next_obs, self.actor.action(next_obs, deterministic=False))  # (C, B)
+        else:
+            next_actions, _, _ = self.actor.sample(next_obs, n)  # (B, n, A)
+            q = self.critic_target(next_obs.repeat_interleave(n, 0), next_actions.flatten(0, 1))  # (C, B·n)
+        mixed = q.min(0).values if self.target_min_weight == 1.0 else (
+            self.target_min_weight * q.min(0).values + (1.0 - self.target_min_weight) * q.max(0).values
+        )
+        next_value = mixed.view(-1, n).max(1).values
+        return batch.rewards.squeeze(-1) + self.gamma * (1.0 - batch.dones.squeeze(-1)) * next_value
+
+    def _update_critic(self, batch) -> tuple[th.Tensor, th.Tensor]:
+        """One step of the Q-ensemble on the TD target. :return: (loss, mean Q), detached."""
+        target = self._td_target(batch)
+        q = self.critic(batch.observations, batch.actions)  # (C, B)
+        # Sum of each critic's MSE: every member gets its own, unscaled, TD gradient.
+        loss = (q - target).pow(2).mean(1).sum()
+        optimizer_step(self.critic.optimizer, loss, self._critic_params, self.critic_max_grad_norm)
+        return loss.detach(), q.detach().mean()
+
+    def _update_actor(self, loss: th.Tensor) -> None:
+        optimizer_step(self.actor.optimizer, loss, self._actor_params, self.actor_max_grad_norm)
+
+    def _update_targets(self) -> None:
+        soft_update(self._critic_target_params, self._critic_params, self.tau)
+
+    # ----------------------------------------------------------------------------------------------------------
+    # logging and the divergence guard, with no host sync between logging intervals
+    # ----------------------------------------------------------------------------------------------------------
+    def _reset_stats(self) -> None:
+        self._stats_sum: th.Tensor | None = None
+        self._stats_count = 0
+        self._first_nonfinite_step: th.Tensor | None = None
+
+    def _accumulate(self, stats: dict[str, th.Tensor]) -> None:
+        values = th.stack(list(stats.values()))
+        if self._stats_sum is None or len(self._stats_names) != len(stats):
+            self._stats_names = list(stats)
+            self._stats_sum = th.zeros_like(values)
+            self._first_nonfinite_step = th.full(values.shape, -1, dtype=th.long, device=values.device)
+            self._stats_count = 0
+        self._stats_sum += values
+        self._stats_count += 1
+        # Remember, per logged value, the first step at which it was NaN/inf: checked (one sync) at log intervals.
+        newly_bad = ~th.isfinite(values) & (self._first_nonfinite_step < 0)
+        self._first_nonfinite_step = th.where(newly_bad, self._n_updates, self._first_nonfinite_step)
+
+    def _check_divergence(self) -> None:
+        if self._first_nonfinite_step is None:
+            return
+        steps = self._first_nonfinite_step.cpu().numpy()
+        if (steps >= 0).any():
+            first = int(steps[steps >= 0].min())
+            names = [name for name, step in zip(self._stats_names, steps) if step == first]
+            raise DivergenceError(
+                f"{type(self).__name__}: {', '.join(names)} became NaN or infinite at gradient step {first}; "
+                f"training stopped. Check the dataset for extreme values, lower the learning rate or enable gradient "
+                f"clipping."
+            )
+
+    def dump_logs(self) -> None:
+        """Log the means of the train-step values since the last dump, and gradient steps per second."""
+        elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        steps = self.num_timesteps - self._num_timesteps_at_start
+        self.logger.record("time/gradient_steps", self.num_timesteps, exclude="tensorboard")
+        self.logger.record("time/gradient_steps_per_second", steps / elapsed)
+        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if self._stats_sum is not None and self._stats_count > 0:
+            means = (self._stats_sum / self._stats_count).cpu().numpy()
+            for name, value in zip(self._stats_names, means):
+                self.logger.record(f"train/{name}", float(value))
+            self._stats_sum.zero_()
+            self._stats_count = 0
+        self.logger.dump(step=self.num_timesteps)

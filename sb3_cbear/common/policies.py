@@ -1,0 +1,166 @@
+"""The policy that bundles every network of an offline algorithm, so SB3's zip saves them in one ``policy.pth``.
+
+Actor, critic ensemble (+ target), and, by flag, CBEAR's pairwise classifier and BEAR's VAE, each with its optimizer
+hanging off the module (``policy.actor.optimizer`` ...). Observation z-score statistics (paper §5.1) are registered
+buffers, fitted on the dataset once and then saved with the weights, so ``predict`` on a loaded model normalizes raw
+env observations exactly as training did.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+
+from sb3_cbear.common.networks import BehaviourVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
+
+
+class OfflinePolicy(BasePolicy):
+    """Actor + Q-ensemble (+ target) (+ classifier) (+ VAE).
+
+    :param observation_space: observation space (a flat Box)
+    :param action_space: action space (a Box; actions are handled in [-1, 1] inside)
+    :param lr_schedule: learning-rate schedule of the critic, the classifier and the VAE
+    :param actor_learning_rate: the actor's initial learning rate (None: the schedule's)
+    :param net_arch: hidden widths of actor and critics, a list or {"pi": [...], "qf": [...]} ([256, 256], §5.1)
+    :param n_critics: Q-ensemble size
+    :param use_classifier: build CBEAR's pairwise classifier C_φ
+    :param classifier_net_arch: its hidden widths ([256, 256, 128], §5.1)
+    :param use_vae: build BEAR's behaviour VAE
+    :param vae_net_arch: its encoder and decoder widths ([750, 750], BEAR authors)
+    :param vae_latent_dim: latent size (None: 2·action_dim, BEAR authors)
+    :param test_action: "mean" (tanh of the Gaussian mean) or "argmax_q" (BEAR's test-time rule: sample
+        ``n_test_samples`` actions and take the one the critic ensemble rates highest); used when deterministic
+    :param n_test_samples: candidates for "argmax_q" (BEAR authors: 10)
+    :param optimizer_class: optimizer of every network (Adam, §5.1)
+    :param optimizer_kwargs: its extra arguments
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        actor_learning_rate: float | None = None,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        n_critics: int = 2,
+        use_classifier: bool = False,
+        classifier_net_arch: list[int] | None = None,
+        use_vae: bool = False,
+        vae_net_arch: list[int] | None = None,
+        vae_latent_dim: int | None = None,
+        test_action: Literal["mean", "argmax_q"] = "mean",
+        n_test_samples: int = 10,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = False,
+    ) -> None:
+        if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
+            raise ValueError(f"Offline policies need a flat Box observation space, got {observation_space}")
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"Offline policies need a Box action space, got {action_space}")
+        if test_action not in ("mean", "argmax_q"):
+            raise ValueError(f"test_action must be 'mean' or 'argmax_q', got {test_action!r}")
+        super().__init__(
+            observation_space,
+            action_space,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=True,
+            normalize_images=normalize_images,
+        )
+        if net_arch is None:
+            net_arch = [256, 256]
+        self.net_arch = net_arch
+        pi_arch, qf_arch = (net_arch["pi"], net_arch["qf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
+        self.actor_learning_rate = actor_learning_rate
+        self.n_critics = n_critics
+        self.use_classifier, self.classifier_net_arch = use_classifier, classifier_net_arch
+        self.use_vae, self.vae_net_arch, self.vae_latent_dim = use_vae, vae_net_arch, vae_latent_dim
+        self.test_action, self.n_test_samples = test_action, n_test_samples
+
+        obs_dim, action_dim = int(observation_space.shape[0]), int(np.prod(action_space.shape))
+        self.register_buffer("obs_mean", th.zeros(obs_dim))
+        self.register_buffer("obs_std", th.ones(obs_dim))
+
+        initial_lr = lr_schedule(1.0)
+        self.actor = TanhGaussianActor(obs_dim, action_dim, pi_arch)
+        self.actor.optimizer = self._make_optimizer(self.actor, actor_learning_rate or initial_lr)
+        self.critic = QEnsemble(obs_dim, action_dim, n_critics, qf_arch)
+        self.critic_target = QEnsemble(obs_dim, action_dim, n_critics, qf_arch)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.critic.optimizer = self._make_optimizer(self.critic, initial_lr)
+        if use_classifier:
+            self.classifier = PairwiseClassifier(obs_dim, action_dim, classifier_net_arch)
+            self.classifier.optimizer = self._make_optimizer(self.classifier, initial_lr)
+        if use_vae:
+            self.vae = BehaviourVAE(obs_dim, action_dim, vae_net_arch, vae_latent_dim)
+            self.vae.optimizer = self._make_optimizer(self.vae, initial_lr)
+
+    def _make_optimizer(self, module: th.nn.Module, lr: float) -> th.optim.Optimizer:
+        optimizer = self.optimizer_class(module.parameters(), lr=lr, **self.optimizer_kwargs)
+        for group in optimizer.param_groups:
+            # The schedule scales every optimizer from its own starting rate (the actor may start lower).
+            group["base_lr"] = lr
+        return optimizer
+
+    def optimizers(self) -> dict[str, th.optim.Optimizer]:
+        """Every optimizer of the policy, by the attribute path SB3's zip stores it under."""
+        found = {"policy.actor.optimizer": self.actor.optimizer, "policy.critic.optimizer": self.critic.optimizer}
+        if self.use_classifier:
+            found["policy.classifier.optimizer"] = self.classifier.optimizer
+        if self.use_vae:
+            found["policy.vae.optimizer"] = self.vae.optimizer
+        return found
+
+    def set_observation_statistics(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Store the dataset's per-dimension z-score statistics (paper §5.1)."""
+        self.obs_mean.copy_(th.as_tensor(mean, dtype=th.float32))
+        self.obs_std.copy_(th.as_tensor(std, dtype=th.float32))
+
+    def normalize_observation(self, obs: th.Tensor) -> th.Tensor:
+        """Raw observation → z-scored, with the statistics fitted on the dataset."""
+        return (obs - self.obs_mean) / self.obs_std
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            actor_learning_rate=self.actor_learning_rate,
+            net_arch=self.net_arch,
+            n_critics=self.n_critics,
+            use_classifier=self.use_classifier,
+            classifier_net_arch=self.classifier_net_arch,
+            use_vae=self.use_vae,
+            vae_net_arch=self.vae_net_arch,
+            vae_latent_dim=self.vae_latent_dim,
+            test_action=self.test_action,
+            n_test_samples=self.n_test_samples,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+            lr_schedule=self._dummy_schedule,  # only the shapes matter when a policy is rebuilt alone
+        )
+        return data
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        obs = self.normalize_observation(observation.float())  # type: ignore[union-attr]
+        if deterministic and self.test_action == "argmax_q":
+            # BEAR's test-time rule: N candidates per state, keep the one with the highest mean ensemble Q.
+            candidates, _, _ = self.actor.sample(obs, self.n_test_samples)  # (B, N, A)
+            batch, n, action_dim = candidates.shape
+            q = self.critic(obs.repeat_interleave(n, 0), candidates.reshape(batch * n, action_dim)).mean(0)
+            best = q.view(batch, n).argmax(dim=1)
+            return candidates[th.arange(batch), best]
+        return self.actor.action(obs, deterministic)
+
+    def set_training_mode(self, mode: bool) -> None:
+        # nn.Module.train recurses into actor, critics, classifier and VAE alike (SACPolicy only toggles two).
+        self.train(mode)
+        self.training = mode

@@ -1,0 +1,91 @@
+"""HybridBEAR (paper §4.5, §5.1): CBEAR's quality constraint plus BEAR's MMD, with fixed weights λ1 and λ2."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Literal
+
+import torch as th
+from stable_baselines3.common.policies import BasePolicy
+
+from sb3_cbear.cbear.cbear import CBEAR
+from sb3_cbear.common.constraints import MMDConstraint
+from sb3_cbear.hybrid.policies import HybridBEARPolicy
+
+
+class HybridBEAR(CBEAR):
+    """CBEAR whose actor also pays λ2·MMD to BEAR's behaviour VAE.
+
+    Actor loss (§4.5): −Q(s, a_π) − λ1·C(s, a_π, a_data) + λ2·MMD(π(·|s), β̂(·|s)) − β·H[π], with λ1 = 0.8 and
+    λ2 = 0.5 (§5.1). The paper gives λ2 as a fixed weight, so there is no Lagrange multiplier here. Critic target,
+    classifier and pairing are CBEAR's; VAE and MMD are BEAR's (same code, ``common/constraints.py``).
+
+    :param quality_weight: λ1 (0.8, §5.1)
+    :param mmd_weight: λ2 (0.5, §5.1)
+    :param mmd_kernel: "laplacian" or "gaussian"
+    :param mmd_sigma: kernel bandwidth (20)
+    :param n_mmd_samples: samples per state for the MMD (10)
+    :param kwargs: :class:`CBEAR`'s arguments
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": HybridBEARPolicy}
+    policy: HybridBEARPolicy
+
+    def __init__(
+        self,
+        policy: str | type[HybridBEARPolicy],
+        env: Any = None,
+        dataset: Any = None,
+        quality_weight: float = 0.8,
+        mmd_weight: float = 0.5,
+        mmd_kernel: Literal["laplacian", "gaussian"] = "laplacian",
+        mmd_sigma: float = 20.0,
+        n_mmd_samples: int = 10,
+        _init_setup_model: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        self.mmd_weight = mmd_weight
+        self.mmd_kernel = mmd_kernel
+        self.mmd_sigma = mmd_sigma
+        self.n_mmd_samples = n_mmd_samples
+        super().__init__(policy, env, dataset, quality_weight=quality_weight, _init_setup_model=_init_setup_model, **kwargs)
+
+    def _setup_constraints(self) -> None:
+        super()._setup_constraints()
+        self.mmd_constraint = MMDConstraint(
+            self.policy.vae, kernel=self.mmd_kernel, sigma=self.mmd_sigma, n_samples=self.n_mmd_samples
+        )
+
+    def _constraint_attributes(self) -> list[str]:
+        return [*super()._constraint_attributes(), "mmd_constraint"]
+
+    def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
+        obs = batch.observations
+        # 1. Critic (CBEAR's target).
+        critic_loss, q_mean = self._update_critic(batch)
+        # 2. Both constraint models: classifier on its pairs (Eq. 4-6), VAE on the dataset actions.
+        classifier_stats = self._update_classifier(batch, indices)
+        vae_loss = self.mmd_constraint.update_behaviour_model(obs, batch.actions)
+        # 3. Actor: N samples for the MMD; the first is scored by the critic and the classifier.
+        actions, pre_tanh, log_prob = self.actor.sample(obs, self.n_mmd_samples)
+        first_action, first_log_prob = actions[:, 0], log_prob[:, 0]
+        quality = self.classifier_constraint.score(obs, first_action, batch.actions)
+        mmd_value = self.mmd_constraint.distance(obs, pre_tanh)
+        actor_loss = (
+            -self.q_weight * self._q_term(obs, first_action).mean()
+            - self.quality_weight * quality.mean()
+            + self.mmd_weight * mmd_value.mean()
+            + self.entropy_weight * first_log_prob.mean()
+        )
+        self._update_actor(actor_loss)
+        # 4. Target network.
+        self._update_targets()
+        return {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss.detach(),
+            "q_mean": q_mean,
+            "policy_quality": quality.detach().mean(),
+            "entropy": -first_log_prob.detach().mean(),
+            "vae_loss": vae_loss,
+            "mmd": mmd_value.detach().mean(),
+            **classifier_stats,
+        }
