@@ -281,8 +281,9 @@ class NeighborIndex:
         :param indices: ``(B,)`` int64 row indices on the index's device
         :return: ``(B,)`` int64 partner indices, -1 where a row has no neighbour within ε
         """
-        count = self.counts[indices]
-        pick = (th.rand(indices.shape, device=self.device) * count).long()
-        # Guard against float rounding reaching count; rows with no neighbour read column 0, which is -1.
-        pick = th.minimum(pick, (count - 1).clamp_min(0))
-        return self.neighbors[indices, pick]
+        count = th.index_select(self.counts, 0, indices)
+        # float64: u * count < count holds exactly for u < 1 (float32 could round up to count).
+        # Rows with no neighbour get pick 0 and read column 0, which is -1.
+        pick = (th.rand(indices.shape, device=self.device, dtype=th.float64) * count).long()
+        # One flat gather instead of 2-D advanced indexing (several times faster on CPU).
+        return th.take(self.neighbors, indices * self.max_neighbors + pick)
