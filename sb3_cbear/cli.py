@@ -190,24 +190,21 @@ def _to_jsonable(value: Any) -> Any:
     return value
 
 
-def _normalized(mean_return: float, dataset: Any) -> float | None:
-    """Normalized score of a return against the dataset's reference returns (None when unknown)."""
+def _normalized(mean_return: float, dataset: Any, env_id: str | None = None) -> float | None:
+    """Normalized score of a return: the D4RL reference returns for the MuJoCo tasks, else the dataset's own
+    ``random_return`` / ``expert_return`` metadata (see :func:`sb3_cbear.common.evaluation.normalized_score`);
+    None when neither is known."""
     try:
         from sb3_cbear.common.evaluation import normalized_score
     except ImportError:
         normalized_score = None
     if normalized_score is not None:
-        for call in (lambda: normalized_score(mean_return, dataset), lambda: normalized_score(mean_return, _dataset_metadata(dataset))):
-            try:
-                score = call()
-                return None if score is None else float(score)
-            except (TypeError, AttributeError, KeyError):
-                continue
+        score = normalized_score(mean_return, env_id=env_id, dataset=dataset)
+        return None if score is None else float(score)
     md = _dataset_metadata(dataset)
-    lo, hi = md.get("random_return"), md.get("expert_return")
     try:
-        lo, hi = float(lo), float(hi)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
+        lo, hi = float(md["random_return"]), float(md["expert_return"])
+    except (KeyError, TypeError, ValueError):
         return None
     if not (hi == hi and lo == lo) or hi == lo:
         return None
@@ -233,7 +230,9 @@ def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
 
 
 # ------------------------------------------------------------------------------------ train callbacks
-def _make_eval_callback(eval_env: Any, dataset: Any, eval_freq: int, n_episodes: int, history: list[dict]) -> Any:
+def _make_eval_callback(
+    eval_env: Any, dataset: Any, env_id: str, eval_freq: int, n_episodes: int, history: list[dict]
+) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class PeriodicEval(BaseCallback):
@@ -249,7 +248,7 @@ def _make_eval_callback(eval_env: Any, dataset: Any, eval_freq: int, n_episodes:
             from sb3_cbear import evaluate_policy
 
             mean, std = evaluate_policy(self.model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
-            score = _normalized(float(mean), dataset)
+            score = _normalized(float(mean), dataset, env_id)
             self.logger.record("eval/mean_reward", float(mean))
             self.logger.record("eval/std_reward", float(std))
             if score is not None:
@@ -371,7 +370,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     model.set_logger(configure(out_dir, formats))
 
     history: list[dict] = []
-    eval_cb = _make_eval_callback(eval_env, dataset, eval_freq, args.eval_episodes, history)
+    eval_cb = _make_eval_callback(eval_env, dataset, env_id, eval_freq, args.eval_episodes, history)
     callbacks = [eval_cb]
     ood_cb = _make_ood_callback(dataset, eval_freq) if eval_freq > 0 else None
     if ood_cb is not None:
@@ -393,7 +392,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
     mean, std = float(mean), float(std)
-    score = _normalized(mean, dataset)
+    score = _normalized(mean, dataset, env_id)
     wall = time.time() - t0
 
     model_path = os.path.join(out_dir, "model.zip")
@@ -534,7 +533,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         (f"return ({args.episodes} episodes)", f"{float(mean):.1f} ± {float(std):.1f}"),
     ]
     if args.dataset is not None:
-        score = _normalized(float(mean), _load_dataset(args.dataset))
+        score = _normalized(float(mean), _load_dataset(args.dataset), env_id)
         rows.append(("normalized score", "n/a" if score is None else f"{score:.1f}"))
     rows.append(("time", f"{time.time() - t0:.1f} s"))
     _print_table(f"evaluation of {algo}", rows)

@@ -325,8 +325,7 @@ def collect(
     act: Callable[[np.ndarray], np.ndarray] | None
     if policy == "random":
         act = None
-        metadata["behavior_eval_return"] = rand_ret
-        metadata["expert_return"] = float("nan")
+        metadata["behavior_eval_return"] = rand_ret  # no expert reference: expert_return is left out
     else:
         if policy == "sac":
             if verbose:
@@ -359,6 +358,7 @@ def collect(
             except Exception as e:
                 raise ValueError(f"cannot load {policy} as an SB3 SAC model: {e}") from None
             metadata["behavior_eval_return"] = _eval_return(model, env_id, 10, seed + 10_000)
+            # the saved policy is the only reference we have: its return stands for "expert"
             metadata["expert_return"] = metadata["behavior_eval_return"]
 
         def act(obs: np.ndarray) -> np.ndarray:
@@ -369,9 +369,15 @@ def collect(
     rets = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
     metadata["dataset_episode_return_mean"] = float(np.mean(rets))
     metadata["dataset_episodes"] = int(len(rets))
-    exp = metadata["expert_return"]
-    if np.isfinite(exp) and exp != rand_ret:
-        metadata["normalized_behavior_return"] = (metadata["behavior_eval_return"] - rand_ret) / (exp - rand_ret)
+    exp = metadata.get("expert_return")
+    if exp is not None and np.isfinite(exp) and exp != rand_ret:
+        frac = (metadata["behavior_eval_return"] - rand_ret) / (exp - rand_ret)
+        metadata["normalized_behavior_return"] = frac
+        if policy == "sac" and not 0.6 <= frac <= 0.8 and verbose:
+            print(
+                f"Warning: no checkpoint between 60% and 80% of the way from random to best (chosen: {100 * frac:.0f}%); "
+                "denser checkpoints (--eval-interval) may find one"
+            )
 
     if format == "minari":
         dataset_id = out if "/" in out else f"sb3cbear/{out}"

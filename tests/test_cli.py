@@ -134,9 +134,24 @@ def test_packaged_hyperparams_match_constructors():
     classes = cli._algo_classes()
     for env_id in ("Pendulum-v1", "MountainCarContinuous-v0", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5"):
         for algo in ALGOS:
-            params = inspect.signature(classes[algo].__init__).parameters
+            params = set()
+            for klass in classes[algo].__mro__:  # kwargs travel up to OfflineAlgorithm
+                if "__init__" in vars(klass):
+                    params |= set(inspect.signature(klass.__init__).parameters)
             for key in load_hyperparams(env_id, algo):
                 assert key in params, f"{env_id} {algo}: {key} is not a {classes[algo].__name__} argument"
+
+
+def test_packaged_pendulum_hyperparams_construct(tiny_dataset):
+    reason = _algorithms_available()
+    if reason:
+        pytest.skip(f"algorithms not importable yet: {reason}")
+    import gymnasium as gym
+
+    for algo, klass in cli._algo_classes().items():
+        model = klass("MlpPolicy", gym.make("Pendulum-v1"), dataset=tiny_dataset, seed=0,
+                      **load_hyperparams("Pendulum-v1", algo))
+        assert model.batch_size == 256
 
 
 def test_embedded_dataset():

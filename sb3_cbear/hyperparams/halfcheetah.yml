@@ -20,6 +20,10 @@ cbear:
   label_smoothing: 0.1
   quality_weight: 1.0  # paper App. B.5: HalfCheetah did best with lambda = 0.0; kept at the uniform 1.0 of §5.1
   entropy_weight: 0.01
+  q_weight: 1.0  # the -Q term of Appendix A.4's objective J = E[Q + lambda * C]
+  pairing: neighbor  # §4.2.3 / Algorithm 1: a partner transition within epsilon in z-scored state space
+  neighbor_epsilon: 0.01  # §4.2.3, "fixed across all experiments"
+  classifier_max_grad_norm: 1.0
 
 bear:
   learning_rate: 3.0e-4
@@ -29,6 +33,10 @@ bear:
   mmd_kernel: gaussian  # deviation from laplacian: the BEAR authors' advice for HalfCheetah (aviralkumar2907/BEAR#8)
   mmd_sigma: 20.0
   mmd_threshold: 0.05
+  n_mmd_samples: 10  # authors' code
+  alpha_learning_rate: 1.0e-3  # Lagrange multiplier (authors)
+  actor_learning_rate: 1.0e-4  # rlkit / d3rlpy
+  warmup_steps: 40000  # rlkit / d3rlpy (actor on MMD only)
 
 hybrid:
   learning_rate: 3.0e-4
@@ -44,3 +52,6 @@ hybrid:
   entropy_weight: 0.01
   mmd_kernel: gaussian  # deviation from laplacian: the BEAR authors' advice for HalfCheetah (aviralkumar2907/BEAR#8)
   mmd_sigma: 20.0
+  n_mmd_samples: 10
+  pairing: neighbor
+  neighbor_epsilon: 0.01
