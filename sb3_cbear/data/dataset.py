@@ -103,7 +103,7 @@ def _as_flags(value: Any, key: str, source: str) -> np.ndarray:
     bad = np.flatnonzero((arr != 0) & (arr != 1))
     if bad.size:
         i = int(bad[0])
-        raise _fail(FlagError, source, key, f"value {arr[i]!r} at index {i}; expected only 0/1 (bool)")
+        raise _fail(FlagError, source, key, f"value {arr[i].item()!r} at index {i}; expected only 0/1 (bool)")
     return arr.astype(bool)
 
 
@@ -126,7 +126,7 @@ def _check_finite(arr: np.ndarray, key: str, source: str) -> None:
             NonFiniteError,
             source,
             key,
-            f"value {value!r} at {where}; expected finite values with |x| <= {MAX_ABS_VALUE:g}",
+            f"value {value:.7g} at {where}; expected finite values with |x| <= {MAX_ABS_VALUE:g}",
         )
 
 
