@@ -295,3 +295,23 @@ def test_every_error_is_a_value_error() -> None:
     assert issubclass(DatasetError, ValueError)
     for cls in (ActionBoundsError, FlagError, MissingKeyError, NonFiniteError, UnsafeFileError):
         assert issubclass(cls, DatasetError)
+
+
+# ------------------------------------------------------------------ inferred spaces
+def test_infer_spaces_fallbacks() -> None:
+    arrays = make_episodes(act_dim=2, action_low=-0.5, action_high=0.5)
+    arrays["actions"][0, 1] = 1.7
+    plain = OfflineDataset.from_arrays(**arrays, metadata={"env_id": "NoSuchEnv-v0"})
+    obs_space, act_space = plain.infer_spaces()  # unknown env id: from the data
+    assert obs_space.shape == (3,) and np.all(np.isinf(obs_space.low))
+    np.testing.assert_array_equal(act_space.low, [-1.0, -1.0])  # never narrower than [-1, 1]
+    np.testing.assert_allclose(act_space.high, [1.0, 1.7])
+    bounded = OfflineDataset.from_arrays(**arrays, action_space=gym.spaces.Box(-2.0, 2.0, (2,)))
+    _, act_space = bounded.infer_spaces()  # bounds recorded at the door
+    np.testing.assert_array_equal(act_space.high, [2.0, 2.0])
+
+
+def test_infer_spaces_env_id_with_wrong_shape() -> None:
+    ds = OfflineDataset.from_arrays(**make_episodes(obs_dim=5, act_dim=1), metadata={"env_id": "Pendulum-v1"})
+    with pytest.raises(SpaceMismatchError, match="Pendulum-v1"):
+        ds.infer_spaces()
