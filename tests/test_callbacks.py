@@ -270,6 +270,14 @@ def pendulum_dataset():
     return _pendulum_dataset()
 
 
+_SMALL_NETS = {
+    "CBEAR": dict(net_arch=[32, 32], classifier_net_arch=[32, 32]),
+    "BEAR": dict(net_arch=[32, 32], vae_net_arch=[32, 32]),
+    "HybridBEAR": dict(net_arch=[32, 32], classifier_net_arch=[32, 32], vae_net_arch=[32, 32]),
+}
+_SMALL_ALGO = {"CBEAR": {}, "BEAR": dict(n_mmd_samples=4), "HybridBEAR": dict(n_mmd_samples=4)}
+
+
 def _make_model(algo_name, dataset, seed=0):
     import sb3_cbear
 
@@ -281,7 +289,8 @@ def _make_model(algo_name, dataset, seed=0):
         dataset=dataset,
         batch_size=32,
         seed=seed,
-        policy_kwargs=dict(net_arch=[32, 32], classifier_net_arch=[32, 32]) if algo_name != "BEAR" else dict(net_arch=[32, 32]),
+        policy_kwargs=_SMALL_NETS[algo_name],
+        **_SMALL_ALGO[algo_name],
     )
     writer = _CollectWriter()
     model.set_logger(Logger(folder=None, output_formats=[writer]))
@@ -320,9 +329,9 @@ def test_ood_rate_callback_works_for_bear(pendulum_dataset):
 
 def test_offline_eval_callback_logs_normalized_score(pendulum_dataset):
     model, writer = _make_model("CBEAR", pendulum_dataset)
-    cb = OfflineEvalCallback(gym.make("Pendulum-v1"), eval_freq=100, n_eval_episodes=1, verbose=0, warn=False)
-    model.learn(200, callback=cb)
-    assert [h["step"] for h in cb.history] == [100, 200]
+    cb = OfflineEvalCallback(gym.make("Pendulum-v1"), eval_freq=50, n_eval_episodes=1, verbose=0, warn=False)
+    model.learn(100, callback=cb)
+    assert [h["step"] for h in cb.history] == [50, 100]
     rows = [row for row in writer.rows if "eval/mean_reward" in row]
     assert len(rows) == 2
     for row, h in zip(rows, cb.history):
@@ -345,3 +354,14 @@ def test_monitoring_does_not_change_training(pendulum_dataset):
     )
     for (name, p), q in zip(plain.policy.state_dict().items(), monitored.policy.state_dict().values()):
         assert th.equal(p, q), name
+
+
+def test_offline_eval_callback_without_training_env(pendulum_dataset):
+    """SB3's EvalCallback asserts on model.get_env() is None; the offline one evaluates anyway."""
+    from sb3_cbear import CBEAR
+
+    model = CBEAR("MlpPolicy", None, dataset=pendulum_dataset, policy_kwargs=_SMALL_NETS["CBEAR"])
+    assert model.get_env() is None
+    cb = OfflineEvalCallback(gym.make("Pendulum-v1"), eval_freq=10, n_eval_episodes=1, verbose=0, warn=False)
+    model.learn(10, callback=cb)
+    assert len(cb.history) == 1 and cb.history[0]["normalized_score"] is not None

@@ -151,3 +151,26 @@ def test_evaluate_policy_space_mismatch():
     with pytest.raises(ValueError, match="Action spaces do not match") as info:
         evaluate_policy(model, DummyVecEnv([lambda: gym.make("Pendulum-v1")]), n_eval_episodes=1)
     assert "(2,)" in str(info.value) and "(1,)" in str(info.value)
+
+
+def test_evaluate_policy_with_a_model():
+    from sb3_cbear import CBEAR, OfflineDataset
+
+    rng = np.random.default_rng(0)
+    n = 400
+    obs = rng.normal(size=(n, 3)).astype(np.float32)
+    dataset = OfflineDataset.from_arrays(
+        obs,
+        rng.uniform(-2, 2, size=(n, 1)).astype(np.float32),
+        rng.normal(size=n).astype(np.float32),
+        np.zeros(n, bool),
+        timeouts=(np.arange(n) % 200 == 199),
+        metadata={"env_id": "Pendulum-v1", "random_return": -1500.0, "expert_return": -150.0},
+    )
+    env = gym.make("Pendulum-v1")
+    model = CBEAR("MlpPolicy", env, dataset=dataset, policy_kwargs=dict(net_arch=[16], classifier_net_arch=[16]))
+    mean, std = evaluate_policy(model, env, n_eval_episodes=1, warn=False)
+    mean2, std2, score = evaluate_policy(model, env, n_eval_episodes=1, warn=False, return_normalized=True)
+    assert score == pytest.approx(100 * (mean2 + 1500.0) / 1350.0)
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        evaluate_policy(model, gym.make("MountainCarContinuous-v0"), n_eval_episodes=1, warn=False)

@@ -187,7 +187,8 @@ def _gather(model: Any, buffer: Any, idx: np.ndarray, chunk: int = 65536) -> tup
     """Observations (normalized) and actions (scaled to [-1, 1]) of buffer rows ``idx`` on the model's device."""
     obs_parts, act_parts = [], []
     for start in range(0, len(idx), chunk):
-        samples = buffer.get_samples(th.as_tensor(idx[start : start + chunk], dtype=th.long))
+        indices = th.as_tensor(idx[start : start + chunk], dtype=th.long, device=getattr(buffer, "device", None))
+        samples = buffer.get_samples(indices)
         obs_parts.append(samples.observations.to(model.device, dtype=th.float32))
         act_parts.append(samples.actions.to(model.device, dtype=th.float32))
     obs = th.cat(obs_parts).reshape(len(idx), -1)
@@ -335,8 +336,10 @@ class OODRateCallback(_MonitorCallback):
     neighbours; ties at equal distance broken by the tree); ``n_neighbors`` is capped at the dataset size.
 
     The rate is the fraction of probe states whose deterministic policy action
-    (``actor.action(s, deterministic=True)``) is OOD; see :func:`ood_rate`. Works for CBEAR, BEAR and
-    HybridBEAR: only the actor is used.
+    (``actor.action(s, deterministic=True)``, the tanh of the Gaussian mean) is OOD; see :func:`ood_rate`.
+    Works for CBEAR, BEAR and HybridBEAR: only the actor is used. With BEAR's ``test_action="argmax_q"``
+    the action executed at test time is the best of several policy samples instead, which this rate
+    does not measure.
 
     :param probe_size: number of probe states.
     :param eval_freq: evaluate every ``eval_freq`` gradient steps.
