@@ -16,12 +16,13 @@ from torch import nn
 from torch.nn import functional as F
 
 
-def mlp(in_dim: int, hidden: list[int], out_dim: int, activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
+def mlp(in_dim: int, hidden: list[int], out_dim: int, activation: type[nn.ReLU] = nn.ReLU) -> nn.Sequential:
     """A plain MLP ``in_dim -> hidden... -> out_dim`` with ReLU between layers (paper §5.1 uses ReLU)."""
     layers: list[nn.Module] = []
     last = in_dim
     for width in hidden:
-        layers += [nn.Linear(last, width), activation()]
+        # In place: a Linear's backward does not need its own output, so ReLU may overwrite it (one buffer less).
+        layers += [nn.Linear(last, width), activation(inplace=True)]
         last = width
     layers.append(nn.Linear(last, out_dim))
     return nn.Sequential(*layers)
@@ -78,7 +79,7 @@ class QEnsemble(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1:
-                x = F.relu(x)
+                x = F.relu(x, inplace=True)  # safe: baddbmm's backward needs its inputs, not its output
         return x.squeeze(-1)
 
 
@@ -103,7 +104,7 @@ class TanhGaussianActor(nn.Module):
         self.head = nn.Linear(hidden[-1], 2 * action_dim)
 
     def _mean_log_std(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        mean, log_std = self.head(F.relu(self.trunk(obs))).chunk(2, dim=-1)
+        mean, log_std = self.head(F.relu(self.trunk(obs), inplace=True)).chunk(2, dim=-1)
         return mean, log_std.clamp(*self.log_std_bounds)
 
     def action(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:

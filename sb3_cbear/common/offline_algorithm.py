@@ -25,7 +25,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_cbear.common.policies import OfflinePolicy
-from sb3_cbear.common.utils import optimizer_step, soft_update
+from sb3_cbear.common.utils import configure_cpu_allocator, optimizer_step, soft_update
 from sb3_cbear.data import OfflineDataset, OfflineReplayBuffer, load_dataset
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
@@ -152,6 +152,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     # model and data
     # ----------------------------------------------------------------------------------------------------------
     def _setup_model(self) -> None:
+        if self.device.type == "cpu":
+            configure_cpu_allocator()
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(  # type: ignore[assignment]
@@ -464,3 +466,49 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._stats_sum.zero_()
             self._stats_count = 0
         self.logger.dump(step=self.num_timesteps)
+
+    # --- saving and loading (see common/serialization.py) ---
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Any = None,
+        include: Any = None,
+    ) -> None:
+        """SB3's zip plus the RNG states (``rng_state.json``), written atomically (temp file, then ``os.replace``)."""
+        from sb3_cbear.common.serialization import save_model
+
+        save_model(self, path, exclude=exclude, include=include)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfOfflineAlgorithm],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        trust_pickle: bool = False,
+        restore_rng_state: bool = True,
+        **kwargs: Any,
+    ) -> SelfOfflineAlgorithm:
+        """Load a model zip without running code from it: pickled ``data`` entries go through an allow-list
+        unpickler (or are dropped when unused) unless ``trust_pickle=True``; the saved RNG states are restored.
+
+        :param path: the zip
+        :param env: the env to attach (its spaces must equal the saved ones)
+        :param device: "cpu", "cuda" or "auto"
+        :param custom_objects: ``data`` entries to replace without reading them
+        :param print_system_info: print the saved and current system info
+        :param force_reset: as in SB3 (no effect offline)
+        :param trust_pickle: unpickle every ``data`` entry with cloudpickle, as SB3 does: only for trusted files
+        :param restore_rng_state: restore torch/numpy/random states saved in the zip
+        :param kwargs: attributes to set before ``_setup_model``, e.g. ``dataset=...`` to continue training
+        :return: the loaded model
+        """
+        from sb3_cbear.common.serialization import load_model
+
+        return load_model(  # type: ignore[return-value]
+            cls, path, env=env, device=device, custom_objects=custom_objects, print_system_info=print_system_info,
+            force_reset=force_reset, trust_pickle=trust_pickle, restore_rng_state=restore_rng_state, **kwargs,
+        )

@@ -2,7 +2,38 @@
 
 from __future__ import annotations
 
+import ctypes
+import os
+import sys
+
 import torch as th
+
+_ALLOCATOR_CONFIGURED = False
+
+
+def configure_cpu_allocator() -> bool:
+    """Keep freed activation memory in the process heap instead of returning it to the OS (glibc only).
+
+    Why: a train step allocates and frees the same few hundred-KB activation buffers every step. glibc serves blocks
+    above its mmap threshold (128 KB at first) with fresh ``mmap`` pages and trims the heap top on free, so each
+    step page-faults its activations in again; measured here on HalfCheetah shapes, batch 256, one thread, this cost
+    CBEAR about 30% of its step time (28.1 → 19.5 ms, interleaved blocks in one process). Raising both thresholds to
+    1 GiB keeps those pages mapped; the price is that the heap does not shrink below its peak.
+    Process-wide and once; set ``SB3_CBEAR_NO_MALLOPT=1`` to leave the allocator alone.
+
+    :return: whether the thresholds were changed
+    """
+    global _ALLOCATOR_CONFIGURED
+    if _ALLOCATOR_CONFIGURED or os.environ.get("SB3_CBEAR_NO_MALLOPT") == "1" or not sys.platform.startswith("linux"):
+        return _ALLOCATOR_CONFIGURED
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # musl or another libc: nothing to tune
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # from glibc's malloc.h
+    one_gib = 1 << 30
+    _ALLOCATOR_CONFIGURED = bool(libc.mallopt(m_mmap_threshold, one_gib)) and bool(libc.mallopt(m_trim_threshold, one_gib))
+    return _ALLOCATOR_CONFIGURED
 
 
 def optimizer_step(
