@@ -231,7 +231,7 @@ def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
 
 # ------------------------------------------------------------------------------------ train callbacks
 def _make_eval_callback(
-    eval_env: Any, dataset: Any, env_id: str, eval_freq: int, n_episodes: int, history: list[dict]
+    eval_env: Any, dataset: Any, env_id: str, eval_freq: int, n_episodes: int, history: list[dict], log_interval: int
 ) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -256,22 +256,21 @@ def _make_eval_callback(
             history.append(
                 {"step": int(self.model.num_timesteps), "mean_reward": float(mean), "std_reward": float(std), "normalized_score": score}
             )
-            self.logger.dump(step=self.model.num_timesteps)
+            if not (log_interval and self.model.num_timesteps % log_interval == 0):
+                # a full log row now (gradient steps, train means, eval and monitor values); on log_interval
+                # steps the learn loop dumps right after this callback, so nothing is done here
+                self.model.dump_logs()
 
     return PeriodicEval()
 
 
-def _make_ood_callback(dataset: Any, eval_freq: int) -> Any | None:
+def _make_ood_callback(eval_freq: int) -> Any | None:
+    """The package's OOD-rate monitor (``monitor/ood_rate``, paper Appendix B.3), when available."""
     try:
         from sb3_cbear.common.callbacks import OODRateCallback
     except ImportError:
         return None
-    for kwargs in ({"probe_size": 256, "eval_freq": eval_freq}, {"eval_freq": eval_freq}):
-        try:
-            return OODRateCallback(dataset, **kwargs)
-        except TypeError:
-            continue
-    return None
+    return OODRateCallback(probe_size=1024, eval_freq=eval_freq)
 
 
 # ------------------------------------------------------------------------------------------- the plot
@@ -290,7 +289,7 @@ def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict
             df = pd.read_csv(progress_csv)
         except (pd.errors.EmptyDataError, pd.errors.ParserError):
             df = pd.DataFrame()
-    xcol = next((c for c in ("time/total_timesteps", "train/n_updates", "time/gradient_steps") if c in df.columns), None)
+    xcol = next((c for c in ("time/gradient_steps", "time/total_timesteps", "train/n_updates") if c in df.columns), None)
 
     def series(key: str) -> tuple[Any, Any] | None:
         if key not in df.columns:
@@ -311,8 +310,10 @@ def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict
         ax.set_title(label)
         ax.set_xlabel("gradient steps")
         data = series(key)
-        if data is None and key == "eval/mean_reward" and eval_history:
+        std = None
+        if key == "eval/mean_reward" and eval_history:  # exact evaluation steps from the callback
             data = ([h["step"] for h in eval_history], [h["mean_reward"] for h in eval_history])
+            std = [h.get("std_reward", 0.0) for h in eval_history]
         if data is None:
             ax.text(0.5, 0.5, f"n/a\n({key} not logged)", ha="center", va="center", transform=ax.transAxes)
             ax.set_xticks([])
@@ -320,12 +321,10 @@ def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict
             continue
         x, y = data
         ax.plot(list(x), list(y), marker="o" if len(y) < 30 else None)
-        if key == "eval/mean_reward" and eval_history and "eval/std_reward" in df.columns:
-            std = series("eval/std_reward")
-            if std is not None and len(std[1]) == len(y):
-                import numpy as np
+        if std is not None:
+            import numpy as np
 
-                ax.fill_between(list(x), np.asarray(y) - np.asarray(std[1]), np.asarray(y) + np.asarray(std[1]), alpha=0.2)
+            ax.fill_between(list(x), np.asarray(y) - np.asarray(std), np.asarray(y) + np.asarray(std), alpha=0.2)
         ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
@@ -370,9 +369,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     model.set_logger(configure(out_dir, formats))
 
     history: list[dict] = []
-    eval_cb = _make_eval_callback(eval_env, dataset, env_id, eval_freq, args.eval_episodes, history)
+    eval_cb = _make_eval_callback(eval_env, dataset, env_id, eval_freq, args.eval_episodes, history, args.log_interval)
     callbacks = [eval_cb]
-    ood_cb = _make_ood_callback(dataset, eval_freq) if eval_freq > 0 else None
+    ood_cb = _make_ood_callback(eval_freq) if eval_freq > 0 else None
     if ood_cb is not None:
         callbacks.insert(0, ood_cb)
 
@@ -394,6 +393,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     mean, std = float(mean), float(std)
     score = _normalized(mean, dataset, env_id)
     wall = time.time() - t0
+    if not history or history[-1]["step"] != int(model.num_timesteps):
+        history.append({"step": int(model.num_timesteps), "mean_reward": mean, "std_reward": std, "normalized_score": score})
 
     model_path = os.path.join(out_dir, "model.zip")
     model.save(model_path)
@@ -471,6 +472,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         sac_steps=args.sac_steps,
         progress_bar=args.progress_bar,
         eval_interval=None if args.eval_interval == 0 else args.eval_interval,
+        eval_episodes=args.eval_episodes,
     )
     return 0
 
@@ -608,6 +610,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("d4rl", "minari"), default="d4rl", help="output format")
     p.add_argument("--sac-steps", type=_positive_int, default=20_000, help="env steps of SAC behaviour training (--policy sac)")
     p.add_argument("--eval-interval", type=_nonneg_int, default=0, help="env steps between SAC checkpoints; 0 = sac_steps // 20")
+    p.add_argument("--eval-episodes", type=_positive_int, default=10, help="evaluation episodes per SAC checkpoint")
     p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bars (shown by default)")
     p.set_defaults(func=cmd_collect)
@@ -648,6 +651,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
+    except RuntimeError as e:
+        if type(e).__name__ != "DivergenceError":
+            raise
+        print(f"{PROG} {args.command}: training diverged: {str(e).splitlines()[0] if str(e) else e!r}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130

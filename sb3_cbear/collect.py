@@ -280,6 +280,7 @@ def collect(
     sac_steps: int = 20_000,
     progress_bar: bool = True,
     eval_interval: int | None = None,
+    eval_episodes: int = 10,
     verbose: int = 1,
 ) -> dict[str, Any]:
     """Train (or load) a behaviour policy and record an offline dataset.
@@ -296,6 +297,7 @@ def collect(
     :param sac_steps: env steps of SAC training (``policy="sac"`` only).
     :param progress_bar: show progress bars.
     :param eval_interval: env steps between SAC checkpoints (default ``sac_steps // 20``).
+    :param eval_episodes: evaluation episodes per SAC checkpoint (deterministic actions).
     :param verbose: print progress lines.
     :return: the metadata dict written with the dataset, with ``out`` added.
     """
@@ -331,11 +333,18 @@ def collect(
             if verbose:
                 print(f"Training SAC on {env_id} for {sac_steps} env steps (random return {rand_ret:.1f})")
             run = train_sac_behaviour(
-                env_id, sac_steps, seed=seed, rand_return=rand_ret, progress_bar=progress_bar, eval_interval=eval_interval
+                env_id,
+                sac_steps,
+                seed=seed,
+                rand_return=rand_ret,
+                progress_bar=progress_bar,
+                eval_interval=eval_interval,
+                eval_episodes=eval_episodes,
             )
             model = run.model
             metadata.update(
                 sac_steps=int(sac_steps),
+                checkpoint_eval_episodes=int(eval_episodes),
                 behavior_step=run.behaviour_step,
                 behavior_eval_return=run.behaviour_eval_return,
                 expert_return=run.expert_return,
@@ -357,7 +366,7 @@ def collect(
                 model = SAC.load(policy, device="cpu")
             except Exception as e:
                 raise ValueError(f"cannot load {policy} as an SB3 SAC model: {e}") from None
-            metadata["behavior_eval_return"] = _eval_return(model, env_id, 10, seed + 10_000)
+            metadata["behavior_eval_return"] = _eval_return(model, env_id, eval_episodes, seed + 10_000)
             # the saved policy is the only reference we have: its return stands for "expert"
             metadata["expert_return"] = metadata["behavior_eval_return"]
 

@@ -17,7 +17,7 @@ SUBCOMMANDS = ("train", "collect", "evaluate", "info")
 
 def run_cli(*args, timeout=240):
     """``python -m sb3_cbear ARGS`` in a subprocess (what a user types)."""
-    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     return subprocess.run([sys.executable, "-m", "sb3_cbear", *args], capture_output=True, text=True,
                           timeout=timeout, env=env, cwd=REPO)
 

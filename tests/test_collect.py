@@ -83,13 +83,14 @@ def test_collect_sac_tiny(tmp_path):
     from sb3_cbear.data import load_dataset
 
     out = str(tmp_path / "pend-sac.hdf5")
-    md = collect("Pendulum-v1", policy="sac", steps=300, sac_steps=300, eval_interval=150, out=out, seed=0,
-                 progress_bar=False, verbose=0)
+    md = collect("Pendulum-v1", policy="sac", steps=300, sac_steps=160, eval_interval=80, eval_episodes=1, out=out,
+                 seed=0, progress_bar=False, verbose=0)
     ds = load_dataset(out)
     assert len(ds.observations) == 300
     meta = ds.metadata
-    assert int(meta["sac_steps"]) == 300
-    assert int(meta["behavior_step"]) in (150, 300)
+    assert int(meta["sac_steps"]) == 160
+    assert int(meta["behavior_step"]) in (80, 160)
+    assert list(meta["checkpoint_steps"]) == [80, 160]
     assert float(meta["expert_return"]) >= float(meta["behavior_eval_return"])
     assert md["out"] == out
 
@@ -105,7 +106,7 @@ def test_collect_from_saved_sac(tmp_path):
     path = str(tmp_path / "sac.zip")
     model.save(path)
     out = str(tmp_path / "pend-saved.hdf5")
-    collect("Pendulum-v1", policy=path, steps=200, out=out, progress_bar=False, verbose=0)
+    collect("Pendulum-v1", policy=path, steps=200, out=out, eval_episodes=1, progress_bar=False, verbose=0)
     ds = load_dataset(out)
     assert len(ds.observations) == 200
     assert ds.metadata["policy"] == path
