@@ -92,7 +92,7 @@ class BEAR(OfflineAlgorithm):
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         obs = batch.observations
         # 1. Critic ensemble on BEAR's soft-clipped, max-over-samples target.
-        critic_loss, q_mean = self._update_critic(batch)
+        critic_loss, q_mean, _ = self._update_critic(batch)
         # 2. Behaviour model β̂ (VAE) on the dataset actions.
         vae_loss = self.mmd_constraint.update_behaviour_model(obs, batch.actions)
         # 3. Actor: N samples per state; the first one is scored by the critic, all N enter the MMD.

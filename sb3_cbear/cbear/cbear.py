@@ -100,14 +100,17 @@ class CBEAR(OfflineAlgorithm):
             normalized = self.replay_buffer.observations.reshape(self.replay_buffer.buffer_size, -1)
             self.neighbor_index = NeighborIndex(normalized, self.neighbor_epsilon, self.max_neighbors, device=self.device)
 
-    def _update_classifier(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
-        """GenerateActionPairs + TrainClassifier of Algorithm 1. :return: loss, accuracy (and partner rate)."""
+    def _update_classifier(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
+        """GenerateActionPairs + TrainClassifier of Algorithm 1. :return: loss, accuracy (and partner rate).
+
+        :param td_target: the critic's target r + γ(1 − d)·Q′(s′, π(s′)) of the batch rows: Eq. 4's Q1, not recomputed
+        """
         partner = partner_index = None
         if self.pairing == "neighbor":
             assert self.neighbor_index is not None and self.replay_buffer is not None
             partner_index = self.neighbor_index.partners(indices)
             partner = self.replay_buffer.get_samples(partner_index.clamp(min=0))
-        pairs = self.classifier_constraint.make_pairs(batch, partner, partner_index)
+        pairs = self.classifier_constraint.make_pairs(batch, partner, partner_index, td_target)
         loss, accuracy = self.classifier_constraint.update(*pairs)
         stats = {"classifier_loss": loss, "classifier_accuracy": accuracy}
         if partner_index is not None:
@@ -124,9 +127,9 @@ class CBEAR(OfflineAlgorithm):
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         obs = batch.observations
         # 1. Q-learning update (Algorithm 1, UpdateQNetwork).
-        critic_loss, q_mean = self._update_critic(batch)
+        critic_loss, q_mean, td_target = self._update_critic(batch)
         # 2. Classifier on one pair per state, soft labels of Eq. 5-6 (Algorithm 1, TrainClassifier).
-        classifier_stats = self._update_classifier(batch, indices)
+        classifier_stats = self._update_classifier(batch, indices, td_target)
         # 3. Policy (Eq. 7 with the Q term of Appendix A.4):
         #    L_π = −q_weight·Q(s, a_π) − λ·C(s, a_π, a_data) − β·H[π],   H[π] ≈ −log π(a_π|s).
         actions, _, log_prob = self.actor.sample(obs)

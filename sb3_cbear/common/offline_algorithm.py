@@ -402,14 +402,17 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         next_value = mixed.view(-1, n).max(1).values
         return batch.rewards.squeeze(-1) + self.gamma * (1.0 - batch.dones.squeeze(-1)) * next_value
 
-    def _update_critic(self, batch) -> tuple[th.Tensor, th.Tensor]:
-        """One step of the Q-ensemble on the TD target. :return: (loss, mean Q), detached."""
+    def _update_critic(self, batch) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """One step of the Q-ensemble on the TD target.
+
+        :return: (loss, mean Q, TD target), detached; CBEAR reuses the target as the Eq. 4 value of the batch rows.
+        """
         target = self._td_target(batch)
         q = self.critic(batch.observations, batch.actions)  # (C, B)
         # Sum of each critic's MSE: every member gets its own, unscaled, TD gradient.
         loss = (q - target).pow(2).mean(1).sum()
         optimizer_step(self.critic.optimizer, loss, self._critic_params, self.critic_max_grad_norm)
-        return loss.detach(), q.detach().mean()
+        return loss.detach(), q.detach().mean(), target
 
     def _update_actor(self, loss: th.Tensor) -> None:
         optimizer_step(self.actor.optimizer, loss, self._actor_params, self.actor_max_grad_norm)

@@ -61,9 +61,9 @@ class HybridBEAR(CBEAR):
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         obs = batch.observations
         # 1. Critic (CBEAR's target).
-        critic_loss, q_mean = self._update_critic(batch)
+        critic_loss, q_mean, td_target = self._update_critic(batch)
         # 2. Both constraint models: classifier on its pairs (Eq. 4-6), VAE on the dataset actions.
-        classifier_stats = self._update_classifier(batch, indices)
+        classifier_stats = self._update_classifier(batch, indices, td_target)
         vae_loss = self.mmd_constraint.update_behaviour_model(obs, batch.actions)
         # 3. Actor: N samples for the MMD; the first is scored by the critic and the classifier.
         actions, pre_tanh, log_prob = self.actor.sample(obs, self.n_mmd_samples)
