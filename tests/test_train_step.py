@@ -1,0 +1,333 @@
+"""The pieces of one train step, checked against their formulas (paper Eq. 4-8, BEAR's MMD, SAC's tanh-Gaussian)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from torch import distributions as D
+from torch.nn import functional as F
+
+from sb3_cbear import BEAR, CBEAR, HybridBEAR, OfflineDataset
+from sb3_cbear.common.constraints import mmd, soft_labels
+from sb3_cbear.common.networks import PairwiseClassifier, QEnsemble, TanhGaussianActor
+from tests.algo_fixtures import make_model, single_thread  # noqa: F401 (single_thread is an autouse fixture)
+from tests.data_fixtures import make_episodes
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the classifier reaches the actor (Eq. 7)
+# ------------------------------------------------------------------------------------------------------------
+def _actor_loss_gradient(algo, **kwargs) -> list[th.Tensor]:
+    """Gradient of the actor loss of the first train step, taken from the loss ``_train_step`` builds."""
+    model = make_model(algo, None, seed=1, **kwargs)
+    captured: list[list[th.Tensor]] = []
+    original = model._update_actor
+
+    def spy(loss):
+        captured.append([g.clone() for g in th.autograd.grad(loss, model._actor_params, retain_graph=True)])
+        original(loss)
+
+    model._update_actor = spy
+    model.train(gradient_steps=1, batch_size=32)
+    assert len(captured) == 1
+    return captured[0]
+
+
+def _distance(a: list[th.Tensor], b: list[th.Tensor]) -> float:
+    return float(sum((x - y).pow(2).sum() for x, y in zip(a, b)).sqrt())
+
+
+def _norm(a: list[th.Tensor]) -> float:
+    return float(sum(x.pow(2).sum() for x in a).sqrt())
+
+
+@pytest.mark.parametrize("algo,weight", [(CBEAR, 1.0), (HybridBEAR, 0.8)], ids=["CBEAR", "HybridBEAR"])
+def test_classifier_reaches_the_actor(algo, weight):
+    without = _actor_loss_gradient(algo, quality_weight=0.0, pairing="policy")
+    again = _actor_loss_gradient(algo, quality_weight=0.0, pairing="policy")
+    with_classifier = _actor_loss_gradient(algo, quality_weight=weight, pairing="policy")
+    assert _distance(without, again) == 0.0  # same seed, same batch, same samples: the comparison is fair
+    assert _distance(without, with_classifier) > 1e-3 * _norm(without)
+
+
+def test_classifier_alone_drives_the_actor():
+    # q_weight = 0 and β = 0: Eq. 7 is −λ·C alone, so every actor gradient comes through the classifier.
+    none = _actor_loss_gradient(CBEAR, quality_weight=0.0, q_weight=0.0, entropy_weight=0.0, pairing="policy")
+    only_c = _actor_loss_gradient(CBEAR, quality_weight=1.0, q_weight=0.0, entropy_weight=0.0, pairing="policy")
+    assert _norm(none) == 0.0
+    assert _norm(only_c) > 0.0
+
+
+# ------------------------------------------------------------------------------------------------------------
+# classifier: antisymmetry and the soft labels of Eq. 5-6
+# ------------------------------------------------------------------------------------------------------------
+def test_classifier_is_antisymmetric():
+    th.manual_seed(0)
+    classifier = PairwiseClassifier(3, 2, [16, 16, 8])
+    obs, a1, a2 = th.randn(64, 3), th.rand(64, 2) * 2 - 1, th.rand(64, 2) * 2 - 1
+    forward, backward = classifier.prob(obs, a1, a2), classifier.prob(obs, a2, a1)
+    np.testing.assert_allclose((forward + backward).detach().numpy(), 1.0, atol=1e-6)
+    np.testing.assert_allclose(classifier.prob(obs, a1, a1).detach().numpy(), 0.5, atol=1e-7)
+    assert forward.detach().std() > 1e-3  # not trivially 0.5 everywhere
+
+
+def test_soft_labels_match_eq_5_and_6():
+    q1 = th.tensor([1.0, 0.0, -2.0, 3.0])
+    q2 = th.tensor([0.0, 0.0, 1.0, 3.5])
+    tau, alpha = 0.5, 0.1
+    expected = []
+    for a, b in zip(q1.tolist(), q2.tolist()):
+        p = 1.0 / (1.0 + math.exp(-(a - b) / tau))  # Eq. 5
+        expected.append((1 - alpha) * p + 0.5 * alpha)  # Eq. 6
+    np.testing.assert_allclose(soft_labels(q1, q2, tau, alpha).numpy(), expected, rtol=1e-6)
+    np.testing.assert_allclose(soft_labels(q1, q2, tau, alpha)[0].item(), 0.9 / (1 + math.exp(-2)) + 0.05, rtol=1e-6)
+    # Labels stay inside [α/2, 1 − α/2]: never the hard 0 / 1.
+    extreme = soft_labels(th.tensor([1e3, -1e3]), th.tensor([0.0, 0.0]), tau, alpha)
+    np.testing.assert_allclose(extreme.numpy(), [1 - alpha / 2, alpha / 2], rtol=1e-6)
+
+
+def test_classifier_update_uses_the_configured_soft_labels():
+    model = make_model(CBEAR, None, pairing="policy", classifier_temperature=0.3, label_smoothing=0.2)
+    constraint = model.classifier_constraint
+    th.manual_seed(0)
+    obs, a1, a2 = th.randn(32, 3), th.rand(32, 1) * 2 - 1, th.rand(32, 1) * 2 - 1
+    q1, q2 = th.randn(32), th.randn(32)
+    with th.no_grad():
+        logits = model.policy.classifier.logits(obs, a1, a2)
+    expected_labels = 0.8 * th.sigmoid((q1 - q2) / 0.3) + 0.1
+    expected_loss = F.binary_cross_entropy_with_logits(logits, expected_labels)
+    loss, accuracy = constraint.update(obs, a1, a2, q1, q2)
+    assert loss.item() == pytest.approx(expected_loss.item(), rel=1e-6)
+    assert accuracy.item() == pytest.approx(((logits > 0) == (q1 > q2)).float().mean().item())
+
+
+def _deterministic_actor(model) -> None:
+    """Make π(s) = tanh(mean) in practice (σ = e^-20), so a test can recompute what the algorithm sampled."""
+    with th.no_grad():
+        action_dim = model.actor.action_dim
+        model.actor.head.weight[action_dim:].zero_()
+        model.actor.head.bias[action_dim:].fill_(-20.0)
+
+
+def _neighbor_pairs(model, indices: th.Tensor, partner_index: th.Tensor):
+    """What ``CBEAR._update_classifier`` hands the constraint: the batch, the partners and the critic's TD target."""
+    buffer = model.ensure_replay_buffer()
+    batch = buffer.get_samples(indices)
+    partner = buffer.get_samples(partner_index.clamp(min=0))
+    td_target = model._td_target(batch)
+    return batch, partner, model.classifier_constraint.make_pairs(batch, partner, partner_index, td_target)
+
+
+def test_neighbor_pairs_follow_eq_4():
+    model = make_model(CBEAR, None, pairing="neighbor")
+    _deterministic_actor(model)
+    indices = th.arange(0, 12)
+    partner_index = th.tensor([5, -1, 40, -1, 7, 8, -1, 0, 199, 3, -1, 11])
+    batch, partner, (obs, a1, a2, q1, q2) = _neighbor_pairs(model, indices, partner_index)
+
+    def value(samples):  # r + γ (1 − d) min_j Q′_j(s′, π(s′))   (Eq. 4, with the terminal mask)
+        with th.no_grad():
+            next_q = model.critic_target(samples.next_observations, model.actor.action(samples.next_observations))
+        return samples.rewards.squeeze(-1) + model.gamma * (1 - samples.dones.squeeze(-1)) * next_q.min(0).values
+
+    with th.no_grad():
+        policy_action = model.actor.action(batch.observations)
+        q_data = model.critic_target(batch.observations, batch.actions).min(0).values
+        q_policy = model.critic_target(batch.observations, policy_action).min(0).values
+    has = partner_index >= 0
+    assert th.equal(obs, batch.observations) and th.equal(a1, batch.actions)
+    th.testing.assert_close(a2[has], partner.actions[has])
+    th.testing.assert_close(a2[~has], policy_action[~has], atol=1e-5, rtol=0)
+    th.testing.assert_close(q1[has], value(batch)[has], atol=1e-5, rtol=1e-5)
+    th.testing.assert_close(q2[has], value(partner)[has], atol=1e-5, rtol=1e-5)
+    th.testing.assert_close(q1[~has], q_data[~has], atol=1e-5, rtol=1e-5)
+    th.testing.assert_close(q2[~has], q_policy[~has], atol=1e-5, rtol=1e-5)
+
+
+SELF_PAIR_CASES = [
+    pytest.param({}, id="default-target"),
+    pytest.param(
+        dict(n_target_samples=10, target_min_weight=0.75),
+        id="bear-style-target",
+        marks=pytest.mark.xfail(
+            strict=True,
+            reason="BUG: neighbour pairing takes Q1 from the critic's TD target (λ·min + (1−λ)·max, max over "
+            "n_target_samples) but Q2 from min_j Q′(s₂′, π(s₂′)) with one sample: the two sides of a pair are "
+            "valued by different estimators, so identical transitions get Q1 > Q2 (constraints.py make_pairs)",
+        ),
+    ),
+]
+
+
+@pytest.mark.parametrize("target_kwargs", SELF_PAIR_CASES)
+def test_neighbor_pair_of_identical_transitions_is_a_tie(target_kwargs):
+    # A transition paired with itself: Eq. 4 gives Q1 = Q2, so the soft label must be exactly 0.5.
+    model = make_model(CBEAR, None, pairing="neighbor", **target_kwargs)
+    _deterministic_actor(model)
+    indices = th.arange(0, 32)
+    _, _, (_, _, _, q1, q2) = _neighbor_pairs(model, indices, indices.clone())
+    th.testing.assert_close(q1, q2, atol=1e-5, rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# MMD (BEAR, paper Eq. 8)
+# ------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kernel", ["laplacian", "gaussian"])
+def test_mmd_identical_sets_and_separation(kernel):
+    th.manual_seed(0)
+    x = th.randn(16, 10, 2)
+    np.testing.assert_allclose(mmd(x, x.clone(), kernel, 20.0).numpy(), math.sqrt(1e-6), rtol=1e-3)
+    values = [mmd(x, x + shift, kernel, 20.0).mean().item() for shift in (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)]
+    assert all(b > a for a, b in zip(values, values[1:])), values
+
+
+@pytest.mark.parametrize("kernel", ["laplacian", "gaussian"])
+def test_mmd_closed_form(kernel):
+    # One sample each, x = 0 and y = d in 1-D: MMD² = 2 − 2·k(0, d) (+1e-6), with BEAR's kernels (σ, not σ²).
+    d, sigma = 3.0, 2.0
+    k = math.exp(-d / (2 * sigma)) if kernel == "laplacian" else math.exp(-(d**2) / (2 * sigma))
+    value = mmd(th.zeros(1, 1, 1), th.full((1, 1, 1), d), kernel, sigma).item()
+    assert value == pytest.approx(math.sqrt(2 - 2 * k + 1e-6), rel=1e-6)
+
+
+def test_bear_mmd_compares_pre_tanh_samples():
+    model = make_model(BEAR, None)
+    obs = th.randn(8, 3)
+    th.manual_seed(5)
+    behaviour = model.policy.vae.sample_pre_tanh(obs, model.n_mmd_samples)
+    policy_samples = th.randn(8, model.n_mmd_samples, 1) * 3
+    th.manual_seed(5)
+    got = model.mmd_constraint.distance(obs, policy_samples)
+    expected = mmd(policy_samples, behaviour, "laplacian", model.mmd_sigma)
+    th.testing.assert_close(got, expected)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# networks
+# ------------------------------------------------------------------------------------------------------------
+def test_q_ensemble_batched_forward_equals_member_loop():
+    th.manual_seed(0)
+    n_critics, obs_dim, action_dim = 3, 4, 2
+    ensemble = QEnsemble(obs_dim, action_dim, n_critics, [16, 8])
+    obs, actions = th.randn(10, obs_dim), th.randn(10, action_dim)
+    batched = ensemble(obs, actions)
+    assert batched.shape == (n_critics, 10)
+    x = th.cat([obs, actions], -1)
+    for member in range(n_critics):
+        h = x
+        for i, layer in enumerate(ensemble.layers):
+            h = h @ layer.weight[member] + layer.bias[member]
+            if i < len(ensemble.layers) - 1:
+                h = th.relu(h)
+        th.testing.assert_close(batched[member], h.squeeze(-1), atol=1e-6, rtol=1e-5)
+    # Members are independent networks: different outputs, and one member's loss reaches only its weights.
+    assert not th.allclose(batched[0], batched[1])
+    batched[1].sum().backward()
+    for layer in ensemble.layers:
+        assert layer.weight.grad[[0, 2]].abs().sum() == 0 and layer.weight.grad[1].abs().sum() > 0
+    # The per-member-input path (n_members, B, in) agrees with the shared-input path.
+    first = ensemble.layers[0]
+    th.testing.assert_close(first(x.expand(n_critics, -1, -1).contiguous()), first(x), atol=1e-6, rtol=1e-5)
+
+
+def _reference_log_prob(mean: th.Tensor, log_std: th.Tensor, pre_tanh: th.Tensor) -> th.Tensor:
+    """torch.distributions' tanh-Gaussian log-density at the sampled pre-tanh value (float64)."""
+    dist = D.TransformedDistribution(D.Independent(D.Normal(mean.double(), log_std.double().exp()), 1), [D.TanhTransform()])
+    x = pre_tanh.double()
+    y = th.tanh(x)
+    # TransformedDistribution.log_prob(y) = base.log_prob(x) − log|det J(x)|, with x = atanh(y); given x directly,
+    # this stays exact where y rounds to ±1.
+    base = dist.base_dist.log_prob(x)
+    return base - D.TanhTransform().log_abs_det_jacobian(x, y).sum(-1)
+
+
+def test_tanh_gaussian_log_prob_matches_torch_distributions():
+    th.manual_seed(0)
+    actor = TanhGaussianActor(3, 2, [16, 16])
+    obs = th.randn(64, 3)
+    actions, pre_tanh, log_prob = actor.sample(obs)
+    mean, log_std = actor._mean_log_std(obs)
+    th.testing.assert_close(log_prob.double(), _reference_log_prob(mean, log_std, pre_tanh), atol=1e-4, rtol=1e-5)
+    # Away from the bounds, the library's own log_prob(y) (through atanh) agrees as well.
+    dist = D.TransformedDistribution(D.Independent(D.Normal(mean.double(), log_std.double().exp()), 1), [D.TanhTransform()])
+    inside = actions.abs().max(-1).values < 0.99
+    assert inside.sum() > 10
+    th.testing.assert_close(log_prob.double()[inside], dist.log_prob(actions.double())[inside], atol=1e-3, rtol=1e-4)
+    # N samples per state: shapes and the same density.
+    many, many_pre, many_log_prob = actor.sample(obs, 5)
+    assert many.shape == (64, 5, 2) and many_pre.shape == (64, 5, 2) and many_log_prob.shape == (64, 5)
+    reference = _reference_log_prob(mean.unsqueeze(1), log_std.unsqueeze(1), many_pre)
+    th.testing.assert_close(many_log_prob.double(), reference, atol=1e-4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_tanh_gaussian_log_prob_finite_at_the_bounds(sign):
+    actor = TanhGaussianActor(3, 1, [8])
+    with th.no_grad():
+        actor.head.weight.zero_()
+        actor.head.bias.copy_(th.tensor([sign * 12.0, -1.0]))  # mean ±12, σ = e^-1: tanh rounds to ±1 in float32
+    obs = th.randn(32, 3)
+    actions, pre_tanh, log_prob = actor.sample(obs)
+    assert th.all(actions.abs() == 1.0)
+    assert th.isfinite(log_prob).all()
+    mean, log_std = actor._mean_log_std(obs)
+    x = pre_tanh.double()
+    # Independent float64 reference: log N(x; μ, σ) − log(1 − tanh²(x)).
+    expected = D.Normal(mean.double(), log_std.double().exp()).log_prob(x).sum(-1) - th.log1p(-th.tanh(x) ** 2).sum(-1)
+    th.testing.assert_close(log_prob.double(), expected, atol=1e-3, rtol=1e-4)
+    # The gradient through the log-density is finite too (the actor's entropy term backpropagates it).
+    _, _, log_prob = actor.sample(obs)
+    log_prob.mean().backward()
+    assert all(th.isfinite(p.grad).all() for p in actor.parameters())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the TD target: timeouts bootstrap, terminals do not
+# ------------------------------------------------------------------------------------------------------------
+def _flag_dataset() -> OfflineDataset:
+    # Episodes of 4, 3, 5 rows: row 3 terminal, row 6 timeout, row 11 terminal; the rest mid-episode.
+    arrays = make_episodes(lengths=(4, 3, 5), ends=("terminal", "timeout", "terminal"), obs_dim=3, act_dim=1, seed=2)
+    return OfflineDataset.from_arrays(**arrays, source="flags")
+
+
+@pytest.mark.parametrize("algo", [CBEAR, BEAR], ids=["CBEAR", "BEAR"])
+def test_td_target_bootstraps_timeouts_not_terminals(algo):
+    model = make_model(algo, None, dataset=_flag_dataset(), **({"pairing": "policy"} if algo is CBEAR else {}))
+    buffer = model.ensure_replay_buffer()
+    rows = th.tensor([3, 6, 0, 11, 8])
+    batch = buffer.get_samples(rows)
+    np.testing.assert_array_equal(batch.dones.squeeze(-1).numpy(), [1.0, 0.0, 0.0, 1.0, 0.0])
+    th.manual_seed(7)
+    target = model._td_target(batch)
+    # Recompute V(s′) from the definition: λ·min_j + (1 − λ)·max_j over the target ensemble, max over samples.
+    th.manual_seed(7)
+    n, lam = model.n_target_samples, model.target_min_weight
+    with th.no_grad():
+        if n == 1:
+            next_actions = model.actor.action(batch.next_observations, deterministic=False).unsqueeze(1)
+        else:
+            next_actions, _, _ = model.actor.sample(batch.next_observations, n)
+        q = th.stack(
+            [model.critic_target(batch.next_observations, next_actions[:, j]) for j in range(next_actions.shape[1])], -1
+        )  # (C, B, n)
+        value = (lam * q.min(0).values + (1 - lam) * q.max(0).values).max(-1).values
+    rewards = batch.rewards.squeeze(-1)
+    bootstrap = target - rewards
+    assert bootstrap[0].item() == 0.0 and bootstrap[3].item() == 0.0  # terminals: y = r exactly
+    assert abs(bootstrap[1].item()) > 1e-6  # the timeout row bootstraps
+    th.testing.assert_close(bootstrap[[1, 2, 4]], model.gamma * value[[1, 2, 4]], atol=1e-6, rtol=1e-5)
+    if algo is BEAR:
+        assert (n, lam) == (10, 0.75)
+
+
+def test_set_training_mode_covers_every_module():
+    model = make_model(HybridBEAR, None)
+    policy = model.policy
+    modules = [policy.actor, policy.critic, policy.critic_target, policy.classifier, policy.vae]
+    policy.set_training_mode(False)
+    assert not policy.training and not any(m.training for module in modules for m in module.modules())
+    policy.set_training_mode(True)
+    assert policy.training and all(m.training for module in modules for m in module.modules())
