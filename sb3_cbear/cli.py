@@ -473,6 +473,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         progress_bar=args.progress_bar,
         eval_interval=None if args.eval_interval == 0 else args.eval_interval,
         eval_episodes=args.eval_episodes,
+        medium_mix=args.medium_mix,
     )
     return 0
 
@@ -611,6 +612,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sac-steps", type=_positive_int, default=20_000, help="env steps of SAC behaviour training (--policy sac)")
     p.add_argument("--eval-interval", type=_nonneg_int, default=0, help="env steps between SAC checkpoints; 0 = sac_steps // 20")
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="evaluation episodes per SAC checkpoint")
+    p.add_argument(
+        "--medium-mix",
+        action="store_true",
+        help="if no checkpoint lies within 60-80%% of random->best, record an episode mix of the checkpoints around 70%%",
+    )
     p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bars (shown by default)")
     p.set_defaults(func=cmd_collect)

@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 MEDIUM_FRACTION = 0.7  # "medium" = nearest 70% of the way from random to best (paper §5.1: 60-80% of expert)
+MEDIUM_BAND = (0.6, 0.8)  # a checkpoint outside this band is not "medium": an episode mix is used instead
 
 
 def _package_version() -> str:
@@ -37,7 +38,10 @@ def _package_version() -> str:
 
 
 def _command_line() -> str:
-    return " ".join(shlex.quote(a) for a in [os.path.basename(sys.argv[0])] + sys.argv[1:])
+    prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
+    if prog == "__main__.py":  # python -m sb3_cbear
+        prog = "python -m sb3_cbear"
+    return " ".join([prog] + [shlex.quote(a) for a in sys.argv[1:]])
 
 
 def random_return(env_id: str, n_episodes: int = 10, seed: int = 0) -> float:
@@ -78,6 +82,13 @@ class BehaviourRun:
     expert_return: float
     expert_step: int
     checkpoints: list[tuple[int, float]]
+    # set when no checkpoint lies within MEDIUM_BAND of the random-to-best range: an episode mix of the
+    # nearest checkpoint above the target (``model``) and the nearest below (``low_model``), as the shared
+    # MountainCarContinuous set was made
+    low_model: Any = None
+    low_step: int | None = None
+    low_eval_return: float | None = None
+    mix_probability: float | None = None  # probability that an episode is driven by ``model``
 
 
 def train_sac_behaviour(
@@ -90,9 +101,14 @@ def train_sac_behaviour(
     progress_bar: bool = True,
     sac_kwargs: dict[str, Any] | None = None,
     workdir: str | None = None,
+    medium_mix: bool = False,
 ) -> BehaviourRun:
     """Train SAC for ``sac_steps`` env steps with checkpoints every ``eval_interval`` steps and return the
-    "medium" checkpoint (evaluation return nearest 70% of the way from random to the best checkpoint)."""
+    "medium" checkpoint (evaluation return nearest 70% of the way from random to the best checkpoint).
+
+    With ``medium_mix=True`` and no checkpoint within ``MEDIUM_BAND``, the run also carries the nearest
+    checkpoint below the target and the per-episode probability of the one above that makes the expected
+    evaluation return hit the target (an episode mix, as the shared MountainCarContinuous set was made)."""
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -125,27 +141,40 @@ def train_sac_behaviour(
     best_step, best_ret, _ = max(checkpoints, key=lambda c: c[1])
     target = rand_return + MEDIUM_FRACTION * (best_ret - rand_return)
     step, ret, path = min(checkpoints, key=lambda c: (abs(c[1] - target), c[0]))
-    behaviour = SAC.load(path, device="cpu")
-    return BehaviourRun(
-        model=behaviour,
+    run = BehaviourRun(
+        model=SAC.load(path, device="cpu"),
         behaviour_step=int(step),
         behaviour_eval_return=float(ret),
         expert_return=float(best_ret),
         expert_step=int(best_step),
         checkpoints=[(int(s), float(r)) for s, r, _ in checkpoints],
     )
+    span = best_ret - rand_return
+    frac = (ret - rand_return) / span if span > 0 else 1.0
+    above = [c for c in checkpoints if c[1] >= target]
+    below = [c for c in checkpoints if c[1] < target]
+    if medium_mix and span > 0 and not MEDIUM_BAND[0] <= frac <= MEDIUM_BAND[1] and above and below:
+        # SAC often learns in one jump (Pendulum between ~3K and ~4K steps): no checkpoint is "medium".
+        hi = min(above, key=lambda c: (c[1], c[0]))
+        lo = max(below, key=lambda c: (c[1], c[0]))
+        p = (target - lo[1]) / (hi[1] - lo[1])
+        run.model, run.behaviour_step, run.behaviour_eval_return = SAC.load(hi[2], device="cpu"), int(hi[0]), float(hi[1])
+        run.low_model, run.low_step, run.low_eval_return = SAC.load(lo[2], device="cpu"), int(lo[0]), float(lo[1])
+        run.mix_probability = float(p)
+    return run
 
 
 def record(
     env_id: str,
-    act: Callable[[np.ndarray], np.ndarray] | None,
+    act: Callable[[np.ndarray], np.ndarray] | None | list[tuple[float, Callable[[np.ndarray], np.ndarray]]],
     steps: int,
     epsilon: float = 0.1,
     seed: int = 0,
     progress_bar: bool = True,
 ) -> dict[str, np.ndarray]:
     """Record ``steps`` transitions. ``act(obs)`` gives the behaviour action (None: uniform random); with
-    probability ``epsilon`` a uniform random action is taken instead."""
+    probability ``epsilon`` a uniform random action is taken instead. ``act`` may also be an episode mix,
+    a list of ``(probability, act)``: each episode is driven by one of them, drawn at its start."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if not 0.0 <= epsilon <= 1.0:
@@ -170,13 +199,23 @@ def record(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=steps, desc=f"recording {env_id}", unit="step")
+    mix = act if isinstance(act, list) else None
+    if mix is not None:
+        probs = np.asarray([p for p, _ in mix], dtype=np.float64)
+        if np.any(probs < 0) or not np.isclose(probs.sum(), 1.0):
+            raise ValueError(f"episode-mix probabilities must be >= 0 and sum to 1, got {probs.tolist()}")
+
+    def pick() -> Callable[[np.ndarray], np.ndarray] | None:
+        return mix[int(rng.choice(len(mix), p=probs))][1] if mix is not None else act  # type: ignore[return-value]
+
     episode = 0
+    current = pick()
     obs, _ = env.reset(seed=seed)
     for t in range(steps):
-        if act is None or rng.random() < epsilon:
+        if current is None or rng.random() < epsilon:
             action = env.action_space.sample()
         else:
-            action = np.asarray(act(obs), dtype=np.float32).reshape(env.action_space.shape)
+            action = np.asarray(current(obs), dtype=np.float32).reshape(env.action_space.shape)
         action = np.clip(action, low, high)
         next_obs, reward, term, trunc, _ = env.step(action)
         observations[t] = np.asarray(obs, dtype=np.float32).ravel()
@@ -187,6 +226,7 @@ def record(
         timeouts[t] = trunc and not term
         if term or trunc:
             episode += 1
+            current = pick()
             obs, _ = env.reset(seed=seed + episode)
         else:
             obs = next_obs
@@ -281,6 +321,7 @@ def collect(
     progress_bar: bool = True,
     eval_interval: int | None = None,
     eval_episodes: int = 10,
+    medium_mix: bool = False,
     verbose: int = 1,
 ) -> dict[str, Any]:
     """Train (or load) a behaviour policy and record an offline dataset.
@@ -298,6 +339,8 @@ def collect(
     :param progress_bar: show progress bars.
     :param eval_interval: env steps between SAC checkpoints (default ``sac_steps // 20``).
     :param eval_episodes: evaluation episodes per SAC checkpoint (deterministic actions).
+    :param medium_mix: when no checkpoint lies within 60-80% of the way from random to best (SAC learning
+        in one jump), record an episode mix of the checkpoints just above and just below 70% instead.
     :param verbose: print progress lines.
     :return: the metadata dict written with the dataset, with ``out`` added.
     """
@@ -340,24 +383,45 @@ def collect(
                 progress_bar=progress_bar,
                 eval_interval=eval_interval,
                 eval_episodes=eval_episodes,
+                medium_mix=medium_mix,
             )
             model = run.model
+            mix_models = None
+            if run.mix_probability is not None:
+                mix_models = [(run.mix_probability, run.model), (1.0 - run.mix_probability, run.low_model)]
+                metadata.update(
+                    behavior="episode mix",
+                    mix_probability=run.mix_probability,
+                    mix_high_step=run.behaviour_step,
+                    mix_high_eval_return=run.behaviour_eval_return,
+                    mix_low_step=run.low_step,
+                    mix_low_eval_return=run.low_eval_return,
+                )
             metadata.update(
                 sac_steps=int(sac_steps),
                 checkpoint_eval_episodes=int(eval_episodes),
                 behavior_step=run.behaviour_step,
-                behavior_eval_return=run.behaviour_eval_return,
+                behavior_eval_return=run.behaviour_eval_return
+                if run.mix_probability is None
+                else run.mix_probability * run.behaviour_eval_return + (1 - run.mix_probability) * run.low_eval_return,
                 expert_return=run.expert_return,
                 expert_step=run.expert_step,
                 checkpoint_steps=np.array([s for s, _ in run.checkpoints], dtype=np.int64),
                 checkpoint_returns=np.array([r for _, r in run.checkpoints], dtype=np.float64),
             )
-            if verbose:
+            if verbose and mix_models is None:
                 print(
                     f"Behaviour: checkpoint at step {run.behaviour_step} (eval return "
                     f"{run.behaviour_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
                 )
+            elif verbose:
+                print(
+                    f"Behaviour: no checkpoint within {MEDIUM_BAND[0]:.0%}-{MEDIUM_BAND[1]:.0%} of random->best; episode mix of "
+                    f"step {run.behaviour_step} (eval {run.behaviour_eval_return:.1f}, p={run.mix_probability:.2f}) and step "
+                    f"{run.low_step} (eval {run.low_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
+                )
         else:
+            mix_models = None
             if not os.path.isfile(policy):
                 raise FileNotFoundError(f"policy file not found: {policy}")
             from stable_baselines3 import SAC
@@ -370,9 +434,16 @@ def collect(
             # the saved policy is the only reference we have: its return stands for "expert"
             metadata["expert_return"] = metadata["behavior_eval_return"]
 
-        def act(obs: np.ndarray) -> np.ndarray:
-            a, _ = model.predict(obs, deterministic=False)  # stochastic sampling of the behaviour
-            return a
+        def sampler(m: Any) -> Callable[[np.ndarray], np.ndarray]:
+            def act_fn(obs: np.ndarray) -> np.ndarray:
+                a, _ = m.predict(obs, deterministic=False)  # stochastic sampling of the behaviour
+                return a
+
+            return act_fn
+
+        act = sampler(model)
+        if policy == "sac" and mix_models is not None:
+            act = [(p, sampler(m)) for p, m in mix_models]  # type: ignore[assignment]
 
     arrays = record(env_id, act, steps, epsilon=epsilon, seed=seed, progress_bar=progress_bar)
     rets = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
@@ -382,10 +453,10 @@ def collect(
     if exp is not None and np.isfinite(exp) and exp != rand_ret:
         frac = (metadata["behavior_eval_return"] - rand_ret) / (exp - rand_ret)
         metadata["normalized_behavior_return"] = frac
-        if policy == "sac" and not 0.6 <= frac <= 0.8 and verbose:
+        if policy == "sac" and not MEDIUM_BAND[0] <= frac <= MEDIUM_BAND[1] and verbose and "mix_probability" not in metadata:
             print(
                 f"Warning: no checkpoint between 60% and 80% of the way from random to best (chosen: {100 * frac:.0f}%); "
-                "denser checkpoints (--eval-interval) may find one"
+                "denser checkpoints (--eval-interval) may find one, or --medium-mix records an episode mix"
             )
 
     if format == "minari":

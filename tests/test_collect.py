@@ -135,3 +135,13 @@ def test_collect_minari(tmp_path, monkeypatch):
     assert len(episodes) == 3
     assert len(episodes[0].observations) == PENDULUM_LEN + 1
     assert episodes[-1].truncations[-1]
+
+
+def test_record_episode_mix():
+    mix = [(0.5, lambda o: np.array([2.0])), (0.5, lambda o: np.array([-2.0]))]
+    arrays = record("Pendulum-v1", mix, 10 * PENDULUM_LEN, epsilon=0.0, seed=0, progress_bar=False)
+    per_episode = arrays["actions"].reshape(10, PENDULUM_LEN)
+    assert np.all(per_episode == per_episode[:, :1])  # one policy drives a whole episode
+    assert set(per_episode[:, 0]) == {2.0, -2.0}
+    with pytest.raises(ValueError):
+        record("Pendulum-v1", [(0.7, mix[0][1])], 10, progress_bar=False)
