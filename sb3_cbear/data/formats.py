@@ -189,43 +189,51 @@ def read_hdf5(
         f = h5py.File(source, "r")
     except OSError as exc:
         raise CorruptFileError(f"{source}: cannot be read as HDF5 ({exc}); expected a D4RL-layout HDF5 file") from exc
-    with f:
-        objs = {}
-        for key in _DATA_KEYS:
-            obj = _hdf5_dataset(f, key, source)
-            if obj is None and key in REQUIRED_KEYS:
-                raise MissingKeyError(
-                    f"{source}: key '{key}' is missing (found {sorted(f.keys())}); expected "
-                    + ", ".join(REQUIRED_KEYS)
-                    + " (and optionally timeouts, next_observations)"
-                )
-            if obj is not None:
-                objs[key] = obj
-        sizes = {key: _loaded_bytes(key, obj.shape, obj.dtype.itemsize) for key, obj in objs.items()}
-        if "next_observations" not in objs:
-            sizes["next_observations"] = sizes["observations"]  # it will be derived
-        _check_memory(source, sizes)
-        arrays: dict[str, np.ndarray] = {}
-        for key, obj in objs.items():
+    try:
+        with f:
+            objs = {}
+            for key in _DATA_KEYS:
+                obj = _hdf5_dataset(f, key, source)
+                if obj is None and key in REQUIRED_KEYS:
+                    raise MissingKeyError(
+                        f"{source}: key '{key}' is missing (found {sorted(f.keys())}); expected "
+                        + ", ".join(REQUIRED_KEYS)
+                        + " (and optionally timeouts, next_observations)"
+                    )
+                if obj is not None:
+                    objs[key] = obj
+            sizes = {key: _loaded_bytes(key, obj.shape, obj.dtype.itemsize) for key, obj in objs.items()}
+            if "next_observations" not in objs:
+                sizes["next_observations"] = sizes["observations"]  # it will be derived
+            _check_memory(source, sizes)
+            arrays: dict[str, np.ndarray] = {}
+            for key, obj in objs.items():
+                try:
+                    # Cast while reading, so a float64 file never exists in memory at full precision.
+                    if obj.dtype.kind == "f" and obj.dtype != np.float32 and key not in ("terminals", "timeouts"):
+                        arrays[key] = obj.astype(np.float32)[()]
+                    else:
+                        arrays[key] = obj[()]
+                except (OSError, ValueError, TypeError) as exc:
+                    raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc}); expected an array") from exc
             try:
-                # Cast while reading, so a float64 file never exists in memory at full precision.
-                if obj.dtype.kind == "f" and obj.dtype != np.float32 and key not in ("terminals", "timeouts"):
-                    arrays[key] = obj.astype(np.float32)[()]
-                else:
-                    arrays[key] = obj[()]
+                attrs = dict(f.attrs)
             except (OSError, ValueError, TypeError) as exc:
-                raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc}); expected an array") from exc
-        try:
-            attrs = dict(f.attrs)
-        except (OSError, ValueError, TypeError) as exc:
-            raise CorruptFileError(f"{source}: file attributes cannot be read ({exc})") from exc
-    json_keys: set[str] = set()
-    if JSON_KEYS_ATTR in attrs:
-        json_keys = set(json.loads(_decode_attr(attrs.pop(JSON_KEYS_ATTR))))
-    metadata = {}
-    for key, value in attrs.items():
-        value = _decode_attr(value)
-        metadata[key] = json.loads(value) if key in json_keys else value
+                raise CorruptFileError(f"{source}: file attributes cannot be read ({exc})") from exc
+        json_keys: set[str] = set()
+        if JSON_KEYS_ATTR in attrs:
+            json_keys = set(json.loads(_decode_attr(attrs.pop(JSON_KEYS_ATTR))))
+        metadata = {}
+        for key, value in attrs.items():
+            value = _decode_attr(value)
+            metadata[key] = json.loads(value) if key in json_keys else value
+    except DatasetError:
+        raise
+    except (RuntimeError, OSError, ValueError, TypeError, KeyError, AttributeError, NotImplementedError) as exc:
+        # h5py reports damaged B-trees, heaps and datatypes (fuzzed files) as RuntimeError & co.
+        raise CorruptFileError(
+            f"{source}: cannot be read as HDF5 ({type(exc).__name__}: {exc}); expected a D4RL-layout HDF5 file"
+        ) from exc
     return OfflineDataset.from_arrays(
         arrays["observations"],
         arrays["actions"],
@@ -292,9 +300,16 @@ def _npz_header(npz: Any, key: str, source: str) -> tuple[tuple[int, ...], np.dt
                 shape, _, dtype = fmt.read_array_header_1_0(fh)
             elif version == (2, 0):
                 shape, _, dtype = fmt.read_array_header_2_0(fh)
-            else:
-                shape, _, dtype = fmt._read_array_header(fh, version)  # noqa: SLF001 - format 3.0
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            else:  # format 3.0 (or a fuzzed version number, which the reader rejects)
+                reader = getattr(fmt, "_read_array_header", None)
+                if reader is None:  # numpy >= 2: the private reader moved
+                    from numpy.lib import _format_impl
+
+                    reader = _format_impl._read_array_header  # noqa: SLF001
+                shape, _, dtype = reader(fh, version)
+    except Exception as exc:  # noqa: BLE001 - numpy's header parser raises ValueError, SyntaxError, TokenError ...
+        if isinstance(exc, DatasetError):
+            raise
         raise CorruptFileError(f"{source}: key '{key}' has an unreadable header ({exc}); expected a .npy array") from exc
     return tuple(shape), np.dtype(dtype)
 
@@ -315,52 +330,59 @@ def read_npz(
     if not os.path.isfile(source):
         raise DatasetNotFoundError(f"{source}: no such file; expected an .npz archive")
     try:
-        npz = np.load(source, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise CorruptFileError(f"{source}: cannot be read as npz ({exc}); expected an .npz archive") from exc
-    if not isinstance(npz, np.lib.npyio.NpzFile):
-        raise ShapeError(f"{source}: holds a single array; expected an .npz archive with keys " + ", ".join(REQUIRED_KEYS))
-    with npz:
-        present = set(npz.files)
-        for key in REQUIRED_KEYS:
-            if key not in present:
-                raise MissingKeyError(
-                    f"{source}: key '{key}' is missing (found {sorted(present)}); expected "
-                    + ", ".join(REQUIRED_KEYS)
-                    + " (and optionally timeouts, next_observations)"
-                )
-        sizes = {}
-        for key in [k for k in _DATA_KEYS if k in present]:
-            shape, dtype = _npz_header(npz, key, source)
-            if dtype.hasobject:
-                raise UnsafeFileError(
-                    f"{source}: key '{key}' is an object array ({dtype}), which needs pickle to load; refused "
-                    "(allow_pickle=False); expected a numeric array"
-                )
-            sizes[key] = _loaded_bytes(key, shape, dtype.itemsize)
-        if "next_observations" not in sizes:
-            sizes["next_observations"] = sizes["observations"]
-        _check_memory(source, sizes)
-        arrays = {}
-        for key in sizes:
-            if key not in present:
-                continue
-            try:
-                arrays[key] = npz[key]
-            except ValueError as exc:
-                if "pickle" in str(exc):
+        try:
+            npz = np.load(source, allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise CorruptFileError(f"{source}: cannot be read as npz ({exc}); expected an .npz archive") from exc
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise ShapeError(f"{source}: holds a single array; expected an .npz archive with keys " + ", ".join(REQUIRED_KEYS))
+        with npz:
+            present = set(npz.files)
+            for key in REQUIRED_KEYS:
+                if key not in present:
+                    raise MissingKeyError(
+                        f"{source}: key '{key}' is missing (found {sorted(present)}); expected "
+                        + ", ".join(REQUIRED_KEYS)
+                        + " (and optionally timeouts, next_observations)"
+                    )
+            sizes = {}
+            for key in [k for k in _DATA_KEYS if k in present]:
+                shape, dtype = _npz_header(npz, key, source)
+                if dtype.hasobject:
                     raise UnsafeFileError(
-                        f"{source}: key '{key}' needs pickle to load; refused (allow_pickle=False)"
-                    ) from exc
-                raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
-            except (OSError, EOFError, zipfile.BadZipFile) as exc:
-                raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
-        metadata: dict[str, Any] = {}
-        if NPZ_METADATA_KEY in present:
-            try:
-                metadata = json.loads(str(npz[NPZ_METADATA_KEY][()]))
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-                raise CorruptFileError(f"{source}: key '{NPZ_METADATA_KEY}' is not valid JSON ({exc})") from exc
+                        f"{source}: key '{key}' is an object array ({dtype}), which needs pickle to load; refused "
+                        "(allow_pickle=False); expected a numeric array"
+                    )
+                sizes[key] = _loaded_bytes(key, shape, dtype.itemsize)
+            if "next_observations" not in sizes:
+                sizes["next_observations"] = sizes["observations"]
+            _check_memory(source, sizes)
+            arrays = {}
+            for key in sizes:
+                if key not in present:
+                    continue
+                try:
+                    arrays[key] = npz[key]
+                except ValueError as exc:
+                    if "pickle" in str(exc):
+                        raise UnsafeFileError(
+                            f"{source}: key '{key}' needs pickle to load; refused (allow_pickle=False)"
+                        ) from exc
+                    raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
+                except (OSError, EOFError, zipfile.BadZipFile) as exc:
+                    raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
+            metadata: dict[str, Any] = {}
+            if NPZ_METADATA_KEY in present:
+                try:
+                    metadata = json.loads(str(npz[NPZ_METADATA_KEY][()]))
+                except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+                    raise CorruptFileError(f"{source}: key '{NPZ_METADATA_KEY}' is not valid JSON ({exc})") from exc
+    except (MemoryError, DatasetError):
+        raise
+    except Exception as exc:  # noqa: BLE001
+        # A fuzzed archive fails in many ways: unsupported compression method (NotImplementedError), bad deflate
+        # stream (zlib.error), a .npy header numpy's parser rejects (ValueError, SyntaxError, tokenize.TokenError) ...
+        raise CorruptFileError(f"{source}: cannot be read as npz ({type(exc).__name__}: {exc}); expected an .npz archive") from exc
     return OfflineDataset.from_arrays(
         arrays["observations"],
         arrays["actions"],
