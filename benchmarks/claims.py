@@ -1,0 +1,325 @@
+"""The paper's claims against our measurements: writes ``benchmarks/results/CLAIMS.md``.
+
+Every number in "ours" is read from the result files (``returns.csv`` / ``returns_summary.csv`` written by
+``benchmarks/returns.py``, ``speed.csv`` by ``benchmarks/speed.py``, ``data_layer.json``, ``long_run.json``);
+the only numbers typed here are the paper's own (Classification-BEAR, §3.3.3, §4.2.3, §5, Table 4, App. A.3,
+B.1 Table A1, B.3, B.4, B.5 Table A3). A missing input gives the row "pending: <command>".
+
+    python benchmarks/claims.py            # -> benchmarks/results/CLAIMS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402
+import returns as R  # noqa: E402
+
+RES = common.RESULTS_DIR
+CMD_RETURNS = "python benchmarks/returns.py --launch --budget-seconds 150 && python benchmarks/returns.py --aggregate"
+CMD_SPEED = "python benchmarks/speed.py"
+CMD_SPEED_QUICK = "python benchmarks/speed.py --quick"
+
+# The paper's numbers (typed from the paper, nowhere else)
+PAPER_TABLE4 = {  # Table 4, final return mean ± std: BEAR, Classification-BEAR, third column (Hybrid)
+    "pendulum": ((-213, 18), (-187, 12), (-198, 16)),
+    "mountaincarcontinuous": ((45, 4), (52, 3), (48, 5)),
+    "halfcheetah": ((3163, 252), (3424, 187), (3351, 201)),
+}
+PAPER_SPEEDUP = (3.0, 5.0)  # §1.3, §3.3.3, §4.2.3: "3-5x faster", "approximately 3x on average"
+PAPER_MEMORY_REDUCTION = 0.57  # §3.3.3, §6.1
+PAPER_ACC = (0.70, 0.85)  # §6.1
+PAPER_TRANSITIVITY = {"halfcheetah": 1.0, "hopper": 0.9997, "walker2d": 0.9993}  # Table A1 (10,000 triplets)
+PAPER_OOD = {"early": (0.20, 0.30), "mid": (0.80, 0.95), "late": (0.20, 0.40)}  # App. B.3
+PAPER_LAMBDA = {  # Table A3 final scores for lambda 0.0 / 0.5 / 1.0, and the text's "best" lambda
+    "halfcheetah": ({0.0: -2.05, 0.5: -2.43, 1.0: -3.37}, 0.0),
+    "hopper": ({0.0: 12.63, 0.5: 16.30, 1.0: -3.37}, 1.0),
+    "walker2d": ({0.0: 22.59, 0.5: 10.74, 1.0: 90.95}, 1.0),
+}
+
+
+def pm(m: float, s: float, d: int = 1) -> str:
+    return f"{common.fmt(m, d)} ± {common.fmt(s, d)}"
+
+
+def diff_ci(a: list[float], b: list[float], n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean(a) - mean(b) with a seeded percentile-bootstrap 95% CI (each group resampled on its own)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.size == 0 or b.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    d = rng.choice(a, (n, a.size)).mean(1) - rng.choice(b, (n, b.size)).mean(1)
+    lo, hi = np.quantile(d, [0.025, 0.975])
+    return float(a.mean() - b.mean()), float(lo), float(hi)
+
+
+def finals(cells: dict, ds: str, algo: str, variant: str = "default", seeds: set | None = None, key: str = "mean_return"):
+    out = []
+    for k, rows in cells.items():
+        if k[0] == ds and k[1] == algo and k[2] == variant and (seeds is None or k[3] in seeds):
+            out.append(common.to_float(rows[-1][key]))
+    return [x for x in out if np.isfinite(x)]
+
+
+def load_json(name: str) -> Any:
+    path = os.path.join(RES, name)
+    if not os.path.isfile(path):
+        return None
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def build_rows() -> tuple[list[dict[str, str]], list[str]]:
+    rows: list[dict[str, str]] = []
+    notes: list[str] = []
+    cells = R.load_cells(os.path.join(RES, "returns.csv"))
+    summary = common.read_csv(os.path.join(RES, "returns_summary.csv"))
+    speed = common.read_csv(os.path.join(RES, "speed.csv"))
+    budgets = sorted({k[4] for k in cells})
+    budget_txt = ", ".join(f"{b:.0f} s" for b in budgets) or "n/a"
+
+    def add(claim: str, paper: str, ours: str, cmd: str, verdict: str) -> None:
+        rows.append({"claim": claim, "paper": paper, "ours": ours, "command": cmd, "verdict": verdict})
+
+    # ---- Table 4: returns against BEAR --------------------------------------------------------------
+    for ds in R.DATASETS:
+        c, b, h = finals(cells, ds, "cbear"), finals(cells, ds, "bear"), finals(cells, ds, "hybrid")
+        paper = ""
+        if ds in PAPER_TABLE4:
+            (bm, bs), (cm, cs), (hm, hs) = PAPER_TABLE4[ds]
+            paper = f"Table 4: BEAR {bm} ± {bs}, CBEAR {cm} ± {cs}, 3rd column {hm} ± {hs} (CBEAR > BEAR)"
+        else:
+            paper = "App. B.2: 'the same superiority trend' (no BEAR number given)"
+        claim = f"Returns, {ds}: CBEAR > BEAR (Table 4 / B.2)"
+        if len(c) < 2 or len(b) < 2:
+            add(claim, paper, f"pending ({len(c)} CBEAR / {len(b)} BEAR seeds finished)", f"pending: {CMD_RETURNS}", "pending")
+            continue
+        d, lo, hi = diff_ci(c, b)
+        ours = (f"final return CBEAR {pm(np.mean(c), np.std(c, ddof=1))} (n={len(c)}), BEAR {pm(np.mean(b), np.std(b, ddof=1))} "
+                f"(n={len(b)})" + (f", Hybrid {pm(np.mean(h), np.std(h, ddof=1))} (n={len(h)})" if len(h) > 1 else "")
+                + f"; CBEAR − BEAR {common.fmt(d)} [95% CI {common.fmt(lo)}, {common.fmt(hi)}]")
+        if lo > 0:
+            verdict = f"reproduced at our budget ({budget_txt} calibrated training; the paper trains 1M steps)"
+        elif hi < 0:
+            verdict = f"not reproduced: BEAR is better at our budget ({budget_txt}; paper: 1M steps)"
+        else:
+            verdict = f"not reproduced: no significant difference at our budget ({budget_txt}; paper: 1M steps, 10 seeds)"
+        add(claim, paper, ours, CMD_RETURNS, verdict)
+
+    # ---- speed: 3-5x ---------------------------------------------------------------------------------
+    by_sum = {(s["dataset"], s["algo"], s["variant"]): s for s in summary}
+    ratios = []
+    for ds in R.DATASETS:
+        sc, sb = by_sum.get((ds, "cbear", "default")), by_sum.get((ds, "bear", "default"))
+        if sc and sb:
+            ratios.append((ds, common.to_float(sb["ms_per_step"]) / common.to_float(sc["ms_per_step"])))
+    speed_ours = []
+    if ratios:
+        speed_ours.append("calibrated ms/step at each dataset's shapes and hyperparameters (batch 256, BEAR post-warm-up, "
+                          "10 MMD samples): BEAR / CBEAR = " + ", ".join(f"{d} {r:.2f}×" for d, r in ratios))
+    sp = [r for r in speed if r.get("algo") == "CBEAR(neighbor)" and r.get("batch_size") == "256"
+          and common.to_float(r.get("speedup_vs_bear10")) > 0]
+    if sp:
+        speed_ours.append("speed.csv (batch 256, paired interleaved ratio): CBEAR(neighbor) vs BEAR(m=10) = "
+                          + ", ".join(f"{r['dataset']} {common.to_float(r['speedup_vs_bear10']):.2f}× ({r.get('mode', '')})" for r in sp))
+    allr = [r for _, r in ratios] + [common.to_float(r["speedup_vs_bear10"]) for r in sp]
+    if allr:
+        lo_r, hi_r = min(allr), max(allr)
+        if lo_r >= PAPER_SPEEDUP[0] * 0.9:
+            v = "reproduced"
+        elif hi_r >= PAPER_SPEEDUP[0] * 0.9:
+            v = "partly reproduced: 3× or more on some shapes only"
+        else:
+            v = f"not reproduced: {lo_r:.1f}–{hi_r:.1f}× on this CPU (paper: RTX 3080 GPU)"
+        add("Training speed: CBEAR 3–5× faster than BEAR (§1.3, §3.3.3, §4.2.3)", "3–5× (≈3× on average)",
+            "; ".join(speed_ours), f"{CMD_RETURNS.split(' &&')[0]} (calibration) ; {CMD_SPEED}", v)
+    else:
+        add("Training speed: CBEAR 3–5× faster than BEAR", "3–5×", "pending", f"pending: {CMD_SPEED_QUICK}", "pending")
+
+    # ---- scaling --------------------------------------------------------------------------------------
+    slopes = {}
+    for r in speed:
+        s = common.to_float(r.get("loglog_slope"))
+        if np.isfinite(s):
+            slopes.setdefault(r["algo"], s)
+    if slopes:
+        txt = ", ".join(f"{a} {s:.2f}" for a, s in slopes.items())
+        bear = [s for a, s in slopes.items() if a.startswith("BEAR")]
+        cb = [s for a, s in slopes.items() if a.startswith("CBEAR")]
+        v_parts = []
+        if bear:
+            v_parts.append("BEAR O(n²) in batch: not reproduced (slope ≈ 1: the MMD is per state over N samples, O(B·N²), linear in B)"
+                           if max(bear) < 1.5 else "BEAR O(n²) in batch: reproduced (slope ≥ 1.5)")
+        if cb:
+            v_parts.append("CBEAR O(n): reproduced (slope ≤ 1.2)" if max(cb) <= 1.2 else "CBEAR O(n): not reproduced (slope > 1.2)")
+        add("Scaling: CBEAR O(n) vs BEAR O(n²) in batch size n (§3.3.3, Table 2, App. A.3)",
+            "O(n) vs O(n²); 'theoretical speedup ≈ 256× at n = 256'",
+            f"log-log slope of ms/step against batch (speed.csv, HalfCheetah shapes): {txt}. What grows as N² in BEAR is the "
+            "number of MMD samples per state N (constant in batch); speed.py does not sweep N",
+            CMD_SPEED, "; ".join(v_parts))
+    else:
+        add("Scaling: CBEAR O(n) vs BEAR O(n²) (§3.3.3, App. A.3)", "O(n) vs O(n²)",
+            "pending (BEAR's MMD is per state over N samples: O(B·N²), linear in batch; what grows as N² is N)",
+            f"pending: {CMD_SPEED}", "pending")
+
+    # ---- memory ---------------------------------------------------------------------------------------
+    mem = {}
+    for r in speed:
+        if r.get("batch_size") == "256" and r.get("dataset", "").lower() == "halfcheetah" and common.to_float(r.get("rss_peak_mb")) > 0:
+            mem.setdefault(r["algo"], (common.to_float(r["rss_peak_mb"]), common.to_float(r.get("rss_delta_mb"))))
+    if "CBEAR(neighbor)" in mem and ("BEAR(m=10)" in mem or "BEAR(m=4)" in mem):
+        base = "BEAR(m=10)" if "BEAR(m=10)" in mem else "BEAR(m=4)"
+        (cp, cd), (bp, bd) = mem["CBEAR(neighbor)"], mem[base]
+        red_peak, red_delta = 1 - cp / bp, (1 - cd / bd) if bd > 0 else float("nan")
+        v = ("reproduced" if abs(red_peak - PAPER_MEMORY_REDUCTION) <= 0.10 else
+             f"not reproduced: {100 * red_peak:.0f}% less peak RSS")
+        add("Peak memory: CBEAR ≈57% less than BEAR (§3.3.3, §6.1)", "≈57% less (HalfCheetah); App. B.4 gives 3.7–7.0% vs TD3BC",
+            f"HalfCheetah shapes, batch 256 (speed.csv): peak RSS CBEAR {cp:.0f} MB vs {base} {bp:.0f} MB "
+            f"({100 * red_peak:.0f}% less); above the import+data base: {cd:.0f} vs {bd:.0f} MB ({common.fmt(100 * red_delta, 0)}% less)",
+            CMD_SPEED, v)
+    else:
+        add("Peak memory: CBEAR ≈57% less than BEAR (§3.3.3)", "≈57% less", "pending", f"pending: {CMD_SPEED_QUICK}", "pending")
+
+    # ---- classifier accuracy --------------------------------------------------------------------------
+    acc = [(s["dataset"], common.to_float(s["clf_acc_train_final"]), common.to_float(s["clf_acc_train_min"]),
+            common.to_float(s["clf_acc_train_max"]), common.to_float(s["clf_acc_probe_final"]))
+           for s in summary if s["algo"] == "cbear" and s["variant"] == "default"]
+    acc = [a for a in acc if np.isfinite(a[1])]
+    if acc:
+        inside = [PAPER_ACC[0] <= a[1] <= PAPER_ACC[1] for a in acc]
+        ours = "; ".join(f"{d} final {f:.3f} (range over training {mn:.3f}–{mx:.3f}; probe {common.fmt(p, 3)})" for d, f, mn, mx, p in acc)
+        v = ("reproduced" if all(inside) else
+             f"not reproduced on {sum(not x for x in inside)}/{len(inside)} datasets" if any(inside) else "not reproduced")
+        add("Classifier accuracy 70–85% (§5.2.2, §6.1)", "70–85% (Pendulum 75–80, MountainCar 70–75, HalfCheetah 80–85)",
+            "CBEAR training-batch accuracy (mean over the last segment, seed mean): " + ours, CMD_RETURNS,
+            v + f" (budget {budget_txt})")
+    else:
+        add("Classifier accuracy 70–85%", "70–85%", "pending", f"pending: {CMD_RETURNS}", "pending")
+
+    # ---- transitivity ---------------------------------------------------------------------------------
+    tr = [(s["dataset"], s["label"], common.to_float(s["transitivity_mean"]), common.to_float(s["transitivity_min"]), s["n_seeds"])
+          for s in summary if s["algo"] in ("cbear", "hybrid") and s["variant"] == "default"]
+    tr = [t for t in tr if np.isfinite(t[2])]
+    if tr:
+        ok = all(t[3] >= 0.999 for t in tr)
+        add("Preference transitivity ≥ 99.9% (§4.2.3, App. B.1 Table A1)",
+            "HalfCheetah 100.00%, Hopper 99.97%, Walker2d 99.93% (10,000 triplets)",
+            "at the end of training, 1000 triplets (dataset action, uniform action, policy sample): "
+            + "; ".join(f"{d} {l} mean {100 * m:.2f}% min {100 * mn:.2f}% (n={n})" for d, l, m, mn, n in tr),
+            CMD_RETURNS, ("reproduced" if ok else "not reproduced on some cells") + " (1000 not 10,000 triplets)")
+    else:
+        add("Preference transitivity ≥ 99.9% (Table A1)", "≥ 99.9%", "pending", f"pending: {CMD_RETURNS}", "pending")
+
+    # ---- OOD rate over training -------------------------------------------------------------------------
+    ood = [(s["dataset"], common.to_float(s["ood_early"]), common.to_float(s["ood_mid"]), common.to_float(s["ood_late"]))
+           for s in summary if s["algo"] == "cbear" and s["variant"] == "default"]
+    ood = [o for o in ood if np.isfinite(o[1])]
+    if ood:
+        def in_range(x, r):
+            return r[0] <= x <= r[1]
+        pattern = [o for o in ood if o[2] > o[1] and o[2] > o[3]]
+        full = [o for o in ood if in_range(o[1], PAPER_OOD["early"]) and in_range(o[2], PAPER_OOD["mid"]) and in_range(o[3], PAPER_OOD["late"])]
+        v = ("reproduced" if len(full) == len(ood) else
+             f"not reproduced: rise-then-fall shape on {len(pattern)}/{len(ood)} datasets, paper's ranges on {len(full)}/{len(ood)}")
+        add("OOD rate over training: 20–30% early, 80–95% mid, 20–40% late (App. B.3)", "20–30% / 80–95% / 20–40% (≈20% Walker2d late)",
+            "CBEAR, θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, 512 probe states; "
+            "early = 20% of the budget, mid = 40–60%, late = end: "
+            + "; ".join(f"{d} {100 * e:.0f}% / {100 * m:.0f}% / {100 * l:.0f}%" for d, e, m, l in ood),
+            CMD_RETURNS, v + f" (budget {budget_txt}, the paper's 'training' is 1M steps)")
+    else:
+        add("OOD rate pattern (App. B.3)", "20–30% / 80–95% / 20–40%", "pending", f"pending: {CMD_RETURNS}", "pending")
+
+    # ---- lambda sweep ---------------------------------------------------------------------------------------
+    sw_seeds = set(R.SWEEP["seeds"])
+    lam_rows = []
+    complete = True
+    for ds, (paper_scores, paper_best) in PAPER_LAMBDA.items():
+        vals = {}
+        for lam in (0.0, 0.5, 1.0):
+            variant = "default" if lam == 1.0 else f"lambda={lam}"
+            vals[lam] = finals(cells, ds, "cbear", variant, sw_seeds, key="normalized_score")
+        if any(len(v) < len(sw_seeds) for v in vals.values()):
+            complete = False
+            lam_rows.append(f"{ds}: pending ({', '.join(f'λ={k}: {len(v)}' for k, v in vals.items())} seeds)")
+            continue
+        means = {k: float(np.mean(v)) for k, v in vals.items()}
+        best = max(means, key=means.get)
+        lam_rows.append(f"{ds}: " + ", ".join(f"λ={k} {m:.1f}" for k, m in means.items()) + f" → best λ={best} (paper {paper_best})"
+                        + ("" if best == paper_best else " ✗"))
+        d, lo, hi = diff_ci(vals[best], vals[paper_best]) if best != paper_best else (0, 0, 0)
+        if best != paper_best:
+            lam_rows[-1] += f" (best − paper's best {d:.1f} [{lo:.1f}, {hi:.1f}])"
+    paper_txt = "; ".join(f"{ds} " + "/".join(f"{v:g}" for v in s.values()) + f" (best λ={b})" for ds, (s, b) in PAPER_LAMBDA.items())
+    if not complete:
+        v = "pending" if all("pending" in r for r in lam_rows) else "partly pending"
+        cmd = f"pending: {CMD_RETURNS}" if v == "pending" else CMD_RETURNS
+    else:
+        matches = sum("✗" not in r for r in lam_rows)
+        v = (f"best λ matches the paper on {matches}/3 datasets" + (" (reproduced)" if matches == 3 else " (not reproduced)")
+             + "; 2 seeds: the differences are mostly within seed noise")
+        cmd = CMD_RETURNS
+    add("λ sweep: best λ = 0.0 HalfCheetah, 1.0 Hopper and Walker2d (App. B.5 Table A3)",
+        f"final score λ=0/0.5/1: {paper_txt}. (Table A3's Hopper λ=1.0 row repeats HalfCheetah's −3.37 yet is called best.)",
+        "normalized score at the end, seeds 42/123 (λ=1.0 = the core CBEAR cells): " + "; ".join(lam_rows), cmd, v)
+
+    # ---- peers ----------------------------------------------------------------------------------------------
+    add("vs CQL / IQL / TD3+BC: CBEAR highest AUC@30m (§5.6, App. B.2 Table A2)",
+        "AUC@30m HalfCheetah 268.87 vs CQL −494.66, IQL 110.24, TD3BC −77.21; Hopper 56.39 vs 17.55/5.18/20.57; "
+        "Walker2d 95.33 vs 15.58/37.56/22.20",
+        "no peer rows in returns.csv: benchmarks/peers/ has a speed runner (d3rlpy_step.py) but no returns runner",
+        "pending: a d3rlpy returns runner in benchmarks/peers/, then python benchmarks/returns.py --launch",
+        "not testable here (no peer training runner; not run)")
+
+    # ---- extra context --------------------------------------------------------------------------------------
+    dl = load_json("data_layer.json")
+    if dl:
+        notes.append(f"data_layer.json (not a paper claim): dataset load {dl['load']['median_s']:.2f} s, "
+                     f"sample(256) {dl['sampling']['speedup']:.1f}× SB3's, commit {dl.get('git_commit', '')[:7]}.")
+    lr = load_json("long_run.json")
+    if lr is not None:
+        notes.append("long_run.json present: " + json.dumps(lr)[:300])
+    else:
+        notes.append("long_run.json: absent (no long run at the paper's step counts).")
+    return rows, notes
+
+
+def write(path: str) -> None:
+    rows, notes = build_rows()
+    commit, dirty = common.git_commit()
+    cells = R.load_cells(os.path.join(RES, "returns.csv"))
+    lines = ["# Claims of the Classification-BEAR paper against our measurements", "",
+             "Generated by `python benchmarks/claims.py` from `benchmarks/results/` (returns.csv, returns_summary.csv, "
+             "speed.csv, data_layer.json, long_run.json); do not edit. Only the paper's numbers are typed in the script.", "",
+             f"Generated {common.utc_now()} at commit {commit}{' (dirty)' if dirty else ''}; {len(cells)} finished return cells.",
+             "Return cells train at equal *calibrated* compute time (see returns_summary.md), far below the paper's 1M steps: "
+             "a verdict on returns says what holds at that budget, on these datasets (100K transitions, behaviour weaker than "
+             "D4RL's medium), on a 2-core CPU.", "",
+             "| claim | paper | ours (95% CI where given) | command | verdict |", "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append("| " + " | ".join(r[k].replace("|", "/") for k in ("claim", "paper", "ours", "command", "verdict")) + " |")
+    lines.append("")
+    lines += [f"- {n}" for n in notes]
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("\n".join(lines) + "\n")
+    print(f"wrote {path}")
+    for r in rows:
+        print(f"- {r['claim']}: {r['verdict']}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default=os.path.join(RES, "CLAIMS.md"))
+    args = ap.parse_args()
+    write(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

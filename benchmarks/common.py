@@ -1,0 +1,120 @@
+"""Shared helpers of ``benchmarks/returns.py`` and ``benchmarks/claims.py``.
+
+Provenance (git commit, machine), CSV reading, and the statistics of the aggregates: interquartile mean
+(IQM) with a seeded percentile-bootstrap confidence interval, and the normalized trapezoid AUC.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import os
+import platform
+import subprocess
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS_DIR = os.path.join(REPO_ROOT, "benchmarks", "results")
+
+
+def git_commit(repo: str = REPO_ROOT) -> tuple[str, bool]:
+    """``(short HEAD commit, working tree dirty?)``; ``("unknown", False)`` outside git."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        return commit, bool(status)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown", False
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine() -> str:
+    """One-line machine description: platform, CPU model, number of CPUs."""
+    return f"{platform.platform()} | {cpu_model()} | nproc={os.cpu_count()}"
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def read_csv(path: str) -> list[dict[str, str]]:
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def to_float(x: Any) -> float:
+    """``float(x)``, or ``nan`` for empty / unparsable values."""
+    try:
+        if x is None or x == "":
+            return float("nan")
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def iqm(values: Sequence[float]) -> float:
+    """Interquartile mean: the mean of the middle 50% (scipy's ``trim_mean(x, 0.25)``)."""
+    x = np.sort(np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64))
+    if x.size == 0:
+        return float("nan")
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(x, 0.25))
+
+
+def bootstrap_ci(
+    values: Sequence[float], stat: Any = None, n_resamples: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile-bootstrap CI of ``stat`` (IQM by default), ``n_resamples`` resamples from a seeded RNG."""
+    stat = stat or iqm
+    x = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
+    if x.size == 0:
+        return float("nan"), float("nan")
+    if x.size == 1:
+        return float(x[0]), float(x[0])
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, x.size, size=(n_resamples, x.size))
+    stats = np.array([stat(x[i]) for i in idx])
+    lo, hi = np.quantile(stats, [(1 - confidence) / 2, 1 - (1 - confidence) / 2])
+    return float(lo), float(hi)
+
+
+def normalized_auc(times: Iterable[float], values: Iterable[float], horizon: float) -> float:
+    """Trapezoid area under ``values`` over ``times`` in ``[0, horizon]``, divided by ``horizon``.
+
+    The result is in the units of ``values`` (a time-averaged return). Points past ``horizon`` are
+    dropped; the curve is not extrapolated.
+    """
+    t = np.asarray(list(times), dtype=np.float64)
+    v = np.asarray(list(values), dtype=np.float64)
+    keep = np.isfinite(t) & np.isfinite(v) & (t <= horizon * (1 + 1e-9))
+    t, v = t[keep], v[keep]
+    if t.size < 2 or horizon <= 0:
+        return float("nan")
+    order = np.argsort(t)
+    t, v = t[order], v[order]
+    area = float(np.sum((t[1:] - t[:-1]) * (v[1:] + v[:-1]) / 2.0))
+    return area / horizon
+
+
+def fmt(x: float, digits: int = 1) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"

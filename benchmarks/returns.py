@@ -1,0 +1,654 @@
+"""Returns benchmark: CBEAR, BEAR and HybridBEAR on the offline datasets at equal calibrated compute time.
+
+Fair budgets (the paper's AUC@time, Table A2) on a noisy shared machine
+-----------------------------------------------------------------------
+``--calibrate`` (run at the start of every ``--launch``) measures the milliseconds per gradient step of
+every (algorithm, dataset) pair side by side in one process: all models are built, then timed in
+interleaved blocks (round robin) for about ``--calib-seconds`` each, one torch thread; the median block
+gives ``ms_per_step``, stored in ``benchmarks/results/calibration.json``. A cell then trains for
+``steps = budget_seconds / ms_per_step`` gradient steps (rounded to a multiple of 5), so that all cells
+are equal in *calibrated* compute time even when the machine is slower while they run. The calibrated
+time of an evaluation is ``step * ms_per_step``; the actual wall time is recorded beside it.
+
+Each cell: evaluations (deterministic policy; 10 episodes classic control, 5 MuJoCo) at steps
+0, 20%, 40%, 60%, 80% of the budget and at the end, each with the mean return, the normalized score
+(``sb3_cbear.common.evaluation.normalized_score``), the classifier's training accuracy (mean of the
+algorithm's ``train/classifier_accuracy`` over the segment that ended there), its accuracy on a fixed
+probe (``ClassifierAccuracyCallback``), the OOD rate on a fixed probe of 512 states (``OODRateCallback``,
+θ = 0.1, k = 10) and, at the end for CBEAR / HybridBEAR, the transitivity on 1000 triplets
+(``TransitivityCallback``). BEAR's ``warmup_steps`` is 20% of its steps (the 40K of rlkit / d3rlpy is far
+above these budgets).
+
+Cells run as separate processes (2 at a time, one torch thread each) from a frozen snapshot of
+``sb3_cbear`` (``git archive HEAD``) so that edits to the working tree do not leak into a batch. Each
+finished cell appends its rows (one per evaluation, the last with ``final=1``) to
+``benchmarks/results/returns.csv`` under a file lock; a cell whose key (dataset, algo, variant, seed,
+budget) already has a final row is skipped, so a batch can be relaunched.
+
+Commands::
+
+    python benchmarks/returns.py --quick                 # 2 tiny cells, ~1 min, writes /tmp/returns_quick/
+    python benchmarks/returns.py --calibrate             # only the calibration
+    python benchmarks/returns.py --launch                # calibrate, core matrix, then the lambda sweep
+    python benchmarks/returns.py --launch --budget-seconds 100 --deadline 07:30
+    python benchmarks/returns.py --aggregate             # summary CSV/MD and learning-curve PNGs
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as dt
+import fcntl
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402
+
+DATASET_DIR = os.path.join(os.path.dirname(common.REPO_ROOT), "shared", "datasets")
+if not os.path.isdir(DATASET_DIR):
+    DATASET_DIR = "/work/shared/datasets"
+DATASETS = ["pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"]
+MUJOCO = {"halfcheetah", "hopper", "walker2d"}
+ALGOS = ["cbear", "bear", "hybrid"]
+CORE_SEEDS = [42, 123, 456]
+SWEEP = {"datasets": ["halfcheetah", "hopper", "walker2d"], "lambdas": [0.0, 0.5], "seeds": [42, 123]}
+ISSUE_STEPS = {"mujoco": 50_000, "classic": 20_000}  # issue #4's suggested step budgets (CPU-hours estimate)
+N_SEGMENTS = 5
+OOD_PROBE = 512
+N_TRIPLETS = 1000
+DEFAULT_BUDGET = 150.0
+RESULTS_CSV = os.path.join(common.RESULTS_DIR, "returns.csv")
+CALIBRATION_JSON = os.path.join(common.RESULTS_DIR, "calibration.json")
+
+COLUMNS = [
+    "dataset", "env_id", "algo", "variant", "seed", "budget_s", "ms_per_step", "steps", "warmup_steps",
+    "quality_weight", "eval_index", "step", "calib_time_s", "train_wall_s", "wall_s", "mean_return",
+    "std_return", "normalized_score", "clf_acc_train", "clf_acc_probe", "ood_rate", "transitivity", "final",
+    "n_eval_episodes", "torch_threads", "snapshot_commit", "git_commit", "git_dirty", "machine", "date",
+    "command", "run_id",
+]
+
+
+def dataset_path(name: str) -> str:
+    return os.path.join(DATASET_DIR, f"{name}-medium.hdf5")
+
+
+def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
+    return (str(row["dataset"]), str(row["algo"]), str(row["variant"]), int(row["seed"]), round(float(row["budget_s"]), 3))
+
+
+def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
+    if variant == "default":
+        return {}
+    if variant.startswith("lambda="):
+        return {"quality_weight": float(variant.split("=", 1)[1])}
+    raise ValueError(f"unknown variant {variant!r}")
+
+
+# ------------------------------------------------------------------------------------------------------
+# Model construction (inside worker / calibration processes: imports sb3_cbear from the snapshot)
+# ------------------------------------------------------------------------------------------------------
+
+
+class _CaptureWriter:
+    """SB3 logger output that keeps the last dumped key/values (``name_to_value`` is cleared by dump)."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, Any] = {}
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, Any], step: int = 0) -> None:
+        self.last = dict(key_values)
+
+    def close(self) -> None:
+        pass
+
+
+def build_model(algo: str, dataset: str, seed: int, variant: str = "default", steps: int = 10_000):
+    import gymnasium as gym
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    from sb3_cbear import BEAR, CBEAR, HybridBEAR, load_dataset
+    from sb3_cbear.hyperparams import load_hyperparams
+
+    data = load_dataset(dataset_path(dataset))
+    env_id = str(data.env_id)
+    kwargs = load_hyperparams(env_id, algo)
+    kwargs.update(variant_kwargs(algo, variant))
+    if algo == "bear":
+        kwargs["warmup_steps"] = int(round(0.2 * steps))
+    cls = {"cbear": CBEAR, "bear": BEAR, "hybrid": HybridBEAR}[algo]
+    env = gym.make(env_id)
+    model = cls("MlpPolicy", env, dataset=data, seed=seed, verbose=0, device="cpu", **kwargs)
+    writer = type("CaptureWriter", (_CaptureWriter, KVWriter), {})()
+    model.set_logger(Logger(folder=None, output_formats=[writer]))
+    return model, data, env_id, kwargs, writer
+
+
+# ------------------------------------------------------------------------------------------------------
+# Calibration
+# ------------------------------------------------------------------------------------------------------
+
+
+def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str) -> dict[str, Any]:
+    import numpy as np
+    import torch as th
+
+    th.set_num_threads(1)
+    models = {}
+    t_build = time.time()
+    for ds in datasets:
+        for algo in algos:
+            model, *_ = build_model(algo, ds, seed=0, steps=10_000)
+            model.ensure_replay_buffer()
+            if algo == "bear":
+                model.warmup_steps = 0  # time the full (post-warm-up) step: the actor update includes Q
+            model.train(gradient_steps=10, batch_size=model.batch_size)  # warm-up
+            t0 = time.perf_counter()
+            model.train(gradient_steps=10, batch_size=model.batch_size)
+            per = (time.perf_counter() - t0) / 10
+            block = max(5, int(0.5 / max(per, 1e-4)))  # ~0.5 s blocks
+            models[(algo, ds)] = (model, block)
+    build_s = time.time() - t_build
+    blocks: dict[tuple[str, str], list[float]] = {k: [] for k in models}
+    spent = {k: 0.0 for k in models}
+    t_all = time.time()
+    while min(spent.values()) < seconds_each:
+        for key, (model, block) in models.items():
+            if spent[key] >= seconds_each:
+                continue
+            t0 = time.perf_counter()
+            model.train(gradient_steps=block, batch_size=model.batch_size)
+            el = time.perf_counter() - t0
+            spent[key] += el
+            blocks[key].append(1000.0 * el / block)
+    commit, dirty = common.git_commit()
+    result = {
+        "date": common.utc_now(),
+        "machine": common.machine(),
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "sb3_cbear": __import__("sb3_cbear").__file__,
+        "torch_threads": th.get_num_threads(),
+        "seconds_each": seconds_each,
+        "build_s": build_s,
+        "timing_s": time.time() - t_all,
+        "load_average": os.getloadavg(),
+        "note": "ms per gradient step (median of interleaved ~0.5 s blocks), batch per hyperparams file; BEAR timed post-warm-up",
+        "ms_per_step": {f"{a}/{d}": float(np.median(v)) for (a, d), v in blocks.items()},
+        "blocks_ms": {f"{a}/{d}": [round(x, 3) for x in v] for (a, d), v in blocks.items()},
+    }
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w", encoding="utf-8") as f:
+        json.dump(result, f, indent=2)
+    return result
+
+
+# ------------------------------------------------------------------------------------------------------
+# One cell (worker process)
+# ------------------------------------------------------------------------------------------------------
+
+
+def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    import numpy as np
+    import torch as th
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_cbear import evaluate_policy
+    from sb3_cbear.common.callbacks import ClassifierAccuracyCallback, OODRateCallback, TransitivityCallback
+    from sb3_cbear.common.evaluation import normalized_score
+
+    th.set_num_threads(1)
+    t_start = time.time()
+    ds, algo, variant, seed = spec["dataset"], spec["algo"], spec["variant"], int(spec["seed"])
+    steps = int(spec["steps"])
+    model, data, env_id, kwargs, writer = build_model(algo, ds, seed, variant, steps)
+    model.ensure_replay_buffer()
+    import gymnasium as gym
+
+    eval_env = DummyVecEnv([lambda: gym.make(env_id)])
+    eval_env.seed(seed + 1000)
+    n_episodes = int(spec["n_eval_episodes"])
+
+    ood = OODRateCallback(probe_size=OOD_PROBE, eval_freq=10**12, threshold=0.1, n_neighbors=10, seed=0)
+    monitors = [ood]
+    has_clf = getattr(model.policy, "classifier", None) is not None
+    acc = trans = None
+    if has_clf:
+        acc = ClassifierAccuracyCallback(probe_size=1024, eval_freq=10**12, seed=0)
+        trans = TransitivityCallback(n_triplets=N_TRIPLETS, eval_freq=10**12, seed=0)
+        monitors += [acc, trans]
+    for cb in monitors:
+        cb.init_callback(model)
+        cb.on_training_start({}, {})
+
+    seg = steps // N_SEGMENTS
+    rows = []
+    train_wall = 0.0
+    ms = float(spec["ms_per_step"])
+    for k in range(N_SEGMENTS + 1):
+        clf_train = float("nan")
+        if k > 0:
+            t0 = time.time()
+            model.learn(total_timesteps=seg, log_interval=seg, reset_num_timesteps=(k == 1))
+            train_wall += time.time() - t0
+            clf_train = float(writer.last.get("train/classifier_accuracy", float("nan")))
+        step = int(model.num_timesteps)
+        mean_r, std_r = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True, warn=False)
+        score = normalized_score(float(mean_r), env_id, data)
+        row = {
+            "eval_index": k,
+            "step": step,
+            "calib_time_s": step * ms / 1000.0,
+            "train_wall_s": train_wall,
+            "wall_s": time.time() - t_start,
+            "mean_return": float(mean_r),
+            "std_return": float(std_r),
+            "normalized_score": "" if score is None else float(score),
+            "clf_acc_train": clf_train if has_clf else "",
+            "clf_acc_probe": acc.evaluate() if acc is not None else "",
+            "ood_rate": ood.evaluate(),
+            "transitivity": trans.evaluate() if (trans is not None and k == N_SEGMENTS) else "",
+            "final": int(k == N_SEGMENTS),
+        }
+        rows.append(row)
+        print(f"[{ds}/{algo}/{variant}/{seed}] step {step}: return {mean_r:.1f} ood {row['ood_rate']:.3f}", flush=True)
+    commit, dirty = common.git_commit()
+    common_fields = {
+        "dataset": ds,
+        "env_id": env_id,
+        "algo": algo,
+        "variant": variant,
+        "seed": seed,
+        "budget_s": spec["budget_s"],
+        "ms_per_step": ms,
+        "steps": steps,
+        "warmup_steps": kwargs.get("warmup_steps", ""),
+        "quality_weight": kwargs.get("quality_weight", ""),
+        "n_eval_episodes": n_episodes,
+        "torch_threads": th.get_num_threads(),
+        "snapshot_commit": spec.get("snapshot_commit", ""),
+        "git_commit": commit,
+        "git_dirty": int(dirty),
+        "machine": common.machine(),
+        "date": common.utc_now(),
+        "command": spec.get("command", ""),
+        "run_id": spec.get("run_id", ""),
+    }
+    out_rows = [{**common_fields, **r} for r in rows]
+    append_rows(spec["out_csv"], out_rows)
+    return out_rows
+
+
+def append_rows(path: str, rows: list[dict[str, Any]]) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        new = not os.path.isfile(path) or os.path.getsize(path) == 0
+        with open(path, "a", newline="", encoding="utf-8") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            for r in rows:
+                w.writerow({c: r.get(c, "") for c in COLUMNS})
+        fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def finished_keys(path: str) -> set[tuple]:
+    return {cell_key(r) for r in common.read_csv(path) if r.get("final") == "1"}
+
+
+# ------------------------------------------------------------------------------------------------------
+# Batch (parent process)
+# ------------------------------------------------------------------------------------------------------
+
+
+def make_snapshot() -> tuple[str, str]:
+    commit, _ = common.git_commit()
+    snap = os.path.join(tempfile.gettempdir(), f"returns-snapshot-{commit}")
+    if not os.path.isdir(os.path.join(snap, "sb3_cbear")):
+        os.makedirs(snap, exist_ok=True)
+        archive = subprocess.run(["git", "archive", "HEAD", "sb3_cbear"], cwd=common.REPO_ROOT, capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", snap], input=archive.stdout, check=True)
+    return commit, snap
+
+
+def worker_env(snap: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = snap + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["OMP_NUM_THREADS"] = "1"
+    env["MKL_NUM_THREADS"] = "1"
+    env["MUJOCO_GL"] = env.get("MUJOCO_GL", "egl")
+    return env
+
+
+def matrix(core: bool = True, sweep: bool = True) -> list[tuple[str, str, str, int]]:
+    cells = []
+    if core:
+        for seed in CORE_SEEDS:  # seeds outermost: every (dataset, algo) gets a first seed early
+            for ds in DATASETS:
+                for algo in ALGOS:
+                    cells.append((ds, algo, "default", seed))
+    if sweep:
+        for seed in SWEEP["seeds"]:
+            for ds in SWEEP["datasets"]:
+                for lam in SWEEP["lambdas"]:
+                    cells.append((ds, "cbear", f"lambda={lam}", seed))
+    return cells
+
+
+def launch(args: argparse.Namespace) -> None:
+    commit, snap = make_snapshot()
+    env = worker_env(snap)
+    print(f"{common.utc_now()} snapshot of sb3_cbear at {commit}: {snap}", flush=True)
+    cal_path = args.calibration
+    if not args.no_calibrate or not os.path.isfile(cal_path):
+        cmd = [sys.executable, os.path.abspath(__file__), "--calibrate", "--calib-seconds", str(args.calib_seconds),
+               "--calibration", cal_path, "--datasets", *args.datasets, "--algos", *args.algos]
+        print(f"{common.utc_now()} calibrating: {' '.join(cmd)}", flush=True)
+        subprocess.run(cmd, env=env, check=True)
+    with open(cal_path, encoding="utf-8") as f:
+        cal = json.load(f)
+    ms = cal["ms_per_step"]
+    for k, v in sorted(ms.items()):
+        print(f"  {k:32s} {v:8.2f} ms/step", flush=True)
+    cells = [c for c in matrix(core=not args.sweep_only, sweep=not args.core_only)
+             if c[0] in args.datasets and (c[1] in args.algos)]
+    done = finished_keys(args.out_csv)
+    budget = float(args.budget_seconds)
+    todo = [c for c in cells if (c[0], c[1], c[2], c[3], round(budget, 3)) not in done]
+    print(f"{common.utc_now()} budget {budget:.0f} s calibrated training per cell; {len(cells)} cells, "
+          f"{len(cells) - len(todo)} already done, {len(todo)} to run, {args.workers} workers", flush=True)
+    deadline = None
+    if args.deadline:
+        hh, mm = (int(x) for x in args.deadline.split(":"))
+        now = dt.datetime.now(dt.timezone.utc)
+        deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
+        if deadline < now:
+            deadline += dt.timedelta(days=1)
+    est_cell = budget + args.overhead_seconds
+    print(f"  estimate: {len(todo)} x {est_cell:.0f} s / {args.workers} = {len(todo) * est_cell / args.workers / 60:.0f} min"
+          + (f"; deadline {deadline:%H:%M} UTC" if deadline else ""), flush=True)
+    command = " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]])
+    run_id = f"{commit}-{int(time.time())}"
+    logdir = os.path.join(tempfile.gettempdir(), "returns-cells")
+    os.makedirs(logdir, exist_ok=True)
+    running: list[tuple[subprocess.Popen, tuple, float, Any]] = []
+    queue = list(todo)
+    durations: list[float] = []
+    while queue or running:
+        while queue and len(running) < args.workers:
+            ds, algo, variant, seed = queue[0]
+            est = (sorted(durations)[len(durations) // 2] if durations else est_cell)
+            if deadline and dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=est * 1.1) > deadline:
+                print(f"{common.utc_now()} deadline: not starting {len(queue)} cells: {queue}", flush=True)
+                queue = []
+                break
+            queue.pop(0)
+            key = f"{algo}/{ds}"
+            spec = {
+                "dataset": ds, "algo": algo, "variant": variant, "seed": seed, "budget_s": budget,
+                "ms_per_step": ms[key], "steps": max(N_SEGMENTS, int(round(budget * 1000.0 / ms[key] / N_SEGMENTS)) * N_SEGMENTS),
+                "n_eval_episodes": args.mujoco_episodes if ds in MUJOCO else args.classic_episodes,
+                "snapshot_commit": commit, "command": command, "run_id": run_id, "out_csv": args.out_csv,
+            }
+            log = open(os.path.join(logdir, f"{ds}-{algo}-{variant}-{seed}.log"), "w")
+            p = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--cell", json.dumps(spec)],
+                                 env=env, stdout=log, stderr=subprocess.STDOUT, cwd=common.REPO_ROOT)
+            running.append((p, (ds, algo, variant, seed, spec["steps"]), time.time(), log))
+            print(f"{common.utc_now()} start {ds}/{algo}/{variant}/seed {seed}: {spec['steps']} steps", flush=True)
+        time.sleep(2)
+        still = []
+        for p, c, t0, log in running:
+            if p.poll() is None:
+                still.append((p, c, t0, log))
+                continue
+            log.close()
+            durations.append(time.time() - t0)
+            status = "done" if p.returncode == 0 else f"FAILED rc={p.returncode} (log {log.name})"
+            print(f"{common.utc_now()} {status} {c} in {time.time() - t0:.0f} s", flush=True)
+        running = still
+    if not args.no_aggregate:
+        aggregate(args.out_csv, os.path.dirname(args.out_csv), budget)
+    print(f"{common.utc_now()} batch finished", flush=True)
+
+
+# ------------------------------------------------------------------------------------------------------
+# Aggregates
+# ------------------------------------------------------------------------------------------------------
+
+
+def label(algo: str, variant: str) -> str:
+    return algo if variant == "default" else f"{algo} {variant.replace('lambda', 'λ')}"
+
+
+def load_cells(csv_path: str, budget: float | None = None) -> dict[tuple, list[dict[str, str]]]:
+    """Finished cells: key -> rows of its latest run (by run_id with a final row), sorted by eval index."""
+    rows = common.read_csv(csv_path)
+    by_run: dict[tuple, dict[str, list]] = {}
+    for r in rows:
+        key = cell_key(r)
+        if budget is not None and abs(key[4] - budget) > 1e-6:
+            continue
+        by_run.setdefault(key, {}).setdefault(r.get("run_id", ""), []).append(r)
+    cells = {}
+    for key, runs in by_run.items():
+        finished = [rs for rs in runs.values() if any(x.get("final") == "1" for x in rs)]
+        if finished:
+            rs = max(finished, key=lambda rs: max(x["date"] for x in rs))
+            cells[key] = sorted(rs, key=lambda x: int(x["eval_index"]))
+    return cells
+
+
+def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[dict[str, Any]]:
+    import numpy as np
+
+    cells = load_cells(csv_path, budget)
+    if not cells:
+        print("no finished cells")
+        return []
+    budgets = sorted({k[4] for k in cells})
+    groups: dict[tuple, list] = {}
+    for key, rows in cells.items():
+        groups.setdefault((key[0], key[1], key[2], key[4]), []).append(rows)
+    summary = []
+    for (ds, algo, variant, b), runs in sorted(groups.items(), key=lambda kv: (DATASETS.index(kv[0][0]) if kv[0][0] in DATASETS else 99, kv[0])):
+        finals = [rs[-1] for rs in runs]
+        ret = np.array([common.to_float(r["mean_return"]) for r in finals])
+        score = np.array([common.to_float(r["normalized_score"]) for r in finals])
+        auc = np.array([common.normalized_auc([common.to_float(x["calib_time_s"]) for x in rs],
+                                              [common.to_float(x["mean_return"]) for x in rs], float(b)) for rs in runs])
+        use = score if np.isfinite(score).any() else ret
+        lo, hi = common.bootstrap_ci(list(use), n_resamples=2000, seed=0)
+        def col(name: str, which: str = "final") -> np.ndarray:
+            if which == "final":
+                return np.array([common.to_float(r[name]) for r in finals])
+            return np.array([common.to_float(x[name]) for rs in runs for x in rs])
+        def nanmean(x: np.ndarray) -> float:
+            x = x[np.isfinite(x)]
+            return float(x.mean()) if x.size else float("nan")
+        def nanstd(x: np.ndarray) -> float:
+            x = x[np.isfinite(x)]
+            return float(x.std(ddof=1)) if x.size > 1 else float("nan")
+        ood_by_phase = {}
+        for phase, idx in (("early", {1}), ("mid", {2, 3}), ("late", {5})):
+            ood_by_phase[phase] = nanmean(np.array([common.to_float(x["ood_rate"]) for rs in runs for x in rs if int(x["eval_index"]) in idx]))
+        summary.append({
+            "dataset": ds, "algo": algo, "variant": variant, "label": label(algo, variant), "budget_s": b,
+            "n_seeds": len(runs), "seeds": " ".join(sorted(str(rs[0]["seed"]) for rs in runs)),
+            "steps_mean": nanmean(np.array([common.to_float(r["steps"]) for r in finals])),
+            "ms_per_step": nanmean(np.array([common.to_float(r["ms_per_step"]) for r in finals])),
+            "return_mean": nanmean(ret), "return_std": nanstd(ret),
+            "score_mean": nanmean(score), "score_std": nanstd(score),
+            "iqm_metric": "normalized_score" if np.isfinite(score).any() else "return",
+            "iqm": common.iqm(list(use)), "iqm_ci_lo": lo, "iqm_ci_hi": hi,
+            "auc_return_mean": nanmean(auc), "auc_return_std": nanstd(auc),
+            "clf_acc_train_final": nanmean(col("clf_acc_train")), "clf_acc_probe_final": nanmean(col("clf_acc_probe")),
+            "clf_acc_train_all_mean": nanmean(col("clf_acc_train", "all")),
+            "clf_acc_train_min": float(np.nanmin(col("clf_acc_train", "all"))) if np.isfinite(col("clf_acc_train", "all")).any() else float("nan"),
+            "clf_acc_train_max": float(np.nanmax(col("clf_acc_train", "all"))) if np.isfinite(col("clf_acc_train", "all")).any() else float("nan"),
+            "transitivity_mean": nanmean(col("transitivity")),
+            "transitivity_min": float(np.nanmin(col("transitivity"))) if np.isfinite(col("transitivity")).any() else float("nan"),
+            "ood_early": ood_by_phase["early"], "ood_mid": ood_by_phase["mid"], "ood_late": ood_by_phase["late"],
+            "train_wall_s_mean": nanmean(col("train_wall_s")),
+            "snapshot_commits": " ".join(sorted({r.get("snapshot_commit", "") for r in finals})),
+        })
+    os.makedirs(out_dir, exist_ok=True)
+    out_csv = os.path.join(out_dir, "returns_summary.csv")
+    with open(out_csv, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(summary[0]))
+        w.writeheader()
+        w.writerows(summary)
+    write_summary_md(summary, cells, os.path.join(out_dir, "returns_summary.md"), csv_path)
+    plot_curves(cells, out_dir)
+    print(f"wrote {out_csv}, returns_summary.md and {len({k[0] for k in cells})} PNGs ({len(cells)} cells, budgets {budgets})")
+    return summary
+
+
+def cpu_hours_estimate(cal_path: str) -> list[str]:
+    if not os.path.isfile(cal_path):
+        return ["(no calibration.json)"]
+    with open(cal_path, encoding="utf-8") as f:
+        cal = json.load(f)
+    total = 0.0
+    per = []
+    for key, ms in sorted(cal["ms_per_step"].items()):
+        algo, ds = key.split("/")
+        n = ISSUE_STEPS["mujoco" if ds in MUJOCO else "classic"]
+        seeds = len(CORE_SEEDS)
+        h = seeds * n * ms / 1000.0 / 3600.0
+        if algo == "cbear" and ds in SWEEP["datasets"]:
+            h += len(SWEEP["lambdas"]) * len(SWEEP["seeds"]) * n * ms / 1000.0 / 3600.0
+        total += h
+        per.append(f"{key}: {ms:.1f} ms/step")
+    return [f"Full matrix at issue #4's budgets (50K steps MuJoCo, 20K classic control; 3 seeds x 5 datasets x 3 algorithms "
+            f"+ the lambda sweep 2 lambdas x 3 datasets x 2 seeds) at the calibrated ms/step: **{total:.1f} CPU hours** of "
+            f"training (one thread per cell, evaluation excluded); calibration {cal['date']} on {cal['machine']}, "
+            f"load average then {', '.join(f'{x:.1f}' for x in cal.get('load_average', []))}.",
+            "Calibrated ms/step: " + "; ".join(per) + "."]
+
+
+def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str) -> None:
+    f = common.fmt
+    lines = ["# Returns benchmark summary", "",
+             "Generated by `python benchmarks/returns.py --aggregate` from `benchmarks/results/returns.csv`; do not edit.", ""]
+    budgets = sorted({s["budget_s"] for s in summary})
+    lines.append(f"Budget: {', '.join(f'{b:.0f}' for b in budgets)} s of *calibrated* training per cell "
+                 "(steps = budget / calibrated ms per step; `benchmarks/results/calibration.json`). "
+                 "Score = D4RL-normalized for halfcheetah / hopper / walker2d, dataset random/expert references "
+                 "for pendulum / mountaincarcontinuous. IQM with a 95% percentile bootstrap CI (2000 resamples, seed 0) "
+                 "over seeds; with 2-3 seeds the IQM is close to the median and the CI spans the seeds. AUC = "
+                 "trapezoid area of return over calibrated time (6 evaluations, step 0 to the end), divided by the "
+                 "budget: the time-averaged return.")
+    lines.append("")
+    lines += cpu_hours_estimate(CALIBRATION_JSON)
+    lines.append("")
+    lines.append("| dataset | algorithm | seeds | steps | final return mean ± std | final score mean ± std | IQM score [95% CI] | AUC (return) | clf acc (train, final) | OOD early / mid / late | transitivity |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    for s in summary:
+        lines.append(
+            f"| {s['dataset']} | {s['label']} | {s['n_seeds']} | {s['steps_mean']:.0f} | {f(s['return_mean'])} ± {f(s['return_std'])} | "
+            f"{f(s['score_mean'])} ± {f(s['score_std'])} | {f(s['iqm'])} [{f(s['iqm_ci_lo'])}, {f(s['iqm_ci_hi'])}] | "
+            f"{f(s['auc_return_mean'])} | {f(s['clf_acc_train_final'], 3)} | "
+            f"{f(s['ood_early'], 2)} / {f(s['ood_mid'], 2)} / {f(s['ood_late'], 2)} | {f(s['transitivity_mean'], 4)} |")
+    lines.append("")
+    lines.append("Peers (d3rlpy CQL / IQL / TD3+BC): no rows; `benchmarks/peers/` has a speed runner only, no returns runner.")
+    lines.append("")
+    lines.append(f"{len(cells)} finished cells. Learning curves: `benchmarks/results/returns_<dataset>.png`.")
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+def plot_curves(cells: dict, out_dir: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    by_ds: dict[str, dict[str, list]] = {}
+    for key, rows in cells.items():
+        by_ds.setdefault(key[0], {}).setdefault(label(key[1], key[2]), []).append(rows)
+    for ds, groups in by_ds.items():
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for lab, runs in sorted(groups.items()):
+            t = np.array([[common.to_float(x["calib_time_s"]) for x in rs] for rs in runs if len(rs) == N_SEGMENTS + 1])
+            y = np.array([[common.to_float(x["mean_return"]) for x in rs] for rs in runs if len(rs) == N_SEGMENTS + 1])
+            if t.size == 0:
+                continue
+            m = y.mean(0)
+            line, = ax.plot(t.mean(0), m, marker="o", label=f"{lab} (n={len(y)})")
+            if len(y) > 1:
+                ax.fill_between(t.mean(0), y.min(0), y.max(0), alpha=0.15, color=line.get_color())
+        ax.set_xlabel("calibrated training time (s)")
+        ax.set_ylabel("mean evaluation return")
+        ax.set_title(f"{ds}: return over calibrated time (mean, min-max over seeds)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, f"returns_{ds}.png"), dpi=110)
+        plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--quick", action="store_true", help="2 tiny cells (pendulum cbear + bear), ~1 min, into --out-dir")
+    mode.add_argument("--calibrate", action="store_true")
+    mode.add_argument("--launch", action="store_true")
+    mode.add_argument("--aggregate", action="store_true")
+    mode.add_argument("--cell", help=argparse.SUPPRESS)
+    p.add_argument("--budget-seconds", type=float, default=DEFAULT_BUDGET, help="calibrated training seconds per cell")
+    p.add_argument("--calib-seconds", type=float, default=10.0)
+    p.add_argument("--calibration", default=CALIBRATION_JSON)
+    p.add_argument("--no-calibrate", action="store_true", help="reuse --calibration")
+    p.add_argument("--datasets", nargs="+", default=DATASETS)
+    p.add_argument("--algos", nargs="+", default=ALGOS)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--mujoco-episodes", type=int, default=5)
+    p.add_argument("--classic-episodes", type=int, default=10)
+    p.add_argument("--core-only", action="store_true")
+    p.add_argument("--sweep-only", action="store_true")
+    p.add_argument("--deadline", default="", help="HH:MM UTC: no cell is started that would end after it")
+    p.add_argument("--overhead-seconds", type=float, default=40.0, help="set-up + evaluation per cell, for estimates")
+    p.add_argument("--out-csv", default=RESULTS_CSV)
+    p.add_argument("--out-dir", default=os.path.join(tempfile.gettempdir(), "returns_quick"))
+    p.add_argument("--no-aggregate", action="store_true")
+    args = p.parse_args(argv)
+    if args.cell:
+        run_cell(json.loads(args.cell))
+        return 0
+    if args.calibrate:
+        res = calibrate(args.datasets, args.algos, args.calib_seconds, args.calibration)
+        print(json.dumps(res["ms_per_step"], indent=1))
+        return 0
+    if args.aggregate:
+        aggregate(args.out_csv, os.path.dirname(os.path.abspath(args.out_csv)), None)
+        return 0
+    if args.quick:
+        os.makedirs(args.out_dir, exist_ok=True)
+        args.datasets, args.algos = ["pendulum"], ["cbear", "bear"]
+        args.calibration = os.path.join(args.out_dir, "calibration.json")
+        args.calib_seconds = min(args.calib_seconds, 2.0)
+        args.budget_seconds = min(args.budget_seconds, 5.0) if args.budget_seconds != DEFAULT_BUDGET else 5.0
+        args.out_csv = os.path.join(args.out_dir, "returns.csv")
+        args.classic_episodes = min(args.classic_episodes, 2)
+        global CORE_SEEDS
+        CORE_SEEDS = [42]
+        args.core_only = True
+    launch(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Smoke test of benchmarks/returns.py and benchmarks/common.py: matrix, statistics, resumability, aggregates.
+
+No training: the rows are synthetic (a real cell is exercised by ``python benchmarks/returns.py --quick``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+import numpy as np
+import pytest
+
+BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+
+
+def _load(name: str):
+    if BENCH not in sys.path:
+        sys.path.insert(0, BENCH)
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+returns = _load("returns")
+common = _load("common")
+
+
+def test_matrix_priority_order():
+    cells = returns.matrix()
+    core, sweep = cells[:45], cells[45:]
+    assert len(core) == 45 and len(sweep) == 12
+    assert {c[2] for c in core} == {"default"}
+    assert {c[0] for c in core} == set(returns.DATASETS) and {c[1] for c in core} == set(returns.ALGOS)
+    assert {c[3] for c in core} == {42, 123, 456}
+    assert all(c[1] == "cbear" and c[2] in ("lambda=0.0", "lambda=0.5") and c[3] in (42, 123) for c in sweep)
+    assert returns.variant_kwargs("cbear", "lambda=0.5") == {"quality_weight": 0.5}
+
+
+def test_statistics():
+    assert common.iqm([1, 2, 3, 4]) == pytest.approx(2.5)
+    assert common.iqm([0, 1, 1, 1, 100]) < 10  # the outer quartiles do not count fully
+    lo, hi = common.bootstrap_ci([1.0, 2.0, 3.0, 4.0, 5.0], seed=0)
+    assert lo <= common.iqm([1, 2, 3, 4, 5]) <= hi
+    assert (lo, hi) == common.bootstrap_ci([1.0, 2.0, 3.0, 4.0, 5.0], seed=0)  # seeded
+    assert common.normalized_auc([0, 5, 10], [2, 2, 2], 10) == pytest.approx(2.0)
+    assert common.normalized_auc([0, 10], [0, 10], 10) == pytest.approx(5.0)
+    assert np.isnan(common.normalized_auc([0], [1], 10))
+
+
+def _rows(ds, algo, seed, final_return, budget=10.0, run_id="r1", complete=True):
+    rows = []
+    n = returns.N_SEGMENTS + 1 if complete else 3
+    for k in range(n):
+        rows.append({
+            "dataset": ds, "env_id": "Pendulum-v1", "algo": algo, "variant": "default", "seed": seed,
+            "budget_s": budget, "ms_per_step": 10.0, "steps": 1000, "eval_index": k, "step": 200 * k,
+            "calib_time_s": 2.0 * k, "mean_return": final_return * k / 5, "normalized_score": final_return / 10 * k / 5,
+            "clf_acc_train": 0.7 if k else "", "ood_rate": 0.3, "transitivity": 1.0 if k == 5 and algo != "bear" else "",
+            "final": int(k == returns.N_SEGMENTS), "date": f"2026-12-14T00:00:0{k}Z", "run_id": run_id,
+        })
+    return rows
+
+
+def test_resume_and_aggregate(tmp_path):
+    csv_path = str(tmp_path / "returns.csv")
+    for seed, r in ((42, 100.0), (123, 200.0), (456, 300.0)):
+        returns.append_rows(csv_path, _rows("pendulum", "cbear", seed, r))
+    returns.append_rows(csv_path, _rows("pendulum", "bear", 42, 50.0))
+    returns.append_rows(csv_path, _rows("pendulum", "bear", 123, 999.0, run_id="killed", complete=False))
+    done = returns.finished_keys(csv_path)
+    assert ("pendulum", "cbear", "default", 42, 10.0) in done
+    assert ("pendulum", "bear", "default", 123, 10.0) not in done  # an interrupted cell is re-run
+    summary = returns.aggregate(csv_path, str(tmp_path))
+    by = {s["algo"]: s for s in summary}
+    assert by["cbear"]["n_seeds"] == 3 and by["bear"]["n_seeds"] == 1
+    assert by["cbear"]["return_mean"] == pytest.approx(200.0)
+    assert by["cbear"]["iqm_ci_lo"] <= by["cbear"]["iqm"] <= by["cbear"]["iqm_ci_hi"]
+    # linear curve from 0 to R over the whole budget: time-averaged return R / 2
+    assert by["cbear"]["auc_return_mean"] == pytest.approx(100.0)
+    assert by["cbear"]["transitivity_mean"] == pytest.approx(1.0)
+    for name in ("returns_summary.csv", "returns_summary.md", "returns_pendulum.png"):
+        assert os.path.getsize(tmp_path / name) > 0
