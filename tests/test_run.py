@@ -210,12 +210,6 @@ def test_bear_warmup_actor_loss_is_alpha_times_mmd():
     assert not np.allclose(alpha, 1.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: learn() does not refresh _current_progress_remaining before its first gradient step, so a second "
-    "learn() (reset or continued) runs its first step at the previous run's final progress (lr 0 with a linear "
-    "schedule) (offline_algorithm.py learn/_setup_learn)",
-)
 @pytest.mark.parametrize("reset", [True, False], ids=["reset", "continue"])
 def test_second_learn_starts_at_the_right_learning_rate(reset):
     initial = 1e-3

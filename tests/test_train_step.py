@@ -118,7 +118,7 @@ def _neighbor_pairs(model, indices: th.Tensor, partner_index: th.Tensor):
     batch = buffer.get_samples(indices)
     partner = buffer.get_samples(partner_index.clamp(min=0))
     td_target = model._td_target(batch)
-    return batch, partner, model.classifier_constraint.make_pairs(batch, partner, partner_index, td_target)
+    return batch, partner, model.classifier_constraint.make_pairs(batch, partner, partner_index, td_target, model._td_target)
 
 
 def test_neighbor_pairs_follow_eq_4():
@@ -149,16 +149,7 @@ def test_neighbor_pairs_follow_eq_4():
 
 SELF_PAIR_CASES = [
     pytest.param({}, id="default-target"),
-    pytest.param(
-        dict(n_target_samples=10, target_min_weight=0.75),
-        id="bear-style-target",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="BUG: neighbour pairing takes Q1 from the critic's TD target (λ·min + (1−λ)·max, max over "
-            "n_target_samples) but Q2 from min_j Q′(s₂′, π(s₂′)) with one sample: the two sides of a pair are "
-            "valued by different estimators, so identical transitions get Q1 > Q2 (constraints.py make_pairs)",
-        ),
-    ),
+    pytest.param(dict(n_target_samples=10, target_min_weight=0.75), id="bear-style-target"),
 ]
 
 

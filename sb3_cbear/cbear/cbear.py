@@ -110,7 +110,7 @@ class CBEAR(OfflineAlgorithm):
             assert self.neighbor_index is not None and self.replay_buffer is not None
             partner_index = self.neighbor_index.partners(indices)
             partner = self.replay_buffer.get_samples(partner_index.clamp(min=0))
-        pairs = self.classifier_constraint.make_pairs(batch, partner, partner_index, td_target)
+        pairs = self.classifier_constraint.make_pairs(batch, partner, partner_index, td_target, self._td_target)
         loss, accuracy = self.classifier_constraint.update(*pairs)
         stats = {"classifier_loss": loss, "classifier_accuracy": accuracy}
         if partner_index is not None:

@@ -171,37 +171,29 @@ class ClassifierConstraint:
         self._classifier_params = list(classifier.parameters())
 
     @th.no_grad()
-    def make_pairs(self, batch, partner=None, partner_index: th.Tensor | None = None, td_target: th.Tensor | None = None):
+    def make_pairs(self, batch, partner=None, partner_index: th.Tensor | None = None, td_target=None, td_target_fn=None):
         """One pair per batch state: (s, a1, a2, Q1, Q2).
 
         :param batch: ReplayBufferSamples (normalized observations, actions in [-1, 1])
         :param partner: ReplayBufferSamples of each row's neighbour (``"neighbor"`` pairing); rows without one arbitrary
         :param partner_index: (B,) partner indices, -1 where none
-        :param td_target: r + γ(1 − d)·Q′(s′, π(s′)) of the batch rows, already computed by the critic update
-            (Eq. 4's Q1 for ``"neighbor"`` pairing)
+        :param td_target: r + γ(1 − d)·V′(s′) of the batch rows, already computed by the critic update: Eq. 4's Q1
+        :param td_target_fn: the estimator that produced ``td_target``, applied to the partner for Eq. 4's Q2, so both
+            sides of a pair are valued the same way (whatever the target's sample count and ensemble mix)
         """
         obs, data_actions = batch.observations, batch.actions
-        batch_size = obs.shape[0]
-        if self.pairing == "neighbor":
-            assert partner is not None and partner_index is not None and td_target is not None
-            # One actor call and one target-critic call for everything the labels still need:
-            # a′ ~ π(s) for the fallback pair, and π(s₂′) for Eq. 4 at the partner.
-            policy_actions = self.actor.action(th.cat([obs, partner.next_observations]), deterministic=False)
-            critic_obs = th.cat([obs, obs, partner.next_observations])
-            q = self.critic_target(critic_obs, th.cat([data_actions, policy_actions])).min(0).values
-            q_data, q_policy, v_partner_next = q.split(batch_size)
-            a_policy = policy_actions[:batch_size]
-            # Eq. 4: bootstrapped value of each transition of the pair.
-            q2_neighbor = partner.rewards.squeeze(-1) + self.gamma * (1.0 - partner.dones.squeeze(-1)) * v_partner_next
-            has_partner = partner_index >= 0
-            a2 = th.where(has_partner.unsqueeze(-1), partner.actions, a_policy)
-            q1 = th.where(has_partner, td_target, q_data)
-            q2 = th.where(has_partner, q2_neighbor, q_policy)
-            return obs, data_actions, a2, q1, q2
         a_policy = self.actor.action(obs, deterministic=False)
         q = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a_policy])).min(0).values
-        q1, q2 = q.chunk(2)
-        return obs, data_actions, a_policy, q1, q2
+        q_data, q_policy = q.chunk(2)
+        if self.pairing == "policy":
+            return obs, data_actions, a_policy, q_data, q_policy
+        assert partner is not None and partner_index is not None and td_target is not None and td_target_fn is not None
+        # Eq. 4 for both transitions of the pair; the policy pair (Appendix A.6) where no partner exists.
+        has_partner = partner_index >= 0
+        a2 = th.where(has_partner.unsqueeze(-1), partner.actions, a_policy)
+        q1 = th.where(has_partner, td_target, q_data)
+        q2 = th.where(has_partner, td_target_fn(partner), q_policy)
+        return obs, data_actions, a2, q1, q2
 
     def update(self, obs, a1, a2, q1, q2) -> tuple[th.Tensor, th.Tensor]:
         """One classifier step on soft labels (Eq. 5–6) with binary cross-entropy (the L_C of §4.2.2).

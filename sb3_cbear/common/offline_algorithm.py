@@ -309,6 +309,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             total_timesteps += self.num_timesteps
         self._total_timesteps = total_timesteps
         self._num_timesteps_at_start = self.num_timesteps
+        # The first step of this learn() follows this run's schedule, not where the previous run left it.
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         if not self._custom_logger:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
         return total_timesteps, self._init_callback(callback, progress_bar)
