@@ -22,7 +22,7 @@ ALGO_NAMES = ("cbear", "bear", "hybrid")
 DEFAULT_ENV = "Pendulum-v1"
 # Default gradient-step budget of `train`: measured to finish in a few minutes on 2 CPU cores
 # (CBEAR on the embedded Pendulum dataset; see the report in the commit that set it).
-DEFAULT_TRAIN_STEPS = 10_000
+DEFAULT_TRAIN_STEPS = 5_000
 AUTO = "auto"
 EMBEDDED = "embedded"
 
@@ -336,8 +336,12 @@ def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict
 
 # ------------------------------------------------------------------------------------------ commands
 def cmd_train(args: argparse.Namespace) -> int:
-    from sb3_cbear.hyperparams import load_hyperparams
+    from sb3_cbear.hyperparams import hyperparams_path, load_hyperparams
 
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     classes = _algo_classes()
     algo_cls = classes[args.algo]
     dataset_label = EMBEDDED + " (pendulum-medium.hdf5)" if args.dataset == EMBEDDED else args.dataset
@@ -418,7 +422,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "behavior_eval_return": md.get("behavior_eval_return"),
         "eval_history": history,
         "hyperparams": hyperparams,
-        "hyperparams_file": hp_file or __import__("sb3_cbear.hyperparams", fromlist=["x"]).hyperparams_path(env_id),
+        "hyperparams_file": hp_file or hyperparams_path(env_id),
         "train_time_s": train_time,
         "wall_time_s": wall,
         "git_commit": _git_commit(),
@@ -487,10 +491,13 @@ def _detect_algo(path: str) -> str | None:
             data = json.loads(zf.read("data").decode("utf-8"))
     except (zipfile.BadZipFile, KeyError, ValueError, OSError):
         return None
-    blob = json.dumps(data.get("policy_class", "")).lower()
-    for token, name in (("hybrid", "hybrid"), ("cbear", "cbear"), ("bear", "bear")):
-        if token in blob:
-            return name
+    policy_class = data.get("policy_class")
+    module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
+    # sb3_cbear.<algo>.policies: the sub-package names the algorithm
+    parts = module.split(".")
+    package_to_algo = {"cbear": "cbear", "bear": "bear", "hybrid": "hybrid"}
+    if len(parts) >= 2 and parts[0] == "sb3_cbear":
+        return package_to_algo.get(parts[1])
     return None
 
 
@@ -591,6 +598,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="episodes per evaluation")
     p.add_argument("--log-interval", type=_positive_int, default=1000, help="dump the logs every K gradient steps")
     p.add_argument("--device", default=AUTO, help="torch device (cpu, cuda, auto)")
+    p.add_argument(
+        "--threads",
+        type=_nonneg_int,
+        default=1,
+        help="torch CPU threads; 0 = torch's default. 1 is fastest for these small networks and never "
+        "oversubscribes shared cores (measured: 24 vs 1.6 gradient steps/s with 2 threads on a busy 2-core machine)",
+    )
     p.add_argument("--verbose", type=_nonneg_int, default=1, help="0: quiet, 1: log tables on stdout")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar (shown by default)")
     p.set_defaults(func=cmd_train)
