@@ -1,0 +1,774 @@
+"""Speed and scaling of one gradient step: ours (BEAR, HybridBEAR, CBEAR) beside d3rlpy 2.8.1's BEAR, CQL, IQL, TD3+BC.
+
+Run::
+
+    python benchmarks/speed.py --quick     # < 5 min: HalfCheetah shapes, batch 256 (+ peers, memory), ours also at 64 / 1024
+    python benchmarks/speed.py             # full: batch sweep 64..4096 (HalfCheetah shapes) + the five datasets' shapes at 256
+
+Writes ``benchmarks/results/speed.csv`` (one row per algorithm x shape x batch, with commit, dirty flag, machine,
+date, torch threads, command line and ``mode``), ``speed.png`` (ms/step against batch, log-log) and ``speed.md``
+(the printed tables as markdown, generated).
+
+What is measured
+----------------
+* **ms/step**: wall time of ``model.train(k, batch)`` (index sampling + batch gather + one full train step of every
+  network; d3rlpy's rows likewise time ``sample_transition_batch`` + ``update``), per block of k steps; median and
+  IQR over >= 5 blocks after a warm-up. Data: synthetic, 10K rows (standard normal observations and rewards,
+  actions uniform in [-1, 1], a timeout every 1000 rows), the five datasets' (obs, act) sizes, no file needed.
+  Synthetic states are spread out, so CBEAR's ε-neighbour index finds (almost) no partners: "neighbor" pairing
+  then falls back to the policy pair for (almost) every state (``neighbor_pair_rate`` column).
+* **Interleaving** (noisy shared machine): all our models of one (shape, batch) cell live in this process; each d3rlpy
+  peer lives in a persistent worker subprocess of its own venv (``benchmarks/.peer-venv``, see ``benchmarks/peers``;
+  this file run as ``--peer-worker``, building the algorithm with ``peers/d3rlpy_step.py``'s own functions). Every
+  round runs one block of every algorithm, ours and peers alike, in an order rotated each round, so every
+  algorithm sees the same load. Every ratio (CBEAR / BEAR, ours / d3rlpy) is the median over rounds of the
+  ratio of the two blocks of the same round.
+* **Matched settings**: hidden [256, 256] for actor and critics, 2 critics, same batch, Adam; BEAR: VAE 750-750,
+  10 target samples, λ = 0.75, laplacian σ = 20, timed after warm-up (``warmup_steps=0`` on both sides). Our BEAR
+  runs with 4 MMD samples (d3rlpy's default; the "ours / d3rlpy BEAR" ratio is 4 vs 4) and 10 (the authors' and
+  our default). HybridBEAR and CBEAR use their defaults (HybridBEAR: 10 MMD samples).
+* **FLOPs / × floor**: ``benchmarks/flops.py``: ``profile_step`` (FlopCounterMode) around one ``train(1, batch)``;
+  floor = FLOPs / sgemm rate measured with torch.mm/bmm at the step's own GEMM shapes, same thread count;
+  × floor = measured ms / floor ms.
+* **Peak memory**: a fresh subprocess per algorithm: peak RSS (VmHWM, see ``_rss_mb``) after the imports and the dataset (base) and
+  after building the model and N train steps (peak); both are reported, and peak - base.
+* **Slope**: ``np.polyfit(log batch, log ms, 1)`` per algorithm over the batch sweep (HalfCheetah shapes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import gc
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results"
+for _p in (str(ROOT), str(HERE)):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+DATASETS: dict[str, tuple[int, int]] = {
+    "Pendulum": (3, 1),
+    "MountainCarContinuous": (2, 1),
+    "HalfCheetah": (17, 6),
+    "Hopper": (11, 3),
+    "Walker2d": (17, 6),
+}
+SWEEP_DATASET = "HalfCheetah"
+SHAPE_BATCH = 256
+FULL_BATCHES = [64, 128, 256, 512, 1024, 2048, 4096]
+QUICK_BATCHES = [64, 256, 1024]
+DATASET_SIZE = 10_000
+EPISODE_LENGTH = 1000
+
+# label -> (class name, constructor kwargs beyond the shared ones)
+OURS: dict[str, tuple[str, dict]] = {
+    "BEAR(m=4)": ("BEAR", {"warmup_steps": 0, "n_mmd_samples": 4}),
+    "BEAR(m=10)": ("BEAR", {"warmup_steps": 0, "n_mmd_samples": 10}),
+    "HybridBEAR": ("HybridBEAR", {}),
+    "CBEAR(neighbor)": ("CBEAR", {"pairing": "neighbor"}),
+    "CBEAR(policy)": ("CBEAR", {"pairing": "policy"}),
+}
+VAE_ALGOS = {"BEAR", "HybridBEAR"}
+# label -> (d3rlpy_step.py --algo, extra flags, rough ms/step at batch 256 on this machine to size the blocks)
+PEERS: dict[str, tuple[str, list[str], float]] = {
+    "d3rlpy BEAR(m=4)": ("bear", ["--bear-n-mmd-samples", "4", "--bear-warmup-steps", "0"], 63.0),
+    "d3rlpy CQL": ("cql", [], 96.0),
+    "d3rlpy IQL": ("iql", [], 13.4),
+    "d3rlpy TD3+BC": ("td3bc", [], 9.5),
+}
+BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
+MATCHED_PEER = {"BEAR(m=4)": "d3rlpy BEAR(m=4)"}  # like-for-like pairs for the "ours / d3rlpy" column
+
+CSV_COLUMNS = [
+    "mode", "date", "commit", "dirty", "machine", "torch_version", "torch_threads", "command",
+    "dataset", "obs_dim", "act_dim", "batch_size", "algo", "impl", "settings",
+    "blocks", "block_steps", "warmup_steps", "ms_median", "ms_q25", "ms_q75", "ms_iqr", "ms_blocks",
+    "flops_per_step", "gflops_per_step", "sgemm_gflops", "floor_ms", "x_floor",
+    "speedup_vs_bear10", "speedup_vs_bear4", "ratio_vs_d3rlpy", "d3rlpy_peer",
+    "loglog_slope", "rss_base_mb", "rss_peak_mb", "rss_delta_mb", "memory_steps",
+    "neighbor_pair_rate", "loadavg_1m",
+]
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# data and models
+# ------------------------------------------------------------------------------------------------------------------
+def make_dataset(obs_dim: int, act_dim: int, size: int = DATASET_SIZE, episode_length: int = EPISODE_LENGTH,
+                 seed: int = 0):
+    """Synthetic OfflineDataset of the given sizes (the same distribution as the d3rlpy peer's)."""
+    import numpy as np
+
+    from sb3_cbear.data import OfflineDataset
+
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((size, obs_dim)).astype(np.float32)
+    act = rng.uniform(-1.0, 1.0, (size, act_dim)).astype(np.float32)
+    rew = rng.standard_normal(size).astype(np.float32)
+    terminals = np.zeros(size, dtype=bool)
+    timeouts = np.zeros(size, dtype=bool)
+    timeouts[episode_length - 1 :: episode_length] = True
+    timeouts[-1] = True
+    return OfflineDataset.from_arrays(obs, act, rew, terminals, timeouts=timeouts, source="synthetic")
+
+
+def build_ours(label: str, dataset, batch_size: int, seed: int = 0):
+    """One of our models (OURS[label]) on ``dataset``, CPU, matched network sizes."""
+    import sb3_cbear
+
+    cls_name, extra = OURS[label]
+    cls = getattr(sb3_cbear, cls_name)
+    policy_kwargs: dict = {"net_arch": [256, 256]}
+    if cls_name in VAE_ALGOS:
+        policy_kwargs["vae_net_arch"] = [750, 750]
+    return cls("MlpPolicy", None, dataset=dataset, batch_size=batch_size, n_critics=2, policy_kwargs=policy_kwargs,
+               seed=seed, device="cpu", **extra)
+
+
+def settings_of(label: str) -> str:
+    cls_name, extra = OURS[label]
+    s = {"class": cls_name, "net_arch": [256, 256], "n_critics": 2, **extra}
+    if cls_name in VAE_ALGOS:
+        s["vae_net_arch"] = [750, 750]
+    return json.dumps(s, sort_keys=True)
+
+
+def neighbor_pair_rate(model) -> float | None:
+    names = getattr(model, "_stats_names", [])
+    if "neighbor_pair_rate" not in names or model._stats_sum is None or not model._stats_count:
+        return None
+    return float(model._stats_sum[names.index("neighbor_pair_rate")] / model._stats_count)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# timing helpers
+# ------------------------------------------------------------------------------------------------------------------
+def time_steps(model, steps: int, batch_size: int) -> float:
+    """ms per step of ``steps`` consecutive train steps."""
+    t0 = time.perf_counter()
+    model.train(steps, batch_size)
+    return (time.perf_counter() - t0) * 1e3 / steps
+
+
+def steps_for(ms_per_step: float, block_seconds: float, min_steps: int = 2) -> int:
+    return max(min_steps, int(round(block_seconds * 1e3 / max(ms_per_step, 1e-3))))
+
+
+def quantiles(values: list[float]) -> tuple[float, float, float]:
+    import numpy as np
+
+    q25, q50, q75 = np.percentile(np.asarray(values, dtype=float), [25, 50, 75])
+    return float(q50), float(q25), float(q75)
+
+
+def paired_ratio(numerator_blocks: list[float], denominator_blocks: list[float]) -> float | None:
+    """Median over rounds of numerator/denominator measured in the same round."""
+    pairs = [a / b for a, b in zip(numerator_blocks, denominator_blocks) if b > 0]
+    return statistics.median(pairs) if pairs else None
+
+
+def loglog_slope(batches: list[int], ms: list[float]) -> float | None:
+    """Slope of log(ms) against log(batch) (np.polyfit, degree 1); None with fewer than 2 batch sizes."""
+    import numpy as np
+
+    if len(set(batches)) < 2:
+        return None
+    return float(np.polyfit(np.log(np.asarray(batches, float)), np.log(np.asarray(ms, float)), 1)[0])
+
+
+def floor_of(model, batch_size: int, threads: int, repeats: int = 7) -> dict:
+    """FLOPs of one train step and its sgemm floor (benchmarks/flops.py)."""
+    import flops as fl
+
+    prof = fl.profile_step(lambda: model.train(1, batch_size))
+    rate = fl.sgemm_rate(prof.shapes, threads=threads, repeats=repeats)
+    return {"flops_per_step": prof.flops, "sgemm_gflops": rate / 1e9, "floor_ms": prof.flops / rate * 1e3}
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# memory: a fresh subprocess per algorithm
+# ------------------------------------------------------------------------------------------------------------------
+def _rss_mb() -> float:
+    """Peak RSS of this process so far, MB: VmHWM of /proc/self/status (ru_maxrss where there is no /proc).
+
+    Not ``ru_maxrss`` on Linux: exec() carries the parent's RSS at spawn time into the child's ru_maxrss (the
+    kernel folds the old address space's high-water mark into it), so a child of this large benchmark process would
+    report the parent's ~500 MB as its own baseline. VmHWM is the high-water mark of the child's own address space.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def memory_worker(spec: dict) -> dict:
+    """Body of the fresh process: base RSS after imports + dataset, peak after building and ``steps`` train steps."""
+    import torch
+
+    torch.set_num_threads(spec["threads"])
+    import sb3_cbear  # noqa: F401  (imports count in the base, as d3rlpy's import does in the peer's)
+
+    dataset = make_dataset(spec["obs_dim"], spec["act_dim"], spec.get("size", DATASET_SIZE))
+    base = _rss_mb()
+    model = build_ours(spec["algo"], dataset, spec["batch_size"])
+    model.train(spec["steps"], spec["batch_size"])
+    peak = _rss_mb()
+    return {"rss_base_mb": base, "rss_peak_mb": peak, "rss_delta_mb": peak - base, "memory_steps": spec["steps"]}
+
+
+def run_memory(label: str, obs_dim: int, act_dim: int, batch_size: int, steps: int, threads: int = 1,
+               size: int = DATASET_SIZE, timeout: float = 900) -> dict | None:
+    spec = {"algo": label, "obs_dim": obs_dim, "act_dim": act_dim, "batch_size": batch_size, "steps": steps,
+            "threads": threads, "size": size}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--memory-worker", json.dumps(spec)],
+                       capture_output=True, text=True, timeout=timeout, env=env, cwd=str(ROOT))
+    if r.returncode != 0:
+        print(f"[memory] {label} failed:\n{r.stderr[-2000:]}", file=sys.stderr)
+        return None
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+# ------------------------------------------------------------------------------------------------------------------
+# d3rlpy peers: one persistent worker process per peer (peer venv), driven block by block
+# ------------------------------------------------------------------------------------------------------------------
+def peer_worker_main(spec: dict) -> int:
+    """Body of a peer worker (runs with the PEER venv's python; this module's top level imports only the stdlib).
+
+    Builds the algorithm exactly as ``benchmarks/peers/d3rlpy_step.py`` does (its parse_args / make_dataset /
+    make_algo), then answers one JSON command per stdin line with one JSON line:
+    ``{"op": "steps", "n": k}`` -> ms/step of k steps of ``sample_transition_batch`` + ``update`` (d3rlpy's fit loop);
+    ``{"op": "rss"}`` -> peak RSS so far; ``{"op": "flops", "steps": 2}`` -> FLOPs/step and the sgemm floor (as
+    d3rlpy_step.py --flops: averaged over consecutive updates); ``{"op": "quit"}``.
+    """
+    sys.path.insert(0, str(HERE / "peers"))
+    import d3rlpy_step as peer
+
+    a = peer.parse_args(spec["argv"])
+    out = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)  # d3rlpy's structlog output (and anything else on fd 1) goes to stderr
+    sys.stdout = sys.stderr
+
+    def send(obj):
+        out.write(json.dumps(obj) + "\n")
+        out.flush()
+
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    np.random.seed(a.seed)
+    import d3rlpy
+
+    d3rlpy.seed(a.seed)
+    dataset = peer.make_dataset(a.obs_dim, a.act_dim, a.dataset_size, a.episode_length, a.seed)
+    base = _rss_mb()  # interpreter + torch + d3rlpy + dataset, before any network exists
+    cfg, algo = peer.make_algo(a)
+    algo.build_with_dataset(dataset)
+    bs = cfg.batch_size
+    send({"ready": True, "impl": "d3rlpy " + d3rlpy.__version__, "settings": peer.settings_of(cfg),
+          "base_rss_mb": base, "torch_threads": torch.get_num_threads()})
+    while True:
+        line = sys.stdin.readline()
+        if not line:
+            return 0
+        cmd = json.loads(line)
+        if cmd["op"] == "steps":
+            n = int(cmd["n"])
+            t0 = time.perf_counter()
+            for _ in range(n):
+                algo.update(dataset.sample_transition_batch(bs))
+            send({"ms": (time.perf_counter() - t0) * 1e3 / n})
+        elif cmd["op"] == "rss":
+            send({"peak_rss_mb": _rss_mb()})
+        elif cmd["op"] == "flops":
+            import flops as fl
+            from collections import Counter
+
+            total, shapes, k = 0, Counter(), int(cmd.get("steps", 2))
+            for _ in range(k):
+                batch = dataset.sample_transition_batch(bs)
+                prof = fl.profile_step(lambda: algo.update(batch))
+                total += prof.flops
+                shapes.update(prof.shapes)
+            rate = fl.sgemm_rate(shapes, threads=a.threads, repeats=int(cmd.get("repeats", 7)))
+            send({"flops_per_step": total / k, "sgemm_gflops": rate / 1e9, "floor_ms": total / k / rate * 1e3})
+        elif cmd["op"] == "quit":
+            send({"bye": True})
+            return 0
+
+
+class PeerWorker:
+    """Main-env handle of one peer worker process (started in the peer venv; see :func:`peer_worker_main`)."""
+
+    def __init__(self, label: str, obs_dim: int, act_dim: int, batch_size: int, threads: int = 1,
+                 dataset_size: int = DATASET_SIZE, timeout: float = 600):
+        import tempfile
+
+        from peers.make_venv import peer_python
+
+        algo, extra, _ = PEERS[label]
+        argv = ["--algo", algo, "--obs-dim", str(obs_dim), "--act-dim", str(act_dim), "--batch-size",
+                str(batch_size), "--threads", str(threads), "--dataset-size", str(dataset_size), *extra]
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+        self.label, self.timeout = label, timeout
+        self.log = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen([str(peer_python()), str(Path(__file__).resolve()), "--peer-worker",
+                                      json.dumps({"argv": argv})], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=self.log, text=True, env=env, cwd=str(ROOT))
+        self.info: dict = {}
+
+    def wait_ready(self) -> "PeerWorker":
+        """Block until the worker has built its algorithm (workers boot in parallel, before anything is timed)."""
+        if not self.info:
+            self.info = self._read()
+        return self
+
+    def _read(self) -> dict:
+        line = self.proc.stdout.readline()
+        if not line:
+            self.proc.wait(timeout=30)
+            self.log.seek(0)
+            raise RuntimeError(f"peer {self.label} exited ({self.proc.returncode}):\n{self.log.read()[-3000:]}")
+        return json.loads(line)
+
+    def ask(self, **cmd) -> dict:
+        self.proc.stdin.write(json.dumps(cmd) + "\n")
+        self.proc.stdin.flush()
+        return self._read()
+
+    def steps(self, n: int) -> float:
+        return self.ask(op="steps", n=n)["ms"]
+
+    def close(self) -> None:
+        if self.log.closed:
+            return
+        try:
+            if self.proc.poll() is None and self.info:
+                self.ask(op="quit")
+                self.proc.wait(timeout=30)
+        except Exception:  # noqa: BLE001
+            pass
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=30)
+        self.log.close()
+
+
+class OursRunner:
+    def __init__(self, label: str, dataset, batch_size: int):
+        self.label, self.batch_size = label, batch_size
+        self.model = build_ours(label, dataset, batch_size)
+
+    def steps(self, n: int) -> float:
+        return time_steps(self.model, n, self.batch_size)
+
+
+def warm_up(runner, seconds: float, min_steps: int = 3) -> tuple[int, float]:
+    """Untimed steps until ``seconds`` have passed (at least ``min_steps``). :return: (steps, last ms/step)."""
+    t0 = time.perf_counter()
+    ms, done = runner.steps(min_steps), min_steps
+    while time.perf_counter() - t0 < seconds:
+        ms = runner.steps(1)
+        done += 1
+    return done, ms
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# one (shape, batch) cell, interleaved block by block
+# ------------------------------------------------------------------------------------------------------------------
+def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int, algos: list[str],
+                 peers: list[str], cfg: dict, log=print) -> list[dict]:
+    """Rows for every algorithm of one (shape, batch) cell.
+
+    Our models are built in this process, each peer in a persistent worker process; then every round runs ONE block
+    of every algorithm (ours and peers alike), in an order rotated each round, so all algorithms share the
+    machine's load of that moment. Ratios are medians of per-round paired ratios.
+
+    cfg keys: blocks, block_seconds, warmup_seconds, threads, flops (bool), memory (bool), memory_steps,
+    dataset_size, sgemm_repeats.
+    """
+    load = os.getloadavg()[0]
+    size = cfg.get("dataset_size", DATASET_SIZE)
+    dataset = make_dataset(obs_dim, act_dim, size)
+    booting = {}
+    for p in peers:  # started first: they boot (import d3rlpy, build) while we build ours
+        try:
+            booting[p] = PeerWorker(p, obs_dim, act_dim, batch_size, cfg["threads"], size)
+        except Exception as e:  # noqa: BLE001 - peers are optional rows
+            print(f"[peers] {p} unavailable: {e}", file=sys.stderr)
+    runners: dict = {label: OursRunner(label, dataset, batch_size) for label in algos}
+    for p, w in booting.items():
+        try:
+            runners[p] = w.wait_ready()
+        except Exception as e:  # noqa: BLE001
+            print(f"[peers] {p} unavailable: {e}", file=sys.stderr)
+            w.close()
+    labels = list(runners)
+    try:
+        warm, block_steps = {}, {}
+        for label in labels:
+            warm[label], ms = warm_up(runners[label], cfg["warmup_seconds"])
+            block_steps[label] = steps_for(ms, cfg["block_seconds"], cfg.get("min_block_steps", 2))
+        blocks: dict[str, list[float]] = {label: [] for label in labels}
+        for rnd in range(cfg["blocks"]):
+            k = rnd % len(labels)
+            for label in labels[k:] + labels[:k]:
+                blocks[label].append(runners[label].steps(block_steps[label]))
+        rows = []
+        for label in labels:
+            r = runners[label]
+            med, q25, q75 = quantiles(blocks[label])
+            row = {"algo": label, "blocks": len(blocks[label]), "block_steps": block_steps[label],
+                   "warmup_steps": warm[label], "ms_median": med, "ms_q25": q25, "ms_q75": q75, "ms_iqr": q75 - q25,
+                   "ms_blocks": blocks[label]}
+            if isinstance(r, OursRunner):
+                row.update(impl="sb3-cbear", settings=settings_of(label), neighbor_pair_rate=neighbor_pair_rate(r.model))
+                if cfg["flops"]:
+                    row.update(floor_of(r.model, batch_size, cfg["threads"], cfg.get("sgemm_repeats", 7)))
+            else:
+                row.update(impl=r.info["impl"], settings=json.dumps(r.info["settings"], sort_keys=True),
+                           rss_base_mb=r.info["base_rss_mb"], rss_peak_mb=r.ask(op="rss")["peak_rss_mb"],
+                           memory_steps=warm[label] + sum([block_steps[label]] * len(blocks[label])))
+                row["rss_delta_mb"] = row["rss_peak_mb"] - row["rss_base_mb"]
+                if cfg["flops"]:
+                    f = r.ask(op="flops", steps=2, repeats=cfg.get("sgemm_repeats", 7))
+                    row.update(flops_per_step=int(f["flops_per_step"]), sgemm_gflops=f["sgemm_gflops"],
+                               floor_ms=f["floor_ms"])
+            rows.append(row)
+            log(f"    {label:18s} {med:9.2f} ms/step  IQR {q75 - q25:7.2f}  ({len(blocks[label])} x {block_steps[label]})")
+    finally:
+        for r in booting.values():
+            r.close()
+        del runners
+        gc.collect()
+    if cfg["memory"]:  # after the timing: a few fresh processes at a time (RSS does not depend on the load)
+        from concurrent.futures import ThreadPoolExecutor
+
+        ours = [row for row in rows if row["impl"] == "sb3-cbear"]
+        with ThreadPoolExecutor(max_workers=cfg.get("memory_parallel", 3)) as ex:
+            mems = list(ex.map(lambda row: run_memory(row["algo"], obs_dim, act_dim, batch_size, cfg["memory_steps"],
+                                                      cfg["threads"], size), ours))
+        for row, mem in zip(ours, mems):
+            if mem:
+                row.update(mem)
+    for row in rows:
+        row.update(dataset=dataset_name, obs_dim=obs_dim, act_dim=act_dim, batch_size=batch_size, loadavg_1m=load)
+        if row.get("floor_ms"):
+            row["x_floor"] = row["ms_median"] / row["floor_ms"]
+        if row.get("flops_per_step") is not None:
+            row["gflops_per_step"] = row["flops_per_step"] / 1e9
+        if row["impl"] == "sb3-cbear":
+            for base, col in zip(BEAR_BASELINES, ("speedup_vs_bear10", "speedup_vs_bear4")):
+                if base in blocks and row["algo"] != base:
+                    row[col] = paired_ratio(blocks[base], blocks[row["algo"]])
+            peer = MATCHED_PEER.get(row["algo"])
+            if peer in blocks:
+                row["ratio_vs_d3rlpy"] = paired_ratio(blocks[row["algo"]], blocks[peer])
+                row["d3rlpy_peer"] = peer
+        row["_blocks_of_cell"] = blocks  # for the paired ratio matrix (not written)
+    return rows
+
+
+
+def add_slopes(rows: list[dict]) -> dict[str, float]:
+    """Log-log slope per algorithm over the sweep dataset's batch sizes; written into those rows."""
+    slopes = {}
+    for algo in dict.fromkeys(r["algo"] for r in rows):
+        pts = sorted((r["batch_size"], r["ms_median"]) for r in rows if r["algo"] == algo
+                     and r["dataset"] == SWEEP_DATASET)
+        s = loglog_slope([b for b, _ in pts], [m for _, m in pts])
+        if s is not None:
+            slopes[algo] = s
+            for r in rows:
+                if r["algo"] == algo and r["dataset"] == SWEEP_DATASET:
+                    r["loglog_slope"] = s
+    return slopes
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# provenance and output
+# ------------------------------------------------------------------------------------------------------------------
+def git_info() -> tuple[str, bool]:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                text=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                                    capture_output=True, text=True).stdout.strip())
+    except OSError:
+        return "unknown", False
+    return commit or "unknown", dirty
+
+
+def machine_info() -> str:
+    cpu = platform.processor() or "unknown cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.platform()} | {cpu} | nproc {os.cpu_count()}"
+
+
+def _fmt(v, nd=2) -> str:
+    if v is None or v == "":
+        return ""
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def tables(rows: list[dict], slopes: dict[str, float], meta: dict) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, header, body) of every table: main, ratios at the shape batch, slopes."""
+    main_h = ["dataset (obs,act)", "batch", "algo", "ms/step", "IQR", "GFLOP/step", "floor ms", "x floor",
+              "BEAR10/this", "BEAR4/this", "ours/d3rlpy", "RSS base MB", "RSS peak MB", "peak-base MB"]
+    body = []
+    for r in rows:
+        body.append([f"{r['dataset']} ({r['obs_dim']},{r['act_dim']})", str(r["batch_size"]), r["algo"],
+                     _fmt(r["ms_median"]), _fmt(r["ms_iqr"]), _fmt(r.get("gflops_per_step"), 3),
+                     _fmt(r.get("floor_ms")), _fmt(r.get("x_floor")), _fmt(r.get("speedup_vs_bear10")),
+                     _fmt(r.get("speedup_vs_bear4")), _fmt(r.get("ratio_vs_d3rlpy")), _fmt(r.get("rss_base_mb"), 0),
+                     _fmt(r.get("rss_peak_mb"), 0), _fmt(r.get("rss_delta_mb"), 0)])
+    out = [("ms per gradient step (median over blocks), floor and memory", main_h, body)]
+
+    # ratio matrix per cell that has peers: ours (rows) / d3rlpy (columns), ms ratios (< 1: ours faster)
+    cells = dict.fromkeys((r["dataset"], r["batch_size"]) for r in rows)
+    for ds, b in cells:
+        cell = [r for r in rows if r["dataset"] == ds and r["batch_size"] == b]
+        peers = [r for r in cell if r["impl"] != "sb3-cbear"]
+        ours = [r for r in cell if r["impl"] == "sb3-cbear"]
+        if not peers or not ours:
+            continue
+        h = ["ours \\ ms ratio to", *(p["algo"] for p in peers), "speed-up vs BEAR(m=10)", "speed-up vs BEAR(m=4)"]
+        blk = ours[0].get("_blocks_of_cell") or {}
+
+        def ratio(o, p):
+            if o["algo"] in blk and p["algo"] in blk:
+                return paired_ratio(blk[o["algo"]], blk[p["algo"]])
+            return o["ms_median"] / p["ms_median"]
+
+        bb = [[o["algo"], *(_fmt(ratio(o, p)) for p in peers),
+               _fmt(o.get("speedup_vs_bear10")), _fmt(o.get("speedup_vs_bear4"))] for o in ours]
+        out.append((f"ratios, {ds} shapes, batch {b}: ours ms / d3rlpy ms (< 1: ours faster); "
+                    f"speed-up = BEAR ms / this ms; all paired per round", h, bb))
+    if slopes:
+        h = ["algo", f"log-log slope of ms vs batch ({SWEEP_DATASET} shapes)", "batches"]
+        bb = [[a, _fmt(s), ",".join(str(r["batch_size"]) for r in rows if r["algo"] == a
+                                   and r["dataset"] == SWEEP_DATASET)] for a, s in slopes.items()]
+        out.append(("scaling", h, bb))
+    return out
+
+
+def render_text(tbls) -> str:
+    parts = []
+    for title, h, body in tbls:
+        w = [max(len(h[i]), *(len(r[i]) for r in body)) if body else len(h[i]) for i in range(len(h))]
+        parts.append(title)
+        parts.append("  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(h)))
+        for r in body:
+            parts.append("  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(r)))
+        parts.append("")
+    return "\n".join(parts)
+
+
+def render_markdown(tbls, meta: dict) -> str:
+    lines = ["# Speed benchmark", "",
+             f"Generated by `benchmarks/speed.py`; do not edit. Mode **{meta['mode']}**, commit `{meta['commit']}`"
+             f"{' (dirty working tree)' if meta['dirty'] else ''}, {meta['date']}.", "",
+             f"Machine: {meta['machine']}; torch {meta['torch_version']}, {meta['torch_threads']} thread(s).", "",
+             f"Command: `{meta['command']}`", ""]
+    for title, h, body in tbls:
+        lines += [f"## {title}", "", "| " + " | ".join(h) + " |", "|" + "---|" * len(h)]
+        lines += ["| " + " | ".join(r) + " |" for r in body]
+        lines.append("")
+    lines += ["ms/step includes sampling the minibatch (both sides). x floor = ms/step / (FLOPs / sgemm rate at the "
+              "step's own GEMM shapes, same threads). RSS from a fresh process: base = after imports + 10K-row "
+              "dataset, peak = after building the model and the memory steps (peers: their timed run).", ""]
+    if meta.get("notes"):
+        lines += [meta["notes"], ""]
+    return "\n".join(lines)
+
+
+def write_csv(rows: list[dict], meta: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            out = {**meta, **r}
+            out["ms_blocks"] = ";".join(f"{v:.4f}" for v in r.get("ms_blocks", []))
+            for k, v in list(out.items()):
+                if isinstance(v, float):
+                    out[k] = f"{v:.6g}"
+                elif v is None:
+                    out[k] = ""
+            w.writerow(out)
+
+
+def write_png(rows: list[dict], meta: dict, path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("[speed] matplotlib not installed: no PNG", file=sys.stderr)
+        return False
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    shown = SWEEP_DATASET if any(r["dataset"] == SWEEP_DATASET for r in rows) else (rows[0]["dataset"] if rows else "")
+    for algo in dict.fromkeys(r["algo"] for r in rows):
+        pts = sorted((r["batch_size"], r["ms_median"], r["ms_q25"], r["ms_q75"]) for r in rows
+                     if r["algo"] == algo and r["dataset"] == shown)
+        if not pts:
+            continue
+        b, m, lo, hi = zip(*pts)
+        peer = not algo.startswith(("BEAR", "CBEAR", "HybridBEAR"))
+        ax.errorbar(b, m, yerr=[[mm - l for mm, l in zip(m, lo)], [h - mm for mm, h in zip(m, hi)]],
+                    marker="s" if peer else "o", linestyle="--" if peer else "-", capsize=2, label=algo)
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("batch size")
+    ax.set_ylabel("ms per gradient step (median, IQR bars)")
+    ax.set_title(f"{shown} shapes, {meta['torch_threads']} torch thread(s), {meta['mode']} run, "
+                 f"{meta['commit']}{'+dirty' if meta['dirty'] else ''}", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------------------------------
+def plan(a) -> list[tuple[str, int, bool, bool]]:
+    """Cells (dataset, batch, with_peers, with_memory) of a run."""
+    cells: list[tuple[str, int, bool, bool]] = []  # peers: quick at batch 256 only; full at every cell
+    batches = a.batches or (QUICK_BATCHES if a.quick else FULL_BATCHES)
+    datasets = a.datasets or ([SWEEP_DATASET] if a.quick else list(DATASETS))
+    if SWEEP_DATASET in datasets:
+        for b in batches:
+            at_shape_batch = b == SHAPE_BATCH
+            cells.append((SWEEP_DATASET, b, at_shape_batch or not a.quick, at_shape_batch or not a.quick))
+    for ds in datasets:
+        if ds != SWEEP_DATASET:
+            cells.append((ds, SHAPE_BATCH, True, True))
+    return cells
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="< 5 min: HalfCheetah, batches 64/256/1024, peers at 256")
+    ap.add_argument("--datasets", type=lambda s: s.split(","), default=None, help="comma list of " + ",".join(DATASETS))
+    ap.add_argument("--batches", type=lambda s: [int(v) for v in s.split(",")], default=None)
+    ap.add_argument("--algos", type=lambda s: s.split(","), default=list(OURS))
+    ap.add_argument("--blocks", type=int, default=None, help="timed blocks per algorithm (>= 5; quick 5, full 7)")
+    ap.add_argument("--block-seconds", type=float, default=None, help="target block length (quick 0.3, full 1.0)")
+    ap.add_argument("--warmup-seconds", type=float, default=None, help="untimed warm-up (quick 0.5, full 2.0)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--no-flops", action="store_true")
+    ap.add_argument("--memory-steps", type=int, default=None, help="train steps in the memory subprocess (10 / 20)")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--memory-worker", help=argparse.SUPPRESS)
+    ap.add_argument("--peer-worker", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.blocks is None:
+        a.blocks = 5 if a.quick else 7
+    if a.blocks < 5:
+        ap.error("--blocks must be >= 5 (medians over at least 5 blocks)")
+    a.block_seconds = a.block_seconds or (0.3 if a.quick else 1.0)
+    a.warmup_seconds = a.warmup_seconds if a.warmup_seconds is not None else (0.5 if a.quick else 2.0)
+    a.memory_steps = a.memory_steps or (10 if a.quick else 20)
+    unknown = [x for x in a.algos if x not in OURS]
+    if unknown:
+        ap.error(f"unknown algos {unknown}; choose from {list(OURS)}")
+    return a
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(a.threads)
+    if a.peer_worker:  # peer venv: no sb3_cbear here
+        return peer_worker_main(json.loads(a.peer_worker))
+    import torch
+
+    torch.set_num_threads(a.threads)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:
+        pass
+    if a.memory_worker:
+        print(json.dumps(memory_worker(json.loads(a.memory_worker))), flush=True)
+        return 0
+
+    t_start = time.perf_counter()
+    commit, dirty = git_info()
+    meta = {"mode": "quick" if a.quick else "full", "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+            "commit": commit, "dirty": dirty, "machine": machine_info(), "torch_version": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+            "command": " ".join(["python", os.path.relpath(__file__, ROOT), *(argv if argv is not None else sys.argv[1:])])}
+    peers = []
+    if not a.no_peers:
+        from peers.make_venv import ensure_peer_venv
+
+        if ensure_peer_venv(quiet=True):
+            peers = list(PEERS)
+        else:
+            print("[speed] d3rlpy peer venv unavailable: peer rows left out", file=sys.stderr)
+    cfg = {"blocks": a.blocks, "block_seconds": a.block_seconds, "warmup_seconds": a.warmup_seconds,
+           "threads": a.threads, "flops": not a.no_flops, "memory_steps": a.memory_steps}
+    print(f"speed benchmark ({meta['mode']}): {meta['machine']}; torch {meta['torch_version']}, "
+          f"{meta['torch_threads']} thread(s); commit {commit}{' (dirty)' if dirty else ''}", flush=True)
+    rows: list[dict] = []
+    for i, (ds, b, with_peers, with_memory) in enumerate(plan(a)):
+        obs_dim, act_dim = DATASETS[ds]
+        print(f"[{i + 1}] {ds} (obs {obs_dim}, act {act_dim}), batch {b}"
+              f"{', + peers' if with_peers and peers else ''}{', + memory' if with_memory and not a.no_memory else ''}"
+              f"  [{time.perf_counter() - t_start:.0f} s]", flush=True)
+        cell_peers = peers if with_peers else []  # fixed order; the rounds rotate who goes first
+        cell_cfg = {**cfg, "memory": with_memory and not a.no_memory}
+        rows += measure_cell(ds, obs_dim, act_dim, b, list(a.algos), cell_peers, cell_cfg,
+                             log=lambda s: print(s, flush=True))
+    slopes = add_slopes(rows)
+    loads = {f"{r['dataset']}/{r['batch_size']}": r["loadavg_1m"] for r in rows}
+    rates = {f"{r['dataset']}/{r['batch_size']}": r["neighbor_pair_rate"] for r in rows
+             if r["algo"] == "CBEAR(neighbor)" and r.get("neighbor_pair_rate") is not None}
+    meta["notes"] = ("1-minute load average at the start of each cell (2 cores; other jobs share them): "
+                     + ", ".join(f"{k} {v:.1f}" for k, v in loads.items())
+                     + ". CBEAR(neighbor)'s share of states with an ε-neighbour partner on this synthetic data: "
+                     + (", ".join(f"{k} {v:.2f}" for k, v in rates.items()) or "n/a")
+                     + " (no partner: the policy pair is used, so neighbor ≈ policy pairing + the index lookup).")
+    tbls = tables(rows, slopes, meta)
+    print()
+    print(render_text(tbls))
+    a.out.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, meta, a.out / "speed.csv")
+    write_png(rows, meta, a.out / "speed.png")
+    (a.out / "speed.md").write_text(render_markdown(tbls, meta))
+    print(f"wrote {a.out / 'speed.csv'}, speed.png, speed.md in {time.perf_counter() - t_start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""Smoke test of benchmarks/speed.py's functions at minuscule sizes (no peers, no subprocesses)."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def speed():
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))
+    spec = importlib.util.spec_from_file_location("bench_speed", BENCH / "speed.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_helpers(speed):
+    b = [64, 128, 256, 512]
+    assert speed.loglog_slope(b, [0.5 * x**0.8 for x in b]) == pytest.approx(0.8)
+    assert speed.loglog_slope([256], [1.0]) is None
+    assert speed.paired_ratio([2.0, 4.0, 6.0], [1.0, 2.0, 2.0]) == pytest.approx(2.0)
+    med, q25, q75 = speed.quantiles([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert (med, q25, q75) == (3.0, 2.0, 4.0)
+    assert speed.steps_for(10.0, 0.1) == 10 and speed.steps_for(1e4, 0.1) == 2
+    with pytest.raises(SystemExit):
+        speed.parse_args(["--blocks", "3"])
+    a = speed.parse_args(["--quick"])
+    cells = speed.plan(a)
+    assert ("HalfCheetah", 256, True, True) in cells and len(cells) == 3
+    assert len(speed.plan(speed.parse_args([]))) == 7 + 4
+    assert speed._rss_mb() > 0
+
+
+def test_cell_tables_and_outputs(speed, tmp_path):
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = {"blocks": 5, "block_seconds": 1e-3, "warmup_seconds": 0.0, "threads": 1, "flops": True,
+           "memory": False, "memory_steps": 1, "peer_blocks": 5, "dataset_size": 300, "sgemm_repeats": 1}
+    algos = ["BEAR(m=4)", "CBEAR(policy)"]
+    rows = []
+    for batch, flops in ((4, True), (8, False)):
+        rows += speed.measure_cell("Pendulum", 3, 1, batch, algos, [], {**cfg, "flops": flops}, log=lambda s: None)
+    assert [r["algo"] for r in rows] == algos * 2
+    for r in rows:
+        assert r["ms_median"] > 0 and len(r["ms_blocks"]) == 5
+    assert all(r["x_floor"] > 0 and r["flops_per_step"] > 0 for r in rows[:2])
+    assert rows[1]["speedup_vs_bear4"] > 0
+    for r in rows:  # pretend the sweep dataset so slopes are computed
+        r["dataset"] = speed.SWEEP_DATASET
+    slopes = speed.add_slopes(rows)
+    assert set(slopes) == set(algos) and all(np.isfinite(list(slopes.values())))
+    meta = {"mode": "test", "date": "2026-01-01", "commit": "abc", "dirty": False, "machine": speed.machine_info(),
+            "torch_version": torch.__version__, "torch_threads": 1, "command": "pytest"}
+    tbls = speed.tables(rows, slopes, meta)
+    assert "CBEAR(policy)" in speed.render_text(tbls)
+    assert "| algo |" in speed.render_markdown(tbls, meta)
+    speed.write_csv(rows, meta, tmp_path / "speed.csv")
+    with open(tmp_path / "speed.csv") as f:
+        got = list(csv.DictReader(f))
+    assert len(got) == 4 and got[0]["mode"] == "test" and got[0]["loglog_slope"] != ""
+    assert set(speed.CSV_COLUMNS) == set(got[0])
+    # write_png is left out: importing matplotlib alone would take a good part of the time budget
