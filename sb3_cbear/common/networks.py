@@ -50,10 +50,10 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: (n_members, B, in) or (B, in) shared by all members. :return: (n_members, B, out)."""
         if x.dim() == 2:
-            # Shared input: one (B, in) x (in, n*out) GEMM instead of n broadcast copies of x.
-            w = self.weight.permute(1, 0, 2).reshape(self.in_features, -1)
-            out = (x @ w).view(x.shape[0], self.n_members, self.out_features).transpose(0, 1)
-            return out + self.bias
+            # Shared input as a stride-0 batch: no copy of x, and the output comes out contiguous (n, B, out) with the
+            # bias fused. (One (B, in) x (in, n·out) GEMM would need a transposed, strided output, which made every
+            # later elementwise op and ReLU backward run on a strided layout: slower in the profile.)
+            x = x.unsqueeze(0).expand(self.n_members, -1, -1)
         return th.baddbmm(self.bias, x, self.weight)
 
 
