@@ -136,8 +136,8 @@ def _load_dataset(spec: str) -> Any:
     from sb3_cbear.data import load_dataset
 
     path = _resolve_dataset(spec)
-    looks_like_file = os.path.sep in path or path.endswith((".hdf5", ".h5", ".npz", ".pkl", ".pickle"))
-    if looks_like_file and not os.path.exists(path):
+    looks_like_file = path.lower().endswith((".hdf5", ".h5", ".npz", ".pkl", ".pickle", ".zip"))
+    if looks_like_file and not os.path.exists(path):  # anything else may be a Minari id
         raise FileNotFoundError(f"dataset not found: {path}")
     return load_dataset(path)
 
@@ -393,12 +393,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from sb3_cbear import evaluate_policy
 
-    mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
-    mean, std = float(mean), float(std)
-    score = _normalized(mean, dataset, env_id)
-    wall = time.time() - t0
-    if not history or history[-1]["step"] != int(model.num_timesteps):
+    if history and history[-1]["step"] == int(model.num_timesteps):  # the last periodic evaluation is the final one
+        mean, std, score = history[-1]["mean_reward"], history[-1]["std_reward"], history[-1]["normalized_score"]
+    else:
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
+        mean, std = float(mean), float(std)
+        score = _normalized(mean, dataset, env_id)
         history.append({"step": int(model.num_timesteps), "mean_reward": mean, "std_reward": std, "normalized_score": score})
+    wall = time.time() - t0
 
     model_path = os.path.join(out_dir, "model.zip")
     model.save(model_path)

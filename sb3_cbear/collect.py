@@ -282,6 +282,7 @@ def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, me
         dataset_id=dataset_id,
         buffer=buffers,
         env=env,
+        eval_env=env_id,
         algorithm_name=f"sb3-cbear collect ({metadata.get('policy')}, epsilon={metadata.get('epsilon')})",
         author="sb3-cbear",
         author_email="sb3-cbear@example.invalid",

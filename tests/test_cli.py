@@ -223,3 +223,20 @@ def test_train_other_algos_in_process(algo, tiny_dataset, tmp_path):
     assert code == 0
     assert (out / "model.zip").is_file() and (out / "learning_curve.png").is_file()
     assert cli.main(["evaluate", str(out / "model.zip"), "--episodes", "1"]) == 0
+
+
+def test_minari_dataset_id(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("PIL")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    dataset_id = "sb3cbear/pendulum-cli-v0"
+    assert cli.main(["collect", "--policy", "random", "--steps", "400", "--format", "minari", "--out", dataset_id,
+                     "--no-progress-bar"]) == 0
+    capsys.readouterr()
+    assert cli.main(["info", dataset_id]) == 0
+    assert "400" in capsys.readouterr().out
+    assert cli.main(["info", "sb3cbear/no-such-dataset-v0"]) == 2
+    if _algorithms_available() is None:
+        out = tmp_path / "run"
+        assert cli.main(["train", "--dataset", dataset_id, "--steps", "5", "--eval-freq", "0", "--eval-episodes", "1",
+                         "--out", str(out), "--no-progress-bar", "--verbose", "0"]) == 0
+        assert json.loads((out / "results.json").read_text())["env"] == "Pendulum-v1"
