@@ -277,7 +277,11 @@ def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, me
         )
         start = end + 1
     env = gym.make(env_id)
-    desc = "; ".join(f"{k}={v}" for k, v in metadata.items())
+    desc = "; ".join(f"{k}={v}" for k, v in metadata.items() if not isinstance(v, np.ndarray))
+    refs: dict[str, float] = {}
+    if metadata.get("expert_return") is not None and metadata.get("random_return") is not None:
+        # Minari's reference scores: both given, so Minari does not roll out policies to estimate them
+        refs = dict(ref_min_score=float(metadata["random_return"]), ref_max_score=float(metadata["expert_return"]))
     minari.create_dataset_from_buffers(
         dataset_id=dataset_id,
         buffer=buffers,
@@ -288,6 +292,7 @@ def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, me
         author_email="sb3-cbear@example.invalid",
         code_permalink="https://github.com/sb3-cbear/sb3-cbear",
         description=desc,
+        **refs,
     )
     env.close()
     return dataset_id
