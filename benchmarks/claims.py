@@ -132,8 +132,10 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
     allr = [r for _, r in ratios] + [common.to_float(r["speedup_vs_bear10"]) for r in sp]
     if allr:
         lo_r, hi_r = min(allr), max(allr)
-        if lo_r >= PAPER_SPEEDUP[0] * 0.9:
+        if lo_r >= PAPER_SPEEDUP[0] * 0.9 and hi_r <= PAPER_SPEEDUP[1] * 1.1:
             v = "reproduced"
+        elif lo_r >= PAPER_SPEEDUP[0] * 0.9:
+            v = f"reproduced and exceeded: {lo_r:.1f}–{hi_r:.1f}× (the ratio depends on the configuration, see the two sources)"
         elif hi_r >= PAPER_SPEEDUP[0] * 0.9:
             v = "partly reproduced: 3× or more on some shapes only"
         else:

@@ -137,7 +137,14 @@ def build_model(algo: str, dataset: str, seed: int, variant: str = "default", st
 # ------------------------------------------------------------------------------------------------------
 
 
-def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str) -> dict[str, Any]:
+def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str, block_seconds: float = 0.3) -> dict[str, Any]:
+    """Median ms per gradient step of every (algo, dataset), measured in interleaved rounds.
+
+    Every round runs one block of every model (order rotated each round), each block sized to about
+    ``block_seconds`` from that model's running median, so all models are sampled over the same stretches
+    of time: a change of machine load hits them all alike. Rounds continue until about ``seconds_each``
+    per model has been spent; every model gets the same number of rounds.
+    """
     import numpy as np
     import torch as th
 
@@ -150,26 +157,32 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
             model.ensure_replay_buffer()
             if algo == "bear":
                 model.warmup_steps = 0  # time the full (post-warm-up) step: the actor update includes Q
-            model.train(gradient_steps=10, batch_size=model.batch_size)  # warm-up
-            t0 = time.perf_counter()
-            model.train(gradient_steps=10, batch_size=model.batch_size)
-            per = (time.perf_counter() - t0) / 10
-            block = max(5, int(0.5 / max(per, 1e-4)))  # ~0.5 s blocks
-            models[(algo, ds)] = (model, block)
+            model.train(gradient_steps=10, batch_size=model.batch_size)  # warm-up, untimed
+            models[(algo, ds)] = model
     build_s = time.time() - t_build
-    blocks: dict[tuple[str, str], list[float]] = {k: [] for k in models}
-    spent = {k: 0.0 for k in models}
+    keys = list(models)
+    blocks: dict[tuple[str, str], list[float]] = {k: [] for k in keys}
+    size = {k: 3 for k in keys}
     t_all = time.time()
-    while min(spent.values()) < seconds_each:
-        for key, (model, block) in models.items():
-            if spent[key] >= seconds_each:
-                continue
+    n_rounds = 0
+    while time.time() - t_all < seconds_each * len(keys) or n_rounds < 5:
+        shift = n_rounds % len(keys)
+        for key in keys[shift:] + keys[:shift]:
+            model = models[key]
             t0 = time.perf_counter()
-            model.train(gradient_steps=block, batch_size=model.batch_size)
-            el = time.perf_counter() - t0
-            spent[key] += el
-            blocks[key].append(1000.0 * el / block)
+            model.train(gradient_steps=size[key], batch_size=model.batch_size)
+            blocks[key].append(1000.0 * (time.perf_counter() - t0) / size[key])
+            size[key] = int(min(200, max(2, round(block_seconds * 1000.0 / float(np.median(blocks[key]))))))
+        n_rounds += 1
     commit, dirty = common.git_commit()
+    ms = {f"{a}/{d}": float(np.median(v)) for (a, d), v in blocks.items()}
+    ratio = {}
+    for ds in datasets:
+        if f"cbear/{ds}" in ms:
+            for algo in algos:
+                # median of per-round paired ratios: the load-robust version of the ratio of medians
+                r = np.array(blocks[(algo, ds)]) / np.array(blocks[("cbear", ds)])
+                ratio[f"{algo}/{ds}"] = float(np.median(r))
     result = {
         "date": common.utc_now(),
         "machine": common.machine(),
@@ -178,11 +191,15 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
         "sb3_cbear": __import__("sb3_cbear").__file__,
         "torch_threads": th.get_num_threads(),
         "seconds_each": seconds_each,
+        "block_seconds": block_seconds,
+        "rounds": n_rounds,
         "build_s": build_s,
         "timing_s": time.time() - t_all,
         "load_average": os.getloadavg(),
-        "note": "ms per gradient step (median of interleaved ~0.5 s blocks), batch per hyperparams file; BEAR timed post-warm-up",
-        "ms_per_step": {f"{a}/{d}": float(np.median(v)) for (a, d), v in blocks.items()},
+        "note": "ms per gradient step: median over interleaved rounds (one block of every model per round, rotated order); "
+                "batch and hyperparameters from the packaged YAML files; BEAR timed post-warm-up",
+        "ms_per_step": ms,
+        "paired_ratio_to_cbear": ratio,
         "blocks_ms": {f"{a}/{d}": [round(x, 3) for x in v] for (a, d), v in blocks.items()},
     }
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
@@ -310,12 +327,13 @@ def finished_keys(path: str) -> set[tuple]:
 # ------------------------------------------------------------------------------------------------------
 
 
-def make_snapshot() -> tuple[str, str]:
-    commit, _ = common.git_commit()
+def make_snapshot(rev: str = "HEAD") -> tuple[str, str]:
+    commit = subprocess.run(["git", "rev-parse", "--short", rev], cwd=common.REPO_ROOT, capture_output=True, text=True,
+                            check=True).stdout.strip()
     snap = os.path.join(tempfile.gettempdir(), f"returns-snapshot-{commit}")
     if not os.path.isdir(os.path.join(snap, "sb3_cbear")):
         os.makedirs(snap, exist_ok=True)
-        archive = subprocess.run(["git", "archive", "HEAD", "sb3_cbear"], cwd=common.REPO_ROOT, capture_output=True, check=True)
+        archive = subprocess.run(["git", "archive", commit, "sb3_cbear"], cwd=common.REPO_ROOT, capture_output=True, check=True)
         subprocess.run(["tar", "-x", "-C", snap], input=archive.stdout, check=True)
     return commit, snap
 
@@ -345,7 +363,7 @@ def matrix(core: bool = True, sweep: bool = True) -> list[tuple[str, str, str, i
 
 
 def launch(args: argparse.Namespace) -> None:
-    commit, snap = make_snapshot()
+    commit, snap = make_snapshot(args.commit)
     env = worker_env(snap)
     print(f"{common.utc_now()} snapshot of sb3_cbear at {commit}: {snap}", flush=True)
     cal_path = args.calibration
@@ -373,9 +391,12 @@ def launch(args: argparse.Namespace) -> None:
         deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
         if deadline < now:
             deadline += dt.timedelta(days=1)
-    est_cell = budget + args.overhead_seconds
-    print(f"  estimate: {len(todo)} x {est_cell:.0f} s / {args.workers} = {len(todo) * est_cell / args.workers / 60:.0f} min"
-          + (f"; deadline {deadline:%H:%M} UTC" if deadline else ""), flush=True)
+    est_cell = budget * args.slowdown + args.overhead_seconds
+    end = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=len(todo) * est_cell / args.workers)
+    print(f"  estimate: {len(todo)} x ({budget:.0f} s x slowdown {args.slowdown} + {args.overhead_seconds:.0f} s set-up/eval) / "
+          f"{args.workers} workers = {len(todo) * est_cell / args.workers / 60:.0f} min, ending ~{end:%H:%M} UTC"
+          + (f"; deadline {deadline:%H:%M} UTC" + (" (EXCEEDED: lower --budget-seconds)" if end > deadline else "") if deadline else ""),
+          flush=True)
     command = " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]])
     run_id = f"{commit}-{int(time.time())}"
     logdir = os.path.join(tempfile.gettempdir(), "returns-cells")
@@ -609,9 +630,10 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--aggregate", action="store_true")
     mode.add_argument("--cell", help=argparse.SUPPRESS)
     p.add_argument("--budget-seconds", type=float, default=DEFAULT_BUDGET, help="calibrated training seconds per cell")
-    p.add_argument("--calib-seconds", type=float, default=10.0)
+    p.add_argument("--calib-seconds", type=float, default=8.0, help="timing seconds per model (interleaved)")
     p.add_argument("--calibration", default=CALIBRATION_JSON)
-    p.add_argument("--no-calibrate", action="store_true", help="reuse --calibration")
+    p.add_argument("--no-calibrate", action="store_true", help="reuse --calibration (made with the same --commit)")
+    p.add_argument("--commit", default="HEAD", help="git revision of sb3_cbear to snapshot and run (default HEAD)")
     p.add_argument("--datasets", nargs="+", default=DATASETS)
     p.add_argument("--algos", nargs="+", default=ALGOS)
     p.add_argument("--workers", type=int, default=2)
@@ -621,6 +643,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep-only", action="store_true")
     p.add_argument("--deadline", default="", help="HH:MM UTC: no cell is started that would end after it")
     p.add_argument("--overhead-seconds", type=float, default=40.0, help="set-up + evaluation per cell, for estimates")
+    p.add_argument("--slowdown", type=float, default=1.65,
+                   help="wall / calibrated training time with 2 workers (measured 1.65 on BEAR, 2026-12-14), for estimates")
     p.add_argument("--out-csv", default=RESULTS_CSV)
     p.add_argument("--out-dir", default=os.path.join(tempfile.gettempdir(), "returns_quick"))
     p.add_argument("--no-aggregate", action="store_true")
