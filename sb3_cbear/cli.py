@@ -523,7 +523,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     order = [args.algo] if args.algo != AUTO else []
     if not order:
         guess = _detect_algo(args.model)
-        order = ([guess] if guess else []) + [a for a in ("hybrid", "cbear", "bear") if a != guess]
+        # the zip names its policy's sub-package: try only that one; otherwise try each class
+        order = [guess] if guess else ["hybrid", "cbear", "bear"]
     model, errors = None, []
     for name in order:
         try:
@@ -673,6 +674,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # e.g. `sb3-cbear info X | head`
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except RuntimeError as e:
         if type(e).__name__ != "DivergenceError":
             raise

@@ -36,8 +36,9 @@ bear:
   n_mmd_samples: 10  # authors' code
   alpha_learning_rate: 1.0e-3  # Lagrange multiplier (authors)
   actor_learning_rate: 1.0e-4  # rlkit / d3rlpy
-  warmup_steps: 5000  # deviation: the authors' 40K warm-up (of 1M-step runs) would fill most of the
-                      # short budgets used on this small task; 5K keeps it a small share
+  warmup_steps: 1000  # deviation: rlkit/d3rlpy's 40K warm-up (4% of their 1M-step runs) would be the
+                      # whole of `sb3-cbear train`'s 5K default budget on this small task; 1K is 20%
+                      # of that budget and 2% of a 50K run
 
 hybrid:
   learning_rate: 3.0e-4
