@@ -76,9 +76,8 @@ def iqm(values: Sequence[float]) -> float:
     x = np.sort(np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64))
     if x.size == 0:
         return float("nan")
-    from scipy.stats import trim_mean
-
-    return float(trim_mean(x, 0.25))
+    cut = int(0.25 * x.size)  # as scipy.stats.trim_mean(x, 0.25) (and rliable's IQM)
+    return float(x[cut : x.size - cut].mean())
 
 
 def bootstrap_ci(
@@ -93,7 +92,12 @@ def bootstrap_ci(
         return float(x[0]), float(x[0])
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, x.size, size=(n_resamples, x.size))
-    stats = np.array([stat(x[i]) for i in idx])
+    if stat is iqm:  # vectorized: sort each resample, trim a quarter from each end
+        samples = np.sort(x[idx], axis=1)
+        cut = int(0.25 * x.size)
+        stats = samples[:, cut : x.size - cut].mean(axis=1)
+    else:
+        stats = np.array([stat(x[i]) for i in idx])
     lo, hi = np.quantile(stats, [(1 - confidence) / 2, 1 - (1 - confidence) / 2])
     return float(lo), float(hi)
 
