@@ -40,7 +40,7 @@ ACCEPTED = {
     "zip": ("CorruptModelFileError", "UnsafeModelFileError"),
 }
 DEFAULT_CASES = {"hdf5": 80, "npz": 60, "zip": 80}
-BATCH_TIMEOUT_S = 120.0
+BATCH_TIMEOUT_S = 240.0  # generous: shared CI cores; a hang still fails, only later
 
 
 @pytest.fixture(scope="module")
