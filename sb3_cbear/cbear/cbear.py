@@ -124,21 +124,32 @@ class CBEAR(OfflineAlgorithm):
             q = q / q.detach().abs().mean().clamp(min=1e-6)
         return q
 
-    def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
+    def _update_constraint_models(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
+        """Train the constraint's model(s) on this batch: here the classifier (HybridBEAR adds BEAR's VAE)."""
+        return self._update_classifier(batch, indices, td_target)
+
+    def _actor_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """Eq. 7 with the Q term of Appendix A.4:
+
+        L_π = −q_weight·Q(s, a_π) − λ·C(s, a_π, a_data) − β·H[π],   a_π ~ π(·|s),   H[π] ≈ −log π(a_π|s).
+        """
         obs = batch.observations
-        # 1. Q-learning update (Algorithm 1, UpdateQNetwork).
-        critic_loss, q_mean, td_target = self._update_critic(batch)
-        # 2. Classifier on one pair per state, soft labels of Eq. 5-6 (Algorithm 1, TrainClassifier).
-        classifier_stats = self._update_classifier(batch, indices, td_target)
-        # 3. Policy (Eq. 7 with the Q term of Appendix A.4):
-        #    L_π = −q_weight·Q(s, a_π) − λ·C(s, a_π, a_data) − β·H[π],   H[π] ≈ −log π(a_π|s).
         actions, _, log_prob = self.actor.sample(obs)
         quality = self.classifier_constraint.score(obs, actions, batch.actions)
-        actor_loss = (
+        loss = (
             -self.q_weight * self._q_term(obs, actions).mean()
             - self.quality_weight * quality.mean()
             + self.entropy_weight * log_prob.mean()
         )
+        return loss, {"policy_quality": quality.detach().mean(), "entropy": -log_prob.detach().mean()}
+
+    def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
+        # 1. Q-learning update (Algorithm 1, UpdateQNetwork).
+        critic_loss, q_mean, td_target = self._update_critic(batch)
+        # 2. Classifier on one pair per state, soft labels of Eq. 5-6 (Algorithm 1, TrainClassifier).
+        model_stats = self._update_constraint_models(batch, indices, td_target)
+        # 3. Policy improvement (Algorithm 1, UpdatePolicy; Eq. 7).
+        actor_loss, actor_stats = self._actor_loss(batch)
         self._update_actor(actor_loss)
         # 4. Target network (Algorithm 1, SoftUpdate).
         self._update_targets()
@@ -146,7 +157,6 @@ class CBEAR(OfflineAlgorithm):
             "critic_loss": critic_loss,
             "actor_loss": actor_loss.detach(),
             "q_mean": q_mean,
-            "policy_quality": quality.detach().mean(),
-            "entropy": -log_prob.detach().mean(),
-            **classifier_stats,
+            **actor_stats,
+            **model_stats,
         }

@@ -58,34 +58,31 @@ class HybridBEAR(CBEAR):
     def _constraint_attributes(self) -> list[str]:
         return [*super()._constraint_attributes(), "mmd_constraint"]
 
-    def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
+    def _update_constraint_models(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
+        """Both constraint models: CBEAR's classifier on its pairs (Eq. 4-6), BEAR's VAE on the dataset actions."""
+        stats = super()._update_constraint_models(batch, indices, td_target)
+        stats["vae_loss"] = self.mmd_constraint.update_behaviour_model(batch.observations, batch.actions)
+        return stats
+
+    def _actor_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """§4.5: −Q(s, a_π) − λ1·C(s, a_π, a_data) + λ2·MMD(π(·|s), β̂(·|s)) − β·H[π].
+
+        N samples per state enter the MMD; the first is the one scored by the critic and the classifier.
+        """
         obs = batch.observations
-        # 1. Critic (CBEAR's target).
-        critic_loss, q_mean, td_target = self._update_critic(batch)
-        # 2. Both constraint models: classifier on its pairs (Eq. 4-6), VAE on the dataset actions.
-        classifier_stats = self._update_classifier(batch, indices, td_target)
-        vae_loss = self.mmd_constraint.update_behaviour_model(obs, batch.actions)
-        # 3. Actor: N samples for the MMD; the first is scored by the critic and the classifier.
         actions, pre_tanh, log_prob = self.actor.sample(obs, self.n_mmd_samples)
         first_action, first_log_prob = actions[:, 0], log_prob[:, 0]
         quality = self.classifier_constraint.score(obs, first_action, batch.actions)
         mmd_value = self.mmd_constraint.distance(obs, pre_tanh)
-        actor_loss = (
+        loss = (
             -self.q_weight * self._q_term(obs, first_action).mean()
             - self.quality_weight * quality.mean()
             + self.mmd_weight * mmd_value.mean()
             + self.entropy_weight * first_log_prob.mean()
         )
-        self._update_actor(actor_loss)
-        # 4. Target network.
-        self._update_targets()
-        return {
-            "critic_loss": critic_loss,
-            "actor_loss": actor_loss.detach(),
-            "q_mean": q_mean,
+        stats = {
             "policy_quality": quality.detach().mean(),
             "entropy": -first_log_prob.detach().mean(),
-            "vae_loss": vae_loss,
             "mmd": mmd_value.detach().mean(),
-            **classifier_stats,
         }
+        return loss, stats
