@@ -118,7 +118,14 @@ def train_sac_behaviour(
         eval_interval = max(1, sac_steps // 20)
     if rand_return is None:
         rand_return = random_return(env_id, seed=seed)
-    ckpt_dir = workdir or tempfile.mkdtemp(prefix="sb3_cbear_sac_")
+    if workdir is None:  # checkpoints in a temporary folder, removed once the chosen ones are loaded
+        with tempfile.TemporaryDirectory(prefix="sb3_cbear_sac_") as tmp:
+            return train_sac_behaviour(
+                env_id, sac_steps, seed=seed, eval_interval=eval_interval, eval_episodes=eval_episodes,
+                rand_return=rand_return, progress_bar=progress_bar, sac_kwargs=sac_kwargs, workdir=tmp,
+                medium_mix=medium_mix,
+            )
+    ckpt_dir = workdir
     checkpoints: list[tuple[int, float, str]] = []
 
     class _CheckpointEval(BaseCallback):
@@ -139,29 +146,45 @@ def train_sac_behaviour(
     env.close()
 
     best_step, best_ret, _ = max(checkpoints, key=lambda c: c[1])
-    target = rand_return + MEDIUM_FRACTION * (best_ret - rand_return)
-    step, ret, path = min(checkpoints, key=lambda c: (abs(c[1] - target), c[0]))
+    hi, lo, p = choose_medium([(st, r) for st, r, _ in checkpoints], rand_return, medium_mix=medium_mix)
     run = BehaviourRun(
-        model=SAC.load(path, device="cpu"),
-        behaviour_step=int(step),
-        behaviour_eval_return=float(ret),
+        model=SAC.load(checkpoints[hi][2], device="cpu"),
+        behaviour_step=int(checkpoints[hi][0]),
+        behaviour_eval_return=float(checkpoints[hi][1]),
         expert_return=float(best_ret),
         expert_step=int(best_step),
-        checkpoints=[(int(s), float(r)) for s, r, _ in checkpoints],
+        checkpoints=[(int(st), float(r)) for st, r, _ in checkpoints],
     )
-    span = best_ret - rand_return
-    frac = (ret - rand_return) / span if span > 0 else 1.0
-    above = [c for c in checkpoints if c[1] >= target]
-    below = [c for c in checkpoints if c[1] < target]
-    if medium_mix and span > 0 and not MEDIUM_BAND[0] <= frac <= MEDIUM_BAND[1] and above and below:
-        # SAC often learns in one jump (Pendulum between ~3K and ~4K steps): no checkpoint is "medium".
-        hi = min(above, key=lambda c: (c[1], c[0]))
-        lo = max(below, key=lambda c: (c[1], c[0]))
-        p = (target - lo[1]) / (hi[1] - lo[1])
-        run.model, run.behaviour_step, run.behaviour_eval_return = SAC.load(hi[2], device="cpu"), int(hi[0]), float(hi[1])
-        run.low_model, run.low_step, run.low_eval_return = SAC.load(lo[2], device="cpu"), int(lo[0]), float(lo[1])
-        run.mix_probability = float(p)
+    if lo is not None:
+        run.low_model = SAC.load(checkpoints[lo][2], device="cpu")
+        run.low_step, run.low_eval_return, run.mix_probability = int(checkpoints[lo][0]), float(checkpoints[lo][1]), p
     return run
+
+
+def choose_medium(
+    checkpoints: list[tuple[int, float]], rand_return: float, medium_mix: bool = False
+) -> tuple[int, int | None, float | None]:
+    """Pick the "medium" behaviour among ``(step, eval_return)`` checkpoints.
+
+    :return: ``(index, None, None)``: the checkpoint whose return is nearest ``MEDIUM_FRACTION`` of the way from
+        ``rand_return`` to the best (earliest on ties); with ``medium_mix`` and no checkpoint inside
+        ``MEDIUM_BAND``: ``(index_above, index_below, p)``, the checkpoints nearest the target from above and
+        below, and the per-episode probability ``p`` of the one above that puts the expected return on target.
+    """
+    best = max(r for _, r in checkpoints)
+    target = rand_return + MEDIUM_FRACTION * (best - rand_return)
+    idx = min(range(len(checkpoints)), key=lambda i: (abs(checkpoints[i][1] - target), checkpoints[i][0]))
+    span = best - rand_return
+    frac = (checkpoints[idx][1] - rand_return) / span if span > 0 else 1.0
+    above = [i for i, (_, r) in enumerate(checkpoints) if r >= target]
+    below = [i for i, (_, r) in enumerate(checkpoints) if r < target]
+    if not (medium_mix and span > 0 and not MEDIUM_BAND[0] <= frac <= MEDIUM_BAND[1] and above and below):
+        return idx, None, None
+    # SAC often learns in one jump (Pendulum between ~3K and ~4K steps): no checkpoint is "medium".
+    hi = min(above, key=lambda i: (checkpoints[i][1], checkpoints[i][0]))
+    lo = max(below, key=lambda i: (checkpoints[i][1], -checkpoints[i][0]))
+    p = (target - checkpoints[lo][1]) / (checkpoints[hi][1] - checkpoints[lo][1])
+    return hi, lo, float(p)
 
 
 def record(

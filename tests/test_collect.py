@@ -145,3 +145,33 @@ def test_record_episode_mix():
     assert set(per_episode[:, 0]) == {2.0, -2.0}
     with pytest.raises(ValueError):
         record("Pendulum-v1", [(0.7, mix[0][1])], 10, progress_bar=False)
+
+
+def test_choose_medium():
+    from sb3_cbear.collect import choose_medium
+
+    # random -1000, best -100: target -370
+    ckpts = [(1000, -1100.0), (2000, -400.0), (3000, -300.0), (4000, -100.0)]
+    assert choose_medium(ckpts, -1000.0) == (1, None, None)
+    # one jump: nothing in the 60-80% band
+    jump = [(1000, -1100.0), (2000, -950.0), (3000, -130.0), (4000, -100.0)]
+    assert choose_medium(jump, -1000.0) == (2, None, None)
+    hi, lo, p = choose_medium(jump, -1000.0, medium_mix=True)
+    assert (hi, lo) == (2, 1)
+    assert p * -130.0 + (1 - p) * -950.0 == pytest.approx(-370.0)
+
+
+def test_collect_sac_episode_mix(tmp_path, monkeypatch):
+    import sb3_cbear.collect as collect_module
+    from sb3_cbear.data import load_dataset
+
+    monkeypatch.setattr(collect_module, "choose_medium", lambda ckpts, rand, medium_mix=False: (1, 0, 0.7))
+    out = str(tmp_path / "mix.hdf5")
+    collect("Pendulum-v1", policy="sac", steps=400, sac_steps=160, eval_interval=80, eval_episodes=1, out=out,
+            medium_mix=True, progress_bar=False, verbose=0)
+    meta = load_dataset(out).metadata
+    assert meta["behavior"] == "episode mix"
+    assert float(meta["mix_probability"]) == pytest.approx(0.7)
+    assert int(meta["mix_high_step"]) == 160 and int(meta["mix_low_step"]) == 80
+    expected = 0.7 * float(meta["mix_high_eval_return"]) + 0.3 * float(meta["mix_low_eval_return"])
+    assert float(meta["behavior_eval_return"]) == pytest.approx(expected)
