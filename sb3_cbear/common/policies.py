@@ -8,15 +8,29 @@ env observations exactly as training did.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import os
+import tempfile
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.utils import get_device
 
 from sb3_cbear.common.networks import BehaviourVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
+
+
+SelfOfflinePolicy = TypeVar("SelfOfflinePolicy", bound="OfflinePolicy")
+
+
+def _box_to_tensors(space: spaces.Box) -> dict[str, Any]:
+    return {"low": th.as_tensor(space.low), "high": th.as_tensor(space.high), "dtype": str(space.dtype)}
+
+
+def _box_from_tensors(saved: dict[str, Any]) -> spaces.Box:
+    return spaces.Box(low=saved["low"].numpy(), high=saved["high"].numpy(), dtype=np.dtype(saved["dtype"]))
 
 
 class OfflinePolicy(BasePolicy):
@@ -149,6 +163,56 @@ class OfflinePolicy(BasePolicy):
             lr_schedule=self._dummy_schedule,  # only the shapes matter when a policy is rebuilt alone
         )
         return data
+
+    def save(self, path: str) -> None:
+        """Save the policy alone (weights + constructor arguments) in a form ``load`` reads with ``weights_only=True``.
+
+        SB3's ``BasePolicy.save`` pickles the spaces and the optimizer class, so its ``load`` must unpickle with
+        ``weights_only=False``, which can run code from the file. Here the spaces are stored as tensors and the
+        optimizer class by its name in ``torch.optim``; the write is atomic (temp file, then rename).
+        """
+        data = self._get_constructor_parameters()
+        data.pop("lr_schedule")
+        payload = {
+            "state_dict": self.state_dict(),
+            "data": data,
+            "observation_space": _box_to_tensors(data.pop("observation_space")),
+            "action_space": _box_to_tensors(data.pop("action_space")),
+            "optimizer_class": data.pop("optimizer_class").__name__,
+            "policy_class": type(self).__name__,
+        }
+        folder = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".policy-", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                th.save(payload, f)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls: type[SelfOfflinePolicy], path: str, device: th.device | str = "auto") -> SelfOfflinePolicy:
+        """Load a policy saved by :meth:`save`, with ``weights_only=True`` (no code in the file can run)."""
+        device = get_device(device)
+        try:
+            saved = th.load(path, map_location=device, weights_only=True)
+        except Exception as error:
+            raise ValueError(f"{path}: not a policy file saved by {cls.__name__}.save ({error})") from error
+        optimizer_name = saved.get("optimizer_class")
+        optimizer_class = getattr(th.optim, str(optimizer_name), None)
+        if not (isinstance(optimizer_class, type) and issubclass(optimizer_class, th.optim.Optimizer)):
+            raise ValueError(f"{path}: key 'optimizer_class' must name a torch.optim optimizer, got {optimizer_name!r}")
+        model = cls(
+            observation_space=_box_from_tensors(saved["observation_space"]),
+            action_space=_box_from_tensors(saved["action_space"]),
+            lr_schedule=cls._dummy_schedule,
+            optimizer_class=optimizer_class,
+            **saved["data"],
+        )
+        model.load_state_dict(saved["state_dict"])
+        return model.to(device)
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic)
