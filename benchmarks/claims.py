@@ -210,12 +210,17 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
           for s in summary if s["algo"] in ("cbear", "hybrid") and s["variant"] == "default"]
     tr = [t for t in tr if np.isfinite(t[2])]
     if tr:
-        ok = all(t[3] >= 0.999 for t in tr)
+        mj = [t for t in tr if t[0] in PAPER_TRANSITIVITY]
+        ok = bool(mj) and all(t[3] >= 0.999 for t in mj)
+        v = ("reproduced on " + "/".join(sorted({t[0] for t in mj})) if ok else
+             "pending (no MuJoCo cell yet)" if not mj else "not reproduced on " +
+             ", ".join(f"{t[0]} {t[1]}" for t in mj if t[3] < 0.999))
         add("Preference transitivity ≥ 99.9% (§4.2.3, App. B.1 Table A1)",
             "HalfCheetah 100.00%, Hopper 99.97%, Walker2d 99.93% (10,000 triplets)",
             "at the end of training, 1000 triplets (dataset action, uniform action, policy sample): "
             + "; ".join(f"{d} {l} mean {100 * m:.2f}% min {100 * mn:.2f}% (n={n})" for d, l, m, mn, n in tr),
-            CMD_RETURNS, ("reproduced" if ok else "not reproduced on some cells") + " (1000 not 10,000 triplets)")
+            CMD_RETURNS, v + " (Table A1's environments; min over seeds ≥ 99.9%; 1000 not 10,000 triplets; "
+            "classic control shown for information)")
     else:
         add("Preference transitivity ≥ 99.9% (Table A1)", "≥ 99.9%", "pending", f"pending: {CMD_RETURNS}", "pending")
 
@@ -226,10 +231,16 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
     if ood:
         def in_range(x, r):
             return r[0] <= x <= r[1]
-        pattern = [o for o in ood if o[2] > o[1] and o[2] > o[3]]
-        full = [o for o in ood if in_range(o[1], PAPER_OOD["early"]) and in_range(o[2], PAPER_OOD["mid"]) and in_range(o[3], PAPER_OOD["late"])]
-        v = ("reproduced" if len(full) == len(ood) else
-             f"not reproduced: rise-then-fall shape on {len(pattern)}/{len(ood)} datasets, paper's ranges on {len(full)}/{len(ood)}")
+        mj = [o for o in ood if o[0] in R.MUJOCO]  # B.3's figures: HalfCheetah, Hopper, Walker2d
+        pattern = [o for o in mj if o[2] > o[1] and o[2] > o[3]]
+        full = [o for o in mj if in_range(o[1], PAPER_OOD["early"]) and in_range(o[2], PAPER_OOD["mid"]) and in_range(o[3], PAPER_OOD["late"])]
+        if not mj:
+            v = "pending (no MuJoCo cell yet)"
+        elif len(full) == len(mj):
+            v = "reproduced"
+        else:
+            v = (f"not reproduced: rise-then-fall shape on {len(pattern)}/{len(mj)} MuJoCo datasets, "
+                 f"the paper's ranges on {len(full)}/{len(mj)}")
         add("OOD rate over training: 20–30% early, 80–95% mid, 20–40% late (App. B.3)", "20–30% / 80–95% / 20–40% (≈20% Walker2d late)",
             "CBEAR, θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, 512 probe states; "
             "early = 20% of the budget, mid = 40–60%, late = end: "

@@ -568,6 +568,12 @@ def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str)
                  "over seeds; with 2-3 seeds the IQM is close to the median and the CI spans the seeds. AUC = "
                  "trapezoid area of return over calibrated time (6 evaluations, step 0 to the end), divided by the "
                  "budget: the time-averaged return.")
+    commands = sorted({r[-1].get("command", "") for r in cells.values()} - {""})
+    snaps = sorted({r[-1].get("snapshot_commit", "") for r in cells.values()} - {""})
+    lines.append("")
+    lines.append("Command(s): " + "; ".join(f"`{c}`" for c in commands) + f". sb3_cbear snapshot commit(s): {', '.join(snaps)}. "
+                 "BEAR's warm-up (actor on MMD only) is 20% of its steps (40K in rlkit / d3rlpy, far above these budgets). "
+                 "Evaluations: deterministic policy, 10 episodes (classic control) / 5 (MuJoCo).")
     lines.append("")
     lines += cpu_hours_estimate(CALIBRATION_JSON)
     lines.append("")
