@@ -200,3 +200,18 @@ def test_bear_log_alpha_restored(tmp_path):
     assert loaded.alpha_optimizer.param_groups[0]["params"][0] is loaded.log_alpha
     loaded.learn(1, reset_num_timesteps=False)
     assert not th.equal(loaded.log_alpha, model.log_alpha)  # it keeps being optimized
+
+
+def test_loaded_model_keeps_the_datasets_reference_returns(tmp_path):
+    # The dataset is not saved, but its random/expert returns are, so a loaded model still gets a normalized score.
+    data = pendulum_dataset()
+    data.metadata.update(random_return=-1200.0, expert_return=-150.0)
+    model = make_model(CBEAR, None, dataset=data)
+    model.learn(5)
+    model.save(tmp_path / "m.zip")
+    loaded = CBEAR.load(tmp_path / "m.zip")
+    assert loaded.dataset is None
+    assert tuple(loaded.dataset_reference_returns) == (-1200.0, -150.0)
+    from sb3_cbear.common.evaluation import model_normalized_score
+
+    assert model_normalized_score(loaded, -675.0) == pytest.approx(50.0)

@@ -192,6 +192,16 @@ def evaluate_policy(
     return first, second, model_normalized_score(model, mean_return, env)
 
 
+class _SavedReferences:
+    """Stands in for a dataset with the reference returns a saved model carries."""
+
+    def __init__(self, references: tuple[float, float], env_id: str | None) -> None:
+        self._references, self.env_id = references, env_id
+
+    def reference_returns(self) -> tuple[float, float]:
+        return self._references
+
+
 def model_normalized_score(model: Any, ret: float, env: gym.Env | VecEnv | None = None) -> float | None:
     """Normalized score of ``ret`` for ``model`` (``None`` without reference returns).
 
@@ -199,6 +209,9 @@ def model_normalized_score(model: Any, ret: float, env: gym.Env | VecEnv | None 
     id (a loaded model has no dataset); without a table match the dataset's metadata references are used.
     """
     dataset = getattr(model, "dataset", None)
+    if dataset is None and getattr(model, "dataset_reference_returns", None) is not None:
+        # A loaded model has no dataset, but it saved the dataset's references and env id.
+        dataset = _SavedReferences(model.dataset_reference_returns, getattr(model, "dataset_env_id", None))
     candidates = [getattr(dataset, "env_id", None) if dataset is not None else None]
     if env is not None:
         candidates.append(_env_id_of(env))

@@ -135,6 +135,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.clip_dataset_actions = clip_dataset_actions
         self.dataset: OfflineDataset | DatasetSpec | None = dataset
         self._obs_stats_fitted = False
+        self.dataset_reference_returns: tuple[float, float] | None = None
+        self.dataset_env_id: str | None = None
         self._stats_names: list[str] = []
         if _init_setup_model:
             if self.env is None:
@@ -193,6 +195,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         """
         dataset = self._resolve_dataset(spec)
         self.dataset = dataset
+        # Kept in the zip (the dataset is not) so a loaded model still knows how to normalize its returns.
+        references = dataset.reference_returns()
+        self.dataset_reference_returns = None if references is None else tuple(float(r) for r in references)
+        self.dataset_env_id = dataset.env_id
         if not self._obs_stats_fitted:
             if self.normalize_observations:
                 mean, std = dataset.observation_mean_std()

@@ -8,8 +8,7 @@ env observations exactly as training did.
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from typing import Any, Literal, TypeVar
 
 import numpy as np
@@ -19,6 +18,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import get_device
 
+from sb3_cbear.fileio import atomic_write_bytes
 from sb3_cbear.common.networks import BehaviourVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
 
 
@@ -181,16 +181,9 @@ class OfflinePolicy(BasePolicy):
             "optimizer_class": data.pop("optimizer_class").__name__,
             "policy_class": type(self).__name__,
         }
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".policy-", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                th.save(payload, f)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        blob = io.BytesIO()
+        th.save(payload, blob)
+        atomic_write_bytes(path, blob.getvalue())
 
     @classmethod
     def load(cls: type[SelfOfflinePolicy], path: str, device: th.device | str = "auto") -> SelfOfflinePolicy:

@@ -57,13 +57,14 @@ import os
 import pathlib
 import pickle
 import random
-import tempfile
 import warnings
 import zipfile
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch as th
+
+from sb3_cbear.fileio import atomic_write_bytes
 
 if TYPE_CHECKING:  # pragma: no cover
     from stable_baselines3.common.type_aliases import GymEnv
@@ -401,39 +402,6 @@ def _resolve_save_path(path: str | pathlib.Path) -> pathlib.Path:
         target = pathlib.Path(f"{target}_2")
     target.parent.mkdir(parents=True, exist_ok=True)
     return target
-
-
-def atomic_write_bytes(path: str | pathlib.Path, blob: bytes) -> None:
-    """Write ``blob`` to ``path`` atomically: a temporary file in the same folder, fsync, then ``os.replace``.
-
-    Readers see either the old file or the new one, never a partial write; the file gets the usual
-    ``0o666 & ~umask`` permissions.
-    """
-    target = pathlib.Path(path)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(blob)
-            handle.flush()
-            os.fsync(handle.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:  # make the rename itself durable
-        dir_fd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
 
 
 def save_model(

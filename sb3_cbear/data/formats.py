@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import warnings
 import zipfile
 from os import PathLike
@@ -28,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sb3_cbear.fileio import temporary_sibling
 from sb3_cbear.data.dataset import OPTIONAL_KEYS, REQUIRED_KEYS, OfflineDataset
 from sb3_cbear.data.errors import (
     ActionBoundsError,
@@ -251,11 +251,8 @@ def read_hdf5(
 def _atomic_target(path: str | PathLike) -> tuple[str, str]:
     """``(final path, temp path in the same folder)``; the same folder keeps ``os.replace`` atomic."""
     final = os.path.abspath(os.fspath(path))
-    folder = os.path.dirname(final)
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(final) + ".", suffix=".tmp", dir=folder)
-    os.close(fd)
-    return final, tmp
+    os.makedirs(os.path.dirname(final), exist_ok=True)
+    return final, temporary_sibling(final)
 
 
 def write_hdf5(dataset: OfflineDataset, path: str | PathLike) -> None:
