@@ -32,6 +32,8 @@ from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
 import numpy as np
 from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv
@@ -174,6 +176,10 @@ def evaluate_policy(
     :raises ValueError: when ``env``'s observation or action space differs from the model's.
     """
     check_env_spaces(model, env)
+    if isinstance(env, gym.Env) and not is_wrapped(env, Monitor):
+        # SB3 warns that episode returns may be altered by wrappers unless a Monitor records them; a bare
+        # gym.make(...) env (as in the quickstart) gets one here, so the returns are the unwrapped episode sums.
+        env = Monitor(env)
     result = sb3_evaluate_policy(
         model,
         env,
