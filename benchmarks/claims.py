@@ -76,14 +76,28 @@ def load_json(name: str) -> Any:
         return json.load(f)
 
 
-def build_rows() -> tuple[list[dict[str, str]], list[str]]:
+def main_budget(cells: dict) -> float | None:
+    """The budget with the most finished cells (ties: the larger budget)."""
+    counts: dict[float, int] = {}
+    for k in cells:
+        counts[k[4]] = counts.get(k[4], 0) + 1
+    return max(counts, key=lambda b: (counts[b], b)) if counts else None
+
+
+def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[str]]:
     rows: list[dict[str, str]] = []
     notes: list[str] = []
-    cells = R.load_cells(os.path.join(RES, "returns.csv"))
-    summary = common.read_csv(os.path.join(RES, "returns_summary.csv"))
+    all_cells = R.load_cells(os.path.join(RES, "returns.csv"))
+    if budget is None:
+        budget = main_budget(all_cells)
+    cells = {k: v for k, v in all_cells.items() if budget is not None and abs(k[4] - budget) < 1e-6}
+    other_cells = {k: v for k, v in all_cells.items() if k not in cells}
+    summary = [s for s in common.read_csv(os.path.join(RES, "returns_summary.csv"))
+               if budget is not None and abs(common.to_float(s["budget_s"]) - budget) < 1e-6]
     speed = common.read_csv(os.path.join(RES, "speed.csv"))
-    budgets = sorted({k[4] for k in cells})
-    budget_txt = ", ".join(f"{b:.0f} s" for b in budgets) or "n/a"
+    budget_txt = f"{budget:.0f} s" if budget is not None else "n/a"
+    cmds = sorted({rs[-1].get("command", "") for rs in cells.values()} - {""})
+    cmd_ret = " ; ".join(cmds) + " && python benchmarks/returns.py --aggregate" if cmds else CMD_RETURNS
 
     def add(claim: str, paper: str, ours: str, cmd: str, verdict: str) -> None:
         rows.append({"claim": claim, "paper": paper, "ours": ours, "command": cmd, "verdict": verdict})
@@ -99,19 +113,26 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
             paper = "App. B.2: 'the same superiority trend' (no BEAR number given)"
         claim = f"Returns, {ds}: CBEAR > BEAR (Table 4 / B.2)"
         if len(c) < 2 or len(b) < 2:
-            add(claim, paper, f"pending ({len(c)} CBEAR / {len(b)} BEAR seeds finished)", f"pending: {CMD_RETURNS}", "pending")
+            add(claim, paper, f"pending ({len(c)} CBEAR / {len(b)} BEAR seeds finished)", f"pending: {cmd_ret}", "pending")
             continue
         d, lo, hi = diff_ci(c, b)
         ours = (f"final return CBEAR {pm(np.mean(c), np.std(c, ddof=1))} (n={len(c)}), BEAR {pm(np.mean(b), np.std(b, ddof=1))} "
                 f"(n={len(b)})" + (f", Hybrid {pm(np.mean(h), np.std(h, ddof=1))} (n={len(h)})" if len(h) > 1 else "")
                 + f"; CBEAR − BEAR {common.fmt(d)} [95% CI {common.fmt(lo)}, {common.fmt(hi)}]")
+        for ob in sorted({k[4] for k in other_cells}):
+            oc = {k: v for k, v in other_cells.items() if k[4] == ob}
+            c2, b2 = finals(oc, ds, "cbear"), finals(oc, ds, "bear")
+            if len(c2) >= 2 and len(b2) >= 2:
+                d2, lo2, hi2 = diff_ci(c2, b2)
+                ours += (f". At {ob:.0f} s: CBEAR {pm(np.mean(c2), np.std(c2, ddof=1))}, BEAR {pm(np.mean(b2), np.std(b2, ddof=1))} "
+                         f"(n={len(c2)}/{len(b2)}), CBEAR − BEAR {common.fmt(d2)} [{common.fmt(lo2)}, {common.fmt(hi2)}]")
         if lo > 0:
             verdict = f"reproduced at our budget ({budget_txt} calibrated training; the paper trains 1M steps)"
         elif hi < 0:
             verdict = f"not reproduced: BEAR is better at our budget ({budget_txt}; paper: 1M steps)"
         else:
             verdict = f"not reproduced: no significant difference at our budget ({budget_txt}; paper: 1M steps, 10 seeds)"
-        add(claim, paper, ours, CMD_RETURNS, verdict)
+        add(claim, paper, ours, cmd_ret, verdict)
 
     # ---- speed: 3-5x ---------------------------------------------------------------------------------
     by_sum = {(s["dataset"], s["algo"], s["variant"]): s for s in summary}
@@ -141,7 +162,7 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
         else:
             v = f"not reproduced: {lo_r:.1f}–{hi_r:.1f}× on this CPU (paper: RTX 3080 GPU)"
         add("Training speed: CBEAR 3–5× faster than BEAR (§1.3, §3.3.3, §4.2.3)", "3–5× (≈3× on average)",
-            "; ".join(speed_ours), f"{CMD_RETURNS.split(' &&')[0]} (calibration) ; {CMD_SPEED}", v)
+            "; ".join(speed_ours), f"python benchmarks/returns.py --calibrate (in --launch) ; {CMD_SPEED}", v)
     else:
         add("Training speed: CBEAR 3–5× faster than BEAR", "3–5×", "pending", f"pending: {CMD_SPEED_QUICK}", "pending")
 
@@ -200,10 +221,10 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
         v = ("reproduced" if all(inside) else
              f"not reproduced on {sum(not x for x in inside)}/{len(inside)} datasets" if any(inside) else "not reproduced")
         add("Classifier accuracy 70–85% (§5.2.2, §6.1)", "70–85% (Pendulum 75–80, MountainCar 70–75, HalfCheetah 80–85)",
-            "CBEAR training-batch accuracy (mean over the last segment, seed mean): " + ours, CMD_RETURNS,
+            "CBEAR training-batch accuracy (mean over the last segment, seed mean): " + ours, cmd_ret,
             v + f" (budget {budget_txt})")
     else:
-        add("Classifier accuracy 70–85%", "70–85%", "pending", f"pending: {CMD_RETURNS}", "pending")
+        add("Classifier accuracy 70–85%", "70–85%", "pending", f"pending: {cmd_ret}", "pending")
 
     # ---- transitivity ---------------------------------------------------------------------------------
     tr = [(s["dataset"], s["label"], common.to_float(s["transitivity_mean"]), common.to_float(s["transitivity_min"]), s["n_seeds"])
@@ -219,10 +240,10 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
             "HalfCheetah 100.00%, Hopper 99.97%, Walker2d 99.93% (10,000 triplets)",
             "at the end of training, 1000 triplets (dataset action, uniform action, policy sample): "
             + "; ".join(f"{d} {l} mean {100 * m:.2f}% min {100 * mn:.2f}% (n={n})" for d, l, m, mn, n in tr),
-            CMD_RETURNS, v + " (Table A1's environments; min over seeds ≥ 99.9%; 1000 not 10,000 triplets; "
+            cmd_ret, v + " (Table A1's environments; min over seeds ≥ 99.9%; 1000 not 10,000 triplets; "
             "classic control shown for information)")
     else:
-        add("Preference transitivity ≥ 99.9% (Table A1)", "≥ 99.9%", "pending", f"pending: {CMD_RETURNS}", "pending")
+        add("Preference transitivity ≥ 99.9% (Table A1)", "≥ 99.9%", "pending", f"pending: {cmd_ret}", "pending")
 
     # ---- OOD rate over training -------------------------------------------------------------------------
     ood = [(s["dataset"], common.to_float(s["ood_early"]), common.to_float(s["ood_mid"]), common.to_float(s["ood_late"]))
@@ -245,9 +266,9 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
             "CBEAR, θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, 512 probe states; "
             "early = 20% of the budget, mid = 40–60%, late = end: "
             + "; ".join(f"{d} {100 * e:.0f}% / {100 * m:.0f}% / {100 * l:.0f}%" for d, e, m, l in ood),
-            CMD_RETURNS, v + f" (budget {budget_txt}, the paper's 'training' is 1M steps)")
+            cmd_ret, v + f" (budget {budget_txt}, the paper's 'training' is 1M steps)")
     else:
-        add("OOD rate pattern (App. B.3)", "20–30% / 80–95% / 20–40%", "pending", f"pending: {CMD_RETURNS}", "pending")
+        add("OOD rate pattern (App. B.3)", "20–30% / 80–95% / 20–40%", "pending", f"pending: {cmd_ret}", "pending")
 
     # ---- lambda sweep ---------------------------------------------------------------------------------------
     sw_seeds = set(R.SWEEP["seeds"])
@@ -272,12 +293,12 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
     paper_txt = "; ".join(f"{ds} " + "/".join(f"{v:g}" for v in s.values()) + f" (best λ={b})" for ds, (s, b) in PAPER_LAMBDA.items())
     if not complete:
         v = "pending" if all("pending" in r for r in lam_rows) else "partly pending"
-        cmd = f"pending: {CMD_RETURNS}" if v == "pending" else CMD_RETURNS
+        cmd = f"pending: {cmd_ret}" if v == "pending" else cmd_ret
     else:
         matches = sum("✗" not in r for r in lam_rows)
         v = (f"best λ matches the paper on {matches}/3 datasets" + (" (reproduced)" if matches == 3 else " (not reproduced)")
              + "; 2 seeds: the differences are mostly within seed noise")
-        cmd = CMD_RETURNS
+        cmd = cmd_ret
     add("λ sweep: best λ = 0.0 HalfCheetah, 1.0 Hopper and Walker2d (App. B.5 Table A3)",
         f"final score λ=0/0.5/1: {paper_txt}. (Table A3's Hopper λ=1.0 row repeats HalfCheetah's −3.37 yet is called best.)",
         "normalized score at the end, seeds 42/123 (λ=1.0 = the core CBEAR cells): " + "; ".join(lam_rows), cmd, v)
@@ -303,8 +324,8 @@ def build_rows() -> tuple[list[dict[str, str]], list[str]]:
     return rows, notes
 
 
-def write(path: str) -> None:
-    rows, notes = build_rows()
+def write(path: str, budget: float | None = None) -> None:
+    rows, notes = build_rows(budget)
     commit, dirty = common.git_commit()
     cells = R.load_cells(os.path.join(RES, "returns.csv"))
     lines = ["# Claims of the Classification-BEAR paper against our measurements", "",
@@ -329,8 +350,9 @@ def write(path: str) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=os.path.join(RES, "CLAIMS.md"))
+    ap.add_argument("--budget", type=float, default=None, help="returns budget the verdicts use (default: the one with most cells)")
     args = ap.parse_args()
-    write(args.out)
+    write(args.out, args.budget)
     return 0
 
 

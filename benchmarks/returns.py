@@ -577,11 +577,11 @@ def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str)
     lines.append("")
     lines += cpu_hours_estimate(CALIBRATION_JSON)
     lines.append("")
-    lines.append("| dataset | algorithm | seeds | steps | final return mean ± std | final score mean ± std | IQM score [95% CI] | AUC (return) | clf acc (train, final) | OOD early / mid / late | transitivity |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("| dataset | algorithm | budget (s) | seeds | steps | final return mean ± std | final score mean ± std | IQM score [95% CI] | AUC (return) | clf acc (train, final) | OOD early / mid / late | transitivity |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for s in summary:
         lines.append(
-            f"| {s['dataset']} | {s['label']} | {s['n_seeds']} | {s['steps_mean']:.0f} | {f(s['return_mean'])} ± {f(s['return_std'])} | "
+            f"| {s['dataset']} | {s['label']} | {s['budget_s']:.0f} | {s['n_seeds']} | {s['steps_mean']:.0f} | {f(s['return_mean'])} ± {f(s['return_std'])} | "
             f"{f(s['score_mean'])} ± {f(s['score_std'])} | {f(s['iqm'])} [{f(s['iqm_ci_lo'])}, {f(s['iqm_ci_hi'])}] | "
             f"{f(s['auc_return_mean'])} | {f(s['clf_acc_train_final'], 3)} | "
             f"{f(s['ood_early'], 2)} / {f(s['ood_mid'], 2)} / {f(s['ood_late'], 2)} | {f(s['transitivity_mean'], 4)} |")
@@ -601,8 +601,10 @@ def plot_curves(cells: dict, out_dir: str) -> None:
     import numpy as np
 
     by_ds: dict[str, dict[str, list]] = {}
+    multi = len({k[4] for k in cells}) > 1
     for key, rows in cells.items():
-        by_ds.setdefault(key[0], {}).setdefault(label(key[1], key[2]), []).append(rows)
+        lab = label(key[1], key[2]) + (f" @{key[4]:.0f}s" if multi else "")
+        by_ds.setdefault(key[0], {}).setdefault(lab, []).append(rows)
     for ds, groups in by_ds.items():
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for lab, runs in sorted(groups.items()):
