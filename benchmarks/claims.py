@@ -108,7 +108,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         paper = ""
         if ds in PAPER_TABLE4:
             (bm, bs), (cm, cs), (hm, hs) = PAPER_TABLE4[ds]
-            paper = f"Table 4: BEAR {bm} ± {bs}, CBEAR {cm} ± {cs}, 3rd column {hm} ± {hs} (CBEAR > BEAR)"
+            paper = f"Table 4: BEAR {bm} ± {bs}, CBEAR {cm} ± {cs}, unlabelled 3rd column (Hybrid?) {hm} ± {hs}"
         else:
             paper = "App. B.2: 'the same superiority trend' (no BEAR number given)"
         claim = f"Returns, {ds}: CBEAR > BEAR (Table 4 / B.2)"
@@ -116,9 +116,12 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             add(claim, paper, f"pending ({len(c)} CBEAR / {len(b)} BEAR seeds finished)", f"pending: {cmd_ret}", "pending")
             continue
         d, lo, hi = diff_ci(c, b)
+        from scipy.stats import ttest_ind
+
+        pval = float(ttest_ind(c, b, equal_var=False).pvalue)
         ours = (f"final return CBEAR {pm(np.mean(c), np.std(c, ddof=1))} (n={len(c)}), BEAR {pm(np.mean(b), np.std(b, ddof=1))} "
                 f"(n={len(b)})" + (f", Hybrid {pm(np.mean(h), np.std(h, ddof=1))} (n={len(h)})" if len(h) > 1 else "")
-                + f"; CBEAR − BEAR {common.fmt(d)} [95% CI {common.fmt(lo)}, {common.fmt(hi)}]")
+                + f"; CBEAR − BEAR {common.fmt(d)} [95% bootstrap CI {common.fmt(lo)}, {common.fmt(hi)}], Welch p = {pval:.3f}")
         for ob in sorted({k[4] for k in other_cells}):
             oc = {k: v for k, v in other_cells.items() if k[4] == ob}
             c2, b2 = finals(oc, ds, "cbear"), finals(oc, ds, "bear")
@@ -126,12 +129,15 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
                 d2, lo2, hi2 = diff_ci(c2, b2)
                 ours += (f". At {ob:.0f} s: CBEAR {pm(np.mean(c2), np.std(c2, ddof=1))}, BEAR {pm(np.mean(b2), np.std(b2, ddof=1))} "
                          f"(n={len(c2)}/{len(b2)}), CBEAR − BEAR {common.fmt(d2)} [{common.fmt(lo2)}, {common.fmt(hi2)}]")
-        if lo > 0:
-            verdict = f"reproduced at our budget ({budget_txt} calibrated training; the paper trains 1M steps)"
-        elif hi < 0:
-            verdict = f"not reproduced: BEAR is better at our budget ({budget_txt}; paper: 1M steps)"
+        caveat = f"at our budget ({budget_txt} calibrated training vs the paper's 1M steps; absolute returns not comparable)"
+        if lo > 0 and pval < 0.05:
+            verdict = f"direction reproduced (CBEAR > BEAR, CI excludes 0, p < 0.05) {caveat}"
+        elif hi < 0 and pval < 0.05:
+            verdict = f"not reproduced: BEAR is better {caveat}"
+        elif d > 0:
+            verdict = f"not reproduced: CBEAR ahead but not significant (CI and Welch p = {pval:.2f}) {caveat}"
         else:
-            verdict = f"not reproduced: no significant difference at our budget ({budget_txt}; paper: 1M steps, 10 seeds)"
+            verdict = f"not reproduced: BEAR ahead or equal, not significant (Welch p = {pval:.2f}) {caveat}"
         add(claim, paper, ours, cmd_ret, verdict)
 
     # ---- speed: 3-5x ---------------------------------------------------------------------------------
@@ -217,9 +223,12 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     acc = [a for a in acc if np.isfinite(a[1])]
     if acc:
         inside = [PAPER_ACC[0] <= a[1] <= PAPER_ACC[1] for a in acc]
+        above = [a[0] for a in acc if a[1] > PAPER_ACC[1]]
+        below = [a[0] for a in acc if a[1] < PAPER_ACC[0]]
         ours = "; ".join(f"{d} final {f:.3f} (range over training {mn:.3f}–{mx:.3f}; probe {common.fmt(p, 3)})" for d, f, mn, mx, p in acc)
         v = ("reproduced" if all(inside) else
-             f"not reproduced on {sum(not x for x in inside)}/{len(inside)} datasets" if any(inside) else "not reproduced")
+             f"not reproduced on {sum(not x for x in inside)}/{len(inside)} datasets"
+             + (f"; above 85% on {', '.join(above)}" if above else "") + (f"; below 70% on {', '.join(below)}" if below else ""))
         add("Classifier accuracy 70–85% (§5.2.2, §6.1)", "70–85% (Pendulum 75–80, MountainCar 70–75, HalfCheetah 80–85)",
             "CBEAR training-batch accuracy (mean over the last segment, seed mean): " + ours, cmd_ret,
             v + f" (budget {budget_txt})")

@@ -618,7 +618,7 @@ def plot_curves(cells: dict, out_dir: str) -> None:
                 ax.fill_between(t.mean(0), y.min(0), y.max(0), alpha=0.15, color=line.get_color())
         ax.set_xlabel("calibrated training time (s)")
         ax.set_ylabel("mean evaluation return")
-        ax.set_title(f"{ds}: return over calibrated time (mean, min-max over seeds)")
+        ax.set_title(f"{ds}: return over calibrated training time\n(line: mean over seeds; band: min-max)", fontsize=10)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
