@@ -255,7 +255,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         add("Preference transitivity ≥ 99.9% (Table A1)", "≥ 99.9%", "pending", f"pending: {cmd_ret}", "pending")
 
     # ---- OOD rate over training -------------------------------------------------------------------------
-    ood = [(s["dataset"], common.to_float(s["ood_early"]), common.to_float(s["ood_mid"]), common.to_float(s["ood_late"]))
+    ood = [(s["dataset"], common.to_float(s["ood_early"]), common.to_float(s["ood_mid"]), common.to_float(s["ood_late"]),
+            common.to_float(s.get("ood_init")))
            for s in summary if s["algo"] == "cbear" and s["variant"] == "default"]
     ood = [o for o in ood if np.isfinite(o[1])]
     if ood:
@@ -274,7 +275,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         add("OOD rate over training: 20–30% early, 80–95% mid, 20–40% late (App. B.3)", "20–30% / 80–95% / 20–40% (≈20% Walker2d late)",
             "CBEAR, θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, 512 probe states; "
             "early = 20% of the budget, mid = 40–60%, late = end: "
-            + "; ".join(f"{d} {100 * e:.0f}% / {100 * m:.0f}% / {100 * l:.0f}%" for d, e, m, l in ood),
+            + "; ".join(f"{d} {100 * e:.0f}% / {100 * m:.0f}% / {100 * l:.0f}% (untrained policy at step 0: {common.fmt(100 * i, 0)}%)"
+                        for d, e, m, l, i in ood),
             cmd_ret, v + f" (budget {budget_txt}, the paper's 'training' is 1M steps)")
     else:
         add("OOD rate pattern (App. B.3)", "20–30% / 80–95% / 20–40%", "pending", f"pending: {cmd_ret}", "pending")
@@ -282,6 +284,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     # ---- lambda sweep ---------------------------------------------------------------------------------------
     sw_seeds = set(R.SWEEP["seeds"])
     lam_rows = []
+    lam_status: list[str] = []
     complete = True
     for ds, (paper_scores, paper_best) in PAPER_LAMBDA.items():
         vals = {}
@@ -294,19 +297,30 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             continue
         means = {k: float(np.mean(v)) for k, v in vals.items()}
         best = max(means, key=means.get)
-        lam_rows.append(f"{ds}: " + ", ".join(f"λ={k} {m:.1f}" for k, m in means.items()) + f" → best λ={best} (paper {paper_best})"
-                        + ("" if best == paper_best else " ✗"))
-        d, lo, hi = diff_ci(vals[best], vals[paper_best]) if best != paper_best else (0, 0, 0)
-        if best != paper_best:
-            lam_rows[-1] += f" (best − paper's best {d:.1f} [{lo:.1f}, {hi:.1f}])"
+        txt = f"{ds}: " + ", ".join(f"λ={k} {m:.1f}" for k, m in means.items()) + f" → best λ={best} (paper {paper_best})"
+        if best == paper_best:
+            status = "match"
+        else:
+            from scipy.stats import ttest_ind
+
+            d, lo, hi = diff_ci(vals[best], vals[paper_best])
+            pval = float(ttest_ind(vals[best], vals[paper_best], equal_var=False).pvalue)
+            status = "contradicted" if (lo > 0 and pval < 0.05) else "indistinguishable"
+            txt += f" [best − paper's best {d:.1f}, CI {lo:.1f}, {hi:.1f}, Welch p = {pval:.2f}: {status}]"
+        lam_rows.append(txt)
+        lam_status.append(status)
     paper_txt = "; ".join(f"{ds} " + "/".join(f"{v:g}" for v in s.values()) + f" (best λ={b})" for ds, (s, b) in PAPER_LAMBDA.items())
     if not complete:
         v = "pending" if all("pending" in r for r in lam_rows) else "partly pending"
         cmd = f"pending: {cmd_ret}" if v == "pending" else cmd_ret
     else:
-        matches = sum("✗" not in r for r in lam_rows)
-        v = (f"best λ matches the paper on {matches}/3 datasets" + (" (reproduced)" if matches == 3 else " (not reproduced)")
-             + "; 2 seeds: the differences are mostly within seed noise")
+        matches, contra = lam_status.count("match"), lam_status.count("contradicted")
+        if matches == len(lam_status):
+            v = "reproduced (best λ matches on all 3; 2 seeds)"
+        elif contra:
+            v = f"not reproduced: another λ is significantly better on {contra}/3 datasets (best λ matches on {matches}/3)"
+        else:
+            v = f"inconclusive: best λ matches on {matches}/3, the other differences are within seed noise (2 seeds)"
         cmd = cmd_ret
     add("λ sweep: best λ = 0.0 HalfCheetah, 1.0 Hopper and Walker2d (App. B.5 Table A3)",
         f"final score λ=0/0.5/1: {paper_txt}. (Table A3's Hopper λ=1.0 row repeats HalfCheetah's −3.37 yet is called best.)",

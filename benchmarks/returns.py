@@ -499,7 +499,7 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
             x = x[np.isfinite(x)]
             return float(x.std(ddof=1)) if x.size > 1 else float("nan")
         ood_by_phase = {}
-        for phase, idx in (("early", {1}), ("mid", {2, 3}), ("late", {5})):
+        for phase, idx in (("init", {0}), ("early", {1}), ("mid", {2, 3}), ("late", {5})):
             ood_by_phase[phase] = nanmean(np.array([common.to_float(x["ood_rate"]) for rs in runs for x in rs if int(x["eval_index"]) in idx]))
         summary.append({
             "dataset": ds, "algo": algo, "variant": variant, "label": label(algo, variant), "budget_s": b,
@@ -517,7 +517,7 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
             "clf_acc_train_max": float(np.nanmax(col("clf_acc_train", "all"))) if np.isfinite(col("clf_acc_train", "all")).any() else float("nan"),
             "transitivity_mean": nanmean(col("transitivity")),
             "transitivity_min": float(np.nanmin(col("transitivity"))) if np.isfinite(col("transitivity")).any() else float("nan"),
-            "ood_early": ood_by_phase["early"], "ood_mid": ood_by_phase["mid"], "ood_late": ood_by_phase["late"],
+            "ood_init": ood_by_phase["init"], "ood_early": ood_by_phase["early"], "ood_mid": ood_by_phase["mid"], "ood_late": ood_by_phase["late"],
             "train_wall_s_mean": nanmean(col("train_wall_s")),
             "snapshot_commits": " ".join(sorted({r.get("snapshot_commit", "") for r in finals})),
         })
