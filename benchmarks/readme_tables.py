@@ -50,7 +50,9 @@ def returns_block() -> str:
         "Generated from `benchmarks/results/returns_summary.csv` (`python benchmarks/returns.py --aggregate`; cells run by "
         "`python benchmarks/returns.py --launch`, each row of `returns.csv` names its commit, machine and command). "
         "Equal *calibrated compute time* per cell, so BEAR gets far fewer gradient steps than CBEAR; score: D4RL-normalized "
-        "for the MuJoCo sets, the dataset's random/behaviour-best references otherwise. Full table with OOD rates and "
+        "for the MuJoCo sets, the dataset's random/behaviour-best references otherwise. Budgets are calibrated seconds and "
+        "the batches were calibrated at different machine loads (`benchmarks/results/calibration*.json`): across batches, "
+        "compare the gradient-steps column. Full table with OOD rates and "
         "transitivity: `benchmarks/results/returns_summary.md`.",
         "",
         "| dataset | algorithm | seeds | budget s | gradient steps | final score mean ± std | IQM [95% CI] | final return mean ± std | classifier acc. |",
