@@ -127,8 +127,9 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             c2, b2 = finals(oc, ds, "cbear"), finals(oc, ds, "bear")
             if len(c2) >= 2 and len(b2) >= 2:
                 d2, lo2, hi2 = diff_ci(c2, b2)
+                p2 = float(ttest_ind(c2, b2, equal_var=False).pvalue)
                 ours += (f". At {ob:.0f} s: CBEAR {pm(np.mean(c2), np.std(c2, ddof=1))}, BEAR {pm(np.mean(b2), np.std(b2, ddof=1))} "
-                         f"(n={len(c2)}/{len(b2)}), CBEAR − BEAR {common.fmt(d2)} [{common.fmt(lo2)}, {common.fmt(hi2)}]")
+                         f"(n={len(c2)}/{len(b2)}), CBEAR − BEAR {common.fmt(d2)} [{common.fmt(lo2)}, {common.fmt(hi2)}], Welch p = {p2:.3f}")
         caveat = f"at our budget ({budget_txt} calibrated training vs the paper's 1M steps; absolute returns not comparable)"
         if lo > 0 and pval < 0.05:
             verdict = f"direction reproduced (CBEAR > BEAR, CI excludes 0, p < 0.05) {caveat}"
