@@ -322,3 +322,18 @@ def test_set_training_mode_covers_every_module():
     assert not policy.training and not any(m.training for module in modules for m in module.modules())
     policy.set_training_mode(True)
     assert policy.training and all(m.training for module in modules for m in module.modules())
+
+
+def test_neighbor_pairing_without_any_partner_trains_on_policy_pairs():
+    # ε so small that no state has a partner: CBEAR warns and builds the policy pairs directly (no partner valuation).
+    model = make_model(CBEAR, None, pairing="neighbor", neighbor_epsilon=1e-12)
+    with pytest.warns(UserWarning, match="no state of the dataset has a neighbour"):
+        model.ensure_replay_buffer()
+    assert model.neighbor_index.coverage == 0
+    indices = th.arange(0, 16)
+    batch = model.replay_buffer.get_samples(indices)
+    th.manual_seed(0)
+    stats = model._update_classifier(batch, indices, model._td_target(batch))
+    assert stats["neighbor_pair_rate"].item() == 0.0
+    model.learn(20)
+    assert model.num_timesteps == 20

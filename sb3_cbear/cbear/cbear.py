@@ -7,6 +7,7 @@ Eq. 7 (the actor's loss) in ``CBEAR._train_step`` below.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, ClassVar, Literal
 
 import torch as th
@@ -99,6 +100,12 @@ class CBEAR(OfflineAlgorithm):
             assert self.replay_buffer is not None
             normalized = self.replay_buffer.observations.reshape(self.replay_buffer.buffer_size, -1)
             self.neighbor_index = NeighborIndex(normalized, self.neighbor_epsilon, self.max_neighbors, device=self.device)
+            if self.neighbor_index.coverage == 0:
+                warnings.warn(
+                    f"CBEAR: no state of the dataset has a neighbour within neighbor_epsilon={self.neighbor_epsilon} "
+                    "(z-scored L2, §4.2.3), so pairing='neighbor' trains on policy pairs (Appendix A.6) only",
+                    stacklevel=2,
+                )
 
     def _update_classifier(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
         """GenerateActionPairs + TrainClassifier of Algorithm 1. :return: loss, accuracy (and partner rate).
@@ -106,15 +113,17 @@ class CBEAR(OfflineAlgorithm):
         :param td_target: the critic's target r + γ(1 − d)·Q′(s′, π(s′)) of the batch rows: Eq. 4's Q1, not recomputed
         """
         partner = partner_index = None
-        if self.pairing == "neighbor":
-            assert self.neighbor_index is not None and self.replay_buffer is not None
+        if self.neighbor_index is not None and self.neighbor_index.coverage > 0:
+            assert self.replay_buffer is not None
             partner_index = self.neighbor_index.partners(indices)
             partner = self.replay_buffer.get_samples(partner_index.clamp(min=0))
+        # Without any partner in the dataset (the MuJoCo sets at ε = 0.01) every row would take the policy pair:
+        # make_pairs then builds it directly instead of valuing partners that are all thrown away.
         pairs = self.classifier_constraint.make_pairs(batch, partner, partner_index, td_target, self._td_target)
         loss, accuracy = self.classifier_constraint.update(*pairs)
         stats = {"classifier_loss": loss, "classifier_accuracy": accuracy}
-        if partner_index is not None:
-            stats["neighbor_pair_rate"] = (partner_index >= 0).float().mean()
+        if self.pairing == "neighbor":
+            stats["neighbor_pair_rate"] = (partner_index >= 0).float().mean() if partner_index is not None else loss * 0.0
         return stats
 
     def _q_term(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:

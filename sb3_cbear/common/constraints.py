@@ -185,9 +185,10 @@ class ClassifierConstraint:
         a_policy = self.actor.action(obs, deterministic=False)
         q = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a_policy])).min(0).values
         q_data, q_policy = q.chunk(2)
-        if self.pairing == "policy":
+        if self.pairing == "policy" or partner is None:
+            # partner None: "neighbor" pairing on a dataset where no state has a partner within ε (see CBEAR).
             return obs, data_actions, a_policy, q_data, q_policy
-        assert partner is not None and partner_index is not None and td_target is not None and td_target_fn is not None
+        assert partner_index is not None and td_target is not None and td_target_fn is not None
         # Eq. 4 for both transitions of the pair; the policy pair (Appendix A.6) where no partner exists.
         has_partner = partner_index >= 0
         a2 = th.where(has_partner.unsqueeze(-1), partner.actions, a_policy)
