@@ -11,6 +11,7 @@ import io
 import pathlib
 import sys
 import time
+from collections import deque
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -304,8 +305,6 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.ensure_replay_buffer()
         self.start_time = time.time_ns()
         if self.ep_info_buffer is None or reset_num_timesteps:
-            from collections import deque
-
             self.ep_info_buffer = deque(maxlen=self._stats_window_size)
             self.ep_success_buffer = deque(maxlen=self._stats_window_size)
         if reset_num_timesteps:
