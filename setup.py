@@ -15,7 +15,9 @@ setup(
     install_requires=[
         "stable-baselines3>=2.9,<3",
         "torch>=2.8",
-        "gymnasium>=1.0",
+        # the mujoco extra brings imageio, which gymnasium's MuJoCo envs import at make() time: with plain
+        # "gymnasium" + "mujoco", gym.make("HalfCheetah-v5") fails on a fresh install (ModuleNotFoundError)
+        "gymnasium[mujoco]>=1.0",
         "mujoco>=3.0",
         "numpy>=1.24",
         "scipy>=1.10",

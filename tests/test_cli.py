@@ -240,3 +240,19 @@ def test_minari_dataset_id(tmp_path, monkeypatch, capsys):
         assert cli.main(["train", "--dataset", dataset_id, "--steps", "5", "--eval-freq", "0", "--eval-episodes", "1",
                          "--out", str(out), "--no-progress-bar", "--verbose", "0"]) == 0
         assert json.loads((out / "results.json").read_text())["env"] == "Pendulum-v1"
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5"])
+def test_benchmark_envs_can_be_made(env_id):
+    """Every environment of the packaged hyperparameters builds and steps on a plain install.
+
+    Guards the dependency list: gymnasium's MuJoCo envs import imageio at ``make`` time, which only
+    ``gymnasium[mujoco]`` pulls in; without it evaluation on the MuJoCo datasets fails after training.
+    """
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs)
+    env.close()

@@ -34,7 +34,10 @@ VENV_DIR = BENCH_DIR / ".peer-venv"
 MARKER = VENV_DIR / ".ready"
 TORCH_PIN = "torch==2.13.0"
 D3RLPY_PIN = "d3rlpy==2.8.1"
-REQUIREMENTS = [TORCH_PIN, D3RLPY_PIN]
+# MuJoCo for the returns runner's evaluations (d3rlpy_returns.py): d3rlpy pins gymnasium==1.0.0 and does not
+# pull its mujoco extra; imageio is what gymnasium's MuJoCo envs import at make() time.
+MUJOCO_REQUIREMENTS = ["mujoco>=3.0", "imageio>=2.14.1"]
+REQUIREMENTS = [TORCH_PIN, D3RLPY_PIN, *MUJOCO_REQUIREMENTS]
 # CPU-only wheel index, used only as a fallback when the plain install fails
 # (on this machine torch 2.13.0+cpu comes from a local wheel via pip's config).
 CPU_INDEX = "https://download.pytorch.org/whl/cpu"
