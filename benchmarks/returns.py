@@ -32,6 +32,9 @@ Commands::
     python benchmarks/returns.py --launch                # calibrate, core matrix, then the lambda sweep
     python benchmarks/returns.py --launch --budget-seconds 100 --deadline 07:30
     python benchmarks/returns.py --aggregate             # summary CSV/MD and learning-curve PNGs
+    python benchmarks/returns.py --launch --algos d3rlpy-cql d3rlpy-iql d3rlpy-td3bc --no-calibrate
+                                                         # d3rlpy peers (peer venv, benchmarks/peers/), budgets
+                                                         # anchored to the existing calibration.json
 """
 
 from __future__ import annotations
@@ -58,6 +61,10 @@ if not os.path.isdir(DATASET_DIR):
 DATASETS = ["pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"]
 MUJOCO = {"halfcheetah", "hopper", "walker2d"}
 ALGOS = ["cbear", "bear", "hybrid"]
+# d3rlpy 2.8.1 peers (optional; benchmarks/peers/d3rlpy_returns.py in the peer venv): returns.py name -> runner --algo,
+# and the label of the same algorithm in speed.py's PeerWorker, which calibration times
+PEERS = {"d3rlpy-cql": "cql", "d3rlpy-iql": "iql", "d3rlpy-td3bc": "td3bc"}
+PEER_SPEED_LABEL = {"d3rlpy-cql": "d3rlpy CQL", "d3rlpy-iql": "d3rlpy IQL", "d3rlpy-td3bc": "d3rlpy TD3+BC"}
 CORE_SEEDS = [42, 123, 456]
 SWEEP = {"datasets": ["halfcheetah", "hopper", "walker2d"], "lambdas": [0.0, 0.5], "seeds": [42, 123]}
 ISSUE_STEPS = {"mujoco": 50_000, "classic": 20_000}  # issue #4's suggested step budgets (CPU-hours estimate)
@@ -67,6 +74,8 @@ N_TRIPLETS = 1000
 DEFAULT_BUDGET = 150.0
 RESULTS_CSV = os.path.join(common.RESULTS_DIR, "returns.csv")
 CALIBRATION_JSON = os.path.join(common.RESULTS_DIR, "calibration.json")
+PEER_CALIBRATION_JSON = os.path.join(common.RESULTS_DIR, "calibration_peers.json")
+PEER_RUNNER = os.path.join("benchmarks", "peers", "d3rlpy_returns.py")  # relative to the repo / the snapshot
 
 COLUMNS = [
     "dataset", "env_id", "algo", "variant", "seed", "budget_s", "ms_per_step", "steps", "warmup_steps",
@@ -208,6 +217,82 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
     return result
 
 
+def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, out: str, base_calibration: str,
+                    block_seconds: float = 0.3) -> dict[str, Any] | None:
+    """Calibrated ms per step of the d3rlpy peers, anchored to our CBEAR's entry in ``base_calibration``.
+
+    Our cells' budgets come from ``calibration.json``, measured at one moment's machine load. To give a peer cell the
+    same calibrated time, the peer is timed *beside our CBEAR* now (per dataset: the CBEAR model in this process, each
+    peer in a persistent worker of the peer venv, ``speed.PeerWorker``; one block of each per round, order rotated),
+    and its ms/step is ``median over rounds(peer block / CBEAR block) x calibration.json's CBEAR ms/step``: a
+    load-robust ratio times the anchor every other cell used. The peer timed is speed.py's matched build (hidden
+    [256, 256], batch 256, no scalers); the scalers of the returns runner add O(batch x obs) work per step.
+    Returns None, after printing why, when the peer venv cannot be made.
+    """
+    import numpy as np
+    import torch as th
+
+    import speed
+    from peers.make_venv import ensure_peer_venv
+
+    if not ensure_peer_venv(quiet=True):
+        print("[peers] no peer venv: peer cells cannot run", file=sys.stderr)
+        return None
+    with open(base_calibration, encoding="utf-8") as f:
+        base = json.load(f)
+    th.set_num_threads(1)
+    ratios: dict[str, float] = {}
+    blocks_out: dict[str, list[float]] = {}
+    rounds_done: dict[str, int] = {}
+    for ds in datasets:
+        model, data, *_ = build_model("cbear", ds, seed=0, steps=10_000)
+        model.ensure_replay_buffer()
+        obs_dim, act_dim = int(data.observations.shape[1]), int(data.actions.shape[1])
+        workers = {p: speed.PeerWorker(PEER_SPEED_LABEL[p], obs_dim, act_dim, model.batch_size) for p in peers}
+        try:
+            for w in workers.values():
+                w.wait_ready()
+            ours = lambda n: speed.time_steps(model, n, model.batch_size)  # noqa: E731
+            runners = {"cbear": ours, **{p: w.steps for p, w in workers.items()}}
+            for fn in runners.values():
+                fn(5)  # warm-up, untimed
+            keys = list(runners)
+            blocks: dict[str, list[float]] = {k: [] for k in keys}
+            size = {k: 3 for k in keys}
+            t0, n_rounds = time.time(), 0
+            while time.time() - t0 < seconds_each * len(keys) or n_rounds < 5:
+                shift = n_rounds % len(keys)
+                for k in keys[shift:] + keys[:shift]:
+                    blocks[k].append(float(runners[k](size[k])))
+                    size[k] = int(min(200, max(2, round(block_seconds * 1000.0 / float(np.median(blocks[k]))))))
+                n_rounds += 1
+        finally:
+            for w in workers.values():
+                w.close()
+        for p in peers:
+            ratios[f"{p}/{ds}"] = float(np.median(np.array(blocks[p]) / np.array(blocks["cbear"])))
+            blocks_out[f"{p}/{ds}"] = [round(x, 3) for x in blocks[p]]
+        blocks_out[f"cbear/{ds}"] = [round(x, 3) for x in blocks["cbear"]]
+        rounds_done[ds] = n_rounds
+        print(f"[peers] {ds}: " + ", ".join(f"{p} {ratios[f'{p}/{ds}']:.2f}x CBEAR" for p in peers), flush=True)
+    commit, dirty = common.git_commit()
+    result = {
+        "date": common.utc_now(), "machine": common.machine(), "git_commit": commit, "git_dirty": dirty,
+        "torch_threads": th.get_num_threads(), "seconds_each": seconds_each, "rounds": rounds_done,
+        "load_average": os.getloadavg(), "anchor": os.path.relpath(base_calibration, common.REPO_ROOT),
+        "anchor_date": base.get("date", ""),
+        "note": "peer ms/step = median over interleaved rounds of (peer block ms / our CBEAR block ms), same dataset "
+                "shapes and batch, times the anchor calibration's CBEAR ms/step",
+        "paired_ratio_to_cbear": ratios,
+        "ms_per_step": {k: r * float(base["ms_per_step"][f"cbear/{k.split('/')[1]}"]) for k, r in ratios.items()},
+        "blocks_ms": blocks_out,
+    }
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w", encoding="utf-8") as f:
+        json.dump(result, f, indent=2)
+    return result
+
+
 # ------------------------------------------------------------------------------------------------------
 # One cell (worker process)
 # ------------------------------------------------------------------------------------------------------
@@ -304,6 +389,70 @@ def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     return out_rows
 
 
+def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """One d3rlpy peer cell: the peer venv trains and evaluates (peers/d3rlpy_returns.py); scores and OOD rates here.
+
+    The OOD probe is our own: an ``OODRateCallback`` set up on a (never trained) CBEAR model of the same dataset
+    gives the 512 probe rows and their k = 10 z-scored-state neighbourhoods; the runner reports its deterministic
+    actions at those rows' raw states, in [-1, 1] units, and :func:`ood_rate` compares them with the same
+    neighbourhood actions as for our algorithms.
+    """
+    import numpy as np
+
+    from sb3_cbear.common.callbacks import OODRateCallback, ood_rate
+    from sb3_cbear.common.evaluation import normalized_score
+    from peers.make_venv import peer_python
+
+    t_start = time.time()
+    ds, algo, variant, seed = spec["dataset"], spec["algo"], spec["variant"], int(spec["seed"])
+    steps, ms = int(spec["steps"]), float(spec["ms_per_step"])
+    probe_model, data, env_id, _, _ = build_model("cbear", ds, seed=0, steps=10)
+    probe_model.ensure_replay_buffer()
+    ood = OODRateCallback(probe_size=OOD_PROBE, eval_freq=10**12, threshold=0.1, n_neighbors=10, seed=0)
+    ood.init_callback(probe_model)
+    ood.on_training_start({}, {})
+    runner = os.path.join(spec.get("snapshot_dir") or common.REPO_ROOT, PEER_RUNNER)
+    with tempfile.TemporaryDirectory() as tmp:
+        probe_path = os.path.join(tmp, "probe_obs.npy")
+        np.save(probe_path, np.asarray(data.observations)[ood.probe_indices])
+        cmd = [str(peer_python()), runner, "--algo", PEERS[algo], "--dataset", dataset_path(ds), "--env-id", env_id,
+               "--seed", str(seed), "--steps", str(steps), "--segments", str(N_SEGMENTS),
+               "--n-eval-episodes", str(spec["n_eval_episodes"]), "--threads", "1", "--probe-obs", probe_path]
+        print("+ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    if proc.returncode != 0:
+        raise RuntimeError(f"peer runner failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.strip().startswith("{")]
+    evals = [x for x in lines if "eval_index" in x]
+    info = next((x for x in lines if x.get("done")), {})
+    if len(evals) != N_SEGMENTS + 1 or not info:
+        raise RuntimeError(f"peer runner printed {len(evals)} evaluations (expected {N_SEGMENTS + 1}):\n{proc.stdout[-2000:]}")
+    rows = []
+    for e in evals:
+        score = normalized_score(float(e["mean_return"]), env_id, data)
+        rate = ood_rate(np.asarray(e["probe_actions"], dtype=np.float32), ood.neighbour_actions, ood.threshold)
+        rows.append({
+            "eval_index": e["eval_index"], "step": e["step"], "calib_time_s": e["step"] * ms / 1000.0,
+            "train_wall_s": e["train_wall_s"], "wall_s": time.time() - t_start if e is evals[-1] else e["wall_s"],
+            "mean_return": e["mean_return"], "std_return": e["std_return"],
+            "normalized_score": "" if score is None else float(score), "clf_acc_train": "", "clf_acc_probe": "",
+            "ood_rate": rate, "transitivity": "", "final": int(e["eval_index"] == N_SEGMENTS),
+        })
+        print(f"[{ds}/{algo}/{variant}/{seed}] step {e['step']}: return {e['mean_return']:.1f} ood {rate:.3f}", flush=True)
+    commit, dirty = common.git_commit()
+    common_fields = {
+        "dataset": ds, "env_id": env_id, "algo": algo, "variant": variant, "seed": seed, "budget_s": spec["budget_s"],
+        "ms_per_step": ms, "steps": steps, "warmup_steps": "", "quality_weight": "",
+        "n_eval_episodes": spec["n_eval_episodes"], "torch_threads": info.get("torch_threads", ""),
+        "snapshot_commit": spec.get("snapshot_commit", ""), "git_commit": commit, "git_dirty": int(dirty),
+        "machine": common.machine(), "date": common.utc_now(), "command": spec.get("command", ""),
+        "run_id": spec.get("run_id", ""),
+    }
+    out_rows = [{**common_fields, **r} for r in rows]
+    append_rows(spec["out_csv"], out_rows)
+    return out_rows
+
+
 def append_rows(path: str, rows: list[dict[str, Any]]) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path + ".lock", "w") as lock:
@@ -331,9 +480,10 @@ def make_snapshot(rev: str = "HEAD") -> tuple[str, str]:
     commit = subprocess.run(["git", "rev-parse", "--short", rev], cwd=common.REPO_ROOT, capture_output=True, text=True,
                             check=True).stdout.strip()
     snap = os.path.join(tempfile.gettempdir(), f"returns-snapshot-{commit}")
-    if not os.path.isdir(os.path.join(snap, "sb3_cbear")):
+    if not (os.path.isdir(os.path.join(snap, "sb3_cbear")) and os.path.isfile(os.path.join(snap, PEER_RUNNER))):
         os.makedirs(snap, exist_ok=True)
-        archive = subprocess.run(["git", "archive", commit, "sb3_cbear"], cwd=common.REPO_ROOT, capture_output=True, check=True)
+        archive = subprocess.run(["git", "archive", commit, "sb3_cbear", "benchmarks/peers"], cwd=common.REPO_ROOT,
+                                 capture_output=True, check=True)
         subprocess.run(["tar", "-x", "-C", snap], input=archive.stdout, check=True)
     return commit, snap
 
@@ -347,12 +497,12 @@ def worker_env(snap: str) -> dict[str, str]:
     return env
 
 
-def matrix(core: bool = True, sweep: bool = True) -> list[tuple[str, str, str, int]]:
+def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None) -> list[tuple[str, str, str, int]]:
     cells = []
     if core:
         for seed in CORE_SEEDS:  # seeds outermost: every (dataset, algo) gets a first seed early
             for ds in DATASETS:
-                for algo in ALGOS:
+                for algo in (algos or ALGOS):
                     cells.append((ds, algo, "default", seed))
     if sweep:
         for seed in SWEEP["seeds"]:
@@ -367,18 +517,33 @@ def launch(args: argparse.Namespace) -> None:
     env = worker_env(snap)
     print(f"{common.utc_now()} snapshot of sb3_cbear at {commit}: {snap}", flush=True)
     cal_path = args.calibration
-    if not args.no_calibrate or not os.path.isfile(cal_path):
+    ours = [a for a in args.algos if a in ALGOS]
+    # peers are anchored to our CBEAR's calibrated ms/step, so CBEAR is calibrated whenever ours are
+    if not os.path.isfile(cal_path) or (ours and not args.no_calibrate):
         cmd = [sys.executable, os.path.abspath(__file__), "--calibrate", "--calib-seconds", str(args.calib_seconds),
-               "--calibration", cal_path, "--datasets", *args.datasets, "--algos", *args.algos]
+               "--calibration", cal_path, "--datasets", *args.datasets,
+               "--algos", *(ours if "cbear" in ours else ["cbear", *ours])]
         print(f"{common.utc_now()} calibrating: {' '.join(cmd)}", flush=True)
         subprocess.run(cmd, env=env, check=True)
     with open(cal_path, encoding="utf-8") as f:
         cal = json.load(f)
-    ms = cal["ms_per_step"]
+    ms = dict(cal["ms_per_step"])
+    peers = [a for a in args.algos if a in PEERS]
+    if peers:
+        peer_path = args.peer_calibration
+        if not args.no_calibrate or not os.path.isfile(peer_path):
+            cmd = [sys.executable, os.path.abspath(__file__), "--calibrate-peers", "--calib-seconds", str(args.calib_seconds),
+                   "--calibration", cal_path, "--peer-calibration", peer_path, "--datasets", *args.datasets,
+                   "--algos", *peers]
+            print(f"{common.utc_now()} calibrating peers: {' '.join(cmd)}", flush=True)
+            subprocess.run(cmd, env=env, check=True)
+        with open(peer_path, encoding="utf-8") as f:
+            ms.update(json.load(f)["ms_per_step"])
     for k, v in sorted(ms.items()):
         print(f"  {k:32s} {v:8.2f} ms/step", flush=True)
-    cells = [c for c in matrix(core=not args.sweep_only, sweep=not args.core_only)
-             if c[0] in args.datasets and (c[1] in args.algos)]
+    cells = [c for c in matrix(core=not args.sweep_only, sweep=not args.core_only and "cbear" in args.algos,
+                               algos=[a for a in [*ALGOS, *PEERS] if a in args.algos])
+             if c[0] in args.datasets]
     done = finished_keys(args.out_csv)
     budget = float(args.budget_seconds)
     todo = [c for c in cells if (c[0], c[1], c[2], c[3], round(budget, 3)) not in done]
@@ -418,7 +583,7 @@ def launch(args: argparse.Namespace) -> None:
                 "dataset": ds, "algo": algo, "variant": variant, "seed": seed, "budget_s": budget,
                 "ms_per_step": ms[key], "steps": max(N_SEGMENTS, int(round(budget * 1000.0 / ms[key] / N_SEGMENTS)) * N_SEGMENTS),
                 "n_eval_episodes": args.mujoco_episodes if ds in MUJOCO else args.classic_episodes,
-                "snapshot_commit": commit, "command": command, "run_id": run_id, "out_csv": args.out_csv,
+                "snapshot_commit": commit, "snapshot_dir": snap, "command": command, "run_id": run_id, "out_csv": args.out_csv,
             }
             log = open(os.path.join(logdir, f"{ds}-{algo}-{variant}-{seed}.log"), "w")
             p = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--cell", json.dumps(spec)],
@@ -542,6 +707,8 @@ def cpu_hours_estimate(cal_path: str) -> list[str]:
     per = []
     for key, ms in sorted(cal["ms_per_step"].items()):
         algo, ds = key.split("/")
+        if algo not in ALGOS:
+            continue
         n = ISSUE_STEPS["mujoco" if ds in MUJOCO else "classic"]
         seeds = len(CORE_SEEDS)
         h = seeds * n * ms / 1000.0 / 3600.0
@@ -586,7 +753,15 @@ def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str)
             f"{f(s['auc_return_mean'])} | {f(s['clf_acc_train_final'], 3)} | "
             f"{f(s['ood_early'], 2)} / {f(s['ood_mid'], 2)} / {f(s['ood_late'], 2)} | {f(s['transitivity_mean'], 4)} |")
     lines.append("")
-    lines.append("Peers (d3rlpy CQL / IQL / TD3+BC): no rows; `benchmarks/peers/` has a speed runner only, no returns runner.")
+    peer_cells = [k for k in cells if k[1] in PEERS]
+    if peer_cells:
+        lines.append(f"Peers (d3rlpy 2.8.1 CQL / IQL / TD3+BC, `benchmarks/peers/d3rlpy_returns.py` in the peer venv): "
+                     f"{len(peer_cells)} cells; their calibrated ms/step is their median paired ratio to our CBEAR, "
+                     "timed side by side, times calibration.json's CBEAR ms/step (`benchmarks/results/calibration_peers.json`); "
+                     "hyperparameters of d3rlpy's reproduction scripts with hidden [256, 256]; no classifier columns.")
+    else:
+        lines.append("Peers (d3rlpy CQL / IQL / TD3+BC): no rows yet (`python benchmarks/returns.py --launch --algos "
+                     "d3rlpy-cql d3rlpy-iql d3rlpy-td3bc --no-calibrate`).")
     lines.append("")
     lines.append(f"{len(cells)} finished cells. Learning curves: `benchmarks/results/returns_<dataset>.png`.")
     with open(path, "w", encoding="utf-8") as fh:
@@ -636,6 +811,7 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--calibrate", action="store_true")
     mode.add_argument("--launch", action="store_true")
     mode.add_argument("--aggregate", action="store_true")
+    mode.add_argument("--calibrate-peers", action="store_true", help="only the peers' calibration (see calibrate_peers)")
     mode.add_argument("--cell", help=argparse.SUPPRESS)
     p.add_argument("--budget-seconds", type=float, default=DEFAULT_BUDGET, help="calibrated training seconds per cell")
     p.add_argument("--calib-seconds", type=float, default=8.0, help="timing seconds per model (interleaved)")
@@ -643,7 +819,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-calibrate", action="store_true", help="reuse --calibration (made with the same --commit)")
     p.add_argument("--commit", default="HEAD", help="git revision of sb3_cbear to snapshot and run (default HEAD)")
     p.add_argument("--datasets", nargs="+", default=DATASETS)
-    p.add_argument("--algos", nargs="+", default=ALGOS)
+    p.add_argument("--algos", nargs="+", default=ALGOS, choices=[*ALGOS, *PEERS],
+                   help="ours and, when the peer venv can be made, d3rlpy's: " + " ".join(PEERS))
+    p.add_argument("--peer-calibration", default=PEER_CALIBRATION_JSON)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--mujoco-episodes", type=int, default=5)
     p.add_argument("--classic-episodes", type=int, default=10)
@@ -658,7 +836,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-aggregate", action="store_true")
     args = p.parse_args(argv)
     if args.cell:
-        run_cell(json.loads(args.cell))
+        spec = json.loads(args.cell)
+        (run_peer_cell if spec["algo"] in PEERS else run_cell)(spec)
+        return 0
+    if args.calibrate_peers:
+        res = calibrate_peers(args.datasets, [a for a in args.algos if a in PEERS], args.calib_seconds,
+                              args.peer_calibration, args.calibration)
+        if res is None:
+            return 1
+        print(json.dumps(res["ms_per_step"], indent=1))
         return 0
     if args.calibrate:
         res = calibrate(args.datasets, args.algos, args.calib_seconds, args.calibration)
