@@ -68,6 +68,19 @@ def finals(cells: dict, ds: str, algo: str, variant: str = "default", seeds: set
     return [x for x in out if np.isfinite(x)]
 
 
+PAPER_TABLE_A2_DATASETS = ("halfcheetah", "hopper", "walker2d")
+
+
+def aucs(cells: dict, ds: str, algo: str, variant: str = "default") -> list[float]:
+    """Per-seed AUC of return over calibrated time (common.normalized_auc: the time-averaged return)."""
+    out = []
+    for k, rows in cells.items():
+        if k[0] == ds and k[1] == algo and k[2] == variant:
+            out.append(common.normalized_auc([common.to_float(r["calib_time_s"]) for r in rows],
+                                             [common.to_float(r["mean_return"]) for r in rows], float(k[4])))
+    return [x for x in out if np.isfinite(x)]
+
+
 def load_json(name: str) -> Any:
     path = os.path.join(RES, name)
     if not os.path.isfile(path):
@@ -328,12 +341,43 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         "normalized score at the end, seeds 42/123 (λ=1.0 = the core CBEAR cells): " + "; ".join(lam_rows), cmd, v)
 
     # ---- peers ----------------------------------------------------------------------------------------------
-    add("vs CQL / IQL / TD3+BC: CBEAR highest AUC@30m (§5.6, App. B.2 Table A2)",
-        "AUC@30m HalfCheetah 268.87 vs CQL −494.66, IQL 110.24, TD3BC −77.21; Hopper 56.39 vs 17.55/5.18/20.57; "
-        "Walker2d 95.33 vs 15.58/37.56/22.20",
-        "no peer rows in returns.csv: benchmarks/peers/ has a speed runner (d3rlpy_step.py) but no returns runner",
-        "pending: a d3rlpy returns runner in benchmarks/peers/, then python benchmarks/returns.py --launch",
-        "not testable here (no peer training runner; not run)")
+    claim = "vs CQL / IQL / TD3+BC: CBEAR highest AUC@30m (§5.6, App. B.2 Table A2)"
+    paper = ("AUC@30m HalfCheetah 268.87 vs CQL −494.66, IQL 110.24, TD3BC −77.21; Hopper 56.39 vs 17.55/5.18/20.57; "
+             "Walker2d 95.33 vs 15.58/37.56/22.20")
+    peer_parts, wins, losses, n_compared = [], 0, 0, 0
+    for ds in PAPER_TABLE_A2_DATASETS:
+        c = aucs(cells, ds, "cbear")
+        peers = {p: aucs(cells, ds, p) for p in R.PEERS}
+        peers = {p: v for p, v in peers.items() if len(v) >= 2}
+        if len(c) < 2 or not peers:
+            continue
+        n_compared += 1
+        part = f"{ds}: CBEAR {pm(np.mean(c), np.std(c, ddof=1))}"
+        beats_all = True
+        for p, v in peers.items():
+            d, lo, hi = diff_ci(c, v)
+            part += f", {p.replace('d3rlpy-', '')} {pm(np.mean(v), np.std(v, ddof=1))} (CBEAR − it {common.fmt(d)} [{common.fmt(lo)}, {common.fmt(hi)}])"
+            beats_all &= lo > 0
+            losses += hi < 0
+        wins += beats_all
+        peer_parts.append(part)
+    if n_compared == 0:
+        add(claim, paper, "no peer cells at this budget (d3rlpy runs in the peer venv: benchmarks/peers/)",
+            "pending: python benchmarks/returns.py --launch --algos d3rlpy-cql d3rlpy-iql d3rlpy-td3bc --no-calibrate",
+            "pending")
+    else:
+        ours = (f"AUC = time-averaged return over the {budget_txt} calibrated budget (6 evaluations), mean ± std over seeds, "
+                "CBEAR − peer with a 95% bootstrap CI; d3rlpy 2.8.1 with its reproduction-script hyperparameters, hidden "
+                "[256, 256], its budget in steps from its paired speed ratio to our CBEAR: " + "; ".join(peer_parts))
+        if wins == n_compared == len(PAPER_TABLE_A2_DATASETS):
+            verdict = "reproduced at our budget: CBEAR's AUC above every peer's on all three datasets (CIs exclude 0)"
+        elif losses:
+            verdict = (f"not reproduced: a peer's AUC is above CBEAR's with the CI excluding 0 in {losses} comparison(s); "
+                       f"CBEAR above all peers on {wins} of {n_compared} datasets")
+        else:
+            verdict = (f"not reproduced: CBEAR above all peers (CI excluding 0) on {wins} of {n_compared} datasets, "
+                       "the rest within the CIs")
+        add(claim, paper, ours, cmd_ret, verdict)
 
     # ---- extra context --------------------------------------------------------------------------------------
     dl = load_json("data_layer.json")

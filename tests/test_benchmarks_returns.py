@@ -83,3 +83,65 @@ def test_resume_and_aggregate(tmp_path):
     assert by["cbear"]["transitivity_mean"] == pytest.approx(1.0)
     for name in ("returns_summary.csv", "returns_summary.md", "returns_pendulum.png"):
         assert os.path.getsize(tmp_path / name) > 0
+
+
+def test_matrix_with_peers():
+    cells = returns.matrix(core=True, sweep=False, algos=list(returns.PEERS))
+    assert len(cells) == 45 and {c[1] for c in cells} == set(returns.PEERS)
+    assert set(returns.PEER_SPEED_LABEL) == set(returns.PEERS)
+
+
+def test_peer_runner_names_file_and_key_of_bad_hdf5(tmp_path):
+    h5py = pytest.importorskip("h5py")
+    peer_runner = _load_file("peer_runner", os.path.join(BENCH, "peers", "d3rlpy_returns.py"))
+    path = tmp_path / "bad.hdf5"
+    with h5py.File(path, "w") as f:
+        for key in ("observations", "actions", "terminals", "timeouts"):
+            f[key] = np.zeros((4, 2), np.float32)
+    with pytest.raises(SystemExit, match=r"bad\.hdf5.*rewards"):
+        peer_runner.read_hdf5(str(path))
+    with h5py.File(path, "a") as f:
+        f["rewards"] = np.zeros(3, np.float32)
+    with pytest.raises(SystemExit, match=r"bad\.hdf5.*'rewards' has 3 rows, expected 4"):
+        peer_runner.read_hdf5(str(path))
+
+
+def _load_file(name: str, path: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("peer_return, verdict", [(50.0, "reproduced at our budget"), (900.0, "not reproduced: a peer")])
+def test_claims_peer_row(tmp_path, monkeypatch, peer_return, verdict):
+    claims = _load("claims")
+    csv_path = str(tmp_path / "returns.csv")
+    for ds in claims.PAPER_TABLE_A2_DATASETS:
+        for seed, jitter in ((42, 0.0), (123, 5.0), (456, -5.0)):
+            returns.append_rows(csv_path, _rows(ds, "cbear", seed, 500.0 + jitter))
+            for peer in returns.PEERS:
+                returns.append_rows(csv_path, _rows(ds, peer, seed, peer_return + jitter))
+    monkeypatch.setattr(claims, "RES", str(tmp_path))
+    rows, _ = claims.build_rows()
+    row = next(r for r in rows if r["claim"].startswith("vs CQL"))
+    assert row["verdict"].startswith(verdict)
+    assert "halfcheetah: CBEAR" in row["ours"] and "td3bc" in row["ours"]
+
+
+@pytest.mark.slow
+def test_peer_cell_end_to_end(tmp_path):
+    """A real d3rlpy TD3+BC cell through returns.py (needs the peer venv: python benchmarks/peers/make_venv.py)."""
+    sys.path.insert(0, BENCH)
+    from peers.make_venv import is_ready
+
+    if not is_ready():
+        pytest.skip("no peer venv (python benchmarks/peers/make_venv.py)")
+    spec = {"dataset": "pendulum", "algo": "d3rlpy-td3bc", "variant": "default", "seed": 0, "budget_s": 1.0,
+            "ms_per_step": 10.0, "steps": 10, "n_eval_episodes": 1, "out_csv": str(tmp_path / "r.csv")}
+    if not os.path.isfile(returns.dataset_path("pendulum")):
+        pytest.skip("no ../shared/datasets/pendulum-medium.hdf5")
+    rows = returns.run_peer_cell(spec)
+    assert [r["eval_index"] for r in rows] == list(range(returns.N_SEGMENTS + 1))
+    assert all(0.0 <= r["ood_rate"] <= 1.0 for r in rows) and rows[-1]["final"] == 1
+    assert returns.finished_keys(spec["out_csv"]) == {("pendulum", "d3rlpy-td3bc", "default", 0, 1.0)}
