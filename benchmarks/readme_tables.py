@@ -49,20 +49,22 @@ def returns_block() -> str:
     lines = [
         "Generated from `benchmarks/results/returns_summary.csv` (`python benchmarks/returns.py --aggregate`; cells run by "
         "`python benchmarks/returns.py --launch`, each row of `returns.csv` names its commit, machine and command). "
-        "Equal *calibrated compute time* per cell, so BEAR gets far fewer gradient steps than CBEAR; score: D4RL-normalized "
+        "Equal *calibrated compute time* per cell, so BEAR gets far fewer gradient steps than CBEAR (d3rlpy's CQL / IQL / "
+        "TD3+BC rows: peer cells, `benchmarks/peers/d3rlpy_returns.py`); AUC: the return averaged over the calibrated "
+        "training time (the paper's AUC@time, Table A2); score: D4RL-normalized "
         "for the MuJoCo sets, the dataset's random/behaviour-best references otherwise. Budgets are calibrated seconds and "
         "the batches were calibrated at different machine loads (`benchmarks/results/calibration*.json`): across batches, "
         "compare the gradient-steps column. Full table with OOD rates and "
         "transitivity: `benchmarks/results/returns_summary.md`.",
         "",
-        "| dataset | algorithm | seeds | budget s | gradient steps | final score mean ± std | IQM [95% CI] | final return mean ± std | classifier acc. |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| dataset | algorithm | seeds | budget s | gradient steps | final score mean ± std | IQM [95% CI] | final return mean ± std | AUC (time-avg. return) | classifier acc. |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['dataset']} | {r['label']} | {r['n_seeds']} | {_num(r['budget_s'], 0)} | {_num(r['steps_mean'], 0)} | "
             f"{_num(r['score_mean'])} ± {_num(r['score_std'])} | {_num(r['iqm'])} [{_num(r['iqm_ci_lo'])}, {_num(r['iqm_ci_hi'])}] | "
-            f"{_num(r['return_mean'])} ± {_num(r['return_std'])} | {_num(r.get('clf_acc_train_final'), 3)} |"
+            f"{_num(r['return_mean'])} ± {_num(r['return_std'])} | {_num(r.get('auc_return_mean'))} | {_num(r.get('clf_acc_train_final'), 3)} |"
         )
     return "\n".join(lines)
 
