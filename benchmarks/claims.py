@@ -330,15 +330,15 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     else:
         matches, contra = lam_status.count("match"), lam_status.count("contradicted")
         if matches == len(lam_status):
-            v = "reproduced (best λ matches on all 3; 2 seeds)"
+            v = f"reproduced (best λ matches on all 3; {len(sw_seeds)} seeds)"
         elif contra:
             v = f"not reproduced: another λ is significantly better on {contra}/3 datasets (best λ matches on {matches}/3)"
         else:
-            v = f"inconclusive: best λ matches on {matches}/3, the other differences are within seed noise (2 seeds)"
+            v = f"inconclusive: best λ matches on {matches}/3, the other differences are within seed noise ({len(sw_seeds)} seeds)"
         cmd = cmd_ret
     add("λ sweep: best λ = 0.0 HalfCheetah, 1.0 Hopper and Walker2d (App. B.5 Table A3)",
         f"final score λ=0/0.5/1: {paper_txt}. (Table A3's Hopper λ=1.0 row repeats HalfCheetah's −3.37 yet is called best.)",
-        "normalized score at the end, seeds 42/123 (λ=1.0 = the core CBEAR cells): " + "; ".join(lam_rows), cmd, v)
+        f"normalized score at the end, seeds {'/'.join(str(x) for x in sorted(sw_seeds))} (λ=1.0 = the core CBEAR cells): " + "; ".join(lam_rows), cmd, v)
 
     # ---- peers ----------------------------------------------------------------------------------------------
     claim = "vs CQL / IQL / TD3+BC: CBEAR highest AUC@30m (§5.6, App. B.2 Table A2)"

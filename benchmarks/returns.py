@@ -66,7 +66,7 @@ ALGOS = ["cbear", "bear", "hybrid"]
 PEERS = {"d3rlpy-cql": "cql", "d3rlpy-iql": "iql", "d3rlpy-td3bc": "td3bc"}
 PEER_SPEED_LABEL = {"d3rlpy-cql": "d3rlpy CQL", "d3rlpy-iql": "d3rlpy IQL", "d3rlpy-td3bc": "d3rlpy TD3+BC"}
 CORE_SEEDS = [42, 123, 456]
-SWEEP = {"datasets": ["halfcheetah", "hopper", "walker2d"], "lambdas": [0.0, 0.5], "seeds": [42, 123]}
+SWEEP = {"datasets": ["halfcheetah", "hopper", "walker2d"], "lambdas": [0.0, 0.5], "seeds": [42, 123, 456]}
 ISSUE_STEPS = {"mujoco": 50_000, "classic": 20_000}  # issue #4's suggested step budgets (CPU-hours estimate)
 N_SEGMENTS = 5
 OOD_PROBE = 512
@@ -717,7 +717,7 @@ def cpu_hours_estimate(cal_path: str) -> list[str]:
         total += h
         per.append(f"{key}: {ms:.1f} ms/step")
     return [f"Full matrix at issue #4's budgets (50K steps MuJoCo, 20K classic control; 3 seeds x 5 datasets x 3 algorithms "
-            f"+ the lambda sweep 2 lambdas x 3 datasets x 2 seeds) at the calibrated ms/step: **{total:.1f} CPU hours** of "
+            f"+ the lambda sweep {len(SWEEP['lambdas'])} lambdas x {len(SWEEP['datasets'])} datasets x {len(SWEEP['seeds'])} seeds) at the calibrated ms/step: **{total:.1f} CPU hours** of "
             f"training (one thread per cell, evaluation excluded); calibration {cal['date']} on {cal['machine']}, "
             f"load average then {', '.join(f'{x:.1f}' for x in cal.get('load_average', []))}.",
             "Calibrated ms/step: " + "; ".join(per) + "."]

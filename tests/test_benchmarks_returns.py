@@ -31,11 +31,11 @@ common = _load("common")
 def test_matrix_priority_order():
     cells = returns.matrix()
     core, sweep = cells[:45], cells[45:]
-    assert len(core) == 45 and len(sweep) == 12
+    assert len(core) == 45 and len(sweep) == 18
     assert {c[2] for c in core} == {"default"}
     assert {c[0] for c in core} == set(returns.DATASETS) and {c[1] for c in core} == set(returns.ALGOS)
     assert {c[3] for c in core} == {42, 123, 456}
-    assert all(c[1] == "cbear" and c[2] in ("lambda=0.0", "lambda=0.5") and c[3] in (42, 123) for c in sweep)
+    assert all(c[1] == "cbear" and c[2] in ("lambda=0.0", "lambda=0.5") and c[3] in (42, 123, 456) for c in sweep)
     assert returns.variant_kwargs("cbear", "lambda=0.5") == {"quality_weight": 0.5}
 
 

@@ -37,6 +37,9 @@ import os
 import sys
 import time
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from d3rlpy_step import settings_of  # noqa: E402  (stdlib-only module: the same settings record as the speed rows)
+
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -125,18 +128,6 @@ def make_algo(a, low, high, steps: int):
             observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(),
         )
     return cfg, cfg.create(device="cpu:0")
-
-
-def settings_of(cfg) -> dict:
-    out = {}
-    for k, v in vars(cfg).items():
-        if isinstance(v, (int, float, str, bool)) or v is None:
-            out[k] = v
-        elif hasattr(v, "hidden_units"):
-            out[k] = list(v.hidden_units)
-        elif v is not None and hasattr(v, "get_type"):
-            out[k] = v.get_type()
-    return out
 
 
 def evaluate(algo, env, n_episodes: int, seed: int | None):

@@ -160,6 +160,8 @@ def settings_of(cfg) -> dict:
             out[k] = v
         elif hasattr(v, "hidden_units"):
             out[k] = list(v.hidden_units)
+        elif v is not None and hasattr(v, "get_type"):  # scalers, optimizer factories
+            out[k] = v.get_type()
     return out
 
 
