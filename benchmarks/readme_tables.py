@@ -42,6 +42,14 @@ def _num(value: str | None, digits: int = 1) -> str:
     return "—" if math.isnan(x) else f"{x:.{digits}f}"
 
 
+def _full_matrix_estimate() -> list[str]:
+    """The CPU hours of the full matrix at issue #4's step budgets, as returns_summary.md states them."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import returns
+
+    return returns.cpu_hours_estimate(returns.CALIBRATION_JSON)[:1]
+
+
 def returns_block() -> str:
     rows = _rows("returns_summary.csv")
     if not rows:
@@ -56,6 +64,8 @@ def returns_block() -> str:
         "the batches were calibrated at different machine loads (`benchmarks/results/calibration*.json`): across batches, "
         "compare the gradient-steps column. Full table with OOD rates and "
         "transitivity: `benchmarks/results/returns_summary.md`.",
+        "",
+        *_full_matrix_estimate(),
         "",
         "| dataset | algorithm | seeds | budget s | gradient steps | final score mean ± std | IQM [95% CI] | final return mean ± std | AUC (time-avg. return) | classifier acc. |",
         "|---|---|---|---|---|---|---|---|---|---|",
