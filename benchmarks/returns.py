@@ -94,12 +94,18 @@ def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
     return (str(row["dataset"]), str(row["algo"]), str(row["variant"]), int(row["seed"]), round(float(row["budget_s"]), 3))
 
 
+# variant "key=value" of a cell -> constructor keyword and its type ("lambda" is Eq. 7's λ, Table A3's name)
+VARIANT_KEYS: dict[str, tuple[str, type]] = {"lambda": ("quality_weight", float), "q_normalization": ("q_normalization", str)}
+
+
 def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
     if variant == "default":
         return {}
-    if variant.startswith("lambda="):
-        return {"quality_weight": float(variant.split("=", 1)[1])}
-    raise ValueError(f"unknown variant {variant!r}")
+    key, sep, value = variant.partition("=")
+    if not sep or key not in VARIANT_KEYS:
+        raise ValueError(f"unknown variant {variant!r}: expected 'default' or KEY=VALUE with KEY in {sorted(VARIANT_KEYS)}")
+    name, cast = VARIANT_KEYS[key]
+    return {name: cast(value)}
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -497,7 +503,10 @@ def worker_env(snap: str) -> dict[str, str]:
     return env
 
 
-def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None) -> list[tuple[str, str, str, int]]:
+def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None,
+           variants: list[str] | None = None) -> list[tuple[str, str, str, int]]:
+    """Cells (dataset, algo, variant, seed) in launch order: the core matrix, the λ sweep, then ``variants`` (extra
+    CBEAR variants, e.g. ``q_normalization=mean_abs``, on every dataset and core seed)."""
     cells = []
     if core:
         for seed in CORE_SEEDS:  # seeds outermost: every (dataset, algo) gets a first seed early
@@ -509,6 +518,11 @@ def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None
             for ds in SWEEP["datasets"]:
                 for lam in SWEEP["lambdas"]:
                     cells.append((ds, "cbear", f"lambda={lam}", seed))
+    for variant in variants or []:
+        variant_kwargs("cbear", variant)  # fail before anything runs
+        for seed in CORE_SEEDS:
+            for ds in DATASETS:
+                cells.append((ds, "cbear", variant, seed))
     return cells
 
 
@@ -542,7 +556,7 @@ def launch(args: argparse.Namespace) -> None:
     for k, v in sorted(ms.items()):
         print(f"  {k:32s} {v:8.2f} ms/step", flush=True)
     cells = [c for c in matrix(core=not args.sweep_only, sweep=not args.core_only and "cbear" in args.algos,
-                               algos=[a for a in [*ALGOS, *PEERS] if a in args.algos])
+                               algos=[a for a in [*ALGOS, *PEERS] if a in args.algos], variants=args.variants)
              if c[0] in args.datasets]
     done = finished_keys(args.out_csv)
     budget = float(args.budget_seconds)
@@ -822,6 +836,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--algos", nargs="+", default=ALGOS, choices=[*ALGOS, *PEERS],
                    help="ours and, when the peer venv can be made, d3rlpy's: " + " ".join(PEERS))
     p.add_argument("--peer-calibration", default=PEER_CALIBRATION_JSON)
+    p.add_argument("--variants", nargs="*", default=[],
+                   help="extra CBEAR cells per dataset and core seed, e.g. q_normalization=mean_abs (with --core-only "
+                        "and --algos cbear: only those, the default cells being done)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--mujoco-episodes", type=int, default=5)
     p.add_argument("--classic-episodes", type=int, default=10)

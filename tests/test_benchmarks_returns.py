@@ -145,3 +145,11 @@ def test_peer_cell_end_to_end(tmp_path):
     assert [r["eval_index"] for r in rows] == list(range(returns.N_SEGMENTS + 1))
     assert all(0.0 <= r["ood_rate"] <= 1.0 for r in rows) and rows[-1]["final"] == 1
     assert returns.finished_keys(spec["out_csv"]) == {("pendulum", "d3rlpy-td3bc", "default", 0, 1.0)}
+
+
+def test_variant_cells():
+    cells = returns.matrix(core=False, sweep=False, variants=["q_normalization=mean_abs"])
+    assert len(cells) == 15 and {c[2] for c in cells} == {"q_normalization=mean_abs"}
+    assert returns.variant_kwargs("cbear", "q_normalization=mean_abs") == {"q_normalization": "mean_abs"}
+    with pytest.raises(ValueError, match="unknown variant 'tau=0.1'"):
+        returns.matrix(core=False, sweep=False, variants=["tau=0.1"])
