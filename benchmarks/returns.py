@@ -203,6 +203,7 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
         "machine": common.machine(),
         "git_commit": commit,
         "git_dirty": dirty,
+        "command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]]),
         "sb3_cbear": __import__("sb3_cbear").__file__,
         "torch_threads": th.get_num_threads(),
         "seconds_each": seconds_each,
@@ -284,6 +285,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
     commit, dirty = common.git_commit()
     result = {
         "date": common.utc_now(), "machine": common.machine(), "git_commit": commit, "git_dirty": dirty,
+        "command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]]),
         "torch_threads": th.get_num_threads(), "seconds_each": seconds_each, "rounds": rounds_done,
         "load_average": os.getloadavg(), "anchor": os.path.relpath(base_calibration, common.REPO_ROOT),
         "anchor_date": base.get("date", ""),
