@@ -4,6 +4,7 @@ Run::
 
     python benchmarks/speed.py --quick     # < 5 min: HalfCheetah shapes, batch 256 (+ peers, memory), ours also at 64 / 1024
     python benchmarks/speed.py             # full: batch sweep 64..4096 (HalfCheetah shapes) + the five datasets' shapes at 256
+    python benchmarks/speed.py --mmd-sweep # BEAR at N = 2..40 MMD samples per state (HalfCheetah, batch 256): what grows
 
 Writes ``benchmarks/results/speed.csv`` (one row per algorithm x shape x batch, with commit, dirty flag, machine,
 date, torch threads, command line and ``mode``), ``speed.png`` (ms/step against batch, log-log) and ``speed.md``
@@ -33,6 +34,9 @@ What is measured
 * **Peak memory**: a fresh subprocess per algorithm: peak RSS (VmHWM, see ``_rss_mb``) after the imports and the dataset (base) and
   after building the model and N train steps (peak); both are reported, and peak - base.
 * **Slope**: ``np.polyfit(log batch, log ms, 1)`` per algorithm over the batch sweep (HalfCheetah shapes).
+* **MMD samples** (``--mmd-sweep``, ``speed_mmd.csv``): BEAR's per-state cost in N, the number of MMD samples: the
+  kernel is O(B·N²·A) elementwise work (which FlopCounterMode does not count: it counts GEMMs) and the VAE decoder and
+  actor draw B·N samples (GEMMs, linear in N). The log-log slope of ms/step against N says which dominates.
 """
 
 from __future__ import annotations
@@ -90,6 +94,7 @@ PEERS: dict[str, tuple[str, list[str], float]] = {
 }
 BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
 MATCHED_PEER = {"BEAR(m=4)": "d3rlpy BEAR(m=4)"}  # like-for-like pairs for the "ours / d3rlpy" column
+MMD_SWEEP = [2, 4, 10, 20, 40]  # BEAR's MMD samples per state in --mmd-sweep (authors: 10; d3rlpy: 4)
 
 CSV_COLUMNS = [
     "mode", "date", "commit", "dirty", "machine", "torch_version", "torch_threads", "command",
@@ -660,6 +665,39 @@ def write_png(rows: list[dict], meta: dict, path: Path) -> bool:
 # ------------------------------------------------------------------------------------------------------------------
 # main
 # ------------------------------------------------------------------------------------------------------------------
+def run_mmd_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: int = SHAPE_BATCH,
+                  counts: list[int] = MMD_SWEEP, dataset_size: int = DATASET_SIZE) -> list[dict]:
+    """BEAR at several MMD sample counts N, interleaved in one cell (HalfCheetah shapes, batch 256): ms/step vs N.
+
+    Writes ``speed_mmd.csv`` into ``a.out``. :return: the rows, with ``n_mmd_samples`` and ``loglog_slope_vs_n``
+    """
+    labels = []
+    for n in counts:
+        label = f"BEAR(m={n})"
+        OURS.setdefault(label, ("BEAR", {"warmup_steps": 0, "n_mmd_samples": n}))
+        labels.append(label)
+    obs_dim, act_dim = DATASETS[dataset]
+    cfg = {"blocks": a.blocks, "block_seconds": a.block_seconds, "warmup_seconds": a.warmup_seconds,
+           "threads": a.threads, "flops": not a.no_flops, "memory": False, "memory_steps": a.memory_steps,
+           "dataset_size": dataset_size}
+    rows = measure_cell(dataset, obs_dim, act_dim, batch_size, labels, [], cfg, log=lambda x: print(x, flush=True))
+    slope = loglog_slope(counts, [r["ms_median"] for r in rows])
+    for n, r in zip(counts, rows):
+        r["n_mmd_samples"], r["loglog_slope_vs_n"] = n, slope
+    print(f"log-log slope of BEAR's ms/step against N (MMD samples per state), N = {counts}: {slope:.2f}")
+    a.out.mkdir(parents=True, exist_ok=True)
+    path = a.out / "speed_mmd.csv"
+    columns = [*CSV_COLUMNS, "n_mmd_samples", "loglog_slope_vs_n"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            out = {**meta, **r, "ms_blocks": ";".join(f"{v:.4f}" for v in r.get("ms_blocks", []))}
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else ("" if v is None else v)) for k, v in out.items()})
+    print(f"wrote {path}")
+    return rows
+
+
 def plan(a) -> list[tuple[str, int, bool, bool]]:
     """Cells (dataset, batch, with_peers, with_memory) of a run."""
     cells: list[tuple[str, int, bool, bool]] = []  # peers: quick at batch 256 only; full at every cell
@@ -685,6 +723,8 @@ def parse_args(argv=None):
     ap.add_argument("--block-seconds", type=float, default=None, help="target block length (quick 0.3, full 1.0)")
     ap.add_argument("--warmup-seconds", type=float, default=None, help="untimed warm-up (quick 0.5, full 2.0)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--mmd-sweep", action="store_true", help="only BEAR at N = " + ",".join(map(str, MMD_SWEEP))
+                    + " MMD samples (HalfCheetah, batch 256) -> speed_mmd.csv")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--no-flops", action="store_true")
@@ -728,6 +768,10 @@ def main(argv=None) -> int:
             "commit": commit, "dirty": dirty, "machine": machine_info(), "torch_version": torch.__version__,
             "torch_threads": torch.get_num_threads(),
             "command": " ".join(["python", os.path.relpath(__file__, ROOT), *(argv if argv is not None else sys.argv[1:])])}
+    if a.mmd_sweep:
+        meta["mode"] = "mmd-sweep"
+        run_mmd_sweep(a, meta)
+        return 0
     peers = []
     if not a.no_peers:
         from peers.make_venv import ensure_peer_venv

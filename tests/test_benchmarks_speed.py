@@ -70,3 +70,18 @@ def test_cell_tables_and_outputs(speed, tmp_path):
     assert len(got) == 4 and got[0]["mode"] == "test" and got[0]["loglog_slope"] != ""
     assert set(speed.CSV_COLUMNS) == set(got[0])
     # write_png is left out: importing matplotlib alone would take a good part of the time budget
+
+
+def test_mmd_sweep_writes_rows_and_slope(speed, tmp_path):
+    import torch
+
+    torch.set_num_threads(1)
+    a = speed.parse_args(["--mmd-sweep", "--blocks", "5", "--block-seconds", "0.001", "--warmup-seconds", "0",
+                          "--no-flops", "--out", str(tmp_path)])
+    rows = speed.run_mmd_sweep(a, {"mode": "mmd-sweep", "commit": "abc"}, dataset="Pendulum", batch_size=4,
+                               counts=[2, 4], dataset_size=300)
+    assert [r["algo"] for r in rows] == ["BEAR(m=2)", "BEAR(m=4)"] and [r["n_mmd_samples"] for r in rows] == [2, 4]
+    assert np.isfinite(rows[0]["loglog_slope_vs_n"])
+    with open(tmp_path / "speed_mmd.csv") as f:
+        got = list(csv.DictReader(f))
+    assert [g["n_mmd_samples"] for g in got] == ["2", "4"] and got[0]["mode"] == "mmd-sweep"
