@@ -81,6 +81,22 @@ def aucs(cells: dict, ds: str, algo: str, variant: str = "default") -> list[floa
     return [x for x in out if np.isfinite(x)]
 
 
+def mmd_sweep_text() -> str:
+    """BEAR's ms/step against N (speed_mmd.csv): the per-N times, the overall and the top-end log-log slopes."""
+    rows = sorted(common.read_csv(os.path.join(RES, "speed_mmd.csv")), key=lambda r: int(r["n_mmd_samples"]))
+    if len(rows) < 2:
+        return f"not measured (pending: {CMD_SPEED} --mmd-sweep)"
+    n = [int(r["n_mmd_samples"]) for r in rows]
+    ms = [common.to_float(r["ms_median"]) for r in rows]
+    top = float(np.log(ms[-1] / ms[-2]) / np.log(n[-1] / n[-2]))
+    return (f"speed_mmd.csv (HalfCheetah, batch 256, commit {rows[0].get('commit', '')}): BEAR ms/step "
+            + ", ".join(f"N={a} {b:.0f}" for a, b in zip(n, ms))
+            + f"; log-log slope in N {common.to_float(rows[0]['loglog_slope_vs_n']):.2f} overall, {top:.2f} between "
+            f"N={n[-2]} and {n[-1]}: " + ("below 1, so up to this N the cost is dominated by work linear in N (the VAE "
+            "decoder's and the actor's B·N samples, GEMMs), not by the B·N² kernel" if top < 1 else
+            "above 1: the B·N² kernel dominates there"))
+
+
 def load_json(name: str) -> Any:
     path = os.path.join(RES, name)
     if not os.path.isfile(path):
@@ -205,8 +221,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         add("Scaling: CBEAR O(n) vs BEAR O(n²) in batch size n (§3.3.3, Table 2, App. A.3)",
             "O(n) vs O(n²); 'theoretical speedup ≈ 256× at n = 256'",
             f"log-log slope of ms/step against batch (speed.csv, HalfCheetah shapes): {txt}. What grows as N² in BEAR is the "
-            "number of MMD samples per state N (constant in batch); speed.py does not sweep N",
-            CMD_SPEED, "; ".join(v_parts))
+            "number of MMD samples per state N (constant in batch): " + mmd_sweep_text(),
+            f"{CMD_SPEED} ; {CMD_SPEED} --mmd-sweep", "; ".join(v_parts))
     else:
         add("Scaling: CBEAR O(n) vs BEAR O(n²) (§3.3.3, App. A.3)", "O(n) vs O(n²)",
             "pending (BEAR's MMD is per state over N samples: O(B·N²), linear in batch; what grows as N² is N)",
