@@ -618,7 +618,8 @@ def launch(args: argparse.Namespace) -> None:
             print(f"{common.utc_now()} {status} {c} in {time.time() - t0:.0f} s", flush=True)
         running = still
     if not args.no_aggregate:
-        aggregate(args.out_csv, os.path.dirname(args.out_csv), budget)
+        # every budget in the CSV, not only this batch's: the summary file is shared by all batches
+        aggregate(args.out_csv, os.path.dirname(args.out_csv), None)
     print(f"{common.utc_now()} batch finished", flush=True)
 
 
