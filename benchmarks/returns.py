@@ -427,6 +427,7 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
                "--seed", str(seed), "--steps", str(steps), "--segments", str(N_SEGMENTS),
                "--n-eval-episodes", str(spec["n_eval_episodes"]), "--threads", "1", "--probe-obs", probe_path]
         print("+ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+        setup_s = time.time() - t_start  # the runner's clocks start at its own launch
         proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     if proc.returncode != 0:
         raise RuntimeError(f"peer runner failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
@@ -441,7 +442,7 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
         rate = ood_rate(np.asarray(e["probe_actions"], dtype=np.float32), ood.neighbour_actions, ood.threshold)
         rows.append({
             "eval_index": e["eval_index"], "step": e["step"], "calib_time_s": e["step"] * ms / 1000.0,
-            "train_wall_s": e["train_wall_s"], "wall_s": time.time() - t_start if e is evals[-1] else e["wall_s"],
+            "train_wall_s": e["train_wall_s"], "wall_s": setup_s + e["wall_s"],
             "mean_return": e["mean_return"], "std_return": e["std_return"],
             "normalized_score": "" if score is None else float(score), "clf_acc_train": "", "clf_acc_probe": "",
             "ood_rate": rate, "transitivity": "", "final": int(e["eval_index"] == N_SEGMENTS),
