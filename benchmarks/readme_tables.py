@@ -80,7 +80,8 @@ def returns_block() -> str:
 
 
 def speed_block() -> str:
-    rows = [r for r in _rows("speed.csv") if r.get("obs_dim") == "17" and r.get("batch_size") == "256"]
+    # HalfCheetah by name: Walker2d has the same (17, 6) shapes and its own rows in a full run
+    rows = [r for r in _rows("speed.csv") if r.get("dataset") == "HalfCheetah" and r.get("batch_size") == "256"]
     if not rows:
         return "No speed results committed yet: run `python benchmarks/speed.py --quick`."
     # The newest run only: a table mixing runs would mix machines' moods.
