@@ -787,33 +787,36 @@ def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str)
 
 
 def plot_curves(cells: dict, out_dir: str) -> None:
+    """One PNG per dataset, one panel per budget; each algorithm (and variant) keeps one colour in every figure."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    by_ds: dict[str, dict[str, list]] = {}
-    multi = len({k[4] for k in cells}) > 1
+    labels = sorted({label(k[1], k[2]) for k in cells}, key=lambda x: (x.startswith("d3rlpy"), x))
+    palette = list(plt.get_cmap("tab10").colors) + list(plt.get_cmap("tab20").colors[1::2])  # distinct hues first
+    colour = {lab: palette[i % len(palette)] for i, lab in enumerate(labels)}
+    by_ds: dict[str, dict[float, dict[str, list]]] = {}
     for key, rows in cells.items():
-        lab = label(key[1], key[2]) + (f" @{key[4]:.0f}s" if multi else "")
-        by_ds.setdefault(key[0], {}).setdefault(lab, []).append(rows)
-    for ds, groups in by_ds.items():
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for lab, runs in sorted(groups.items()):
-            t = np.array([[common.to_float(x["calib_time_s"]) for x in rs] for rs in runs if len(rs) == N_SEGMENTS + 1])
-            y = np.array([[common.to_float(x["mean_return"]) for x in rs] for rs in runs if len(rs) == N_SEGMENTS + 1])
-            if t.size == 0:
-                continue
-            m = y.mean(0)
-            line, = ax.plot(t.mean(0), m, marker="o", label=f"{lab} (n={len(y)})")
-            if len(y) > 1:
-                ax.fill_between(t.mean(0), y.min(0), y.max(0), alpha=0.15, color=line.get_color())
-        ax.set_xlabel("calibrated training time (s)")
-        ax.set_ylabel("mean evaluation return")
-        ax.set_title(f"{ds}: return over calibrated training time\n(line: mean over seeds; band: min-max)", fontsize=10)
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
+        if len(rows) == N_SEGMENTS + 1:
+            by_ds.setdefault(key[0], {}).setdefault(key[4], {}).setdefault(label(key[1], key[2]), []).append(rows)
+    for ds, by_budget in by_ds.items():
+        budgets = sorted(by_budget)
+        fig, axes = plt.subplots(1, len(budgets), figsize=(4.2 * len(budgets) + 2.6, 4.2), squeeze=False)
+        for ax, b in zip(axes[0], budgets):
+            for lab, runs in sorted(by_budget[b].items(), key=lambda kv: labels.index(kv[0])):
+                t = np.array([[common.to_float(x["calib_time_s"]) for x in rs] for rs in runs]).mean(0)
+                y = np.array([[common.to_float(x["mean_return"]) for x in rs] for rs in runs])
+                ax.plot(t, y.mean(0), marker="o", ms=3, color=colour[lab], label=f"{lab} (n={len(y)})")
+                if len(y) > 1:
+                    ax.fill_between(t, y.min(0), y.max(0), alpha=0.12, color=colour[lab])
+            ax.set_title(f"budget {b:.0f} s", fontsize=9)
+            ax.set_xlabel("calibrated training time (s)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+        axes[0][0].set_ylabel("mean evaluation return")
+        fig.suptitle(f"{ds}: return over calibrated training time (line: mean over seeds; band: min-max)", fontsize=10)
         fig.tight_layout()
         fig.savefig(os.path.join(out_dir, f"returns_{ds}.png"), dpi=110)
         plt.close(fig)
