@@ -152,14 +152,39 @@ def build_model(algo: str, dataset: str, seed: int, variant: str = "default", st
 # ------------------------------------------------------------------------------------------------------
 
 
-def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str, block_seconds: float = 0.3) -> dict[str, Any]:
-    """Median ms per gradient step of every (algo, dataset), measured in interleaved rounds.
+def interleaved_blocks(runners: dict[Any, Any], seconds_each: float, block_seconds: float,
+                       min_rounds: int = 5) -> tuple[dict[Any, list[float]], int]:
+    """ms/step blocks of every runner (``runner(n)`` runs n steps and returns ms/step), in interleaved rounds.
 
-    Every round runs one block of every model (order rotated each round), each block sized to about
-    ``block_seconds`` from that model's running median, so all models are sampled over the same stretches
-    of time: a change of machine load hits them all alike. Rounds continue until about ``seconds_each``
-    per model has been spent; every model gets the same number of rounds.
+    Every round runs one block of every runner (order rotated each round), each block sized to about
+    ``block_seconds`` from that runner's running median, so all runners are sampled over the same stretches of time:
+    a change of machine load hits them all alike. Rounds continue until about ``seconds_each`` per runner has passed
+    (at least ``min_rounds``); every runner gets the same number of rounds. :return: (blocks, rounds)
     """
+    import numpy as np
+
+    keys = list(runners)
+    blocks: dict[Any, list[float]] = {k: [] for k in keys}
+    size = {k: 3 for k in keys}
+    t0, n_rounds = time.time(), 0
+    while time.time() - t0 < seconds_each * len(keys) or n_rounds < min_rounds:
+        shift = n_rounds % len(keys)
+        for k in keys[shift:] + keys[:shift]:
+            blocks[k].append(float(runners[k](size[k])))
+            size[k] = int(min(200, max(2, round(block_seconds * 1000.0 / float(np.median(blocks[k]))))))
+        n_rounds += 1
+    return blocks, n_rounds
+
+
+def train_ms_per_step(model: Any, n: int) -> float:
+    """Wall ms per step of ``n`` consecutive gradient steps of one of our models."""
+    t0 = time.perf_counter()
+    model.train(gradient_steps=n, batch_size=model.batch_size)
+    return 1000.0 * (time.perf_counter() - t0) / n
+
+
+def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str, block_seconds: float = 0.3) -> dict[str, Any]:
+    """Median ms per gradient step of every (algo, dataset), measured in interleaved rounds (:func:`interleaved_blocks`)."""
     import numpy as np
     import torch as th
 
@@ -175,20 +200,9 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
             model.train(gradient_steps=10, batch_size=model.batch_size)  # warm-up, untimed
             models[(algo, ds)] = model
     build_s = time.time() - t_build
-    keys = list(models)
-    blocks: dict[tuple[str, str], list[float]] = {k: [] for k in keys}
-    size = {k: 3 for k in keys}
     t_all = time.time()
-    n_rounds = 0
-    while time.time() - t_all < seconds_each * len(keys) or n_rounds < 5:
-        shift = n_rounds % len(keys)
-        for key in keys[shift:] + keys[:shift]:
-            model = models[key]
-            t0 = time.perf_counter()
-            model.train(gradient_steps=size[key], batch_size=model.batch_size)
-            blocks[key].append(1000.0 * (time.perf_counter() - t0) / size[key])
-            size[key] = int(min(200, max(2, round(block_seconds * 1000.0 / float(np.median(blocks[key]))))))
-        n_rounds += 1
+    runners = {key: (lambda n, m=model: train_ms_per_step(m, n)) for key, model in models.items()}
+    blocks, n_rounds = interleaved_blocks(runners, seconds_each, block_seconds)
     commit, dirty = common.git_commit()
     ms = {f"{a}/{d}": float(np.median(v)) for (a, d), v in blocks.items()}
     ratio = {}
@@ -259,20 +273,10 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
         try:
             for w in workers.values():
                 w.wait_ready()
-            ours = lambda n: speed.time_steps(model, n, model.batch_size)  # noqa: E731
-            runners = {"cbear": ours, **{p: w.steps for p, w in workers.items()}}
+            runners = {"cbear": lambda n: train_ms_per_step(model, n), **{p: w.steps for p, w in workers.items()}}
             for fn in runners.values():
                 fn(5)  # warm-up, untimed
-            keys = list(runners)
-            blocks: dict[str, list[float]] = {k: [] for k in keys}
-            size = {k: 3 for k in keys}
-            t0, n_rounds = time.time(), 0
-            while time.time() - t0 < seconds_each * len(keys) or n_rounds < 5:
-                shift = n_rounds % len(keys)
-                for k in keys[shift:] + keys[:shift]:
-                    blocks[k].append(float(runners[k](size[k])))
-                    size[k] = int(min(200, max(2, round(block_seconds * 1000.0 / float(np.median(blocks[k]))))))
-                n_rounds += 1
+            blocks, n_rounds = interleaved_blocks(runners, seconds_each, block_seconds)
         finally:
             for w in workers.values():
                 w.close()
