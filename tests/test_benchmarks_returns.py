@@ -153,3 +153,12 @@ def test_variant_cells():
     assert returns.variant_kwargs("cbear", "q_normalization=mean_abs") == {"q_normalization": "mean_abs"}
     with pytest.raises(ValueError, match="unknown variant 'tau=0.1'"):
         returns.matrix(core=False, sweep=False, variants=["tau=0.1"])
+
+
+def test_interleaved_blocks_rotates_and_sizes():
+    calls = []
+    runners = {k: (lambda n, k=k: calls.append((k, n)) or {"a": 1.0, "b": 100.0}[k]) for k in ("a", "b")}
+    blocks, rounds = returns.interleaved_blocks(runners, seconds_each=0.0, block_seconds=0.05)
+    assert rounds == 5 and blocks == {"a": [1.0] * 5, "b": [100.0] * 5}
+    assert [k for k, _ in calls[:4]] == ["a", "b", "b", "a"]  # order rotated each round
+    assert dict(calls[-2:]) == {"a": 50, "b": 2}  # blocks sized to ~block_seconds from the running median
