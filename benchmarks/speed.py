@@ -610,10 +610,10 @@ def render_markdown(tbls, meta: dict) -> str:
     return "\n".join(lines)
 
 
-def write_csv(rows: list[dict], meta: dict, path: Path) -> None:
+def write_csv(rows: list[dict], meta: dict, path: Path, columns: list[str] = CSV_COLUMNS) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             out = {**meta, **r}
@@ -685,15 +685,8 @@ def run_mmd_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: int =
     for n, r in zip(counts, rows):
         r["n_mmd_samples"], r["loglog_slope_vs_n"] = n, slope
     print(f"log-log slope of BEAR's ms/step against N (MMD samples per state), N = {counts}: {slope:.2f}")
-    a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "speed_mmd.csv"
-    columns = [*CSV_COLUMNS, "n_mmd_samples", "loglog_slope_vs_n"]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            out = {**meta, **r, "ms_blocks": ";".join(f"{v:.4f}" for v in r.get("ms_blocks", []))}
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else ("" if v is None else v)) for k, v in out.items()})
+    write_csv(rows, meta, path, [*CSV_COLUMNS, "n_mmd_samples", "loglog_slope_vs_n"])
     print(f"wrote {path}")
     return rows
 
