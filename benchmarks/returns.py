@@ -374,29 +374,22 @@ def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
         }
         rows.append(row)
         print(f"[{ds}/{algo}/{variant}/{seed}] step {step}: return {mean_r:.1f} ood {row['ood_rate']:.3f}", flush=True)
+    return finish_cell(spec, env_id, rows, warmup_steps=kwargs.get("warmup_steps", ""),
+                       quality_weight=kwargs.get("quality_weight", ""), torch_threads=th.get_num_threads())
+
+
+def finish_cell(spec: dict[str, Any], env_id: str, rows: list[dict[str, Any]], **cell_fields: Any) -> list[dict[str, Any]]:
+    """Add the cell's own columns and its provenance to every evaluation row, append them to the CSV, return them."""
     commit, dirty = common.git_commit()
-    common_fields = {
-        "dataset": ds,
-        "env_id": env_id,
-        "algo": algo,
-        "variant": variant,
-        "seed": seed,
-        "budget_s": spec["budget_s"],
-        "ms_per_step": ms,
-        "steps": steps,
-        "warmup_steps": kwargs.get("warmup_steps", ""),
-        "quality_weight": kwargs.get("quality_weight", ""),
-        "n_eval_episodes": n_episodes,
-        "torch_threads": th.get_num_threads(),
-        "snapshot_commit": spec.get("snapshot_commit", ""),
-        "git_commit": commit,
-        "git_dirty": int(dirty),
-        "machine": common.machine(),
-        "date": common.utc_now(),
-        "command": spec.get("command", ""),
-        "run_id": spec.get("run_id", ""),
+    fields = {
+        "dataset": spec["dataset"], "env_id": env_id, "algo": spec["algo"], "variant": spec["variant"],
+        "seed": int(spec["seed"]), "budget_s": spec["budget_s"], "ms_per_step": float(spec["ms_per_step"]),
+        "steps": int(spec["steps"]), "n_eval_episodes": spec["n_eval_episodes"],
+        "snapshot_commit": spec.get("snapshot_commit", ""), "git_commit": commit, "git_dirty": int(dirty),
+        "machine": common.machine(), "date": common.utc_now(), "command": spec.get("command", ""),
+        "run_id": spec.get("run_id", ""), **cell_fields,
     }
-    out_rows = [{**common_fields, **r} for r in rows]
+    out_rows = [{**fields, **r} for r in rows]
     append_rows(spec["out_csv"], out_rows)
     return out_rows
 
@@ -452,18 +445,7 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
             "ood_rate": rate, "transitivity": "", "final": int(e["eval_index"] == N_SEGMENTS),
         })
         print(f"[{ds}/{algo}/{variant}/{seed}] step {e['step']}: return {e['mean_return']:.1f} ood {rate:.3f}", flush=True)
-    commit, dirty = common.git_commit()
-    common_fields = {
-        "dataset": ds, "env_id": env_id, "algo": algo, "variant": variant, "seed": seed, "budget_s": spec["budget_s"],
-        "ms_per_step": ms, "steps": steps, "warmup_steps": "", "quality_weight": "",
-        "n_eval_episodes": spec["n_eval_episodes"], "torch_threads": info.get("torch_threads", ""),
-        "snapshot_commit": spec.get("snapshot_commit", ""), "git_commit": commit, "git_dirty": int(dirty),
-        "machine": common.machine(), "date": common.utc_now(), "command": spec.get("command", ""),
-        "run_id": spec.get("run_id", ""),
-    }
-    out_rows = [{**common_fields, **r} for r in rows]
-    append_rows(spec["out_csv"], out_rows)
-    return out_rows
+    return finish_cell(spec, env_id, rows, torch_threads=info.get("torch_threads", ""))
 
 
 def append_rows(path: str, rows: list[dict[str, Any]]) -> None:
