@@ -90,22 +90,51 @@ def dataset_path(name: str) -> str:
     return os.path.join(DATASET_DIR, f"{name}-medium.hdf5")
 
 
+# Snapshots of sb3_cbear taken before issue 13 changed CBEAR's default actor objective: their CBEAR cells ran
+# Appendix A.4's −Q − λ·C − β·H (actor_objective="eq7", q_weight=1), so their "default" is that variant today.
+PRE_ISSUE13_SNAPSHOTS = {"ed39634", "f8c22cd", "86511a3"}
+LEGACY_CBEAR_DEFAULT = "objective=eq7,q_weight=1"
+
+
+def row_variant(row: dict[str, Any]) -> str:
+    """A row's variant in today's terms: pre-issue-13 CBEAR cells are relabelled (the CSV itself is left as written)."""
+    variant = str(row["variant"])
+    if row.get("algo") == "cbear" and str(row.get("snapshot_commit", "")) in PRE_ISSUE13_SNAPSHOTS:
+        return LEGACY_CBEAR_DEFAULT if variant == "default" else f"{LEGACY_CBEAR_DEFAULT},{variant}"
+    return variant
+
+
 def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
-    return (str(row["dataset"]), str(row["algo"]), str(row["variant"]), int(row["seed"]), round(float(row["budget_s"]), 3))
+    return (str(row["dataset"]), str(row["algo"]), row_variant(row), int(row["seed"]), round(float(row["budget_s"]), 3))
 
 
-# variant "key=value" of a cell -> constructor keyword and its type ("lambda" is Eq. 7's λ, Table A3's name)
-VARIANT_KEYS: dict[str, tuple[str, type]] = {"lambda": ("quality_weight", float), "q_normalization": ("q_normalization", str)}
+# variant "key=value[,key=value...]" of a cell -> constructor keywords and their types ("lambda" is λ, Table A3's name)
+VARIANT_KEYS: dict[str, tuple[str, type]] = {
+    "lambda": ("quality_weight", float),
+    "objective": ("actor_objective", str),
+    "filter": ("filter_weight", str),
+    "q_weight": ("q_weight", float),
+    "q_normalization": ("q_normalization", str),
+    "bc_weight": ("bc_weight", float),
+    "pairing": ("pairing", str),
+    "neighbor_epsilon": ("neighbor_epsilon", float),
+    "max_neighbors": ("max_neighbors", int),
+}
 
 
 def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
+    """``"objective=eq7,q_weight=1"`` -> ``{"actor_objective": "eq7", "q_weight": 1.0}``; ``"default"`` -> ``{}``."""
     if variant == "default":
         return {}
-    key, sep, value = variant.partition("=")
-    if not sep or key not in VARIANT_KEYS:
-        raise ValueError(f"unknown variant {variant!r}: expected 'default' or KEY=VALUE with KEY in {sorted(VARIANT_KEYS)}")
-    name, cast = VARIANT_KEYS[key]
-    return {name: cast(value)}
+    kwargs: dict[str, Any] = {}
+    for part in variant.split(","):
+        key, sep, value = part.partition("=")
+        if not sep or key not in VARIANT_KEYS:
+            raise ValueError(f"unknown variant {variant!r}: expected 'default' or KEY=VALUE[,KEY=VALUE...] with KEY in "
+                             f"{sorted(VARIANT_KEYS)}")
+        name, cast = VARIANT_KEYS[key]
+        kwargs[name] = cast(value)
+    return kwargs
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -493,12 +522,14 @@ def worker_env(snap: str) -> dict[str, str]:
 
 
 def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None,
-           variants: list[str] | None = None) -> list[tuple[str, str, str, int]]:
+           variants: list[str] | None = None, seeds: list[int] | None = None) -> list[tuple[str, str, str, int]]:
     """Cells (dataset, algo, variant, seed) in launch order: the core matrix, the λ sweep, then ``variants`` (extra
-    CBEAR variants, e.g. ``q_normalization=mean_abs``, on every dataset and core seed)."""
+    CBEAR variants, e.g. ``objective=eq7,q_weight=1``, on every dataset and seed). ``seeds``: the core and variant
+    seeds (default ``CORE_SEEDS``)."""
+    seeds = list(CORE_SEEDS if seeds is None else seeds)
     cells = []
     if core:
-        for seed in CORE_SEEDS:  # seeds outermost: every (dataset, algo) gets a first seed early
+        for seed in seeds:  # seeds outermost: every (dataset, algo) gets a first seed early
             for ds in DATASETS:
                 for algo in (algos or ALGOS):
                     cells.append((ds, algo, "default", seed))
@@ -509,7 +540,7 @@ def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None
                     cells.append((ds, "cbear", f"lambda={lam}", seed))
     for variant in variants or []:
         variant_kwargs("cbear", variant)  # fail before anything runs
-        for seed in CORE_SEEDS:
+        for seed in seeds:
             for ds in DATASETS:
                 cells.append((ds, "cbear", variant, seed))
     return cells
@@ -544,8 +575,10 @@ def launch(args: argparse.Namespace) -> None:
             ms.update(json.load(f)["ms_per_step"])
     for k, v in sorted(ms.items()):
         print(f"  {k:32s} {v:8.2f} ms/step", flush=True)
-    cells = [c for c in matrix(core=not args.sweep_only, sweep=not args.core_only and "cbear" in args.algos,
-                               algos=[a for a in [*ALGOS, *PEERS] if a in args.algos], variants=args.variants)
+    cells = [c for c in matrix(core=not (args.sweep_only or args.variants_only),
+                               sweep=not (args.core_only or args.variants_only) and "cbear" in args.algos,
+                               algos=[a for a in [*ALGOS, *PEERS] if a in args.algos], variants=args.variants,
+                               seeds=args.seeds)
              if c[0] in args.datasets]
     done = finished_keys(args.out_csv)
     budget = float(args.budget_seconds)
@@ -836,6 +869,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mujoco-episodes", type=int, default=5)
     p.add_argument("--classic-episodes", type=int, default=10)
     p.add_argument("--core-only", action="store_true")
+    p.add_argument("--variants-only", action="store_true", help="only the --variants cells (no core matrix, no sweep)")
+    p.add_argument("--seeds", nargs="+", type=int, default=CORE_SEEDS, help="seeds of the core and variant cells")
     p.add_argument("--sweep-only", action="store_true")
     p.add_argument("--deadline", default="", help="HH:MM UTC: no cell is started that would end after it")
     p.add_argument("--overhead-seconds", type=float, default=40.0, help="set-up + evaluation per cell, for estimates")
@@ -871,8 +906,7 @@ def main(argv: list[str] | None = None) -> int:
         args.budget_seconds = min(args.budget_seconds, 5.0) if args.budget_seconds != DEFAULT_BUDGET else 5.0
         args.out_csv = os.path.join(args.out_dir, "returns.csv")
         args.classic_episodes = min(args.classic_episodes, 2)
-        global CORE_SEEDS
-        CORE_SEEDS = [42]
+        args.seeds = [42]
         args.core_only = True
     launch(args)
     return 0

@@ -53,13 +53,14 @@ def _probe_accuracy(model, dataset: OfflineDataset, side: np.ndarray, n_pairs: i
 
 def test_cbear_classifier_learns_the_ordering_and_the_policy_follows():
     dataset, side = _better_side_dataset()
-    # q_weight = 0: Eq. 7 alone, so the policy can only move through the classifier.
+    # Eq. 7 alone (q_weight = 0), so the policy can only move through the classifier.
     model = CBEAR(
         "MlpPolicy",
         None,
         dataset=dataset,
         batch_size=64,
         learning_rate=3e-3,
+        actor_objective="eq7",
         q_weight=0.0,
         seed=0,
         policy_kwargs=SMALL,

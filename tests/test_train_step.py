@@ -44,19 +44,25 @@ def _norm(a: list[th.Tensor]) -> float:
     return float(sum(x.pow(2).sum() for x in a).sqrt())
 
 
-@pytest.mark.parametrize("algo,weight", [(CBEAR, 1.0), (HybridBEAR, 0.8)], ids=["CBEAR", "HybridBEAR"])
-def test_classifier_reaches_the_actor(algo, weight):
-    without = _actor_loss_gradient(algo, quality_weight=0.0, pairing="policy")
-    again = _actor_loss_gradient(algo, quality_weight=0.0, pairing="policy")
-    with_classifier = _actor_loss_gradient(algo, quality_weight=weight, pairing="policy")
+@pytest.mark.parametrize(
+    "algo,weight,extra",
+    [(CBEAR, 1.0, {}), (CBEAR, 1.0, {"actor_objective": "eq7", "q_weight": 1.0}), (HybridBEAR, 0.8, {})],
+    ids=["CBEAR-filtered_bc", "CBEAR-eq7+Q", "HybridBEAR"],
+)
+def test_classifier_reaches_the_actor(algo, weight, extra):
+    # λ = 0 is plain cloning under "filtered_bc" (every weight exp(0) = 1) and drops C from Eq. 7 under "eq7".
+    without = _actor_loss_gradient(algo, quality_weight=0.0, pairing="policy", **extra)
+    again = _actor_loss_gradient(algo, quality_weight=0.0, pairing="policy", **extra)
+    with_classifier = _actor_loss_gradient(algo, quality_weight=weight, pairing="policy", **extra)
     assert _distance(without, again) == 0.0  # same seed, same batch, same samples: the comparison is fair
     assert _distance(without, with_classifier) > 1e-3 * _norm(without)
 
 
 def test_classifier_alone_drives_the_actor():
     # q_weight = 0 and β = 0: Eq. 7 is −λ·C alone, so every actor gradient comes through the classifier.
-    none = _actor_loss_gradient(CBEAR, quality_weight=0.0, q_weight=0.0, entropy_weight=0.0, pairing="policy")
-    only_c = _actor_loss_gradient(CBEAR, quality_weight=1.0, q_weight=0.0, entropy_weight=0.0, pairing="policy")
+    eq7 = dict(actor_objective="eq7", q_weight=0.0, entropy_weight=0.0, pairing="policy")
+    none = _actor_loss_gradient(CBEAR, quality_weight=0.0, **eq7)
+    only_c = _actor_loss_gradient(CBEAR, quality_weight=1.0, **eq7)
     assert _norm(none) == 0.0
     assert _norm(only_c) > 0.0
 

@@ -2,7 +2,15 @@
 
 Where each formula lives: Eq. 5–6 (soft labels) and the classifier loss in ``common/constraints.py``
 (``soft_labels``, ``ClassifierConstraint.update``); Eq. 4 (pair values) in ``ClassifierConstraint.make_pairs``;
-Eq. 7 (the actor's loss) in ``CBEAR._train_step`` below.
+Eq. 7 (the actor's loss) in ``CBEAR._actor_loss`` below, beside the default classifier-filtered cloning objective.
+
+Why the default departs from Eq. 7 (issue 13; numbers in README.md and benchmarks/results/CLAIMS.md): Eq. 7 has no term
+that keeps π inside the data's support. On MuJoCo no state has a neighbour within ε, so every pair is a policy pair,
+valued by the target critic at the policy's own (extrapolated) action; the classifier then learns a squashed copy of
+∂Q/∂a and drives the policy away from the data (HalfCheetah: −346 where BC reaches 4614). ``actor_objective=
+"filtered_bc"`` keeps the classifier doing the work but only ever moves π towards dataset actions: it clones each
+dataset action with a weight the classifier gives it (CRR / AWAC's advantage-weighted regression, with the classifier's
+logit in place of the advantage). ``actor_objective="eq7"`` is the paper's form.
 """
 
 from __future__ import annotations
@@ -22,17 +30,38 @@ from sb3_cbear.data import NeighborIndex
 class CBEAR(OfflineAlgorithm):
     """Classification-BEAR (Algorithm 1).
 
-    Per gradient step: Q-ensemble update, classifier update on one action pair per state (Eq. 4–6), actor update on
-    Eq. 7 plus the Q term of Appendix A.4, target soft update.
+    Per gradient step: Q-ensemble update, classifier update on one action pair per state (Eq. 4–6), actor update,
+    target soft update.
+
+    Actor objectives (``actor_objective``):
+
+    - ``"filtered_bc"`` (default; departs from the paper, see the module docstring): classifier-weighted cloning of
+      the dataset actions, L_π = −E_D[w · log π(a_data|s)] − β·H[π] with w = min(exp(λ·ℓ), w_max), where
+      ℓ = logit C(s, a_data, a₂) is the classifier's log-odds that the dataset action beats the pair's other action
+      (a₂ = a′ ~ π(·|s) for policy pairs, the neighbour's dataset action for neighbour pairs). By Eq. 5, ℓ estimates
+      (Q(s, a_data) − Q(s, a₂))/τ, so w is AWAC / CRR's exp(A/τ) with the classifier standing in for the
+      advantage: λ = 0 is plain behaviour cloning, larger λ filters harder. ``filter_weight="binary"`` uses CRR's
+      w = 1[C > ½] instead.
+    - ``"eq7"``: L_π = −λ·C(s, a_π, a_data) − β·H[π] (Eq. 7, Algorithm 1 UpdatePolicy) with two optional extra terms:
+      −``q_weight``·Q(s, a_π) (``q_weight=1``: the objective J = E[Q + λ·C] of Appendix A.4, this package's default
+      before issue 13) and ``bc_weight``·‖a_π − a_data‖² (TD3+BC's support term; with ``q_weight=2.5,
+      q_normalization="mean_abs", bc_weight=1`` it is TD3+BC's actor with the classifier added).
+      ``CBEAR(..., actor_objective="eq7")`` is the paper's Eq. 7 exactly.
 
     :param policy: "MlpPolicy" or a :class:`CBEARPolicy` subclass
     :param env: the environment (optional for training, needed for evaluation)
     :param dataset: path, Minari id, ``OfflineDataset`` or SB3 ``ReplayBuffer``
-    :param quality_weight: λ of Eq. 7 (1.0, §5.1)
+    :param actor_objective: "filtered_bc" (default, classifier-filtered cloning) or "eq7" (the paper's Eq. 7)
+    :param quality_weight: λ: with "eq7" the weight of C in Eq. 7 (1.0, §5.1); with "filtered_bc" the inverse
+        temperature of the classifier's log-odds in the cloning weight (0 = plain behaviour cloning)
     :param entropy_weight: β of Eq. 7 (0.01, §5.1); H[π] is estimated by −log π(a|s) of the sampled action
-    :param q_weight: weight of the −Q(s, π(s)) term (Appendix A.4's objective J = E[Q + λ·C]); 0 gives Eq. 7 alone
-    :param q_normalization: "none" (faithful: the paper does not scale Q) or "mean_abs" (divide the Q term by the
-        batch's detached mean |Q|, as TD3+BC does, so that λ·C is not drowned out when returns are in the hundreds)
+    :param filter_weight: "filtered_bc" only: "exp" (w = min(exp(λ·ℓ), max_filter_weight), AWAC / CRR-exp) or
+        "binary" (w = 1[ℓ > 0], CRR-binary)
+    :param max_filter_weight: cap of the "exp" weight (20, CRR's)
+    :param q_weight: "eq7" only: weight of the −Q(s, π(s)) term (0: Eq. 7 exactly; 1: Appendix A.4's J = E[Q + λ·C])
+    :param q_normalization: "eq7" only: "none" (faithful: the paper does not scale Q) or "mean_abs" (divide the Q term
+        by the batch's detached mean |Q|, as TD3+BC does, so that λ·C is not drowned out when returns are large)
+    :param bc_weight: "eq7" only: weight of TD3+BC's ‖a_π − a_data‖² support term (0: off, as in the paper)
     :param classifier_temperature: τ of Eq. 5 (0.5, §5.1)
     :param label_smoothing: α of Eq. 6 (0.1, §5.1)
     :param pairing: "neighbor" (§4.2.3 and Algorithm 1: a partner transition within ε in z-scored state space, the
@@ -52,10 +81,14 @@ class CBEAR(OfflineAlgorithm):
         policy: str | type[CBEARPolicy],
         env: Any = None,
         dataset: Any = None,
+        actor_objective: Literal["filtered_bc", "eq7"] = "filtered_bc",
         quality_weight: float = 1.0,
         entropy_weight: float = 0.01,
-        q_weight: float = 1.0,
+        filter_weight: Literal["exp", "binary"] = "exp",
+        max_filter_weight: float = 20.0,
+        q_weight: float = 0.0,
         q_normalization: Literal["none", "mean_abs"] = "none",
+        bc_weight: float = 0.0,
         classifier_temperature: float = 0.5,
         label_smoothing: float = 0.1,
         pairing: Literal["neighbor", "policy"] = "neighbor",
@@ -65,12 +98,27 @@ class CBEAR(OfflineAlgorithm):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        if actor_objective not in ("filtered_bc", "eq7"):
+            raise ValueError(f"actor_objective must be 'filtered_bc' or 'eq7', got {actor_objective!r}")
+        if filter_weight not in ("exp", "binary"):
+            raise ValueError(f"filter_weight must be 'exp' or 'binary', got {filter_weight!r}")
         if q_normalization not in ("none", "mean_abs"):
             raise ValueError(f"q_normalization must be 'none' or 'mean_abs', got {q_normalization!r}")
+        if not max_filter_weight > 0:
+            raise ValueError(f"max_filter_weight must be > 0, got {max_filter_weight!r}")
+        if actor_objective == "filtered_bc" and (q_weight != 0 or bc_weight != 0):
+            raise ValueError(
+                f"q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of actor_objective='eq7'; "
+                "actor_objective='filtered_bc' uses neither (pass actor_objective='eq7' to use them)"
+            )
+        self.actor_objective = actor_objective
         self.quality_weight = quality_weight
         self.entropy_weight = entropy_weight
+        self.filter_weight = filter_weight
+        self.max_filter_weight = max_filter_weight
         self.q_weight = q_weight
         self.q_normalization = q_normalization
+        self.bc_weight = bc_weight
         self.classifier_temperature = classifier_temperature
         self.label_smoothing = label_smoothing
         self.pairing = pairing
@@ -78,6 +126,7 @@ class CBEAR(OfflineAlgorithm):
         self.max_neighbors = max_neighbors
         self.classifier_max_grad_norm = classifier_max_grad_norm
         self.neighbor_index: NeighborIndex | None = None
+        self._pair_partner_actions: th.Tensor | None = None
         super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)
 
     def _setup_constraints(self) -> None:
@@ -93,7 +142,7 @@ class CBEAR(OfflineAlgorithm):
         )
 
     def _constraint_attributes(self) -> list[str]:
-        return ["classifier_constraint", "neighbor_index"]
+        return ["classifier_constraint", "neighbor_index", "_pair_partner_actions"]
 
     def _on_replay_buffer_ready(self) -> None:
         if self.pairing == "neighbor":
@@ -110,6 +159,9 @@ class CBEAR(OfflineAlgorithm):
     def _update_classifier(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
         """GenerateActionPairs + TrainClassifier of Algorithm 1. :return: loss, accuracy (and partner rate).
 
+        The pair's second action is kept in ``self._pair_partner_actions`` for the "filtered_bc" actor, which weighs
+        each dataset action by the classifier's verdict on exactly the pair it was trained on.
+
         :param td_target: the critic's target r + γ(1 − d)·Q′(s′, π(s′)) of the batch rows: Eq. 4's Q1, not recomputed
         """
         partner = partner_index = None
@@ -121,6 +173,7 @@ class CBEAR(OfflineAlgorithm):
         # make_pairs then builds it directly instead of valuing partners that are all thrown away.
         pairs = self.classifier_constraint.make_pairs(batch, partner, partner_index, td_target, self._td_target)
         loss, accuracy = self.classifier_constraint.update(*pairs)
+        self._pair_partner_actions = pairs[2]
         stats = {"classifier_loss": loss, "classifier_accuracy": accuracy}
         if self.pairing == "neighbor":
             stats["neighbor_pair_rate"] = (partner_index >= 0).float().mean() if partner_index is not None else loss * 0.0
@@ -138,18 +191,60 @@ class CBEAR(OfflineAlgorithm):
         return self._update_classifier(batch, indices, td_target)
 
     def _actor_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
-        """Eq. 7 with the Q term of Appendix A.4:
+        if self.actor_objective == "filtered_bc":
+            return self._filtered_bc_loss(batch)
+        return self._eq7_loss(batch)
 
-        L_π = −q_weight·Q(s, a_π) − λ·C(s, a_π, a_data) − β·H[π],   a_π ~ π(·|s),   H[π] ≈ −log π(a_π|s).
+    def _filter_weights(self, obs: th.Tensor, data_actions: th.Tensor, other_actions: th.Tensor) -> th.Tensor:
+        """The cloning weight of each dataset action: w = min(exp(λ·ℓ), w_max), or 1[ℓ > 0] ("binary").
+
+        ℓ = logit C(s, a_data, a₂) = f(s, a_data, a₂) − f(s, a₂, a_data) (``PairwiseClassifier.logits``); by Eq. 5
+        a trained C has ℓ ≈ (Q(s, a_data) − Q(s, a₂))/τ, so this is AWAC / CRR's exp(A/τ) weight. Label smoothing
+        (Eq. 6) bounds a fitted ℓ by ±log((2 − α)/α) (±2.94 at α = 0.1), so w_max only matters early on. No gradient:
+        the classifier is a critic of the cloning, not a path for it.
+        """
+        with th.no_grad():
+            logits = self.policy.classifier.logits(obs, data_actions, other_actions)
+            if self.filter_weight == "binary":
+                return (logits > 0).float()
+            return th.exp(self.quality_weight * logits).clamp(max=self.max_filter_weight)
+
+    def _filtered_bc_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """Classifier-filtered cloning (default; not in the paper, see the class docstring):
+
+        L_π = −E_D[w · log π(a_data|s)] − β·H[π],   H[π] ≈ −log π(a_π|s),   a_π ~ π(·|s).
+
+        The only term that moves the mean of π pulls it towards dataset actions, so π stays in the data's support
+        (the "within the support" of the paper's §3.4); the classifier decides which dataset actions to pull towards.
+        """
+        obs, data_actions = batch.observations, batch.actions
+        weights = self._filter_weights(obs, data_actions, self._pair_partner_actions)
+        _, _, log_prob = self.actor.sample(obs)
+        data_log_prob = self.actor.log_prob(obs, data_actions)
+        loss = -(weights * data_log_prob).mean() + self.entropy_weight * log_prob.mean()
+        stats = {
+            "filter_weight_mean": weights.mean(),
+            "filter_weight_max": weights.max(),
+            "bc_log_prob": data_log_prob.detach().mean(),
+            "entropy": -log_prob.detach().mean(),
+        }
+        return loss, stats
+
+    def _eq7_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """Eq. 7, optionally with Appendix A.4's Q term and TD3+BC's support term:
+
+        L_π = −λ·C(s, a_π, a_data) − β·H[π]  [− q_weight·Q(s, a_π)]  [+ bc_weight·‖a_π − a_data‖²],
+        a_π ~ π(·|s),   H[π] ≈ −log π(a_π|s).   (q_weight = bc_weight = 0: Eq. 7 / Algorithm 1 exactly.)
         """
         obs = batch.observations
         actions, _, log_prob = self.actor.sample(obs)
         quality = self.classifier_constraint.score(obs, actions, batch.actions)
-        loss = (
-            -self.q_weight * self._q_term(obs, actions).mean()
-            - self.quality_weight * quality.mean()
-            + self.entropy_weight * log_prob.mean()
-        )
+        loss = -self.quality_weight * quality.mean() + self.entropy_weight * log_prob.mean()
+        if self.q_weight != 0:
+            loss = loss - self.q_weight * self._q_term(obs, actions).mean()
+        if self.bc_weight != 0:
+            # TD3+BC's (π(s) − a)², mean over batch and action dimensions as Fujimoto & Gu write it.
+            loss = loss + self.bc_weight * (actions - batch.actions).pow(2).mean()
         return loss, {"policy_quality": quality.detach().mean(), "entropy": -log_prob.detach().mean()}
 
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
@@ -157,7 +252,7 @@ class CBEAR(OfflineAlgorithm):
         critic_loss, q_mean, td_target = self._update_critic(batch)
         # 2. Classifier on one pair per state, soft labels of Eq. 5-6 (Algorithm 1, TrainClassifier).
         model_stats = self._update_constraint_models(batch, indices, td_target)
-        # 3. Policy improvement (Algorithm 1, UpdatePolicy; Eq. 7).
+        # 3. Policy improvement (Algorithm 1, UpdatePolicy: Eq. 7, or the classifier-filtered cloning by default).
         actor_loss, actor_stats = self._actor_loss(batch)
         self._update_actor(actor_loss)
         # 4. Target network (Algorithm 1, SoftUpdate).

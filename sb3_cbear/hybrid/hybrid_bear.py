@@ -24,7 +24,8 @@ class HybridBEAR(CBEAR):
     :param mmd_kernel: "laplacian" or "gaussian"
     :param mmd_sigma: kernel bandwidth (20)
     :param n_mmd_samples: samples per state for the MMD (10)
-    :param kwargs: :class:`CBEAR`'s arguments
+    :param kwargs: :class:`CBEAR`'s arguments; ``q_weight`` defaults to 1 here (the −Q of §4.5) and the actor's loss
+        is always the one above (``actor_objective`` is fixed to "eq7")
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": HybridBEARPolicy}
@@ -47,6 +48,9 @@ class HybridBEAR(CBEAR):
         self.mmd_kernel = mmd_kernel
         self.mmd_sigma = mmd_sigma
         self.n_mmd_samples = n_mmd_samples
+        if kwargs.setdefault("actor_objective", "eq7") != "eq7":
+            raise ValueError(f"HybridBEAR's actor loss is §4.5's; actor_objective must be 'eq7', got {kwargs['actor_objective']!r}")
+        kwargs.setdefault("q_weight", 1.0)
         super().__init__(policy, env, dataset, quality_weight=quality_weight, _init_setup_model=_init_setup_model, **kwargs)
 
     def _setup_constraints(self) -> None:
