@@ -20,7 +20,7 @@ cbear:
   label_smoothing: 0.1
   quality_weight: 1.0  # paper App. B.5: HalfCheetah did best with lambda = 0.0; kept at the uniform 1.0 of §5.1
   entropy_weight: 0.01
-  q_weight: 1.0  # the -Q term of Appendix A.4's objective J = E[Q + lambda * C]
+  actor_objective: filtered_bc  # not the paper's Eq. 7: classifier-filtered cloning (issue 13; README "CBEAR's default objective")
   pairing: neighbor  # §4.2.3 / Algorithm 1: a partner transition within epsilon in z-scored state space
   neighbor_epsilon: 0.01  # §4.2.3, "fixed across all experiments"
   classifier_max_grad_norm: 1.0
