@@ -82,7 +82,7 @@ COLUMNS = [
     "quality_weight", "eval_index", "step", "calib_time_s", "train_wall_s", "wall_s", "mean_return",
     "std_return", "normalized_score", "clf_acc_train", "clf_acc_probe", "ood_rate", "transitivity", "final",
     "n_eval_episodes", "torch_threads", "snapshot_commit", "git_commit", "git_dirty", "machine", "date",
-    "command", "run_id",
+    "command", "run_id", "ood_distance",
 ]
 
 
@@ -398,6 +398,7 @@ def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
             "clf_acc_train": clf_train if has_clf else "",
             "clf_acc_probe": acc.evaluate() if acc is not None else "",
             "ood_rate": ood.evaluate(),
+            "ood_distance": ood.last_distance,
             "transitivity": trans.evaluate() if (trans is not None and k == N_SEGMENTS) else "",
             "final": int(k == N_SEGMENTS),
         }
@@ -433,7 +434,7 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """
     import numpy as np
 
-    from sb3_cbear.common.callbacks import OODRateCallback, ood_rate
+    from sb3_cbear.common.callbacks import OODRateCallback, ood_distance, ood_rate
     from sb3_cbear.common.evaluation import normalized_score
     from peers.make_venv import peer_python
 
@@ -465,16 +466,42 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for e in evals:
         score = normalized_score(float(e["mean_return"]), env_id, data)
-        rate = ood_rate(np.asarray(e["probe_actions"], dtype=np.float32), ood.neighbour_actions, ood.threshold)
+        probe_actions = np.asarray(e["probe_actions"], dtype=np.float32)
+        rate = ood_rate(probe_actions, ood.neighbour_actions, ood.threshold)
+        distance = ood_distance(probe_actions, ood.neighbour_actions, ood.action_std)
         rows.append({
             "eval_index": e["eval_index"], "step": e["step"], "calib_time_s": e["step"] * ms / 1000.0,
             "train_wall_s": e["train_wall_s"], "wall_s": setup_s + e["wall_s"],
             "mean_return": e["mean_return"], "std_return": e["std_return"],
             "normalized_score": "" if score is None else float(score), "clf_acc_train": "", "clf_acc_probe": "",
-            "ood_rate": rate, "transitivity": "", "final": int(e["eval_index"] == N_SEGMENTS),
+            "ood_rate": rate, "ood_distance": distance, "transitivity": "", "final": int(e["eval_index"] == N_SEGMENTS),
         })
         print(f"[{ds}/{algo}/{variant}/{seed}] step {e['step']}: return {e['mean_return']:.1f} ood {rate:.3f}", flush=True)
     return finish_cell(spec, env_id, rows, torch_threads=info.get("torch_threads", ""))
+
+
+def _upgrade_header(path: str) -> None:
+    """Rewrite ``path`` with the current ``COLUMNS`` header if it was written with an older, shorter one.
+
+    Columns are only ever appended to ``COLUMNS``, so an older file's header is a prefix of it: its rows
+    are kept and get empty values in the new columns (which read back as nan). Without this, new rows
+    appended under an old header would put their extra fields under ``csv.DictReader``'s ``None`` key.
+    The caller holds the CSV's lock.
+    """
+    with open(path, newline="", encoding="utf-8") as f:
+        header = next(csv.reader(f), [])
+    if header == COLUMNS:
+        return
+    if header != COLUMNS[: len(header)]:
+        raise ValueError(f"{path}: header is not a prefix of returns.COLUMNS, refusing to append: {header}")
+    old_rows = common.read_csv(path)
+    tmp = path + ".upgrade"
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        for r in old_rows:
+            w.writerow({c: r.get(c) or "" for c in COLUMNS})
+    os.replace(tmp, path)
 
 
 def append_rows(path: str, rows: list[dict[str, Any]]) -> None:
@@ -482,6 +509,8 @@ def append_rows(path: str, rows: list[dict[str, Any]]) -> None:
     with open(path + ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         new = not os.path.isfile(path) or os.path.getsize(path) == 0
+        if not new:
+            _upgrade_header(path)
         with open(path, "a", newline="", encoding="utf-8") as f:
             w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
             if new:
@@ -720,6 +749,8 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
             "transitivity_mean": nanmean(col("transitivity")),
             "transitivity_min": float(np.nanmin(col("transitivity"))) if np.isfinite(col("transitivity")).any() else float("nan"),
             "ood_init": ood_by_phase["init"], "ood_early": ood_by_phase["early"], "ood_mid": ood_by_phase["mid"], "ood_late": ood_by_phase["late"],
+            # final scaled nearest-action distance (empty in rows written before the column existed -> nan)
+            "ood_distance_final": nanmean(np.array([common.to_float(r.get("ood_distance")) for r in finals])),
             "train_wall_s_mean": nanmean(col("train_wall_s")),
             "snapshot_commits": " ".join(sorted({r.get("snapshot_commit", "") for r in finals})),
         })

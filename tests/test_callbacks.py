@@ -16,6 +16,7 @@ from sb3_cbear.common.callbacks import (
     classifier_accuracy,
     cycle_mask,
     nearest_action_distance,
+    ood_distance,
     ood_rate,
     transitivity_rate,
 )
@@ -43,6 +44,22 @@ def test_ood_rate_threshold_and_nearest_neighbour():
     assert ood_rate(actions, neighbours, 0.2) == pytest.approx(0.0)  # strictly greater than θ is OOD
     with pytest.raises(ValueError, match="neighbour_actions"):
         ood_rate(actions, np.zeros((2, 2, 1)), 0.1)
+
+
+def test_ood_distance_zero_on_own_action_and_in_action_std_units():
+    rng = np.random.default_rng(0)
+    neighbours = rng.uniform(-0.5, 0.5, size=(32, 10, 3))
+    std = np.array([0.2, 0.5, 1.0])
+    assert ood_distance(neighbours[:, 0, :], neighbours, std) == 0.0  # the probe row's own dataset action
+    # One neighbour, offset 0.1 along dimension 1 (std 0.5): 0.2 standard deviations.
+    one = np.zeros((4, 1, 3))
+    assert ood_distance(one[:, 0, :] + [0.0, 0.1, 0.0], one, std) == pytest.approx(0.2)
+    assert ood_distance(one[:, 0, :] + [0.1, 0.0, 0.0], one, 0.5) == pytest.approx(0.2)  # scalar std
+    # A zero std is floored at 1e-6 instead of dividing by zero.
+    assert ood_distance(one[:, 0, :] + [1e-7, 0.0, 0.0], one, [0.0, 1.0, 1.0]) == pytest.approx(0.1)
+    assert np.isnan(ood_distance(np.zeros((0, 3)), np.zeros((0, 10, 3)), std))
+    with pytest.raises(ValueError, match="action_std"):
+        ood_distance(one[:, 0, :], one, [1.0, 1.0])
 
 
 def test_transitivity_detects_hand_made_cycle():
@@ -170,6 +187,83 @@ def test_ood_callback_neighbourhood_and_rates_on_stub():
     cb_far = OODRateCallback(probe_size=50, eval_freq=5, seed=1)
     _run_stub(cb_far, far, 5)
     assert cb_far.history[-1]["value"] == 1.0
+
+
+def test_ood_callback_logs_distance_beside_the_rate():
+    model = _stub_model(_StubPolicy(_StubActor(_dataset_action)))
+    cb = OODRateCallback(probe_size=50, eval_freq=5, n_neighbors=4, seed=1)
+    assert np.isnan(cb.last_distance)
+    _run_stub(cb, model, 10)
+    keys = [k for k, _ in model.logger.records]
+    assert keys == ["monitor/ood_rate", "monitor/ood_distance"] * 2
+    assert cb.last_distance == 0.0 and cb.history[-1] == {"step": 10, "value": 0.0, "ood_distance": 0.0}
+    np.testing.assert_allclose(cb.action_std, model.replay_buffer.actions.numpy().std(0), rtol=1e-6)
+
+
+def test_ood_distance_scales_with_the_data_action_std():
+    """Doubling the dataset's action spread halves the distance of a fixed action offset."""
+
+    def run(spread):
+        model = _stub_model(_StubPolicy(None))
+        model.replay_buffer.actions = spread * model.replay_buffer.actions
+        table = (model.replay_buffer.obs, model.replay_buffer.actions)
+        model.policy.actor = _StubActor(lambda o: _lookup(table, o) + 0.05)
+        cb = OODRateCallback(probe_size=50, eval_freq=1, n_neighbors=1, seed=1)
+        _run_stub(cb, model, 1)
+        return cb
+
+    narrow, wide = run(1.0), run(2.0)
+    np.testing.assert_allclose(wide.action_std, 2 * narrow.action_std, rtol=1e-5)
+    assert narrow.last_distance == pytest.approx(0.05 / narrow.action_std[0], rel=1e-4)
+    assert wide.last_distance == pytest.approx(narrow.last_distance / 2, rel=1e-4)
+    assert narrow.history[-1]["value"] == wide.history[-1]["value"] == 0.0  # 0.05 <= θ: the rate sees nothing
+
+
+def _lookup(table, obs):
+    """The dataset action of each row of ``obs`` (probe states are dataset rows)."""
+    all_obs, all_actions = table
+    return all_actions[th.cdist(obs, all_obs).argmin(dim=1)]
+
+
+def _six_d_model(n=400, obs_dim=4, act_dim=6, seed=0):
+    """Tiny synthetic 6-D-action dataset: a smooth behaviour policy plus per-row behaviour noise."""
+    g = th.Generator().manual_seed(seed)
+    obs = th.randn(n, obs_dim, generator=g)
+    w = th.randn(obs_dim, act_dim, generator=g)
+    actions = (0.5 * th.tanh(obs @ w) + 0.3 * th.randn(n, act_dim, generator=g)).clamp(-1, 1)
+    model = _stub_model(_StubPolicy(None))
+    model.replay_buffer = _StubBuffer(obs, actions)
+    return model
+
+
+def test_ood_distance_separates_policies_the_saturated_rate_cannot():
+    """In 6-D the θ = 0.1 rate is 1.0 for a behaviour-cloning-like policy and for random / bound actions alike."""
+    data = _six_d_model().replay_buffer
+    g = th.Generator().manual_seed(1)
+    direction = th.randn(len(data.obs), 6, generator=g)
+    offset = 0.15 * direction / direction.norm(dim=1, keepdim=True)  # 0.15 from its own action: > θ
+
+    def bc(o):  # the state's own dataset action plus a small fixed offset (~0.3 action stds)
+        row = th.cdist(o, data.obs).argmin(dim=1)
+        return data.actions[row] + offset[row]
+
+    def uniform(o):
+        return th.rand(o.shape[0], 6, generator=th.Generator().manual_seed(2)) * 2 - 1
+
+    def bound(o):
+        return th.ones(o.shape[0], 6)
+
+    results = {}
+    for name, fn in (("bc", bc), ("uniform", uniform), ("bound", bound)):
+        model = _six_d_model()
+        model.policy.actor = _StubActor(fn)
+        cb = OODRateCallback(probe_size=200, eval_freq=1, seed=0)  # θ = 0.1, k = 10: the paper's rate
+        _run_stub(cb, model, 1)
+        results[name] = (cb.history[-1]["value"], cb.last_distance)
+    assert all(rate == 1.0 for rate, _ in results.values()), results  # the rate cannot tell them apart
+    bc_d = results["bc"][1]
+    assert bc_d < 1.0, results
+    assert results["uniform"][1] > 4 * bc_d and results["bound"][1] > 4 * bc_d, results
 
 
 def _q_of(obs, actions):
@@ -315,6 +409,9 @@ def test_callbacks_log_during_learn(algo_name, pendulum_dataset):
         assert [h["step"] for h in cb.history] == [cb.eval_freq * (i + 1) for i in range(n)], key
         assert all(0.0 <= h["value"] <= 1.0 for h in cb.history), key
         assert _logged(writer, key), f"{key} never reached the logger"
+    distances = _logged(writer, "monitor/ood_distance")
+    assert distances and all(np.isfinite(d) and d >= 0.0 for d in distances)
+    assert [h["ood_distance"] for h in callbacks[1].history][-1] == pytest.approx(distances[-1])
 
 
 def test_ood_rate_callback_works_for_bear(pendulum_dataset):

@@ -14,7 +14,7 @@ the policy samples it needs are drawn inside a forked torch RNG seeded from ``se
 monitoring callback neither changes the training run's random stream nor depends on it.
 
 The metric math lives in plain functions (:func:`classifier_accuracy`, :func:`ood_rate`,
-:func:`transitivity_rate`) that can be used and tested without a model.
+:func:`ood_distance`, :func:`transitivity_rate`) that can be used and tested without a model.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ __all__ = [
     "TransitivityCallback",
     "classifier_accuracy",
     "nearest_action_distance",
+    "ood_distance",
     "ood_rate",
     "transitivity_rate",
 ]
@@ -106,6 +107,42 @@ def ood_rate(policy_actions: Any, neighbour_actions: Any, threshold: float = 0.1
     if d.size == 0:
         return float("nan")
     return float(np.mean(d > threshold))
+
+
+def ood_distance(policy_actions: Any, neighbour_actions: Any, action_std: Any) -> float:
+    """Mean distance from the policy action to the nearest neighbourhood action, in dataset action stds.
+
+    A continuous companion of :func:`ood_rate`. With θ = 0.1 in ``[-1, 1]`` units, the rate saturates in
+    high-dimensional action spaces: on 6-D MuJoCo actions a policy that stays close to the data is
+    already more than 0.1 away from all ten neighbourhood actions, so the rate reads 0.88-1.00 for every
+    method, an untrained policy included, and cannot rank them. This measure keeps the same probe states
+    and neighbourhoods but reports *how far* the action is: every action dimension (policy and neighbour
+    actions alike) is divided by that dimension's standard deviation over the dataset, then the L2
+    distance to the nearest neighbourhood action is taken (:func:`nearest_action_distance`) and averaged
+    over the probe states. A behaviour-cloning-like policy lands well below 1; uniform random actions or
+    actions at the bounds land at several standard deviations.
+
+    :param policy_actions: shape ``(P, act_dim)``.
+    :param neighbour_actions: shape ``(P, k, act_dim)``, as for :func:`nearest_action_distance`.
+    :param action_std: per-dimension standard deviation of the dataset's actions (over all rows, in the
+        same units as the actions), shape ``(act_dim,)`` (or a scalar for all dimensions); floored at
+        1e-6 so that a constant action dimension does not divide by zero.
+    :return: the mean scaled distance (``nan`` for an empty probe).
+    """
+    a = _as_numpy(policy_actions).astype(np.float64)
+    nb = _as_numpy(neighbour_actions).astype(np.float64)
+    if a.ndim == 1:
+        a = a[:, None]
+    if nb.ndim == 2:  # (P, k) with act_dim == 1
+        nb = nb[:, :, None]
+    std = np.maximum(_as_numpy(action_std).astype(np.float64).reshape(-1), 1e-6)
+    if std.size == 1:
+        std = np.full(a.shape[1], std[0])
+    if std.shape != (a.shape[1],):
+        raise ValueError(f"action_std must have shape ({a.shape[1]},) or be a scalar, got {std.shape}")
+    if a.shape[0] == 0:
+        return float("nan")
+    return float(nearest_action_distance(a / std, nb / std).mean())
 
 
 def cycle_mask(p12: Any, p23: Any, p31: Any) -> np.ndarray:
@@ -216,7 +253,13 @@ def _batched(fn: Any, n: int, batch_size: int) -> th.Tensor:
 
 
 class _MonitorCallback(BaseCallback):
-    """Shared plumbing: ``eval_freq`` scheduling, logging and ``history``."""
+    """Shared plumbing: ``eval_freq`` scheduling, logging and ``history``.
+
+    A subclass computes its main metric (logged under ``key``) in :meth:`_compute`. One that measures
+    more from the same computation overrides :meth:`_compute_all` instead, returning every logged key
+    with its value (the main ``key`` included); each extra value is also stored in the ``history``
+    entry under the key's last path component (``"monitor/ood_distance"`` -> ``"ood_distance"``).
+    """
 
     key: str = ""
 
@@ -228,20 +271,31 @@ class _MonitorCallback(BaseCallback):
         self.seed = int(seed)
         self.batch_size = int(batch_size)
         self.history: list[dict[str, float]] = []
+        self.last_values: dict[str, float] = {}
         self._n_evals = 0
 
     def _compute(self) -> float:
         raise NotImplementedError
 
+    def _compute_all(self) -> dict[str, float]:
+        """Every value this evaluation logs, by logger key; by default only ``{key: _compute()}``."""
+        return {self.key: self._compute()}
+
     def evaluate(self) -> float:
-        """Compute the metric now, log it and append it to ``history``."""
+        """Compute the metric(s) now, log them and append them to ``history``; returns the main metric."""
         with _eval_mode(self.model.policy):
-            value = float(self._compute())
+            values = {k: float(v) for k, v in self._compute_all().items()}
+        value = values[self.key]
         self._n_evals += 1
-        self.logger.record(self.key, value)
-        self.history.append({"step": int(self.num_timesteps), "value": value})
+        entry: dict[str, float] = {"step": int(self.num_timesteps), "value": value}
+        for k, v in values.items():
+            self.logger.record(k, v)
+            if k != self.key:
+                entry[k.rsplit("/", 1)[-1]] = v
+        self.history.append(entry)
+        self.last_values = values
         if self.verbose >= 1:
-            print(f"{self.key}={value:.4f} at step {self.num_timesteps}")
+            print(" ".join(f"{k}={v:.4f}" for k, v in values.items()) + f" at step {self.num_timesteps}")
         return value
 
     def _on_step(self) -> bool:
@@ -319,7 +373,8 @@ class ClassifierAccuracyCallback(_MonitorCallback):
 
 
 class OODRateCallback(_MonitorCallback):
-    """Out-of-distribution action rate (paper Appendix B.3), logged as ``monitor/ood_rate``.
+    """Out-of-distribution action rate (paper Appendix B.3), logged as ``monitor/ood_rate``, and the
+    scaled nearest-action distance, logged as ``monitor/ood_distance``.
 
     Probe states are ``probe_size`` dataset rows (drawn once at training start, without replacement
     when the dataset is large enough). The policy's action at a probe state is OOD iff its L2 distance,
@@ -341,6 +396,15 @@ class OODRateCallback(_MonitorCallback):
     the action executed at test time is the best of several policy samples instead, which this rate
     does not measure.
 
+    The rate saturates in high-dimensional action spaces (0.88-1.00 for every method on 6-D MuJoCo
+    actions, even for an untrained policy), so each evaluation also measures :func:`ood_distance`: the
+    mean over the same probe states of the distance from the same deterministic action to the nearest
+    action of the same neighbourhood, with every action dimension divided by the dataset's action
+    standard deviation (``action_std``: per dimension, population std over all dataset rows in the
+    scaled units, stored at training start, floored at 1e-6). :meth:`evaluate` returns the rate, as
+    before; the distance of the latest evaluation is :attr:`last_distance` (and ``"ood_distance"`` in
+    each ``history`` entry).
+
     :param probe_size: number of probe states.
     :param eval_freq: evaluate every ``eval_freq`` gradient steps.
     :param threshold: θ, in scaled action units.
@@ -349,6 +413,7 @@ class OODRateCallback(_MonitorCallback):
     """
 
     key = "monitor/ood_rate"
+    distance_key = "monitor/ood_distance"
 
     def __init__(
         self,
@@ -373,6 +438,12 @@ class OODRateCallback(_MonitorCallback):
         self.probe_indices: np.ndarray | None = None
         self.neighbour_indices: np.ndarray | None = None
         self.neighbour_actions: np.ndarray | None = None
+        self.action_std: np.ndarray | None = None
+
+    @property
+    def last_distance(self) -> float:
+        """:func:`ood_distance` of the latest evaluation (``nan`` before the first one)."""
+        return float(self.last_values.get(self.distance_key, float("nan")))
 
     def _on_training_start(self) -> None:
         if self.probe_obs is not None:
@@ -395,14 +466,19 @@ class OODRateCallback(_MonitorCallback):
         self.probe_indices = probe_idx
         self.neighbour_indices = nbr
         self.neighbour_actions = actions[nbr]  # (P, k, act_dim)
+        self.action_std = np.maximum(actions.astype(np.float64).std(axis=0), 1e-6)
         self.probe_obs = all_obs[th.as_tensor(probe_idx, device=all_obs.device)]
 
-    def _compute(self) -> float:
-        assert self.probe_obs is not None and self.neighbour_actions is not None
+    def _compute_all(self) -> dict[str, float]:
+        assert self.probe_obs is not None and self.neighbour_actions is not None and self.action_std is not None
         actor = self.model.policy.actor
         obs = self.probe_obs
         actions = _batched(lambda s: actor.action(obs[s], deterministic=True), obs.shape[0], self.batch_size)
-        return ood_rate(actions.reshape(obs.shape[0], -1), self.neighbour_actions, self.threshold)
+        actions_np = _as_numpy(actions).reshape(obs.shape[0], -1)
+        return {
+            self.key: ood_rate(actions_np, self.neighbour_actions, self.threshold),
+            self.distance_key: ood_distance(actions_np, self.neighbour_actions, self.action_std),
+        }
 
 
 class TransitivityCallback(_MonitorCallback):
