@@ -114,17 +114,24 @@ class TanhGaussianActor(nn.Module):
             return th.tanh(mean)
         return th.tanh(mean + log_std.exp() * th.randn_like(mean))
 
-    def sample(self, obs: th.Tensor, n_samples: int | None = None) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    def sample(
+        self, obs: th.Tensor, n_samples: int | None = None, generator: th.Generator | None = None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """Reparameterised samples.
 
         :param obs: (B, obs_dim)
         :param n_samples: None for one sample per state, else N samples per state
+        :param generator: the noise's generator (None: torch's global one)
         :return: (actions, pre_tanh_actions, log_prob): (B, A), (B, A), (B,) or (B, N, A), (B, N, A), (B, N)
         """
         mean, log_std = self._mean_log_std(obs)
         if n_samples is not None:
             mean, log_std = mean.unsqueeze(1), log_std.unsqueeze(1)
-            noise = th.randn(obs.shape[0], n_samples, self.action_dim, device=obs.device, dtype=obs.dtype)
+            noise = th.randn(
+                obs.shape[0], n_samples, self.action_dim, device=obs.device, dtype=obs.dtype, generator=generator
+            )
+        elif generator is not None:
+            noise = th.randn(mean.shape, device=obs.device, dtype=obs.dtype, generator=generator)
         else:
             noise = th.randn_like(mean)
         pre_tanh = mean + log_std.exp() * noise

@@ -48,7 +48,8 @@ class OfflinePolicy(BasePolicy):
     :param vae_net_arch: its encoder and decoder widths ([750, 750], BEAR authors)
     :param vae_latent_dim: latent size (None: 2·action_dim, BEAR authors)
     :param test_action: "mean" (tanh of the Gaussian mean) or "argmax_q" (BEAR's test-time rule: sample
-        ``n_test_samples`` actions and take the one the critic ensemble rates highest); used when deterministic
+        ``n_test_samples`` actions and take the one the critic ensemble rates highest; BEAR's default); used when
+        deterministic
     :param n_test_samples: candidates for "argmax_q" (BEAR authors: 10)
     :param optimizer_class: optimizer of every network (Adam, §5.1)
     :param optimizer_kwargs: its extra arguments
@@ -213,8 +214,11 @@ class OfflinePolicy(BasePolicy):
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         obs = self.normalize_observation(observation.float())  # type: ignore[union-attr]
         if deterministic and self.test_action == "argmax_q":
-            # BEAR's test-time rule: N candidates per state, keep the one with the highest mean ensemble Q.
-            candidates, _, _ = self.actor.sample(obs, self.n_test_samples)  # (B, N, A)
+            # BEAR's test-time rule: N candidates per state, keep the one with the highest mean ensemble Q. The
+            # candidates' noise comes from a generator seeded afresh on every call, so that a deterministic predict is
+            # deterministic (the same observation, the same action) and never draws from the training RNG.
+            generator = th.Generator(device=obs.device).manual_seed(0)
+            candidates, _, _ = self.actor.sample(obs, self.n_test_samples, generator=generator)  # (B, N, A)
             batch, n, action_dim = candidates.shape
             q = self.critic(obs.repeat_interleave(n, 0), candidates.reshape(batch * n, action_dim)).mean(0)
             best = q.view(batch, n).argmax(dim=1)

@@ -1,0 +1,105 @@
+"""The default CBEAR stays in the data's support; the Q-driven actor of Appendix A.4 does not (issue 13).
+
+The problem that would have caught the MuJoCo failure: 1-D actions, the data's actions cover only [-0.2, 0.2] of
+[-1, 1], reward r = 10·a and a terminal every step (so Q(s, a) = 10·a on the data; the scale makes Q differences
+between dataset actions large against Eq. 5's τ = 0.5, as MuJoCo's returns do). A critic fitted on that data extrapolates
+Q upwards past 0.2, so an actor that climbs Q (Appendix A.4's −Q − λ·C − β·H, the package's default before issue 13)
+runs off to the action bound, where there is no data. The default classifier-filtered cloning only ever pulls π
+towards dataset actions: it stays inside [-0.2, 0.2] and, with λ > 0, moves to the better (larger) dataset actions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_cbear import CBEAR, OfflineDataset
+from tests.algo_fixtures import single_thread  # noqa: F401 (single_thread is an autouse fixture)
+
+SMALL = dict(net_arch=[32, 32], classifier_net_arch=[32, 32, 16])
+DATA_HALF_WIDTH = 0.2
+STEPS = 400
+REWARD_SCALE = 10.0
+
+
+def _partial_support_dataset(n: int = 1024, n_states: int = 32, seed: int = 0) -> OfflineDataset:
+    rng = np.random.default_rng(seed)
+    states = rng.normal(size=(n_states, 3)).astype(np.float32)
+    obs = states[rng.integers(n_states, size=n)]
+    actions = rng.uniform(-DATA_HALF_WIDTH, DATA_HALF_WIDTH, size=(n, 1)).astype(np.float32)
+    return OfflineDataset.from_arrays(
+        obs, actions, REWARD_SCALE * actions[:, 0], np.ones(n, bool),
+        next_observations=rng.normal(size=(n, 3)).astype(np.float32), source="partial-support",
+    )
+
+
+def _train(seed: int = 0, steps: int = STEPS, **kwargs) -> tuple[CBEAR, np.ndarray]:
+    dataset = _partial_support_dataset()
+    model = CBEAR("MlpPolicy", None, dataset=dataset, batch_size=64, learning_rate=3e-3, seed=seed,
+                  policy_kwargs=SMALL, **kwargs)
+    model.learn(steps)
+    actions = model.predict(dataset.observations, deterministic=True)[0][:, 0]
+    return model, actions
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict[str, np.ndarray]:
+    th.set_num_threads(1)
+    return {
+        "default": _train()[1],
+        "lambda0": _train(quality_weight=0.0)[1],
+        "appendix_a4": _train(actor_objective="eq7", q_weight=1.0)[1],
+    }
+
+
+def test_q_driven_actor_leaves_the_support(runs):
+    # The failure regime exists on this problem: without a support term the actor climbs the extrapolated Q.
+    assert np.mean(runs["appendix_a4"]) > 0.5, np.mean(runs["appendix_a4"])
+
+
+def test_default_stays_in_the_support(runs):
+    actions = runs["default"]
+    assert np.all(np.abs(actions) <= DATA_HALF_WIDTH + 0.05), (actions.min(), actions.max())
+
+
+def test_default_lambda_changes_the_outcome(runs):
+    # λ = 0 is plain cloning of uniform data actions (mean ≈ 0); λ = 1 weighs the better (larger) ones up.
+    assert abs(np.mean(runs["lambda0"])) < 0.05, np.mean(runs["lambda0"])
+    assert np.mean(runs["default"]) > np.mean(runs["lambda0"]) + 0.05, (np.mean(runs["default"]), np.mean(runs["lambda0"]))
+
+
+def test_filtered_cloning_gradient_points_at_the_data():
+    """The docstring's claim: the term that moves π's mean pulls it towards the dataset actions, row by row."""
+    model, _ = _train(steps=50)
+    buffer = model.ensure_replay_buffer()
+    indices = buffer.sample_indices(256)
+    batch = buffer.get_samples(indices)
+    model._update_classifier(batch, indices, model._td_target(batch))
+    mean, _ = model.actor._mean_log_std(batch.observations)
+    mean.retain_grad()
+    original = model.actor._mean_log_std
+    model.actor._mean_log_std = lambda obs: (mean, original(obs)[1])  # the loss sees this very tensor
+    loss, _ = model._actor_loss(batch)
+    loss.backward()
+    model.actor._mean_log_std = original
+    descent = -mean.grad[:, 0]
+    toward_data = (batch.actions[:, 0] - th.tanh(mean.detach()[:, 0])).sign()
+    agree = float(((descent.sign() == toward_data) | (toward_data == 0)).float().mean())
+    assert agree > 0.95, agree
+
+
+def test_eq7_classifier_pushes_away_from_the_data_in_the_failure_regime():
+    """What issue 13 measured, reproduced small: with policy pairs, C learns Q′'s extrapolation, so under Eq. 7 + Q its
+    gradient at a_π points the way Q climbs, away from the data (here a_π sits above every dataset action)."""
+    model, _ = _train(actor_objective="eq7", q_weight=1.0, pairing="policy")
+    buffer = model.ensure_replay_buffer()
+    batch = buffer.get_samples(buffer.sample_indices(256))
+    obs = batch.observations
+    a_pi = model.actor.action(obs, deterministic=True).detach().requires_grad_(True)
+    model.classifier_constraint.score(obs, a_pi, batch.actions).sum().backward()
+    outside = (a_pi.detach() > DATA_HALF_WIDTH)[:, 0]
+    assert outside.float().mean() > 0.5
+    toward_data = (batch.actions - a_pi.detach())[:, 0].sign()
+    away = float((a_pi.grad[outside, 0].sign() == -toward_data[outside]).float().mean())
+    assert away > 0.5, away
