@@ -63,8 +63,9 @@ MUJOCO = {"halfcheetah", "hopper", "walker2d"}
 ALGOS = ["cbear", "bear", "hybrid"]
 # d3rlpy 2.8.1 peers (optional; benchmarks/peers/d3rlpy_returns.py in the peer venv): returns.py name -> runner --algo,
 # and the label of the same algorithm in speed.py's PeerWorker, which calibration times
-PEERS = {"d3rlpy-cql": "cql", "d3rlpy-iql": "iql", "d3rlpy-td3bc": "td3bc"}
-PEER_SPEED_LABEL = {"d3rlpy-cql": "d3rlpy CQL", "d3rlpy-iql": "d3rlpy IQL", "d3rlpy-td3bc": "d3rlpy TD3+BC"}
+PEERS = {"d3rlpy-cql": "cql", "d3rlpy-iql": "iql", "d3rlpy-td3bc": "td3bc", "d3rlpy-bc": "bc"}
+PEER_SPEED_LABEL = {"d3rlpy-cql": "d3rlpy CQL", "d3rlpy-iql": "d3rlpy IQL", "d3rlpy-td3bc": "d3rlpy TD3+BC",
+                    "d3rlpy-bc": "d3rlpy BC"}
 CORE_SEEDS = [42, 123, 456]
 SWEEP = {"datasets": ["halfcheetah", "hopper", "walker2d"], "lambdas": [0.0, 0.5], "seeds": [42, 123, 456]}
 ISSUE_STEPS = {"mujoco": 50_000, "classic": 20_000}  # issue #4's suggested step budgets (CPU-hours estimate)
@@ -277,6 +278,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
     and its ms/step is ``median over rounds(peer block / CBEAR block) x calibration.json's CBEAR ms/step``: a
     load-robust ratio times the anchor every other cell used. The peer timed is speed.py's matched build (hidden
     [256, 256], batch 256, no scalers); the scalers of the returns runner add O(batch x obs) work per step.
+    The peers timed now replace their entries in ``out``; the others are kept (:func:`merge_peer_calibration`).
     Returns None, after printing why, when the peer venv cannot be made.
     """
     import numpy as np
@@ -319,6 +321,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
     result = {
         "date": common.utc_now(), "machine": common.machine(), "git_commit": commit, "git_dirty": dirty,
         "command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]]),
+        "sb3_cbear": sys.modules["sb3_cbear"].__file__,
         "torch_threads": th.get_num_threads(), "seconds_each": seconds_each, "rounds": rounds_done,
         "load_average": os.getloadavg(), "anchor": os.path.relpath(base_calibration, common.REPO_ROOT),
         "anchor_date": base.get("date", ""),
@@ -328,10 +331,53 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
         "ms_per_step": {k: r * float(base["ms_per_step"][f"cbear/{k.split('/')[1]}"]) for k, r in ratios.items()},
         "blocks_ms": blocks_out,
     }
+    if os.path.isfile(out):
+        with open(out, encoding="utf-8") as f:
+            result = merge_peer_calibration(json.load(f), result, base["ms_per_step"])
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(out, "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
     return result
+
+
+_PEER_RUN_KEYS = ("date", "machine", "git_commit", "git_dirty", "command", "sb3_cbear", "torch_threads", "seconds_each",
+                  "rounds", "load_average", "anchor", "anchor_date")
+
+
+def merge_peer_calibration(old: dict[str, Any], new: dict[str, Any], anchor_ms: dict[str, float]) -> dict[str, Any]:
+    """``new`` (one calibrate_peers run) merged into ``old`` (the file so far): new's entries replace old's of the same
+    (peer, dataset), old's others are kept; ``runs`` holds, per run that still has entries, its metadata, entries
+    and CBEAR blocks (paired block by block with its entries).
+
+    Top-level metadata is the latest run's; ``blocks_ms['cbear/<ds>']`` is the oldest run's. Kept entries made
+    against another anchor calibration (another ``anchor_date``) are re-anchored: paired ratio x ``anchor_ms``' CBEAR.
+    """
+    def run_record(d: dict[str, Any]) -> dict[str, Any]:
+        cbear = {k: v for k, v in d.get("blocks_ms", {}).items() if k.startswith("cbear/")}
+        return {**{k: d.get(k) for k in _PEER_RUN_KEYS}, "entries": sorted(d.get("ms_per_step", {})),
+                "cbear_blocks_ms": cbear}
+
+    runs = [{**r, "entries": [e for e in r["entries"] if e not in new["ms_per_step"]]}
+            for r in (old.get("runs") or [run_record(old)])]
+    runs = [r for r in runs if r["entries"]] + [run_record(new)]
+    merged = {**old, **{k: new[k] for k in new if k not in ("paired_ratio_to_cbear", "ms_per_step", "blocks_ms")}}
+    for field in ("paired_ratio_to_cbear", "ms_per_step", "blocks_ms"):
+        merged[field] = {**old.get(field, {}), **new.get(field, {})}
+    if old.get("anchor_date") != new.get("anchor_date"):
+        kept = [k for k in old.get("ms_per_step", {}) if k not in new["ms_per_step"]]
+        for k in kept:
+            merged["ms_per_step"][k] = old["paired_ratio_to_cbear"][k] * float(anchor_ms[f"cbear/{k.split('/')[1]}"])
+        for r in runs[:-1]:
+            r["reanchored_to"] = new.get("anchor_date")
+        if kept:
+            print(f"[peers] anchor changed ({old.get('anchor_date')} -> {new.get('anchor_date')}): re-anchored "
+                  f"{len(kept)} kept entries (their paired ratio x the new anchor's CBEAR ms/step)", file=sys.stderr)
+    merged["blocks_ms"] = {**{k: v for k, v in merged["blocks_ms"].items() if not k.startswith("cbear/")},
+                           **runs[0]["cbear_blocks_ms"]}
+    merged["runs"] = runs
+    merged["note"] = new["note"] + ("; entries of several runs (runs: each run's entries, metadata and CBEAR "
+                                    "blocks; top-level metadata = the latest run, blocks_ms cbear/* = the oldest run's)")
+    return merged
 
 
 # ------------------------------------------------------------------------------------------------------

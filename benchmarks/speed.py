@@ -91,6 +91,7 @@ PEERS: dict[str, tuple[str, list[str], float]] = {
     "d3rlpy CQL": ("cql", [], 96.0),
     "d3rlpy IQL": ("iql", [], 13.4),
     "d3rlpy TD3+BC": ("td3bc", [], 9.5),
+    "d3rlpy BC": ("bc", [], 3.0),
 }
 BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
 MATCHED_PEER = {"BEAR(m=4)": "d3rlpy BEAR(m=4)"}  # like-for-like pairs for the "ours / d3rlpy" column

@@ -87,7 +87,7 @@ def test_resume_and_aggregate(tmp_path):
 
 def test_matrix_with_peers():
     cells = returns.matrix(core=True, sweep=False, algos=list(returns.PEERS))
-    assert len(cells) == 45 and {c[1] for c in cells} == set(returns.PEERS)
+    assert len(cells) == 15 * len(returns.PEERS) and {c[1] for c in cells} == set(returns.PEERS)
     assert set(returns.PEER_SPEED_LABEL) == set(returns.PEERS)
 
 

@@ -1,4 +1,4 @@
-"""Train and evaluate d3rlpy 2.8.1's CQL, IQL or TD3+BC on one D4RL-layout HDF5 file (peer cells of returns.py).
+"""Train and evaluate d3rlpy 2.8.1's CQL, IQL, TD3+BC or BC on one D4RL-layout HDF5 file (peer cells of returns.py).
 
 Runs with the PEER venv's python (d3rlpy pins gymnasium==1.0.0; see make_venv.py). ``benchmarks/returns.py``
 starts it for every peer cell; by hand::
@@ -24,6 +24,11 @@ with two changes that the comparison needs: hidden layers [256, 256] everywhere 
 tanh policies output [-1, 1]; identity on the other four datasets). IQL's cosine schedule spans this cell's steps,
 not the script's 500K, so that the schedule ends where training ends.
 
+BC (behaviour cloning; d3rlpy has no ``reproductions/offline/bc.py``): ``BCConfig``'s defaults -- deterministic
+policy, MSE to the dataset action, Adam at learning rate 1e-3 -- except batch 256 (not its default 100) and hidden
+[256, 256] (as every peer here), with TD3+BC's StandardObservationScaler (``--bc-observation-scaler none`` for
+BCConfig's default, no scaler) and the same MinMaxActionScaler as every peer.
+
 ``--probe-obs`` (an ``.npy`` of raw observations): the deterministic actions at those states are added to every
 evaluation row, rescaled to [-1, 1] with the env's bounds, so that returns.py computes the OOD rate with the same
 probe and neighbourhoods as for our algorithms (``OODRateCallback``).
@@ -43,7 +48,7 @@ from d3rlpy_step import settings_of  # noqa: E402  (stdlib-only module: the same
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--algo", required=True, choices=["cql", "iql", "td3bc"])
+    ap.add_argument("--algo", required=True, choices=["cql", "iql", "td3bc", "bc"])
     ap.add_argument("--dataset", required=True, help="D4RL-layout HDF5 (observations, actions, rewards, terminals, timeouts)")
     ap.add_argument("--env-id", default="", help="gymnasium id; default: the file's env_id attribute")
     ap.add_argument("--seed", type=int, default=0)
@@ -56,6 +61,9 @@ def parse_args(argv=None):
     ap.add_argument("--probe-obs", default="", help=".npy of raw observations whose actions every evaluation reports")
     ap.add_argument("--cql-conservative-weight", type=float, default=10.0,
                     help="d3rlpy's CQL script: 10 for *-medium datasets, 5 otherwise")
+    ap.add_argument("--bc-learning-rate", type=float, default=1e-3, help="BCConfig's default")
+    ap.add_argument("--bc-observation-scaler", default="standard", choices=["standard", "none"],
+                    help="standard: TD3+BC's StandardObservationScaler; none: BCConfig's default")
     return ap.parse_args(argv)
 
 
@@ -112,6 +120,13 @@ def make_algo(a, low, high, steps: int):
         cfg = d3rlpy.algos.CQLConfig(
             **common, actor_learning_rate=1e-4, critic_learning_rate=3e-4, temp_learning_rate=1e-4,
             alpha_learning_rate=0.0, n_action_samples=10, conservative_weight=a.cql_conservative_weight,
+        )
+    elif a.algo == "bc":
+        cfg = d3rlpy.algos.BCConfig(
+            batch_size=a.batch_size, encoder_factory=enc, action_scaler=action_scaler,
+            learning_rate=a.bc_learning_rate, policy_type="deterministic",
+            observation_scaler=(d3rlpy.preprocessing.StandardObservationScaler()
+                                if a.bc_observation_scaler == "standard" else None),
         )
     elif a.algo == "iql":
         cfg = d3rlpy.algos.IQLConfig(

@@ -1,4 +1,4 @@
-"""Time one gradient step of d3rlpy 2.8.1's BEAR, CQL, IQL or TD3+BC (peer rows of speed.py).
+"""Time one gradient step of d3rlpy 2.8.1's BEAR, CQL, IQL, TD3+BC or BC (peer rows of speed.py).
 
 Runs with the PEER venv's python (d3rlpy pins gymnasium==1.0.0; see make_venv.py)::
 
@@ -38,7 +38,8 @@ Matched settings (defaults; every one is a flag): hidden [256, 256] for actor,
 critic (and IQL's value net), 2 critics, batch 256, Adam. BEAR: d3rlpy's
 BEARConfig defaults (4 MMD samples, 10 target samples, laplacian sigma 20,
 alpha threshold 0.05, lam 0.75) except the VAE encoder/decoder hidden 750-750
-(the authors' size) and warm-up 0.
+(the authors' size) and warm-up 0. BC: BCConfig's deterministic policy (MSE), Adam at
+learning rate 1e-3, hidden [256, 256] (no critics: ``--n-critics`` does not apply).
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def _ints(s: str) -> list[int]:
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--algo", required=True, choices=["bear", "cql", "iql", "td3bc"])
+    ap.add_argument("--algo", required=True, choices=["bear", "cql", "iql", "td3bc", "bc"])
     ap.add_argument("--obs-dim", type=int, required=True)
     ap.add_argument("--act-dim", type=int, required=True)
     ap.add_argument("--batch-size", type=int, default=256)
@@ -92,6 +93,8 @@ def parse_args(argv=None):
     ap.add_argument("--cql-conservative-weight", type=float, default=5.0)
     # TD3+BC
     ap.add_argument("--td3bc-update-actor-interval", type=int, default=2)
+    # BC
+    ap.add_argument("--bc-learning-rate", type=float, default=1e-3, help="BCConfig's default")
     return ap.parse_args(argv)
 
 
@@ -148,6 +151,9 @@ def make_algo(a):
         cfg = d3rlpy.algos.TD3PlusBCConfig(
             **common, n_critics=a.n_critics, update_actor_interval=a.td3bc_update_actor_interval
         )
+    elif a.algo == "bc":  # one network, the policy: BCConfig names it encoder_factory
+        cfg = d3rlpy.algos.BCConfig(batch_size=a.batch_size, encoder_factory=enc(a.hidden),
+                                    learning_rate=a.bc_learning_rate, policy_type="deterministic")
     else:  # pragma: no cover
         raise ValueError(a.algo)
     return cfg, cfg.create(device="cpu:0")
