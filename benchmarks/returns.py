@@ -114,6 +114,7 @@ VARIANT_KEYS: dict[str, tuple[str, type]] = {
     "lambda": ("quality_weight", float),
     "objective": ("actor_objective", str),
     "filter": ("filter_weight", str),
+    "clone": ("clone_loss", str),
     "q_weight": ("q_weight", float),
     "q_normalization": ("q_normalization", str),
     "bc_weight": ("bc_weight", float),

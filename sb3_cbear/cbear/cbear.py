@@ -15,14 +15,17 @@ logit in place of the advantage). ``actor_objective="eq7"`` is the paper's form.
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Any, ClassVar, Literal
 
 import torch as th
 from stable_baselines3.common.policies import BasePolicy
+from torch.nn import functional as F
 
 from sb3_cbear.cbear.policies import CBEARPolicy
 from sb3_cbear.common.constraints import ClassifierConstraint
+from sb3_cbear.common.networks import squashed_log_prob
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
 from sb3_cbear.data import NeighborIndex
 
@@ -58,6 +61,9 @@ class CBEAR(OfflineAlgorithm):
     :param filter_weight: "filtered_bc" only: "exp" (w = min(exp(λ·ℓ), max_filter_weight), AWAC / CRR-exp) or
         "binary" (w = 1[ℓ > 0], CRR-binary)
     :param max_filter_weight: cap of the "exp" weight (20, CRR's)
+    :param clone_loss: "filtered_bc" only: "log_prob" (weighted log-likelihood of the dataset action, as AWAC / CRR)
+        or "mse" (the mean fitted by weighted squared error in action space, as a behaviour-cloning MLP; the
+        log-likelihood then only fits σ)
     :param q_weight: "eq7" only: weight of the −Q(s, π(s)) term (0: Eq. 7 exactly; 1: Appendix A.4's J = E[Q + λ·C])
     :param q_normalization: "eq7" only: "none" (faithful: the paper does not scale Q) or "mean_abs" (divide the Q term
         by the batch's detached mean |Q|, as TD3+BC does, so that λ·C is not drowned out when returns are large)
@@ -86,6 +92,7 @@ class CBEAR(OfflineAlgorithm):
         entropy_weight: float = 0.01,
         filter_weight: Literal["exp", "binary"] = "exp",
         max_filter_weight: float = 20.0,
+        clone_loss: Literal["log_prob", "mse"] = "log_prob",
         q_weight: float = 0.0,
         q_normalization: Literal["none", "mean_abs"] = "none",
         bc_weight: float = 0.0,
@@ -100,6 +107,8 @@ class CBEAR(OfflineAlgorithm):
     ) -> None:
         if actor_objective not in ("filtered_bc", "eq7"):
             raise ValueError(f"actor_objective must be 'filtered_bc' or 'eq7', got {actor_objective!r}")
+        if clone_loss not in ("log_prob", "mse"):
+            raise ValueError(f"clone_loss must be 'log_prob' or 'mse', got {clone_loss!r}")
         if filter_weight not in ("exp", "binary"):
             raise ValueError(f"filter_weight must be 'exp' or 'binary', got {filter_weight!r}")
         if q_normalization not in ("none", "mean_abs"):
@@ -116,6 +125,7 @@ class CBEAR(OfflineAlgorithm):
         self.entropy_weight = entropy_weight
         self.filter_weight = filter_weight
         self.max_filter_weight = max_filter_weight
+        self.clone_loss = clone_loss
         self.q_weight = q_weight
         self.q_normalization = q_normalization
         self.bc_weight = bc_weight
@@ -212,16 +222,33 @@ class CBEAR(OfflineAlgorithm):
     def _filtered_bc_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Classifier-filtered cloning (default; not in the paper, see the class docstring):
 
-        L_π = −E_D[w · log π(a_data|s)] − β·H[π],   H[π] ≈ −log π(a_π|s),   a_π ~ π(·|s).
+        ``clone_loss="log_prob"``:  L_π = −E_D[w · log π(a_data|s)] − β·H[π]
+        ``clone_loss="mse"``:       L_π = E_D[w · ‖tanh μ(s) − a_data‖²] − E_D[w · log π_{μ̄}(a_data|s)] − β·H[π]
 
-        The only term that moves the mean of π pulls it towards dataset actions, so π stays in the data's support
-        (the "within the support" of the paper's §3.4); the classifier decides which dataset actions to pull towards.
+        with H[π] ≈ −log π(a_π|s), a_π ~ π(·|s), and μ̄ the mean without gradient: under "mse" the mean is fitted as
+        a behaviour-cloning MLP fits it (mean squared error in action space, where the log-likelihood's atanh would
+        weigh near-saturated actions most) and the log-likelihood only sets the spread σ. Either way the only term
+        that moves the mean pulls it towards dataset actions, so π stays in the data's support (the "within the
+        support" of the paper's §3.4); the classifier decides which dataset actions to pull towards.
         """
         obs, data_actions = batch.observations, batch.actions
         weights = self._filter_weights(obs, data_actions, self._pair_partner_actions)
-        _, _, log_prob = self.actor.sample(obs)
-        data_log_prob = self.actor.log_prob(obs, data_actions)
-        loss = -(weights * data_log_prob).mean() + self.entropy_weight * log_prob.mean()
+        mean, log_std = self.actor.mean_log_std(obs)
+        if self.clone_loss == "mse":
+            squared_error = (th.tanh(mean) - data_actions).pow(2).mean(-1)
+            data_log_prob = squashed_log_prob(mean.detach(), log_std, data_actions)
+            clone = (weights * (squared_error - data_log_prob)).mean()
+        else:
+            data_log_prob = squashed_log_prob(mean, log_std, data_actions)
+            clone = -(weights * data_log_prob).mean()
+        # One reparameterised sample of the same distribution for the entropy estimate (as TanhGaussianActor.sample).
+        noise = th.randn_like(mean)
+        pre_tanh = mean + log_std.exp() * noise
+        log_prob = (
+            -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+            - 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+        ).sum(-1)
+        loss = clone + self.entropy_weight * log_prob.mean()
         stats = {
             "filter_weight_mean": weights.mean(),
             "filter_weight_max": weights.max(),

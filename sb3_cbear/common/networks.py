@@ -146,20 +146,30 @@ class TanhGaussianActor(nn.Module):
     def log_prob(self, obs: th.Tensor, actions: th.Tensor, boundary: float = 1e-4) -> th.Tensor:
         """log π(a|s) of given actions in [-1, 1] (the dataset's, for CBEAR's classifier-filtered cloning).
 
-        Actions are clamped to ±(1 − ``boundary``) before atanh: a dataset action at exactly ±1 would otherwise have
-        an infinite pre-tanh value (atanh(1 − 1e-4) ≈ 4.95, past where tanh saturates anyway).
-
         :param obs: (B, obs_dim)
         :param actions: (B, A) in [-1, 1]
+        :param boundary: see :func:`squashed_log_prob`
         :return: (B,)
         """
         mean, log_std = self._mean_log_std(obs)
-        clamped = actions.clamp(-1.0 + boundary, 1.0 - boundary)
-        pre_tanh = th.atanh(clamped)
-        z = (pre_tanh - mean) / log_std.exp()
-        gaussian_log_prob = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-        log_det = th.log1p(-clamped.pow(2))  # the tanh Jacobian; constant in the actor's weights
-        return (gaussian_log_prob - log_det).sum(-1)
+        return squashed_log_prob(mean, log_std, actions, boundary)
+
+    def mean_log_std(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The pre-tanh Gaussian's mean and (clamped) log standard deviation, (B, A) each."""
+        return self._mean_log_std(obs)
+
+
+def squashed_log_prob(mean: th.Tensor, log_std: th.Tensor, actions: th.Tensor, boundary: float = 1e-4) -> th.Tensor:
+    """log of the tanh-squashed Gaussian's density at ``actions`` in [-1, 1]. :return: (B,)
+
+    Actions are clamped to ±(1 − ``boundary``) before atanh: a dataset action at exactly ±1 would otherwise have an
+    infinite pre-tanh value (atanh(1 − 1e-4) ≈ 4.95, past where tanh saturates anyway).
+    """
+    clamped = actions.clamp(-1.0 + boundary, 1.0 - boundary)
+    z = (th.atanh(clamped) - mean) / log_std.exp()
+    gaussian_log_prob = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    log_det = th.log1p(-clamped.pow(2))  # the tanh Jacobian; constant in the actor's weights
+    return (gaussian_log_prob - log_det).sum(-1)
 
 
 class BehaviourVAE(nn.Module):
