@@ -5,6 +5,10 @@ Every number in "ours" is read from the result files (``returns.csv`` / ``return
 the only numbers typed here are the paper's own (Classification-BEAR, §3.3.3, §4.2.3, §5, Table 4, App. A.3,
 B.1 Table A1, B.3, B.4, B.5 Table A3). A missing input gives the row "pending: <command>".
 
+The paper's claims are checked on the paper's CBEAR, Appendix A.4's form (variant ``objective=eq7,q_weight=1``, the
+pre-issue-13 default); the filtered_bc default's numbers stand beside it, and its own rows ("issue 13: ...", the
+screened variants) are not paper claims.
+
     python benchmarks/claims.py            # -> benchmarks/results/CLAIMS.md
 """
 
@@ -69,6 +73,52 @@ def finals(cells: dict, ds: str, algo: str, variant: str = "default", seeds: set
 
 
 PAPER_TABLE_A2_DATASETS = ("halfcheetah", "hopper", "walker2d")
+TABLE_A2_PEERS = ("d3rlpy-cql", "d3rlpy-iql", "d3rlpy-td3bc")  # Table A2's peers (the paper has no BC)
+
+# Which CBEAR a claim is about. The paper's claims are about the paper's CBEAR: Appendix A.4's J = E[Q + λ·C]
+# (actor_objective="eq7", q_weight=1), the form every CBEAR cell ran before issue 13 and which returns.row_variant
+# relabels them to. The package's default since issue 13 ("default", filtered_bc) is not the paper's: its numbers are
+# shown beside the paper form's, and its own rows ("issue 13: ...") are not paper claims.
+PAPER_FORM = R.LEGACY_CBEAR_DEFAULT
+DEFAULT_LABEL = "default (filtered_bc, not the paper's)"
+# CBEAR variants screened for issue 13 at halfcheetah / hopper, 300 s, seeds 42 and 123 (rows "issue 13 screen"),
+# beside any other CBEAR variant those cells have
+SCREEN = {"datasets": ("halfcheetah", "hopper"), "budget": 300.0, "seeds": (42, 123), "variants": (
+    "default", "objective=eq7,q_weight=0", PAPER_FORM, "objective=eq7,q_weight=2.5,q_normalization=mean_abs,bc_weight=1",
+    "neighbor_epsilon=inf,max_neighbors=10", "clone=mse", "lambda=0.3", "lambda=0.0", "filter=binary")}
+ISSUE13_PEERS = ("d3rlpy-bc", "d3rlpy-td3bc", "bear")  # "default CBEAR >= BC, TD3+BC and BEAR" on MuJoCo
+ISSUE13_NAMES = {"d3rlpy-bc": "BC", "d3rlpy-td3bc": "TD3+BC", "bear": "BEAR", PAPER_FORM: "pre-issue-13 default (A.4 form)"}
+
+
+def summary_variant(s: dict[str, str]) -> str:
+    """A ``returns_summary.csv`` row's variant in today's terms (as ``returns.row_variant`` for ``returns.csv`` rows).
+
+    A summary aggregated before issue 13's relabelling still calls the pre-issue-13 CBEAR cells "default"; its
+    ``snapshot_commits`` column says which they are.
+    """
+    variant = s.get("variant", "")
+    snaps = set(s.get("snapshot_commits", "").split())
+    if (s.get("algo") == "cbear" and snaps and snaps <= R.PRE_ISSUE13_SNAPSHOTS
+            and variant != PAPER_FORM and not variant.startswith(PAPER_FORM + ",")):
+        return PAPER_FORM if variant == "default" else f"{PAPER_FORM},{variant}"
+    return variant
+
+
+def seeds_at(cells: dict, ds: str, algo: str, variant: str, budget: float) -> dict[int, float]:
+    """seed -> final normalized score of the finished cells (dataset, algo, variant, budget)."""
+    out = {}
+    for k, rows in cells.items():
+        if k[0] == ds and k[1] == algo and k[2] == variant and abs(k[4] - budget) < 1e-6:
+            x = common.to_float(rows[-1]["normalized_score"])
+            if np.isfinite(x):
+                out[k[3]] = x
+    return out
+
+
+def ci_text(d: float, lo: float, hi: float) -> str:
+    """``"d [lo, hi]"`` and whether the 95% CI includes 0."""
+    where = "includes 0" if lo <= 0 <= hi else "excludes 0"
+    return f"{common.fmt(d)} [95% CI {common.fmt(lo)}, {common.fmt(hi)}; {where}]"
 
 
 def aucs(cells: dict, ds: str, algo: str, variant: str = "default") -> list[float]:
@@ -131,9 +181,21 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     def add(claim: str, paper: str, ours: str, cmd: str, verdict: str) -> None:
         rows.append({"claim": claim, "paper": paper, "ours": ours, "command": cmd, "verdict": verdict})
 
-    # ---- Table 4: returns against BEAR --------------------------------------------------------------
+    # ---- Table 4: returns against BEAR (the paper's CBEAR: the A.4 form; the default beside it) -----------
+    from scipy.stats import ttest_ind
+
+    def default_beside(cc: dict, ds: str, at: str) -> str:
+        dc, db = finals(cc, ds, "cbear", "default"), finals(cc, ds, "bear")
+        if len(dc) < 2:
+            return ""
+        txt = f". {DEFAULT_LABEL}{at}: {pm(np.mean(dc), np.std(dc, ddof=1))} (n={len(dc)})"
+        if len(db) >= 2:
+            d3, lo3, hi3 = diff_ci(dc, db)
+            txt += f", default − BEAR {common.fmt(d3)} [{common.fmt(lo3)}, {common.fmt(hi3)}]"
+        return txt
+
     for ds in R.DATASETS:
-        c, b, h = finals(cells, ds, "cbear"), finals(cells, ds, "bear"), finals(cells, ds, "hybrid")
+        c, b, h = finals(cells, ds, "cbear", PAPER_FORM), finals(cells, ds, "bear"), finals(cells, ds, "hybrid")
         paper = ""
         if ds in PAPER_TABLE4:
             (bm, bs), (cm, cs), (hm, hs) = PAPER_TABLE4[ds]
@@ -142,23 +204,25 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             paper = "App. B.2: 'the same superiority trend' (no BEAR number given)"
         claim = f"Returns, {ds}: CBEAR > BEAR (Table 4 / B.2)"
         if len(c) < 2 or len(b) < 2:
-            add(claim, paper, f"pending ({len(c)} CBEAR / {len(b)} BEAR seeds finished)", f"pending: {cmd_ret}", "pending")
+            add(claim, paper, f"pending ({len(c)} CBEAR ({PAPER_FORM}) / {len(b)} BEAR seeds finished)"
+                + default_beside(cells, ds, f" at {budget_txt}"), f"pending: {cmd_ret}", "pending")
             continue
         d, lo, hi = diff_ci(c, b)
-        from scipy.stats import ttest_ind
-
         pval = float(ttest_ind(c, b, equal_var=False).pvalue)
-        ours = (f"final return CBEAR {pm(np.mean(c), np.std(c, ddof=1))} (n={len(c)}), BEAR {pm(np.mean(b), np.std(b, ddof=1))} "
+        ours = (f"final return CBEAR in the paper's form ({PAPER_FORM}: Appendix A.4, the pre-issue-13 default) "
+                f"{pm(np.mean(c), np.std(c, ddof=1))} (n={len(c)}), BEAR {pm(np.mean(b), np.std(b, ddof=1))} "
                 f"(n={len(b)})" + (f", Hybrid {pm(np.mean(h), np.std(h, ddof=1))} (n={len(h)})" if len(h) > 1 else "")
-                + f"; CBEAR − BEAR {common.fmt(d)} [95% bootstrap CI {common.fmt(lo)}, {common.fmt(hi)}], Welch p = {pval:.3f}")
+                + f"; CBEAR − BEAR {common.fmt(d)} [95% bootstrap CI {common.fmt(lo)}, {common.fmt(hi)}], Welch p = {pval:.3f}"
+                + default_beside(cells, ds, ""))
         for ob in sorted({k[4] for k in other_cells}):
             oc = {k: v for k, v in other_cells.items() if k[4] == ob}
-            c2, b2 = finals(oc, ds, "cbear"), finals(oc, ds, "bear")
+            c2, b2 = finals(oc, ds, "cbear", PAPER_FORM), finals(oc, ds, "bear")
             if len(c2) >= 2 and len(b2) >= 2:
                 d2, lo2, hi2 = diff_ci(c2, b2)
                 p2 = float(ttest_ind(c2, b2, equal_var=False).pvalue)
                 ours += (f". At {ob:.0f} s: CBEAR {pm(np.mean(c2), np.std(c2, ddof=1))}, BEAR {pm(np.mean(b2), np.std(b2, ddof=1))} "
                          f"(n={len(c2)}/{len(b2)}), CBEAR − BEAR {common.fmt(d2)} [{common.fmt(lo2)}, {common.fmt(hi2)}], Welch p = {p2:.3f}")
+            ours += default_beside(oc, ds, f" at {ob:.0f} s")
         caveat = f"at our budget ({budget_txt} calibrated training vs the paper's 1M steps; absolute returns not comparable)"
         if lo > 0 and pval < 0.05:
             verdict = f"direction reproduced (CBEAR > BEAR, CI excludes 0, p < 0.05) {caveat}"
@@ -171,10 +235,10 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         add(claim, paper, ours, cmd_ret, verdict)
 
     # ---- speed: 3-5x ---------------------------------------------------------------------------------
-    by_sum = {(s["dataset"], s["algo"], s["variant"]): s for s in summary}
+    by_sum = {(s["dataset"], s["algo"], summary_variant(s)): s for s in summary}
     ratios = []
     for ds in R.DATASETS:
-        sc, sb = by_sum.get((ds, "cbear", "default")), by_sum.get((ds, "bear", "default"))
+        sc, sb = by_sum.get((ds, "cbear", PAPER_FORM)), by_sum.get((ds, "bear", "default"))
         if sc and sb:
             ratios.append((ds, common.to_float(sb["ms_per_step"]) / common.to_float(sc["ms_per_step"])))
     speed_ours = []
@@ -249,7 +313,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     # ---- classifier accuracy --------------------------------------------------------------------------
     acc = [(s["dataset"], common.to_float(s["clf_acc_train_final"]), common.to_float(s["clf_acc_train_min"]),
             common.to_float(s["clf_acc_train_max"]), common.to_float(s["clf_acc_probe_final"]))
-           for s in summary if s["algo"] == "cbear" and s["variant"] == "default"]
+           for s in summary if s["algo"] == "cbear" and summary_variant(s) == PAPER_FORM]
     acc = [a for a in acc if np.isfinite(a[1])]
     if acc:
         inside = [PAPER_ACC[0] <= a[1] <= PAPER_ACC[1] for a in acc]
@@ -260,14 +324,14 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
              f"not reproduced on {sum(not x for x in inside)}/{len(inside)} datasets"
              + (f"; above 85% on {', '.join(above)}" if above else "") + (f"; below 70% on {', '.join(below)}" if below else ""))
         add("Classifier accuracy 70–85% (§5.2.2, §6.1)", "70–85% (Pendulum 75–80, MountainCar 70–75, HalfCheetah 80–85)",
-            "CBEAR training-batch accuracy (mean over the last segment, seed mean): " + ours, cmd_ret,
+            f"CBEAR ({PAPER_FORM}) training-batch accuracy (mean over the last segment, seed mean): " + ours, cmd_ret,
             v + f" (budget {budget_txt})")
     else:
         add("Classifier accuracy 70–85%", "70–85%", "pending", f"pending: {cmd_ret}", "pending")
 
     # ---- transitivity ---------------------------------------------------------------------------------
     tr = [(s["dataset"], s["label"], common.to_float(s["transitivity_mean"]), common.to_float(s["transitivity_min"]), s["n_seeds"])
-          for s in summary if s["algo"] in ("cbear", "hybrid") and s["variant"] == "default"]
+          for s in summary if (s["algo"], summary_variant(s)) in (("cbear", PAPER_FORM), ("hybrid", "default"))]
     tr = [t for t in tr if np.isfinite(t[2])]
     if tr:
         mj = [t for t in tr if t[0] in PAPER_TRANSITIVITY]
@@ -287,7 +351,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     # ---- OOD rate over training -------------------------------------------------------------------------
     ood = [(s["dataset"], common.to_float(s["ood_early"]), common.to_float(s["ood_mid"]), common.to_float(s["ood_late"]),
             common.to_float(s.get("ood_init")))
-           for s in summary if s["algo"] == "cbear" and s["variant"] == "default"]
+           for s in summary if s["algo"] == "cbear" and summary_variant(s) == PAPER_FORM]
     ood = [o for o in ood if np.isfinite(o[1])]
     if ood:
         def in_range(x, r):
@@ -303,7 +367,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             v = (f"not reproduced: rise-then-fall shape on {len(pattern)}/{len(mj)} MuJoCo datasets, "
                  f"the paper's ranges on {len(full)}/{len(mj)}")
         add("OOD rate over training: 20–30% early, 80–95% mid, 20–40% late (App. B.3)", "20–30% / 80–95% / 20–40% (≈20% Walker2d late)",
-            "CBEAR, θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, 512 probe states; "
+            f"CBEAR ({PAPER_FORM}), θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, 512 probe states; "
             "early = 20% of the budget, mid = 40–60%, late = end: "
             + "; ".join(f"{d} {100 * e:.0f}% / {100 * m:.0f}% / {100 * l:.0f}% (untrained policy at step 0: {common.fmt(100 * i, 0)}%)"
                         for d, e, m, l, i in ood),
@@ -319,7 +383,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     for ds, (paper_scores, paper_best) in PAPER_LAMBDA.items():
         vals = {}
         for lam in (0.0, 0.5, 1.0):
-            variant = "default" if lam == 1.0 else f"lambda={lam}"
+            variant = PAPER_FORM if lam == 1.0 else f"{PAPER_FORM},lambda={lam}"  # λ within Appendix A.4's form
             vals[lam] = finals(cells, ds, "cbear", variant, sw_seeds, key="normalized_score")
         if any(len(v) < len(sw_seeds) for v in vals.values()):
             complete = False
@@ -354,7 +418,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         cmd = cmd_ret
     add("λ sweep: best λ = 0.0 HalfCheetah, 1.0 Hopper and Walker2d (App. B.5 Table A3)",
         f"final score λ=0/0.5/1: {paper_txt}. (Table A3's Hopper λ=1.0 row repeats HalfCheetah's −3.37 yet is called best.)",
-        f"normalized score at the end, seeds {'/'.join(str(x) for x in sorted(sw_seeds))} (λ=1.0 = the core CBEAR cells): " + "; ".join(lam_rows), cmd, v)
+        f"normalized score at the end, seeds {'/'.join(str(x) for x in sorted(sw_seeds))} (CBEAR in Appendix A.4's form, {PAPER_FORM}; λ=1.0 = its core cells): " + "; ".join(lam_rows), cmd, v)
 
     # ---- peers ----------------------------------------------------------------------------------------------
     claim = "vs CQL / IQL / TD3+BC: CBEAR highest AUC@30m (§5.6, App. B.2 Table A2)"
@@ -362,8 +426,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
              "Walker2d 95.33 vs 15.58/37.56/22.20")
     peer_parts, wins, losses, n_compared = [], 0, 0, 0
     for ds in PAPER_TABLE_A2_DATASETS:
-        c = aucs(cells, ds, "cbear")
-        peers = {p: aucs(cells, ds, p) for p in R.PEERS}
+        c = aucs(cells, ds, "cbear", PAPER_FORM)
+        peers = {p: aucs(cells, ds, p) for p in TABLE_A2_PEERS}
         peers = {p: v for p, v in peers.items() if len(v) >= 2}
         if len(c) < 2 or not peers:
             continue
@@ -382,7 +446,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             "pending: python benchmarks/returns.py --launch --algos d3rlpy-cql d3rlpy-iql d3rlpy-td3bc --no-calibrate",
             "pending")
     else:
-        ours = (f"AUC = time-averaged return over the {budget_txt} calibrated budget (6 evaluations), mean ± std over seeds, "
+        ours = (f"CBEAR in the paper's form ({PAPER_FORM}); "
+                f"AUC = time-averaged return over the {budget_txt} calibrated budget (6 evaluations), mean ± std over seeds, "
                 "CBEAR − peer with a 95% bootstrap CI; d3rlpy 2.8.1 with its reproduction-script hyperparameters, hidden "
                 "[256, 256], its budget in steps from its paired speed ratio to our CBEAR: " + "; ".join(peer_parts))
         if wins == n_compared == len(PAPER_TABLE_A2_DATASETS):
@@ -394,6 +459,95 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             verdict = (f"not reproduced: CBEAR above all peers (CI excluding 0) on {wins} of {n_compared} datasets, "
                        "the rest within the CIs")
         add(claim, paper, ours, cmd_ret, verdict)
+
+    # ---- issue 13 (not paper claims): the default against BC, TD3+BC and BEAR, and the screened variants --------
+    def launch_cmd(algo: str, variant: str, datasets: list[str] | tuple[str, ...], at: float, seeds=None) -> str:
+        if algo == "cbear":
+            cmd = f"python benchmarks/returns.py --launch --algos cbear --variants-only --variants {variant}"
+        else:
+            cmd = f"python benchmarks/returns.py --launch --algos {algo} --core-only"
+        cmd += f" --no-calibrate --budget-seconds {at:.0f} --datasets {' '.join(datasets)}"
+        return cmd + (f" --seeds {' '.join(str(x) for x in seeds)}" if seeds else "")
+
+    def cell_cmds(keys: list[tuple]) -> str:
+        return " ; ".join(sorted({all_cells[k][-1].get("command", "") for k in keys} - {""}))
+
+    for ds in R.DATASETS:
+        mujoco = ds in R.MUJOCO
+        others = ISSUE13_PEERS if mujoco else (PAPER_FORM,)
+        names = ", ".join(ISSUE13_NAMES[o] for o in others)
+        claim = (f"issue 13: default CBEAR ≥ {names} ({ds})" if mujoco else
+                 f"issue 13: default CBEAR not worse than the pre-issue-13 default ({ds})")
+        paper = "— (not a paper claim: the default since issue 13 is filtered_bc, not the paper's Eq. 7)"
+
+        def groups(o: str) -> tuple[str, str]:
+            return ("cbear", o) if o == PAPER_FORM else (o, "default")
+
+        at_budgets = sorted({k[4] for k in all_cells}, reverse=True)
+        ok = [b for b in at_budgets if len(seeds_at(all_cells, ds, "cbear", "default", b)) >= 2
+              and all(len(seeds_at(all_cells, ds, *groups(o), b)) >= 2 for o in others)]
+        if not ok:
+            have = [b for b in at_budgets if len(seeds_at(all_cells, ds, "cbear", "default", b)) >= 2]
+            at = have[0] if have else SCREEN["budget"]
+            need = [("cbear", "default")] + [groups(o) for o in others]
+            missing = [g for g in need if len(seeds_at(all_cells, ds, *g, at)) < 2]
+            names_of = {("cbear", "default"): "default", **{groups(o): ISSUE13_NAMES[o] for o in others}}
+            counts = ", ".join(f"{names_of[g]}: {len(seeds_at(all_cells, ds, *g, at))}" for g in need)
+            add(claim, paper, f"pending at {at:.0f} s (seeds with a final score: {counts}; 2 needed)",
+                "pending: " + " ; ".join(launch_cmd(a, v, [ds], at) for a, v in missing)
+                + " && python benchmarks/returns.py --aggregate", "pending")
+            continue
+        at = ok[0]
+        dflt = seeds_at(all_cells, ds, "cbear", "default", at)
+        dv = list(dflt.values())
+        parts = [f"final normalized score at {at:.0f} s (the largest budget with ≥ 2 seeds of each): default (filtered_bc) "
+                 f"{pm(np.mean(dv), np.std(dv, ddof=1))} (n={len(dv)})"]
+        below, ci0 = [], []
+        keys = [k for k in all_cells if k[:3] == (ds, "cbear", "default") and abs(k[4] - at) < 1e-6]
+        for o in others:
+            ov = list(seeds_at(all_cells, ds, *groups(o), at).values())
+            d, lo, hi = diff_ci(dv, ov)
+            parts.append(f"{ISSUE13_NAMES[o]} {pm(np.mean(ov), np.std(ov, ddof=1))} (n={len(ov)}), default − {ISSUE13_NAMES[o]} "
+                         + ci_text(d, lo, hi))
+            if np.mean(dv) < np.mean(ov):
+                below.append(ISSUE13_NAMES[o])
+            if lo <= 0 <= hi:
+                ci0.append(ISSUE13_NAMES[o])
+            keys += [k for k in all_cells if k[:3] == (ds, *groups(o)) and abs(k[4] - at) < 1e-6]
+        verdict = ("met" if not below else f"not met: the default's mean is below {', '.join(below)}") + (
+            f"; the CI includes 0 against {', '.join(ci0)}" if ci0 else "; every CI excludes 0") + f" ({at:.0f} s)"
+        add(claim, paper, "; ".join(parts), cell_cmds(keys) + " && python benchmarks/returns.py --aggregate", verdict)
+
+    sc_budget, sc_ds = SCREEN["budget"], SCREEN["datasets"]
+    present = sorted({k[2] for k in all_cells if k[0] in sc_ds and k[1] == "cbear" and abs(k[4] - sc_budget) < 1e-6})
+    screened = list(SCREEN["variants"]) + [v for v in present if v not in SCREEN["variants"]]
+    for variant in screened:
+        claim = f"issue 13 screen: CBEAR {variant} (halfcheetah, hopper; {sc_budget:.0f} s)"
+        paper = {"default": "— (filtered_bc, not the paper's)", "objective=eq7,q_weight=0": "Eq. 7 exactly",
+                 PAPER_FORM: "Appendix A.4's J = E[Q + λ·C] (the pre-issue-13 default)"}.get(
+            variant, "— (Appendix A.4's form with one setting changed)" if variant.startswith(PAPER_FORM + ",") else "—")
+        parts, keys, n_done = [], [], 0
+        for ds in sc_ds:
+            vals = seeds_at(all_cells, ds, "cbear", variant, sc_budget)
+            keys += [k for k in all_cells if k[:3] == (ds, "cbear", variant) and abs(k[4] - sc_budget) < 1e-6]
+            if not vals:
+                parts.append(f"{ds}: pending")
+                continue
+            n_done += 1
+            txt = f"{ds}: final normalized score {common.fmt(float(np.mean(list(vals.values()))))} (n={len(vals)})"
+            dflt = seeds_at(all_cells, ds, "cbear", "default", sc_budget)
+            if variant != "default" and dflt:
+                d, lo, hi = diff_ci(list(vals.values()), list(dflt.values()))
+                txt += f", this − default {common.fmt(d)} [{common.fmt(lo)}, {common.fmt(hi)}]"
+            parts.append(txt)
+        run = launch_cmd("cbear", variant, list(sc_ds), sc_budget, SCREEN["seeds"])
+        if n_done == len(sc_ds):
+            cmd, verdict = cell_cmds(keys) + " && python benchmarks/returns.py --aggregate", "measured (a screen: seeds per dataset as shown, not a significance test)"
+        elif n_done:
+            cmd, verdict = cell_cmds(keys) + f" ; pending: {run}", "partly pending"
+        else:
+            cmd, verdict = f"pending: {run} && python benchmarks/returns.py --aggregate", "pending"
+        add(claim, paper, "; ".join(parts), cmd, verdict)
 
     # ---- extra context --------------------------------------------------------------------------------------
     dl = load_json("data_layer.json")

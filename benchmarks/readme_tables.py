@@ -3,6 +3,8 @@
 Each generated block sits between ``<!-- BEGIN GENERATED: name -->`` and ``<!-- END GENERATED: name -->``:
 
 - ``returns``: from ``benchmarks/results/returns_summary.csv`` (``python benchmarks/returns.py --aggregate``)
+- ``cbear_default``: CBEAR's default objective (issue 13) against its other variants and the other algorithms, per
+  dataset and budget, from ``returns_summary.csv`` and the per-seed final scores of ``returns.csv``
 - ``speed``: from ``benchmarks/results/speed.csv`` (``python benchmarks/speed.py``), HalfCheetah shapes, batch 256
 - ``cli``: ``sb3-cbear train --help`` as argparse prints it
 
@@ -79,6 +81,115 @@ def returns_block() -> str:
     return "\n".join(lines)
 
 
+def _bench_modules():
+    """benchmarks/returns.py and benchmarks/claims.py (the variant names, the cell reader, the bootstrap)."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import claims
+    import returns
+
+    return returns, claims
+
+
+# rows of a cbear_default table after CBEAR's default and its other variants, in this order
+CBEAR_DEFAULT_OTHERS = ("d3rlpy-bc", "d3rlpy-td3bc", "bear", "hybrid", "d3rlpy-iql", "d3rlpy-cql")
+CMD_AGGREGATE = "python benchmarks/returns.py --aggregate"
+
+
+def _cbear_label(variant: str, paper_form: str) -> str:
+    if variant == "default":
+        return "**CBEAR default** (filtered_bc)"
+    name = variant.replace("lambda", "λ")
+    if variant == paper_form:
+        return f"CBEAR {name} (Appendix A.4's form, the pre-issue-13 default)"
+    if variant == "objective=eq7,q_weight=0":
+        return f"CBEAR {name} (Eq. 7 exactly)"
+    if variant.startswith(paper_form + ","):
+        return f"CBEAR {name} (A.4 form)"
+    return f"CBEAR {name}"
+
+
+def cbear_default_block() -> str:
+    returns, claims = _bench_modules()
+    paper_form = claims.PAPER_FORM
+    summary = _rows("returns_summary.csv")
+    cells = returns.load_cells(os.path.join(RESULTS, "returns.csv"))
+    head = (
+        "Generated from `benchmarks/results/returns_summary.csv` and, for the last column, the per-seed final normalized "
+        f"scores in `benchmarks/results/returns.csv` (`{CMD_AGGREGATE}`, then `python benchmarks/readme_tables.py`; the "
+        "command of each cell is in its `returns.csv` rows). One table per dataset and budget at which CBEAR's default "
+        "(`actor_objective=\"filtered_bc\"`) has cells: the default, every other CBEAR variant run there "
+        f"(`{paper_form}`: Appendix A.4's form, the pre-issue-13 default that every earlier CBEAR cell ran; "
+        "`objective=eq7,q_weight=0`: Eq. 7 exactly), then d3rlpy's BC and TD3+BC, our BEAR and HybridBEAR, d3rlpy's IQL "
+        "and CQL, at equal calibrated compute time. AUC: the return averaged over the calibrated training time; OOD: "
+        "the final θ = 0.1 rate (saturates near 1 on the MuJoCo action spaces) and the final mean distance to the nearest "
+        "neighbourhood dataset action in action stds (— where a cell predates that column). Last column: mean final "
+        "score of the default minus this row's, 95% percentile bootstrap CI (each group resampled on its own, 2000 "
+        "resamples, seed 0; with 2–3 seeds a rough guide)."
+    )
+    groups: dict[tuple, dict[str, str]] = {}
+    for r in summary:
+        groups[(r["dataset"], r["algo"], claims.summary_variant(r), round(float(r["budget_s"]), 3))] = r
+
+    def per_seed(ds: str, algo: str, variant: str, b: float, r: dict[str, str]) -> list[float] | None:
+        """The final scores of the summary row's seeds, or None where returns.csv no longer gives that row."""
+        out = []
+        for seed in r["seeds"].split():
+            rows = cells.get((ds, algo, variant, int(seed), b))
+            if rows is None:
+                return None
+            out.append(claims.common.to_float(rows[-1]["normalized_score"]))
+        x = [v for v in out if math.isfinite(v)]
+        mean = claims.common.to_float(r["score_mean"])
+        if not x:
+            return [] if not math.isfinite(mean) else None
+        return x if math.isfinite(mean) and abs(sum(x) / len(x) - mean) <= 1e-6 * max(1.0, abs(mean)) else None
+
+    tables = []
+    stale = False
+    for ds in returns.DATASETS:
+        budgets = sorted(b for (d, a, v, b) in groups if (d, a, v) == (ds, "cbear", "default"))
+        for b in budgets:
+            cbear = sorted((v for (d, a, v, bb) in groups if (d, a, bb) == (ds, "cbear", b) and v != "default"),
+                           key=lambda v: (v != paper_form, v != "objective=eq7,q_weight=0", v))
+            order = [("cbear", "default")] + [("cbear", v) for v in cbear] + [(a, "default") for a in CBEAR_DEFAULT_OTHERS]
+            dflt = per_seed(ds, "cbear", "default", b, groups[(ds, "cbear", "default", b)])
+            lines = [f"**{ds}, {b:.0f} s** (calibrated budget per cell)", "",
+                     "| algorithm | seeds | gradient steps | final score mean ± std | final return mean ± std | AUC (time-avg. return) "
+                     "| final OOD rate | final OOD distance | default − this: final score [95% bootstrap CI] |",
+                     "|---|---|---|---|---|---|---|---|---|"]
+            for algo, variant in order:
+                r = groups.get((ds, algo, variant, b))
+                if r is None:
+                    continue
+                this = per_seed(ds, algo, variant, b, r)
+                if algo == "cbear" and variant == "default":
+                    diff = "—"
+                elif this is None or dflt is None:
+                    stale = True
+                    diff = f"pending: `{CMD_AGGREGATE}` (the summary is older than returns.csv)"
+                elif not this or not dflt:
+                    diff = "—"
+                else:
+                    d, lo, hi = claims.diff_ci(dflt, this)
+                    diff = f"{_num(d)} [{_num(lo)}, {_num(hi)}]"
+                label = _cbear_label(variant, paper_form) if algo == "cbear" else (
+                    returns.PEER_SPEED_LABEL.get(algo) or {"bear": "BEAR", "hybrid": "HybridBEAR"}.get(algo, algo))
+                lines.append(
+                    f"| {label} | {r['n_seeds']} | {_num(r['steps_mean'], 0)} | {_num(r['score_mean'])} ± {_num(r['score_std'])} | "
+                    f"{_num(r['return_mean'])} ± {_num(r['return_std'])} | {_num(r.get('auc_return_mean'))} | "
+                    f"{_num(r.get('ood_late'), 2)} | {_num(r.get('ood_distance_final'), 2)} | {diff} |")
+            tables.append("\n".join(lines))
+    if not tables:
+        ran = sorted({k[0] for k in cells if k[1:3] == ("cbear", "default")})
+        todo = (f"pending: `{CMD_AGGREGATE}` (returns.csv has default CBEAR cells on {', '.join(ran)})" if ran else
+                "pending: `python benchmarks/returns.py --launch --algos cbear --variants-only --variants default "
+                f"--no-calibrate --budget-seconds 300`, then `{CMD_AGGREGATE}`")
+        return head + "\n\nNo default (filtered_bc) CBEAR rows in returns_summary.csv yet: " + todo + "."
+    if stale:
+        head += f" Rows marked pending: `returns_summary.csv` is older than `returns.csv`; run `{CMD_AGGREGATE}`."
+    return head + "\n\n" + "\n\n".join(tables)
+
+
 def speed_block() -> str:
     # HalfCheetah by name: Walker2d has the same (17, 6) shapes and its own rows in a full run
     rows = [r for r in _rows("speed.csv") if r.get("dataset") == "HalfCheetah" and r.get("batch_size") == "256"]
@@ -122,7 +233,7 @@ def cli_block() -> str:
     return "```text\n" + out.getvalue().rstrip() + "\n```"
 
 
-BLOCKS = {"returns": returns_block, "speed": speed_block, "cli": cli_block}
+BLOCKS = {"cbear_default": cbear_default_block, "returns": returns_block, "speed": speed_block, "cli": cli_block}
 
 
 def render(text: str) -> str:

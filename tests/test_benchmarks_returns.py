@@ -50,12 +50,12 @@ def test_statistics():
     assert np.isnan(common.normalized_auc([0], [1], 10))
 
 
-def _rows(ds, algo, seed, final_return, budget=10.0, run_id="r1", complete=True):
+def _rows(ds, algo, seed, final_return, budget=10.0, run_id="r1", complete=True, variant="default"):
     rows = []
     n = returns.N_SEGMENTS + 1 if complete else 3
     for k in range(n):
         rows.append({
-            "dataset": ds, "env_id": "Pendulum-v1", "algo": algo, "variant": "default", "seed": seed,
+            "dataset": ds, "env_id": "Pendulum-v1", "algo": algo, "variant": variant, "seed": seed,
             "budget_s": budget, "ms_per_step": 10.0, "steps": 1000, "eval_index": k, "step": 200 * k,
             "calib_time_s": 2.0 * k, "mean_return": final_return * k / 5, "normalized_score": final_return / 10 * k / 5,
             "clf_acc_train": 0.7 if k else "", "ood_rate": 0.3, "transitivity": 1.0 if k == 5 and algo != "bear" else "",
@@ -115,18 +115,67 @@ def _load_file(name: str, path: str):
 
 @pytest.mark.parametrize("peer_return, verdict", [(50.0, "reproduced at our budget"), (900.0, "not reproduced: a peer")])
 def test_claims_peer_row(tmp_path, monkeypatch, peer_return, verdict):
+    """Table A2 is about the paper's CBEAR (Appendix A.4's form) against CQL / IQL / TD3+BC: BC is not in it."""
     claims = _load("claims")
     csv_path = str(tmp_path / "returns.csv")
     for ds in claims.PAPER_TABLE_A2_DATASETS:
         for seed, jitter in ((42, 0.0), (123, 5.0), (456, -5.0)):
-            returns.append_rows(csv_path, _rows(ds, "cbear", seed, 500.0 + jitter))
-            for peer in returns.PEERS:
-                returns.append_rows(csv_path, _rows(ds, peer, seed, peer_return + jitter))
+            returns.append_rows(csv_path, _rows(ds, "cbear", seed, 500.0 + jitter, variant=claims.PAPER_FORM))
+            returns.append_rows(csv_path, _rows(ds, "cbear", seed, -900.0 + jitter))  # the default: not Table A2's
+            for peer in returns.PEERS:  # BC far above CBEAR: ignored
+                returns.append_rows(csv_path, _rows(ds, peer, seed, (2000.0 if peer == "d3rlpy-bc" else peer_return) + jitter))
     monkeypatch.setattr(claims, "RES", str(tmp_path))
     rows, _ = claims.build_rows()
     row = next(r for r in rows if r["claim"].startswith("vs CQL"))
     assert row["verdict"].startswith(verdict)
-    assert "halfcheetah: CBEAR" in row["ours"] and "td3bc" in row["ours"]
+    assert "halfcheetah: CBEAR" in row["ours"] and "td3bc" in row["ours"] and ", bc " not in row["ours"]
+
+
+def test_summary_variant_relabels_a_stale_summary():
+    """A summary aggregated before issue 13 calls pre-issue-13 CBEAR cells "default": their snapshots say otherwise."""
+    claims = _load("claims")
+    old = next(iter(returns.PRE_ISSUE13_SNAPSHOTS))
+    assert claims.summary_variant({"algo": "cbear", "variant": "default", "snapshot_commits": old}) == claims.PAPER_FORM
+    assert (claims.summary_variant({"algo": "cbear", "variant": "lambda=0.0", "snapshot_commits": old})
+            == f"{claims.PAPER_FORM},lambda=0.0")
+    assert claims.summary_variant({"algo": "cbear", "variant": claims.PAPER_FORM, "snapshot_commits": old}) == claims.PAPER_FORM
+    assert claims.summary_variant({"algo": "cbear", "variant": "default", "snapshot_commits": "abc1234"}) == "default"
+    assert claims.summary_variant({"algo": "bear", "variant": "default", "snapshot_commits": old}) == "default"
+
+
+@pytest.mark.parametrize("default_returns, verdict", [((500.0, 520.0), "met"), ((200.0, 220.0), "not met")])
+def test_issue13_default_against_bc(tmp_path, monkeypatch, default_returns, verdict):
+    """Two seeds each: default − BC and its bootstrap CI in README's cbear_default table and CLAIMS' issue-13 row."""
+    claims = _load("claims")
+    tables = _load("readme_tables")
+    csv_path = str(tmp_path / "returns.csv")
+    for seed, r in zip((42, 123), default_returns):
+        returns.append_rows(csv_path, _rows("halfcheetah", "cbear", seed, r))
+    for seed, r in ((42, 300.0), (123, 340.0)):  # final scores 30 and 34 (normalized_score = return / 10)
+        returns.append_rows(csv_path, _rows("halfcheetah", "d3rlpy-bc", seed, r))
+        returns.append_rows(csv_path, _rows("halfcheetah", "d3rlpy-td3bc", seed, r - 200.0))
+        returns.append_rows(csv_path, _rows("halfcheetah", "bear", seed, r - 250.0))
+    returns.aggregate(csv_path, str(tmp_path))
+    # default's scores 50/52 (or 20/22) against BC's 30/34: each mean of two takes 3 values, so the 95% CI is the range
+    d = (sum(default_returns) / 20.0) - 32.0
+    expected = f"{d:.1f} [{d - 3:.1f}, {d + 3:.1f}]"
+
+    monkeypatch.setattr(tables, "RESULTS", str(tmp_path))
+    block = tables.cbear_default_block()
+    assert "**halfcheetah, 10 s**" in block
+    bc_row = next(line for line in block.splitlines() if line.startswith("| d3rlpy BC |"))
+    assert bc_row.endswith(f"| {expected} |"), bc_row
+    assert block.index("CBEAR default") < block.index("d3rlpy BC") < block.index("d3rlpy TD3+BC") < block.index("| BEAR |")
+
+    monkeypatch.setattr(claims, "RES", str(tmp_path))
+    rows, _ = claims.build_rows()
+    row = next(r for r in rows if r["claim"] == "issue 13: default CBEAR ≥ BC, TD3+BC, BEAR (halfcheetah)")
+    assert row["verdict"].startswith(verdict + (":" if verdict == "not met" else ";")), row["verdict"]
+    assert f"default − BC {d:.1f} [95% CI {d - 3:.1f}, {d + 3:.1f}; excludes 0]" in row["ours"]
+    if verdict == "not met":
+        assert "below BC" in row["verdict"] and "TD3+BC" not in row["verdict"].split(";")[0]
+    pending = next(r for r in rows if r["claim"].startswith("issue 13: default CBEAR ≥") and "(hopper)" in r["claim"])
+    assert pending["verdict"] == "pending" and pending["command"].startswith("pending: python benchmarks/returns.py --launch")
 
 
 @pytest.mark.slow
