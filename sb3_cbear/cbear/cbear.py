@@ -10,7 +10,9 @@ valued by the target critic at the policy's own (extrapolated) action; the class
 ∂Q/∂a and drives the policy away from the data (HalfCheetah: −346 where BC reaches 4614). ``actor_objective=
 "filtered_bc"`` keeps the classifier doing the work but only ever moves π towards dataset actions: it clones each
 dataset action with a weight the classifier gives it (CRR / AWAC's advantage-weighted regression, with the classifier's
-logit in place of the advantage). ``actor_objective="eq7"`` is the paper's form.
+logit in place of the advantage). ``actor_objective="eq7"`` is the paper's form. The default pairs are "knn" pairs:
+two dataset actions of nearby states (the ε of §4.2.3 relaxed to the k nearest), each valued by Eq. 4 at its own
+transition, so no label ever asks Q′ about an action outside the data; ``pairing="neighbor"`` is the paper's.
 """
 
 from __future__ import annotations
@@ -70,10 +72,14 @@ class CBEAR(OfflineAlgorithm):
     :param bc_weight: "eq7" only: weight of TD3+BC's ‖a_π − a_data‖² support term (0: off, as in the paper)
     :param classifier_temperature: τ of Eq. 5 (0.5, §5.1)
     :param label_smoothing: α of Eq. 6 (0.1, §5.1)
-    :param pairing: "neighbor" (§4.2.3 and Algorithm 1: a partner transition within ε in z-scored state space, the
-        policy pair where none exists) or "policy" (Appendix A.6: a′ ~ π(·|s)). Default "neighbor", the main text's.
-    :param neighbor_epsilon: ε of §4.2.3 (0.01)
-    :param max_neighbors: neighbours kept per state in the pair index (a partner is drawn uniformly among them)
+    :param pairing: "knn" (default; departs from the paper: a partner transition among the ``max_neighbors`` nearest
+        states in z-scored space, whatever their distance, valued by Eq. 4 like a neighbour pair, so that every pair
+        compares two dataset actions and no label queries Q′ at an action outside the data), "neighbor" (§4.2.3 and
+        Algorithm 1: a partner within ε, the policy pair where none exists; on the MuJoCo sets no state has a partner
+        within ε = 0.01, so this is policy pairing there) or "policy" (Appendix A.6: a′ ~ π(·|s))
+    :param neighbor_epsilon: ε of §4.2.3 (0.01), for ``pairing="neighbor"``
+    :param max_neighbors: neighbours kept per state in the pair index (a partner is drawn uniformly among them): the
+        k of ``pairing="knn"`` (10)
     :param classifier_max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
@@ -98,13 +104,15 @@ class CBEAR(OfflineAlgorithm):
         bc_weight: float = 0.0,
         classifier_temperature: float = 0.5,
         label_smoothing: float = 0.1,
-        pairing: Literal["neighbor", "policy"] = "neighbor",
+        pairing: Literal["knn", "neighbor", "policy"] = "knn",
         neighbor_epsilon: float = 0.01,
-        max_neighbors: int = 16,
+        max_neighbors: int = 10,
         classifier_max_grad_norm: float | None = 1.0,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        if pairing not in ("knn", "neighbor", "policy"):
+            raise ValueError(f"pairing must be 'knn', 'neighbor' or 'policy', got {pairing!r}")
         if actor_objective not in ("filtered_bc", "eq7"):
             raise ValueError(f"actor_objective must be 'filtered_bc' or 'eq7', got {actor_objective!r}")
         if clone_loss not in ("log_prob", "mse"):
@@ -146,7 +154,8 @@ class CBEAR(OfflineAlgorithm):
             self.critic_target,
             temperature=self.classifier_temperature,
             label_smoothing=self.label_smoothing,
-            pairing=self.pairing,
+            # "knn" pairs are neighbour pairs (Eq. 4) whose radius is unbounded: the same pairing code.
+            pairing="policy" if self.pairing == "policy" else "neighbor",
             gamma=self.gamma,
             max_grad_norm=self.classifier_max_grad_norm,
         )
@@ -155,11 +164,13 @@ class CBEAR(OfflineAlgorithm):
         return ["classifier_constraint", "neighbor_index", "_pair_partner_actions"]
 
     def _on_replay_buffer_ready(self) -> None:
-        if self.pairing == "neighbor":
+        if self.pairing in ("neighbor", "knn"):
             assert self.replay_buffer is not None
             normalized = self.replay_buffer.observations.reshape(self.replay_buffer.buffer_size, -1)
-            self.neighbor_index = NeighborIndex(normalized, self.neighbor_epsilon, self.max_neighbors, device=self.device)
-            if self.neighbor_index.coverage == 0:
+            # "knn": ε relaxed to "the k nearest" (an infinite radius), so every row with another row has partners.
+            epsilon = math.inf if self.pairing == "knn" else self.neighbor_epsilon
+            self.neighbor_index = NeighborIndex(normalized, epsilon, self.max_neighbors, device=self.device)
+            if self.pairing == "neighbor" and self.neighbor_index.coverage == 0:
                 warnings.warn(
                     f"CBEAR: no state of the dataset has a neighbour within neighbor_epsilon={self.neighbor_epsilon} "
                     "(z-scored L2, §4.2.3), so pairing='neighbor' trains on policy pairs (Appendix A.6) only",
@@ -185,7 +196,7 @@ class CBEAR(OfflineAlgorithm):
         loss, accuracy = self.classifier_constraint.update(*pairs)
         self._pair_partner_actions = pairs[2]
         stats = {"classifier_loss": loss, "classifier_accuracy": accuracy}
-        if self.pairing == "neighbor":
+        if self.pairing in ("neighbor", "knn"):
             stats["neighbor_pair_rate"] = (partner_index >= 0).float().mean() if partner_index is not None else loss * 0.0
         return stats
 

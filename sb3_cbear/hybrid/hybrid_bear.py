@@ -25,7 +25,7 @@ class HybridBEAR(CBEAR):
     :param mmd_sigma: kernel bandwidth (20)
     :param n_mmd_samples: samples per state for the MMD (10)
     :param kwargs: :class:`CBEAR`'s arguments; ``q_weight`` defaults to 1 here (the −Q of §4.5) and the actor's loss
-        is always the one above (``actor_objective`` is fixed to "eq7")
+        is always the one above (``actor_objective`` is fixed to "eq7"); pairing defaults to the paper's "neighbor"
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": HybridBEARPolicy}
@@ -51,6 +51,9 @@ class HybridBEAR(CBEAR):
         if kwargs.setdefault("actor_objective", "eq7") != "eq7":
             raise ValueError(f"HybridBEAR's actor loss is §4.5's; actor_objective must be 'eq7', got {kwargs['actor_objective']!r}")
         kwargs.setdefault("q_weight", 1.0)
+        # The paper's pairs (§4.2.3, 16 kept neighbours): HybridBEAR is a baseline, kept as it was specified.
+        kwargs.setdefault("pairing", "neighbor")
+        kwargs.setdefault("max_neighbors", 16)
         super().__init__(policy, env, dataset, quality_weight=quality_weight, _init_setup_model=_init_setup_model, **kwargs)
 
     def _setup_constraints(self) -> None:

@@ -21,8 +21,8 @@ cbear:
   quality_weight: 1.0  # paper App. B.5: Hopper did best with lambda = 1.0
   entropy_weight: 0.01
   actor_objective: filtered_bc  # not the paper's Eq. 7: classifier-filtered cloning (issue 13; README "CBEAR's default objective")
-  pairing: neighbor  # §4.2.3 / Algorithm 1: a partner transition within epsilon in z-scored state space
-  neighbor_epsilon: 0.01  # §4.2.3, "fixed across all experiments"
+  pairing: knn  # not the paper's epsilon-neighbours (§4.2.3): dataset-action pairs of the k nearest states (issue 13)
+  max_neighbors: 10  # k of pairing=knn
   classifier_max_grad_norm: 1.0
 
 bear:
