@@ -84,8 +84,10 @@ DEFAULT_LABEL = "default (filtered_bc, not the paper's)"
 # CBEAR variants screened for issue 13 at halfcheetah / hopper, 300 s, seeds 42 and 123 (rows "issue 13 screen"),
 # beside any other CBEAR variant those cells have
 SCREEN = {"datasets": ("halfcheetah", "hopper"), "budget": 300.0, "seeds": (42, 123), "variants": (
-    "default", "objective=eq7,q_weight=0", PAPER_FORM, "objective=eq7,q_weight=2.5,q_normalization=mean_abs,bc_weight=1",
-    "neighbor_epsilon=inf,max_neighbors=10", "clone=mse", "lambda=0.3", "lambda=0.0", "filter=binary")}
+    "default", R.EQ7_EXACT, PAPER_FORM, "pairing=neighbor,max_neighbors=16",
+    "pairing=neighbor,max_neighbors=16,objective=eq7,q_weight=2.5,q_normalization=mean_abs,bc_weight=1",
+    "pairing=neighbor,max_neighbors=10,neighbor_epsilon=inf", "pairing=neighbor,max_neighbors=16,clone=mse",
+    "lambda=0.0")}
 ISSUE13_PEERS = ("d3rlpy-bc", "d3rlpy-td3bc", "bear")  # "default CBEAR >= BC, TD3+BC and BEAR" on MuJoCo
 ISSUE13_NAMES = {"d3rlpy-bc": "BC", "d3rlpy-td3bc": "TD3+BC", "bear": "BEAR", PAPER_FORM: "pre-issue-13 default (A.4 form)"}
 
@@ -97,10 +99,9 @@ def summary_variant(s: dict[str, str]) -> str:
     ``snapshot_commits`` column says which they are.
     """
     variant = s.get("variant", "")
-    snaps = set(s.get("snapshot_commits", "").split())
-    if (s.get("algo") == "cbear" and snaps and snaps <= R.PRE_ISSUE13_SNAPSHOTS
-            and variant != PAPER_FORM and not variant.startswith(PAPER_FORM + ",")):
-        return PAPER_FORM if variant == "default" else f"{PAPER_FORM},{variant}"
+    formers = {R.FORMER_CBEAR_DEFAULTS.get(c) for c in s.get("snapshot_commits", "").split()}
+    if s.get("algo") == "cbear" and len(formers) == 1 and None not in formers:
+        return R.merge_variant(formers.pop(), variant)  # idempotent: a relabelled summary stays as it is
     return variant
 
 

@@ -97,11 +97,11 @@ CMD_AGGREGATE = "python benchmarks/returns.py --aggregate"
 
 def _cbear_label(variant: str, paper_form: str) -> str:
     if variant == "default":
-        return "**CBEAR default** (filtered_bc)"
+        return "**CBEAR default** (filtered_bc, knn pairs)"
     name = variant.replace("lambda", "λ")
     if variant == paper_form:
         return f"CBEAR {name} (Appendix A.4's form, the pre-issue-13 default)"
-    if variant == "objective=eq7,q_weight=0":
+    if variant == _bench_modules()[0].EQ7_EXACT:
         return f"CBEAR {name} (Eq. 7 exactly)"
     if variant.startswith(paper_form + ","):
         return f"CBEAR {name} (A.4 form)"
@@ -119,7 +119,7 @@ def cbear_default_block() -> str:
         "command of each cell is in its `returns.csv` rows). One table per dataset and budget at which CBEAR's default "
         "(`actor_objective=\"filtered_bc\"`) has cells: the default, every other CBEAR variant run there "
         f"(`{paper_form}`: Appendix A.4's form, the pre-issue-13 default that every earlier CBEAR cell ran; "
-        "`objective=eq7,q_weight=0`: Eq. 7 exactly), then d3rlpy's BC and TD3+BC, our BEAR and HybridBEAR, d3rlpy's IQL "
+        f"`{returns.EQ7_EXACT}`: Eq. 7 exactly), then d3rlpy's BC and TD3+BC, our BEAR and HybridBEAR, d3rlpy's IQL "
         "and CQL, at equal calibrated compute time. AUC: the return averaged over the calibrated training time; OOD: "
         "the final θ = 0.1 rate (saturates near 1 on the MuJoCo action spaces) and the final mean distance to the nearest "
         "neighbourhood dataset action in action stds (— where a cell predates that column). Last column: mean final "
@@ -150,7 +150,7 @@ def cbear_default_block() -> str:
         budgets = sorted(b for (d, a, v, b) in groups if (d, a, v) == (ds, "cbear", "default"))
         for b in budgets:
             cbear = sorted((v for (d, a, v, bb) in groups if (d, a, bb) == (ds, "cbear", b) and v != "default"),
-                           key=lambda v: (v != paper_form, v != "objective=eq7,q_weight=0", v))
+                           key=lambda v: (v != paper_form, v != returns.EQ7_EXACT, v))
             order = [("cbear", "default")] + [("cbear", v) for v in cbear] + [(a, "default") for a in CBEAR_DEFAULT_OTHERS]
             dflt = per_seed(ds, "cbear", "default", b, groups[(ds, "cbear", "default", b)])
             lines = [f"**{ds}, {b:.0f} s** (calibrated budget per cell)", "",

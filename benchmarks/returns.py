@@ -91,18 +91,37 @@ def dataset_path(name: str) -> str:
     return os.path.join(DATASET_DIR, f"{name}-medium.hdf5")
 
 
-# Snapshots of sb3_cbear taken before issue 13 changed CBEAR's default actor objective: their CBEAR cells ran
-# Appendix A.4's −Q − λ·C − β·H (actor_objective="eq7", q_weight=1), so their "default" is that variant today.
-PRE_ISSUE13_SNAPSHOTS = {"ed39634", "f8c22cd", "86511a3"}
+# What CBEAR's "default" ran in the snapshots of sb3_cbear taken before today's default, in today's variant terms.
+# Before issue 13: Appendix A.4's −Q − λ·C − β·H (actor_objective="eq7", q_weight=1). Then, during issue 13's
+# screening: classifier-filtered cloning with the paper's ε-neighbour pairs (16 kept; on MuJoCo all policy pairs).
 LEGACY_CBEAR_DEFAULT = "objective=eq7,q_weight=1"
+PRE_ISSUE13_SNAPSHOTS = {"ed39634", "f8c22cd", "86511a3"}
+FORMER_CBEAR_DEFAULTS = {
+    **{commit: LEGACY_CBEAR_DEFAULT for commit in PRE_ISSUE13_SNAPSHOTS},
+    **{commit: "pairing=neighbor,max_neighbors=16" for commit in ("f7b8fc8", "2ca0fe5", "4b7e1d3", "36f5b1d")},
+}
+
+
+# The paper's Eq. 7 exactly (no Q term, the paper's ε-neighbour pairs): the screening cells ran it as
+# "objective=eq7,q_weight=0" on a snapshot whose pairing default was the paper's.
+EQ7_EXACT = "pairing=neighbor,max_neighbors=16,objective=eq7,q_weight=0"
+
+
+def merge_variant(base: str, variant: str) -> str:
+    """``variant``'s keys laid over ``base``'s (both "k=v,k=v"; "default" is empty), in base's key order first."""
+    merged: dict[str, str] = {}
+    for part in [*base.split(","), *([] if variant == "default" else variant.split(","))]:
+        if part and part != "default":
+            key, _, value = part.partition("=")
+            merged[key] = value
+    return ",".join(f"{k}={v}" for k, v in merged.items()) or "default"
 
 
 def row_variant(row: dict[str, Any]) -> str:
-    """A row's variant in today's terms: pre-issue-13 CBEAR cells are relabelled (the CSV itself is left as written)."""
+    """A row's variant in today's terms: CBEAR cells of a former default are relabelled (the CSV is left as written)."""
     variant = str(row["variant"])
-    if row.get("algo") == "cbear" and str(row.get("snapshot_commit", "")) in PRE_ISSUE13_SNAPSHOTS:
-        return LEGACY_CBEAR_DEFAULT if variant == "default" else f"{LEGACY_CBEAR_DEFAULT},{variant}"
-    return variant
+    former = FORMER_CBEAR_DEFAULTS.get(str(row.get("snapshot_commit", ""))) if row.get("algo") == "cbear" else None
+    return variant if former is None else merge_variant(former, variant)
 
 
 def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
