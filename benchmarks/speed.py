@@ -81,8 +81,11 @@ OURS: dict[str, tuple[str, dict]] = {
     "BEAR(m=4)": ("BEAR", {"warmup_steps": 0, "n_mmd_samples": 4}),
     "BEAR(m=10)": ("BEAR", {"warmup_steps": 0, "n_mmd_samples": 10}),
     "HybridBEAR": ("HybridBEAR", {}),
-    "CBEAR(neighbor)": ("CBEAR", {"pairing": "neighbor"}),
-    "CBEAR(policy)": ("CBEAR", {"pairing": "policy"}),
+    # The default since issue 13 (classifier-filtered cloning, k-NN dataset pairs) and the paper's form as every
+    # earlier speed row measured it (Eq. 7 + Appendix A.4's Q term, ε-neighbour or policy pairs).
+    "CBEAR(default)": ("CBEAR", {}),
+    "CBEAR(neighbor)": ("CBEAR", {"pairing": "neighbor", "actor_objective": "eq7", "q_weight": 1.0}),
+    "CBEAR(policy)": ("CBEAR", {"pairing": "policy", "actor_objective": "eq7", "q_weight": 1.0}),
 }
 VAE_ALGOS = {"BEAR", "HybridBEAR"}
 # label -> (d3rlpy_step.py --algo, extra flags, rough ms/step at batch 256 on this machine to size the blocks)
