@@ -139,6 +139,10 @@ class _StubPolicy:
         self.modes.append(mode)
         self.training = mode
 
+    def test_time_action(self, obs):
+        # what OfflinePolicy does with test_action="mean"
+        return self.actor.action(obs, deterministic=True)
+
 
 def _dataset_action(obs):
     return 0.3 * th.tanh(obs[:, :1])

@@ -103,3 +103,35 @@ def test_eq7_classifier_pushes_away_from_the_data_in_the_failure_regime():
     toward_data = (batch.actions - a_pi.detach())[:, 0].sign()
     away = float((a_pi.grad[outside, 0].sign() == -toward_data[outside]).float().mean())
     assert away > 0.5, away
+
+
+def test_bear_predicts_with_argmax_q_and_the_ood_probe_measures_that_action():
+    """BEAR's test-time action is the authors' (argmax of Q over 10 policy samples); deterministic predict repeats
+    itself, differs from tanh(mean), and is the action the OOD callback measures."""
+    from sb3_cbear import BEAR
+    from sb3_cbear.common.callbacks import OODRateCallback
+    from tests.algo_fixtures import make_model
+
+    model = make_model(BEAR, None, seed=0)
+    model.learn(20)
+    assert model.policy.test_action == "argmax_q"
+    buffer = model.ensure_replay_buffer()
+    raw = (buffer.observations[:64, 0] * model.policy.obs_std.numpy() + model.policy.obs_mean.numpy())
+    first, again = model.predict(raw, deterministic=True)[0], model.predict(raw, deterministic=True)[0]
+    np.testing.assert_array_equal(first, again)
+    obs = th.as_tensor(buffer.observations[:64, 0])
+    with th.no_grad():
+        mean_action = model.policy.actor.action(obs, deterministic=True).numpy()
+        executed = model.policy.test_time_action(obs).numpy()
+    assert np.abs(executed - mean_action).max() > 1e-3
+    low, high = model.action_space.low, model.action_space.high
+    np.testing.assert_allclose(first, low + (executed + 1.0) * 0.5 * (high - low), atol=1e-4)
+    probe = OODRateCallback(probe_size=16, eval_freq=10**9)
+    probe.init_callback(model)
+    probe.on_training_start({}, {})
+    measured = []
+    original = model.policy.test_time_action
+    model.policy.test_time_action = lambda o: measured.append(original(o)) or measured[-1]
+    probe.evaluate()
+    model.policy.test_time_action = original
+    assert len(measured) == 1 and measured[0].shape == (16, 1)

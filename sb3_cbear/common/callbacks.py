@@ -390,11 +390,9 @@ class OODRateCallback(_MonitorCallback):
     The neighbours are found once at training start with ``scipy.spatial.cKDTree`` (exact k-nearest
     neighbours; ties at equal distance broken by the tree); ``n_neighbors`` is capped at the dataset size.
 
-    The rate is the fraction of probe states whose deterministic policy action
-    (``actor.action(s, deterministic=True)``, the tanh of the Gaussian mean) is OOD; see :func:`ood_rate`.
-    Works for CBEAR, BEAR and HybridBEAR: only the actor is used. With BEAR's ``test_action="argmax_q"``
-    the action executed at test time is the best of several policy samples instead, which this rate
-    does not measure.
+    The rate is the fraction of probe states whose test-time action (``policy.test_time_action``: the tanh of the
+    Gaussian mean, or with BEAR's default ``test_action="argmax_q"`` the best of its policy samples by Q, what
+    ``predict(deterministic=True)`` executes) is OOD; see :func:`ood_rate`. Works for CBEAR, BEAR and HybridBEAR.
 
     The rate saturates in high-dimensional action spaces (0.88-1.00 for every method on 6-D MuJoCo
     actions, even for an untrained policy), so each evaluation also measures :func:`ood_distance`: the
@@ -471,9 +469,9 @@ class OODRateCallback(_MonitorCallback):
 
     def _compute_all(self) -> dict[str, float]:
         assert self.probe_obs is not None and self.neighbour_actions is not None and self.action_std is not None
-        actor = self.model.policy.actor
+        policy = self.model.policy
         obs = self.probe_obs
-        actions = _batched(lambda s: actor.action(obs[s], deterministic=True), obs.shape[0], self.batch_size)
+        actions = _batched(lambda s: policy.test_time_action(obs[s]), obs.shape[0], self.batch_size)
         actions_np = _as_numpy(actions).reshape(obs.shape[0], -1)
         return {
             self.key: ood_rate(actions_np, self.neighbour_actions, self.threshold),

@@ -213,7 +213,14 @@ class OfflinePolicy(BasePolicy):
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         obs = self.normalize_observation(observation.float())  # type: ignore[union-attr]
-        if deterministic and self.test_action == "argmax_q":
+        return self.test_time_action(obs) if deterministic else self.actor.action(obs, deterministic=False)
+
+    def test_time_action(self, obs: th.Tensor) -> th.Tensor:
+        """The deterministic action executed at test time, for z-scored observations (``predict`` normalizes first).
+
+        "mean": tanh of the Gaussian mean; "argmax_q": BEAR's rule (below). The OOD callbacks measure this action.
+        """
+        if self.test_action == "argmax_q":
             # BEAR's test-time rule: N candidates per state, keep the one with the highest mean ensemble Q. The
             # candidates' noise comes from a generator seeded afresh on every call, so that a deterministic predict is
             # deterministic (the same observation, the same action) and never draws from the training RNG.
@@ -223,7 +230,7 @@ class OfflinePolicy(BasePolicy):
             q = self.critic(obs.repeat_interleave(n, 0), candidates.reshape(batch * n, action_dim)).mean(0)
             best = q.view(batch, n).argmax(dim=1)
             return candidates[th.arange(batch), best]
-        return self.actor.action(obs, deterministic)
+        return self.actor.action(obs, deterministic=True)
 
     def set_training_mode(self, mode: bool) -> None:
         # nn.Module.train recurses into actor, critics, classifier and VAE alike (SACPolicy only toggles two).
