@@ -13,6 +13,13 @@ dataset action with a weight the classifier gives it (CRR / AWAC's advantage-wei
 logit in place of the advantage). ``actor_objective="eq7"`` is the paper's form. The default pairs are "knn" pairs:
 two dataset actions of nearby states (the ε of §4.2.3 relaxed to the k nearest), each valued by Eq. 4 at its own
 transition, so no label ever asks Q′ about an action outside the data; ``pairing="neighbor"`` is the paper's.
+
+Measured (``benchmarks/results/returns_summary.csv``, 300 s calibrated per cell, 3 seeds, written by
+``python benchmarks/returns.py --launch --algos cbear --variants-only --variants default ...``): final return of the
+default on halfcheetah / hopper / walker2d medium 4381 ± 274 / 3282 ± 21 / 1228 ± 484, where Appendix A.4's form (the
+package's default before issue 13) ends at −695 / 38 / 375 and d3rlpy's TD3+BC at 2580 / 1505 / 805. The paper's form,
+one option away: ``CBEAR(..., actor_objective="eq7", pairing="neighbor", max_neighbors=16)`` (add ``q_weight=1`` for
+Appendix A.4's objective).
 """
 
 from __future__ import annotations
