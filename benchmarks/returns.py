@@ -94,7 +94,7 @@ def dataset_path(name: str) -> str:
 # What CBEAR's "default" ran in the snapshots of sb3_cbear taken before today's default, in today's variant terms.
 # Before issue 13: Appendix A.4's −Q − λ·C − β·H (actor_objective="eq7", q_weight=1). Then, during issue 13's
 # screening: classifier-filtered cloning with the paper's ε-neighbour pairs (16 kept; on MuJoCo all policy pairs).
-LEGACY_CBEAR_DEFAULT = "objective=eq7,q_weight=1"
+LEGACY_CBEAR_DEFAULT = "pairing=neighbor,max_neighbors=16,objective=eq7,q_weight=1"
 PRE_ISSUE13_SNAPSHOTS = {"ed39634", "f8c22cd", "86511a3"}
 FORMER_CBEAR_DEFAULTS = {
     **{commit: LEGACY_CBEAR_DEFAULT for commit in PRE_ISSUE13_SNAPSHOTS},
