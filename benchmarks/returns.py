@@ -134,6 +134,7 @@ VARIANT_KEYS: dict[str, tuple[str, type]] = {
     "objective": ("actor_objective", str),
     "filter": ("filter_weight", str),
     "clone": ("clone_loss", str),
+    "pair_values": ("pair_values", str),
     "q_weight": ("q_weight", float),
     "q_normalization": ("q_normalization", str),
     "bc_weight": ("bc_weight", float),

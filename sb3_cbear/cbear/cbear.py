@@ -88,6 +88,8 @@ class CBEAR(OfflineAlgorithm):
     :param max_neighbors: neighbours kept per state in the pair index (a partner is drawn uniformly among them): the
         k of ``pairing="knn"`` (10)
     :param classifier_max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
+    :param pair_values: values of a partner pair: "td" (Eq. 4, each transition's TD target at its own state) or
+        "critic" (not the paper's: Q′(s, a_data) against Q′(s, a_partner) at the batch state)
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
     """
@@ -115,6 +117,7 @@ class CBEAR(OfflineAlgorithm):
         neighbor_epsilon: float = 0.01,
         max_neighbors: int = 10,
         classifier_max_grad_norm: float | None = 1.0,
+        pair_values: Literal["td", "critic"] = "td",
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -150,6 +153,7 @@ class CBEAR(OfflineAlgorithm):
         self.neighbor_epsilon = neighbor_epsilon
         self.max_neighbors = max_neighbors
         self.classifier_max_grad_norm = classifier_max_grad_norm
+        self.pair_values = pair_values
         self.neighbor_index: NeighborIndex | None = None
         self._pair_partner_actions: th.Tensor | None = None
         super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)
@@ -165,6 +169,7 @@ class CBEAR(OfflineAlgorithm):
             pairing="policy" if self.pairing == "policy" else "neighbor",
             gamma=self.gamma,
             max_grad_norm=self.classifier_max_grad_norm,
+            pair_values=self.pair_values,
         )
 
     def _constraint_attributes(self) -> list[str]:

@@ -146,6 +146,8 @@ class ClassifierConstraint:
     :param pairing: "policy" or "neighbor"
     :param gamma: discount of Eq. 4
     :param max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
+    :param pair_values: how partner pairs are valued: "td" (Eq. 4: each transition's r + γ·(1 − d)·Q′(s′, π(s′)), at
+        its own state) or "critic" (not in the paper: Q′(s, a_data) and Q′(s, a_partner), both at the batch state)
     """
 
     def __init__(
@@ -158,7 +160,10 @@ class ClassifierConstraint:
         pairing: Literal["policy", "neighbor"] = "policy",
         gamma: float = 0.99,
         max_grad_norm: float | None = 1.0,
+        pair_values: Literal["td", "critic"] = "td",
     ) -> None:
+        if pair_values not in ("td", "critic"):
+            raise ValueError(f"pair_values must be 'td' or 'critic', got {pair_values!r}")
         if pairing not in ("policy", "neighbor"):
             raise ValueError(f"pairing must be 'policy' or 'neighbor', got {pairing!r}")
         if temperature <= 0:
@@ -168,6 +173,7 @@ class ClassifierConstraint:
         self.classifier, self.actor, self.critic_target = classifier, actor, critic_target
         self.temperature, self.label_smoothing = temperature, label_smoothing
         self.pairing, self.gamma, self.max_grad_norm = pairing, gamma, max_grad_norm
+        self.pair_values = pair_values
         self._classifier_params = list(classifier.parameters())
 
     @th.no_grad()
@@ -189,9 +195,14 @@ class ClassifierConstraint:
             # partner None: "neighbor" pairing on a dataset where no state has a partner within ε (see CBEAR).
             return obs, data_actions, a_policy, q_data, q_policy
         assert partner_index is not None and td_target is not None and td_target_fn is not None
-        # Eq. 4 for both transitions of the pair; the policy pair (Appendix A.6) where no partner exists.
         has_partner = partner_index >= 0
         a2 = th.where(has_partner.unsqueeze(-1), partner.actions, a_policy)
+        if self.pair_values == "critic":
+            # Both actions valued at the batch state s by Q′ (not Eq. 4): the partner's action is a dataset action of a
+            # nearby state, so Q′ is asked about an action near the data, and the two values differ by action only.
+            q1, q2 = q_data, self.critic_target(obs, a2).min(0).values
+            return obs, data_actions, a2, q1, th.where(has_partner, q2, q_policy)
+        # Eq. 4 for both transitions of the pair; the policy pair (Appendix A.6) where no partner exists.
         q1 = th.where(has_partner, td_target, q_data)
         q2 = th.where(has_partner, td_target_fn(partner), q_policy)
         return obs, data_actions, a2, q1, q2
