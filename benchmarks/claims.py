@@ -503,7 +503,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         dv = list(dflt.values())
         parts = [f"final normalized score at {at:.0f} s (the largest budget with ≥ 2 seeds of each): default (filtered_bc) "
                  f"{pm(np.mean(dv), np.std(dv, ddof=1))} (n={len(dv)})"]
-        below, ci0 = [], []
+        below, ci0, significantly_below = [], [], []
         keys = [k for k in all_cells if k[:3] == (ds, "cbear", "default") and abs(k[4] - at) < 1e-6]
         for o in others:
             ov = list(seeds_at(all_cells, ds, *groups(o), at).values())
@@ -514,7 +514,16 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
                 below.append(ISSUE13_NAMES[o])
             if lo <= 0 <= hi:
                 ci0.append(ISSUE13_NAMES[o])
+            if hi < 0:
+                significantly_below.append(ISSUE13_NAMES[o])
             keys += [k for k in all_cells if k[:3] == (ds, *groups(o)) and abs(k[4] - at) < 1e-6]
+        if not mujoco:
+            # "not worse": refuted only by a difference whose CI lies below 0, not by a lower mean within the noise
+            verdict = (f"not met: the default is below {', '.join(significantly_below)} (CI excludes 0)"
+                       if significantly_below else "met" + (f" (mean below {', '.join(below)}, within the CI)" if below else ""))
+            add(claim, paper, "; ".join(parts), cell_cmds(keys) + " && python benchmarks/returns.py --aggregate",
+                verdict + f" ({at:.0f} s)")
+            continue
         verdict = ("met" if not below else f"not met: the default's mean is below {', '.join(below)}") + (
             f"; the CI includes 0 against {', '.join(ci0)}" if ci0 else "; every CI excludes 0") + f" ({at:.0f} s)"
         add(claim, paper, "; ".join(parts), cell_cmds(keys) + " && python benchmarks/returns.py --aggregate", verdict)
