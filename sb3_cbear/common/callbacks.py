@@ -76,6 +76,17 @@ def classifier_accuracy(probs: Any, q1: Any, q2: Any) -> float:
     return float(np.mean(np.sign(p[ordered] - 0.5) == np.sign(dq[ordered])))
 
 
+def _action_arrays(policy_actions: Any, neighbour_actions: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Policy actions as (P, act_dim) and neighbourhood actions as (P, k, act_dim), float64 (1-D actions allowed)."""
+    a = _as_numpy(policy_actions).astype(np.float64)
+    nb = _as_numpy(neighbour_actions).astype(np.float64)
+    if a.ndim == 1:
+        a = a[:, None]
+    if nb.ndim == 2:  # (P, k) with act_dim == 1
+        nb = nb[:, :, None]
+    return a, nb
+
+
 def nearest_action_distance(policy_actions: Any, neighbour_actions: Any) -> np.ndarray:
     """L2 distance from each policy action to the nearest of its state's neighbourhood actions.
 
@@ -84,12 +95,7 @@ def nearest_action_distance(policy_actions: Any, neighbour_actions: Any) -> np.n
         of each of the ``P`` probe states.
     :return: shape ``(P,)``.
     """
-    a = _as_numpy(policy_actions).astype(np.float64)
-    nb = _as_numpy(neighbour_actions).astype(np.float64)
-    if a.ndim == 1:
-        a = a[:, None]
-    if nb.ndim == 2:  # (P, k) with act_dim == 1
-        nb = nb[:, :, None]
+    a, nb = _action_arrays(policy_actions, neighbour_actions)
     if nb.ndim != 3 or nb.shape[0] != a.shape[0] or nb.shape[2] != a.shape[1]:
         raise ValueError(
             f"neighbour_actions must have shape (P, k, act_dim) = ({a.shape[0]}, k, {a.shape[1]}), got {nb.shape}"
@@ -129,12 +135,7 @@ def ood_distance(policy_actions: Any, neighbour_actions: Any, action_std: Any) -
         1e-6 so that a constant action dimension does not divide by zero.
     :return: the mean scaled distance (``nan`` for an empty probe).
     """
-    a = _as_numpy(policy_actions).astype(np.float64)
-    nb = _as_numpy(neighbour_actions).astype(np.float64)
-    if a.ndim == 1:
-        a = a[:, None]
-    if nb.ndim == 2:  # (P, k) with act_dim == 1
-        nb = nb[:, :, None]
+    a, nb = _action_arrays(policy_actions, neighbour_actions)
     std = np.maximum(_as_numpy(action_std).astype(np.float64).reshape(-1), 1e-6)
     if std.size == 1:
         std = np.full(a.shape[1], std[0])
