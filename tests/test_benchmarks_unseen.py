@@ -3,7 +3,6 @@ error a failed collect / train subprocess gives (names the env and the command, 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -11,16 +10,7 @@ import sys
 
 import pytest
 
-BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
-
-
-def _load(name: str):
-    if BENCH not in sys.path:
-        sys.path.insert(0, BENCH)
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.bench_modules import load_benchmark as _load
 
 
 unseen = _load("unseen")
