@@ -30,11 +30,10 @@ from typing import Any, ClassVar, Literal
 
 import torch as th
 from stable_baselines3.common.policies import BasePolicy
-from torch.nn import functional as F
 
 from sb3_cbear.cbear.policies import CBEARPolicy
 from sb3_cbear.common.constraints import ClassifierConstraint
-from sb3_cbear.common.networks import squashed_log_prob
+from sb3_cbear.common.networks import squashed_log_prob, squashed_sample
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
 from sb3_cbear.data import NeighborIndex
 
@@ -264,13 +263,8 @@ class CBEAR(OfflineAlgorithm):
         else:
             data_log_prob = squashed_log_prob(mean, log_std, data_actions)
             clone = -(weights * data_log_prob).mean()
-        # One reparameterised sample of the same distribution for the entropy estimate (as TanhGaussianActor.sample).
-        noise = th.randn_like(mean)
-        pre_tanh = mean + log_std.exp() * noise
-        log_prob = (
-            -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-            - 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
-        ).sum(-1)
+        # One reparameterised sample of the same distribution (the same forward) for the entropy estimate.
+        _, _, log_prob = squashed_sample(mean, log_std, th.randn_like(mean))
         loss = clone + self.entropy_weight * log_prob.mean()
         stats = {
             "filter_weight_mean": weights.mean(),

@@ -134,29 +134,22 @@ class TanhGaussianActor(nn.Module):
             noise = th.randn(mean.shape, device=obs.device, dtype=obs.dtype, generator=generator)
         else:
             noise = th.randn_like(mean)
-        pre_tanh = mean + log_std.exp() * noise
-        actions = th.tanh(pre_tanh)
-        # log N(pre_tanh; mean, std) minus the tanh Jacobian, written in the numerically stable form
-        # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) so actions at exactly ±1 never give -inf.
-        gaussian_log_prob = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-        log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
-        log_prob = (gaussian_log_prob - log_det).sum(-1)
-        return actions, pre_tanh, log_prob
-
-    def log_prob(self, obs: th.Tensor, actions: th.Tensor, boundary: float = 1e-4) -> th.Tensor:
-        """log π(a|s) of given actions in [-1, 1] (the dataset's, for CBEAR's classifier-filtered cloning).
-
-        :param obs: (B, obs_dim)
-        :param actions: (B, A) in [-1, 1]
-        :param boundary: see :func:`squashed_log_prob`
-        :return: (B,)
-        """
-        mean, log_std = self._mean_log_std(obs)
-        return squashed_log_prob(mean, log_std, actions, boundary)
+        return squashed_sample(mean, log_std, noise)
 
     def mean_log_std(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """The pre-tanh Gaussian's mean and (clamped) log standard deviation, (B, A) each."""
         return self._mean_log_std(obs)
+
+
+def squashed_sample(mean: th.Tensor, log_std: th.Tensor, noise: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """tanh(mean + std·noise) with its pre-tanh value and log-density. :return: (actions, pre_tanh, log_prob)"""
+    pre_tanh = mean + log_std.exp() * noise
+    actions = th.tanh(pre_tanh)
+    # log N(pre_tanh; mean, std) minus the tanh Jacobian, written in the numerically stable form
+    # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) so actions at exactly ±1 never give -inf.
+    gaussian_log_prob = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+    return actions, pre_tanh, (gaussian_log_prob - log_det).sum(-1)
 
 
 def squashed_log_prob(mean: th.Tensor, log_std: th.Tensor, actions: th.Tensor, boundary: float = 1e-4) -> th.Tensor:
