@@ -203,7 +203,10 @@ class CBEAR(OfflineAlgorithm):
             partner = self.replay_buffer.get_samples(partner_index.clamp(min=0))
         # Without any partner in the dataset (the MuJoCo sets at ε = 0.01) every row would take the policy pair:
         # make_pairs then builds it directly instead of valuing partners that are all thrown away.
-        pairs = self.classifier_constraint.make_pairs(batch, partner, partner_index, td_target, self._td_target)
+        pairs = self.classifier_constraint.make_pairs(
+            batch, partner, partner_index, td_target, self._td_target,
+            every_row_has_partner=self.neighbor_index is not None and self.neighbor_index.coverage == 1.0,
+        )
         loss, accuracy = self.classifier_constraint.update(*pairs)
         self._pair_partner_actions = pairs[2]
         stats = {"classifier_loss": loss, "classifier_accuracy": accuracy}

@@ -177,7 +177,8 @@ class ClassifierConstraint:
         self._classifier_params = list(classifier.parameters())
 
     @th.no_grad()
-    def make_pairs(self, batch, partner=None, partner_index: th.Tensor | None = None, td_target=None, td_target_fn=None):
+    def make_pairs(self, batch, partner=None, partner_index: th.Tensor | None = None, td_target=None, td_target_fn=None,
+                   every_row_has_partner: bool = False):
         """One pair per batch state: (s, a1, a2, Q1, Q2).
 
         :param batch: ReplayBufferSamples (normalized observations, actions in [-1, 1])
@@ -186,26 +187,38 @@ class ClassifierConstraint:
         :param td_target: r + γ(1 − d)·V′(s′) of the batch rows, already computed by the critic update: Eq. 4's Q1
         :param td_target_fn: the estimator that produced ``td_target``, applied to the partner for Eq. 4's Q2, so both
             sides of a pair are valued the same way (whatever the target's sample count and ensemble mix)
+        :param every_row_has_partner: the index gives every dataset row a partner ("knn" pairing), so the policy-pair
+            fallback (an actor sample and 2B target-critic rows per step) is never used and is not computed
         """
         obs, data_actions = batch.observations, batch.actions
-        a_policy = self.actor.action(obs, deterministic=False)
-        q = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a_policy])).min(0).values
-        q_data, q_policy = q.chunk(2)
         if self.pairing == "policy" or partner is None:
             # partner None: "neighbor" pairing on a dataset where no state has a partner within ε (see CBEAR).
-            return obs, data_actions, a_policy, q_data, q_policy
+            return (obs, data_actions, *self._policy_pair(obs, data_actions))
         assert partner_index is not None and td_target is not None and td_target_fn is not None
-        has_partner = partner_index >= 0
-        a2 = th.where(has_partner.unsqueeze(-1), partner.actions, a_policy)
         if self.pair_values == "critic":
             # Both actions valued at the batch state s by Q′ (not Eq. 4): the partner's action is a dataset action of a
             # nearby state, so Q′ is asked about an action near the data, and the two values differ by action only.
-            q1, q2 = q_data, self.critic_target(obs, a2).min(0).values
-            return obs, data_actions, a2, q1, th.where(has_partner, q2, q_policy)
-        # Eq. 4 for both transitions of the pair; the policy pair (Appendix A.6) where no partner exists.
-        q1 = th.where(has_partner, td_target, q_data)
-        q2 = th.where(has_partner, td_target_fn(partner), q_policy)
+            a2 = partner.actions
+            if not every_row_has_partner:
+                a_policy, _, _ = self._policy_pair(obs, data_actions)
+                a2 = th.where((partner_index >= 0).unsqueeze(-1), a2, a_policy)
+            q1, q2 = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a2])).min(0).values.chunk(2)
+            return obs, data_actions, a2, q1, q2
+        # Eq. 4 for both transitions of the pair.
+        a2, q1, q2 = partner.actions, td_target, td_target_fn(partner)
+        if not every_row_has_partner:
+            # The policy pair (Appendix A.6) where no partner exists.
+            has_partner = partner_index >= 0
+            a_policy, q_data, q_policy = self._policy_pair(obs, data_actions)
+            a2 = th.where(has_partner.unsqueeze(-1), a2, a_policy)
+            q1, q2 = th.where(has_partner, q1, q_data), th.where(has_partner, q2, q_policy)
         return obs, data_actions, a2, q1, q2
+
+    def _policy_pair(self, obs: th.Tensor, data_actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Appendix A.6: a′ ~ π(·|s), Q1 = Q′(s, a_data), Q2 = Q′(s, a′) (one target-critic forward of 2B rows)."""
+        a_policy = self.actor.action(obs, deterministic=False)
+        q_data, q_policy = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a_policy])).min(0).values.chunk(2)
+        return a_policy, q_data, q_policy
 
     def update(self, obs, a1, a2, q1, q2) -> tuple[th.Tensor, th.Tensor]:
         """One classifier step on soft labels (Eq. 5–6) with binary cross-entropy (the L_C of §4.2.2).
