@@ -87,8 +87,9 @@ class CBEAR(OfflineAlgorithm):
     :param max_neighbors: neighbours kept per state in the pair index (a partner is drawn uniformly among them): the
         k of ``pairing="knn"`` (10)
     :param classifier_max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
-    :param pair_values: values of a partner pair: "td" (Eq. 4, each transition's TD target at its own state) or
-        "critic" (not the paper's: Q′(s, a_data) against Q′(s, a_partner) at the batch state)
+    :param pair_values: values of a partner pair: "td" (Eq. 4, each transition's TD target at its own state),
+        "critic" (not the paper's: Q′(s, a_data) against Q′(s, a_partner) at the batch state) or "advantage" (not the
+        paper's: Eq. 4 minus the state's own value Q′(s_k, μ_π(s_k)), so the pair is ordered by action, not by state)
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
     """
@@ -116,7 +117,7 @@ class CBEAR(OfflineAlgorithm):
         neighbor_epsilon: float = 0.01,
         max_neighbors: int = 10,
         classifier_max_grad_norm: float | None = 1.0,
-        pair_values: Literal["td", "critic"] = "td",
+        pair_values: Literal["td", "critic", "advantage"] = "td",
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:

@@ -147,7 +147,10 @@ class ClassifierConstraint:
     :param gamma: discount of Eq. 4
     :param max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
     :param pair_values: how partner pairs are valued: "td" (Eq. 4: each transition's r + γ·(1 − d)·Q′(s′, π(s′)), at
-        its own state) or "critic" (not in the paper: Q′(s, a_data) and Q′(s, a_partner), both at the batch state)
+        its own state), "critic" (not in the paper: Q′(s, a_data) and Q′(s, a_partner), both at the batch state) or
+        "advantage" (not in the paper: Eq. 4 minus each transition's own state value, A_k = Q_k − Q′(s_k, μ_π(s_k)), so
+        a pair of neighbouring states is ordered by how much better each action did than π there, not by which state
+        is worth more)
     """
 
     def __init__(
@@ -160,10 +163,10 @@ class ClassifierConstraint:
         pairing: Literal["policy", "neighbor"] = "policy",
         gamma: float = 0.99,
         max_grad_norm: float | None = 1.0,
-        pair_values: Literal["td", "critic"] = "td",
+        pair_values: Literal["td", "critic", "advantage"] = "td",
     ) -> None:
-        if pair_values not in ("td", "critic"):
-            raise ValueError(f"pair_values must be 'td' or 'critic', got {pair_values!r}")
+        if pair_values not in ("td", "critic", "advantage"):
+            raise ValueError(f"pair_values must be 'td', 'critic' or 'advantage', got {pair_values!r}")
         if pairing not in ("policy", "neighbor"):
             raise ValueError(f"pairing must be 'policy' or 'neighbor', got {pairing!r}")
         if temperature <= 0:
@@ -206,6 +209,15 @@ class ClassifierConstraint:
             return obs, data_actions, a2, q1, q2
         # Eq. 4 for both transitions of the pair.
         a2, q1, q2 = partner.actions, td_target, td_target_fn(partner)
+        if self.pair_values == "advantage":
+            # Each Eq. 4 value minus its own state's value V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)). Neighbouring states still
+            # differ in worth by more than their actions do (on MuJoCo the TD-valued pair is mostly a state ranking);
+            # the difference of advantages is the action-level signal the filter needs. Q′ is asked only at π's mean,
+            # which the cloning actor keeps on the data.
+            both_obs = th.cat([obs, partner.observations])
+            values = self.critic_target(both_obs, self.actor.action(both_obs, deterministic=True)).min(0).values
+            value1, value2 = values.chunk(2)
+            q1, q2 = q1 - value1, q2 - value2
         if not every_row_has_partner:
             # The policy pair (Appendix A.6) where no partner exists.
             has_partner = partner_index >= 0
