@@ -14,6 +14,18 @@ from stable_baselines3.common.policies import BasePolicy
 from sb3_cbear.bear.policies import BEARPolicy
 from sb3_cbear.common.constraints import MMDConstraint
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
+from sb3_cbear.common.validation import Check, check_arguments, choice, integer, real
+
+# BEAR's own arguments (the shared ones are checked by OfflineAlgorithm); see sb3_cbear.common.validation.
+BEAR_CHECKS: dict[str, Check] = {
+    "mmd_kernel": choice("laplacian", "gaussian"),
+    "mmd_sigma": real(0.0, low_open=True),
+    "n_mmd_samples": integer(1),
+    "mmd_threshold": real(0.0),
+    "alpha_learning_rate": real(0.0, low_open=True),
+    "initial_log_alpha": real(),
+    "warmup_steps": integer(0),
+}
 
 
 class BEAR(OfflineAlgorithm):
@@ -55,6 +67,7 @@ class BEAR(OfflineAlgorithm):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        check_arguments(type(self).__name__, BEAR_CHECKS, locals())
         kwargs.setdefault("actor_learning_rate", 1e-4)
         kwargs.setdefault("n_target_samples", 10)
         kwargs.setdefault("target_min_weight", 0.75)

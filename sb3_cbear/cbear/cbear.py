@@ -35,7 +35,29 @@ from sb3_cbear.cbear.policies import CBEARPolicy
 from sb3_cbear.common.constraints import ClassifierConstraint
 from sb3_cbear.common.networks import squashed_log_prob, squashed_sample
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
+from sb3_cbear.common.validation import Check, check_arguments, choice, integer, real
 from sb3_cbear.data import NeighborIndex
+
+
+# CBEAR's own arguments (the shared ones are checked by OfflineAlgorithm); see sb3_cbear.common.validation.
+CBEAR_CHECKS: dict[str, Check] = {
+    "actor_objective": choice("filtered_bc", "eq7"),
+    "quality_weight": real(0.0),
+    "entropy_weight": real(0.0),
+    "filter_weight": choice("exp", "binary"),
+    "max_filter_weight": real(0.0, low_open=True),
+    "clone_loss": choice("log_prob", "mse"),
+    "q_weight": real(0.0),
+    "q_normalization": choice("none", "mean_abs"),
+    "bc_weight": real(0.0),
+    "classifier_temperature": real(0.0, low_open=True),  # Eq. 5 divides by it
+    "label_smoothing": real(0.0, 1.0),  # Eq. 6 mixes with it
+    "pairing": choice("knn", "neighbor", "policy"),
+    "neighbor_epsilon": real(0.0, allow_inf=True),  # inf: every state is a neighbour (what "knn" uses)
+    "max_neighbors": integer(1),
+    "classifier_max_grad_norm": real(0.0, low_open=True, optional=True),
+    "pair_values": choice("td", "critic", "advantage"),
+}
 
 
 class CBEAR(OfflineAlgorithm):
@@ -121,21 +143,10 @@ class CBEAR(OfflineAlgorithm):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        if pairing not in ("knn", "neighbor", "policy"):
-            raise ValueError(f"pairing must be 'knn', 'neighbor' or 'policy', got {pairing!r}")
-        if actor_objective not in ("filtered_bc", "eq7"):
-            raise ValueError(f"actor_objective must be 'filtered_bc' or 'eq7', got {actor_objective!r}")
-        if clone_loss not in ("log_prob", "mse"):
-            raise ValueError(f"clone_loss must be 'log_prob' or 'mse', got {clone_loss!r}")
-        if filter_weight not in ("exp", "binary"):
-            raise ValueError(f"filter_weight must be 'exp' or 'binary', got {filter_weight!r}")
-        if q_normalization not in ("none", "mean_abs"):
-            raise ValueError(f"q_normalization must be 'none' or 'mean_abs', got {q_normalization!r}")
-        if not max_filter_weight > 0:
-            raise ValueError(f"max_filter_weight must be > 0, got {max_filter_weight!r}")
+        check_arguments(type(self).__name__, CBEAR_CHECKS, locals())
         if actor_objective == "filtered_bc" and (q_weight != 0 or bc_weight != 0):
             raise ValueError(
-                f"q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of actor_objective='eq7'; "
+                f"{type(self).__name__}: q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of actor_objective='eq7'; "
                 "actor_objective='filtered_bc' uses neither (pass actor_objective='eq7' to use them)"
             )
         self.actor_objective = actor_objective

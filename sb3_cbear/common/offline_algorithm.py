@@ -23,10 +23,19 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_cbear.common.policies import OfflinePolicy
 from sb3_cbear.common.utils import configure_cpu_allocator, optimizer_step, soft_update
+from sb3_cbear.common.validation import (
+    LEARN_CHECKS,
+    OFFLINE_CHECKS,
+    check_arguments,
+    check_spaces,
+    check_total_timesteps,
+    warn_if_device_unavailable,
+)
 from sb3_cbear.data import OfflineDataset, OfflineReplayBuffer, load_dataset
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
@@ -105,6 +114,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        owner = type(self).__name__
+        check_arguments(owner, OFFLINE_CHECKS, locals())
+        warn_if_device_unavailable(owner, device)
+        if env is not None:
+            # Made here (SB3 would make it inside super().__init__) so unsupported spaces are refused with a message,
+            # not SB3's bare assert or its "use MultiInputPolicy" (a policy this package does not have).
+            env = maybe_make_env(env, verbose)
+            check_spaces(owner, env.observation_space, env.action_space, "the env")
         policy_kwargs = dict(policy_kwargs or {})
         # Network-shape arguments belong to the policy (saved with it, needed to rebuild it at load).
         policy_kwargs.setdefault("n_critics", n_critics)
@@ -343,6 +360,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
         :param log_interval: gradient steps between ``dump_logs()`` (and divergence checks)
         """
+        owner = type(self).__name__
+        total_timesteps = check_total_timesteps(owner, total_timesteps)
+        check_arguments(f"{owner}.learn", LEARN_CHECKS, locals())
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         callback.on_training_start(locals(), globals())
         while self.num_timesteps < total_timesteps:

@@ -77,6 +77,13 @@ def _as_float2d(value: Any, key: str, source: str) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.float32)
 
 
+def _own(arr: np.ndarray, given: Any) -> np.ndarray:
+    """``arr``, copied if it still shares memory with the caller's ``given`` (conversion may have copied already)."""
+    if isinstance(given, (list, tuple)):
+        return arr  # np.asarray of a sequence is always a new array
+    return arr.copy() if np.may_share_memory(arr, np.asarray(given)) else arr
+
+
 def _as_float1d(value: Any, key: str, source: str) -> np.ndarray:
     """Convert to a float32 ``(N,)`` array; ``(N, 1)`` is accepted and flattened."""
     arr = np.asarray(value)
@@ -223,6 +230,7 @@ class OfflineDataset:
         source: str = "arrays",
         clip_actions: bool = False,
         action_space: spaces.Space | None = None,
+        copy: bool = True,
     ) -> OfflineDataset:
         """Validate and repair arrays into a dataset (the door every reader goes through).
 
@@ -238,6 +246,9 @@ class OfflineDataset:
             of raising :class:`ActionBoundsError`
         :param action_space: when given, actions are checked against its bounds and the bounds are
             recorded in the metadata (``action_low`` / ``action_high``) for :meth:`infer_spaces`
+        :param copy: copy any array that still shares memory with what the caller passed, so editing the caller's
+            arrays afterwards cannot put NaN or out-of-bounds values into a dataset that passed validation; the
+            readers, whose arrays are their own, pass ``False``
         :return: the validated dataset
         """
         source = str(source)
@@ -252,6 +263,12 @@ class OfflineDataset:
         term = _as_flags(terminals, "terminals", source)
         tout = np.zeros(len(term), bool) if timeouts is None else _as_flags(timeouts, "timeouts", source)
         nxt = None if next_observations is None else _as_float2d(next_observations, "next_observations", source)
+        if copy:
+            obs, act, rew = (_own(a, v) for a, v in ((obs, observations), (act, actions), (rew, rewards)))
+            nxt = None if nxt is None else _own(nxt, next_observations)
+        for key, arr in (("observations", obs), ("actions", act)):
+            if arr.shape[1] == 0:
+                raise _fail(ShapeError, source, key, f"shape {arr.shape}: no columns; expected at least one per row")
 
         n = len(obs)
         lengths = {"actions": act, "rewards": rew, "terminals": term, "timeouts": tout}

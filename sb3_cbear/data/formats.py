@@ -169,6 +169,19 @@ def _hdf5_dataset(f: Any, key: str, source: str) -> Any | None:
     return obj
 
 
+def _check_distinct_arrays(objs: dict[str, Any], source: str) -> None:
+    """Refuse two data keys that are one stored array (a soft or hard link, e.g. ``observations`` →
+    ``next_observations``): the file would pass every check while every transition goes nowhere."""
+    seen: dict[Any, str] = {}
+    for key, obj in objs.items():
+        if obj.id in seen:  # h5py object ids compare equal when they open the same object in the file
+            raise UnsafeFileError(
+                f"{source}: key '{key}' is the same stored array as key '{seen[obj.id]}' (an HDF5 link); refused; "
+                "expected each key to hold its own data"
+            )
+        seen[obj.id] = key
+
+
 def read_hdf5(
     path: str | PathLike, clip_actions: bool = False, action_space: spaces.Space | None = None
 ) -> OfflineDataset:
@@ -202,6 +215,7 @@ def read_hdf5(
                     )
                 if obj is not None:
                     objs[key] = obj
+            _check_distinct_arrays(objs, source)
             sizes = {key: _loaded_bytes(key, obj.shape, obj.dtype.itemsize) for key, obj in objs.items()}
             if "next_observations" not in objs:
                 sizes["next_observations"] = sizes["observations"]  # it will be derived
@@ -243,6 +257,7 @@ def read_hdf5(
         next_observations=arrays.get("next_observations"),
         metadata=metadata,
         source=source,
+        copy=False,  # the arrays were made by this reader: nobody else holds them
         clip_actions=clip_actions,
         action_space=action_space,
     )
@@ -389,6 +404,7 @@ def read_npz(
         next_observations=arrays.get("next_observations"),
         metadata=metadata,
         source=source,
+        copy=False,  # the arrays were made by this reader: nobody else holds them
         clip_actions=clip_actions,
         action_space=action_space,
     )
@@ -520,6 +536,7 @@ def read_minari(
         next_observations=np.concatenate(parts["next"]),
         metadata=metadata,
         source=source,
+        copy=False,  # the arrays were made by this reader: nobody else holds them
         clip_actions=clip_actions,
         action_space=action_space,
     )
@@ -619,6 +636,7 @@ def read_replay_buffer(
         next_observations=np.concatenate(columns["next"]),
         metadata=metadata,
         source=source,
+        copy=False,  # the arrays were made by this reader: nobody else holds them
         clip_actions=clip_actions,
         action_space=action_space,
     )
@@ -691,6 +709,13 @@ def load_dataset(spec: Any, **kwargs: Any) -> OfflineDataset:
         )
     path = Path(spec)
     suffix = path.suffix.lower()
+    try:
+        path.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        pass  # no such file: a Minari id, or the reader says "no such file"
+    except OSError as exc:  # e.g. ENAMETOOLONG, EACCES: pathlib's is_dir() would raise it bare
+        shown = str(spec) if len(str(spec)) <= 200 else f"{str(spec)[:200]}... ({len(str(spec))} characters)"
+        raise DatasetNotFoundError(f"{shown}: cannot be accessed ({exc.strerror}); expected a .hdf5/.npz file or a Minari id") from exc
     if path.is_dir():
         raise DatasetError(f"{spec}: is a folder; expected a .hdf5/.npz file or a Minari id")
     if suffix in HDF5_SUFFIXES:

@@ -9,7 +9,17 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_cbear.cbear.cbear import CBEAR
 from sb3_cbear.common.constraints import MMDConstraint
+from sb3_cbear.common.validation import Check, check_arguments, choice, integer, real
 from sb3_cbear.hybrid.policies import HybridBEARPolicy
+
+# HybridBEAR's own arguments (CBEAR's and the shared ones are checked by CBEAR / OfflineAlgorithm).
+HYBRID_CHECKS: dict[str, Check] = {
+    "quality_weight": real(0.0),
+    "mmd_weight": real(0.0),
+    "mmd_kernel": choice("laplacian", "gaussian"),
+    "mmd_sigma": real(0.0, low_open=True),
+    "n_mmd_samples": integer(1),
+}
 
 
 class HybridBEAR(CBEAR):
@@ -44,12 +54,13 @@ class HybridBEAR(CBEAR):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        check_arguments(type(self).__name__, HYBRID_CHECKS, locals())
         self.mmd_weight = mmd_weight
         self.mmd_kernel = mmd_kernel
         self.mmd_sigma = mmd_sigma
         self.n_mmd_samples = n_mmd_samples
         if kwargs.setdefault("actor_objective", "eq7") != "eq7":
-            raise ValueError(f"HybridBEAR's actor loss is §4.5's; actor_objective must be 'eq7', got {kwargs['actor_objective']!r}")
+            raise ValueError(f"HybridBEAR: the actor loss is §4.5's; actor_objective must be 'eq7', got {kwargs['actor_objective']!r}")
         kwargs.setdefault("q_weight", 1.0)
         # The paper's pairs (§4.2.3, 16 kept neighbours): HybridBEAR is a baseline, kept as it was specified.
         kwargs.setdefault("pairing", "neighbor")

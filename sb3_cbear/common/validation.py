@@ -1,0 +1,204 @@
+"""Argument checks at the door: every constructor and ``learn`` argument is checked before anything is built.
+
+A bad value raises ``ValueError`` (``TypeError`` when the type is wrong) naming the owner, the argument, the value
+and what is accepted, e.g. ``CBEAR: batch_size must be an integer >= 1, got 0``. Each algorithm declares its checks
+as a ``{argument: Check}`` table (``OFFLINE_CHECKS`` here, the algorithm's own beside its constructor) and calls
+:func:`check_arguments` first thing in ``__init__``; ``tests/test_reliability_arguments.py`` fails when a constructor
+gains an argument without a check, so the table cannot drift from the signature.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import warnings
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+
+
+class Check:
+    """One argument's rule: ``check(owner, name, value)`` raises, or returns the value unchanged.
+
+    :param accepts: the predicate (called only after the type test passed)
+    :param describe: what is accepted, as it reads after "must be"
+    :param types: the accepted Python types (``bool`` is never a number here)
+    :param optional: ``None`` is accepted too
+    """
+
+    def __init__(self, accepts: Callable[[Any], bool], describe: str, types: tuple[type, ...], optional: bool = False):
+        self.accepts, self.describe, self.types, self.optional = accepts, describe, types, optional
+
+    def __call__(self, owner: str, name: str, value: Any) -> Any:
+        if value is None and self.optional:
+            return value
+        expected = self.describe + (" or None" if self.optional else "")
+        is_bool = isinstance(value, bool) and bool not in self.types
+        if is_bool or not isinstance(value, self.types):
+            raise TypeError(f"{owner}: {name} must be {expected}, got {value!r} ({type(value).__name__})")
+        if not self.accepts(value):
+            raise ValueError(f"{owner}: {name} must be {expected}, got {value!r}")
+        return value
+
+
+def _bounds_text(low: float | None, high: float | None, low_open: bool, high_open: bool) -> str:
+    def shown(x: float) -> str:
+        return str(x) if isinstance(x, int) else f"{x:g}"
+
+    parts = []
+    if low is not None:
+        parts.append(f"{'>' if low_open else '>='} {shown(low)}")
+    if high is not None:
+        parts.append(f"{'<' if high_open else '<='} {shown(high)}")
+    return " and ".join(parts)
+
+
+def _within(x: float, low: float | None, high: float | None, low_open: bool, high_open: bool) -> bool:
+    if low is not None and (x <= low if low_open else x < low):
+        return False
+    return not (high is not None and (x >= high if high_open else x > high))
+
+
+def real(
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    optional: bool = False,
+    allow_inf: bool = False,
+) -> Check:
+    """A real number in the given range; finite unless ``allow_inf`` (NaN never)."""
+    bounds = _bounds_text(low, high, low_open, high_open)
+    describe = "a " + ("" if allow_inf else "finite ") + "number" + (f" {bounds}" if bounds else "")
+
+    def accepts(x: Any) -> bool:
+        x = float(x)
+        if math.isnan(x) or (math.isinf(x) and not allow_inf):
+            return False
+        return _within(x, low, high, low_open, high_open)
+
+    return Check(accepts, describe, (numbers.Real,), optional)
+
+
+def integer(low: int | None = None, high: int | None = None, optional: bool = False) -> Check:
+    """An integer (Python or NumPy; not bool, not float) in the given range."""
+    bounds = _bounds_text(low, high, False, False)
+    return Check(
+        lambda x: _within(int(x), low, high, False, False),
+        "an integer" + (f" {bounds}" if bounds else ""),
+        (numbers.Integral,),
+        optional,
+    )
+
+
+def choice(*options: Any) -> Check:
+    """One of the listed values (strings compared exactly)."""
+    return Check(lambda x: x in options, "one of " + ", ".join(repr(o) for o in options), (type(options[0]),))
+
+
+def flag() -> Check:
+    """``True`` or ``False``."""
+    return Check(lambda x: True, "True or False", (bool,))
+
+
+def learning_rate(optional: bool = False) -> Check:
+    """A finite number > 0, or a schedule (a callable of the remaining progress), as SB3 takes it."""
+    positive = real(0.0, low_open=True)
+
+    def accepts(x: Any) -> bool:
+        return callable(x) or positive.accepts(x)
+
+    return Check(accepts, "a finite number > 0 or a schedule (callable)", (numbers.Real, Callable), optional)  # type: ignore[arg-type]
+
+
+def device() -> Check:
+    """A torch device (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"auto"``, ``th.device``)."""
+
+    def accepts(x: Any) -> bool:
+        if isinstance(x, th.device) or x == "auto":
+            return True
+        try:
+            th.device(x)
+        except (RuntimeError, ValueError, TypeError):
+            return False
+        return True
+
+    return Check(accepts, "'auto', 'cpu', 'cuda', 'cuda:N' or a torch.device", (str, th.device))
+
+
+def check_arguments(owner: str, checks: Mapping[str, Check], values: Mapping[str, Any]) -> None:
+    """Apply every check whose argument is in ``values`` (arguments without a check pass untouched)."""
+    for name, check in checks.items():
+        if name in values:
+            check(owner, name, values[name])
+
+
+def warn_if_device_unavailable(owner: str, requested: Any) -> None:
+    """SB3 falls back to the CPU without a word when CUDA is asked for and absent; say so."""
+    if requested == "auto":
+        return
+    wanted = th.device(requested)
+    if wanted.type == "cuda" and not th.cuda.is_available():
+        warnings.warn(f"{owner}: device={requested!r} was requested but CUDA is not available; using the CPU", stacklevel=3)
+
+
+def check_spaces(owner: str, observation_space: spaces.Space, action_space: spaces.Space, source: str) -> None:
+    """The spaces an MLP offline policy supports: a non-empty flat ``Box`` of observations and of actions.
+
+    :param source: where the spaces came from ("env", or the dataset's file), named in the error
+    """
+    for what, space in (("observation", observation_space), ("action", action_space)):
+        if not isinstance(space, spaces.Box):
+            raise ValueError(
+                f"{owner}: {source} has a {type(space).__name__} {what} space ({space}); sb3_cbear supports continuous "
+                f"Box {what}s only (there is no MultiInputPolicy or discrete-action policy here; flatten Dict "
+                "observations with gymnasium.wrappers.FlattenObservation)"
+            )
+        if int(math.prod(space.shape)) == 0:
+            raise ValueError(f"{owner}: {source} has an empty {what} space (shape {space.shape}); expected at least one dimension")
+
+
+# The arguments every offline algorithm takes (OfflineAlgorithm.__init__); subclasses add their own tables.
+OFFLINE_CHECKS: dict[str, Check] = {
+    "learning_rate": learning_rate(),
+    "actor_learning_rate": learning_rate(optional=True),
+    "batch_size": integer(1),
+    "tau": real(0.0, 1.0, low_open=True),
+    "gamma": real(0.0, 1.0),
+    "n_critics": integer(1),
+    "n_target_samples": integer(1),
+    "target_min_weight": real(0.0, 1.0),
+    "critic_max_grad_norm": real(0.0, low_open=True, optional=True),
+    "actor_max_grad_norm": real(0.0, low_open=True, optional=True),
+    "normalize_observations": flag(),
+    "clip_dataset_actions": flag(),
+    "policy_kwargs": Check(lambda x: True, "a dict", (dict,), optional=True),
+    "tensorboard_log": Check(lambda x: True, "a folder path", (str,), optional=True),
+    "verbose": integer(0, 2),
+    "seed": integer(0, 2**32 - 1, optional=True),
+    "device": device(),
+}
+
+# learn()'s arguments. total_timesteps is checked by check_total_timesteps (it accepts integral floats such as 1e5).
+LEARN_CHECKS: dict[str, Check] = {
+    "log_interval": integer(0),
+    "tb_log_name": Check(lambda x: True, "a string", (str,)),
+    "reset_num_timesteps": flag(),
+    "progress_bar": flag(),
+}
+
+
+def check_total_timesteps(owner: str, total_timesteps: Any) -> int:
+    """``learn``'s step count: an integer >= 1; a float is accepted only when integral (``1e5``), never rounded.
+
+    :return: the count as an int
+    """
+    expected = "an integer >= 1 (gradient steps)"
+    if isinstance(total_timesteps, bool) or not isinstance(total_timesteps, numbers.Real):
+        raise TypeError(f"{owner}.learn: total_timesteps must be {expected}, got {total_timesteps!r}")
+    value = float(total_timesteps)
+    if not math.isfinite(value) or value != int(value) or value < 1:
+        raise ValueError(f"{owner}.learn: total_timesteps must be {expected}, got {total_timesteps!r}")
+    return int(value)
