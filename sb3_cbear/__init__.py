@@ -1,24 +1,56 @@
-"""sb3-cbear: Classification-BEAR, BEAR and HybridBEAR offline RL for Stable-Baselines3."""
+"""sb3-cbear: Classification-BEAR, BEAR and HybridBEAR offline RL for Stable-Baselines3.
 
-from sb3_cbear.bear import BEAR
-from sb3_cbear.cbear import CBEAR
-from sb3_cbear.common.evaluation import evaluate_policy, normalized_score
-from sb3_cbear.common.offline_algorithm import DivergenceError, OfflineAlgorithm
-from sb3_cbear.data import DatasetError, OfflineDataset, load_dataset
-from sb3_cbear.hybrid import HybridBEAR
+The public names are exported lazily (PEP 562): ``import sb3_cbear`` imports neither torch nor
+Stable-Baselines3, so that ``sb3-cbear --help`` starts at once; ``from sb3_cbear import CBEAR`` and
+``sb3_cbear.CBEAR`` import the defining module on first use.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "BEAR",
-    "CBEAR",
-    "DatasetError",
-    "DivergenceError",
-    "HybridBEAR",
-    "OfflineAlgorithm",
-    "OfflineDataset",
-    "evaluate_policy",
-    "load_dataset",
-    "normalized_score",
-    "__version__",
-]
+# public name -> the module that defines it
+_EXPORTS: dict[str, str] = {
+    "BEAR": "sb3_cbear.bear",
+    "CBEAR": "sb3_cbear.cbear",
+    "DatasetError": "sb3_cbear.data",
+    "DivergenceError": "sb3_cbear.common.offline_algorithm",
+    "HybridBEAR": "sb3_cbear.hybrid",
+    "OfflineAlgorithm": "sb3_cbear.common.offline_algorithm",
+    "OfflineDataset": "sb3_cbear.data",
+    "evaluate_policy": "sb3_cbear.common.evaluation",
+    "load_dataset": "sb3_cbear.data",
+    "normalized_score": "sb3_cbear.common.evaluation",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+if TYPE_CHECKING:  # static analysers and IDEs see the real names
+    from sb3_cbear.bear import BEAR
+    from sb3_cbear.cbear import CBEAR
+    from sb3_cbear.common.evaluation import evaluate_policy, normalized_score
+    from sb3_cbear.common.offline_algorithm import DivergenceError, OfflineAlgorithm
+    from sb3_cbear.data import DatasetError, OfflineDataset, load_dataset
+    from sb3_cbear.hybrid import HybridBEAR
+
+
+def __getattr__(name: str) -> Any:
+    """Import the module defining the public ``name`` on first access, and cache the object here.
+
+    :param name: the attribute asked for
+    :raises AttributeError: ``name`` is not a public name of the package
+    """
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later look-ups no longer reach __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    """The module's attributes, the not yet imported public names included (for ``dir()`` and completion)."""
+    return sorted(set(globals()) | set(__all__))

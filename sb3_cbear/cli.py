@@ -3,19 +3,34 @@
 ``python -m sb3_cbear train`` with no other argument trains CBEAR on the embedded Pendulum-v1 dataset,
 evaluates it, prints a results table and says where the model, the logs and the plot went.
 
-Every bad argument or bad file ends in one line on stderr and exit code 2, never a traceback.
+The error contract:
+
+- a user error (a bad argument, file, hyperparameter, a dataset recorded on another env) is one line on
+  stderr and exit code 2, never a traceback; train checks everything it can before it makes the run folder,
+  and removes the folder it made when the set-up after that fails;
+- anything else is a bug in the package: one line on stderr naming the exception and where it was raised,
+  exit code 1, and a hint to rerun with ``--debug``;
+- ``--debug`` (before or after the command) prints the full traceback of either.
+
+Only the standard library is imported at module level: torch, Stable-Baselines3 and gymnasium are imported
+inside the commands, so that ``--help`` and ``--version`` start at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import math
 import os
 import platform
+import re
+import shutil
 import subprocess
 import sys
 import time
-from typing import Any, Sequence
+import traceback
+from typing import Any, Callable, Sequence
 
 PROG = "sb3-cbear"
 ALGO_NAMES = ("cbear", "bear", "hybrid")
@@ -25,10 +40,21 @@ DEFAULT_ENV = "Pendulum-v1"
 DEFAULT_TRAIN_STEPS = 5_000
 AUTO = "auto"
 EMBEDDED = "embedded"
+DEBUG_HELP = "print the full traceback of any error"
+MISMATCH_HELP = (
+    "run even though --env differs from the env_id recorded in the dataset (refused otherwise); the dataset's "
+    "reference returns are then not used for the normalized score"
+)
 
 
 class CLIError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
+
+
+def _first_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception's message, or its class name when it has none."""
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,46 +80,52 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
 
 # --------------------------------------------------------------------------------------------- helpers
 def _algo_classes() -> dict[str, type]:
-    try:
-        from sb3_cbear import BEAR, CBEAR, HybridBEAR
-    except ImportError as e:  # the algorithms are part of the package; this only fires in a broken install
-        raise CLIError(f"the algorithms could not be imported ({e})") from None
+    from sb3_cbear import BEAR, CBEAR, HybridBEAR
+
     return {"cbear": CBEAR, "bear": BEAR, "hybrid": HybridBEAR}
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
+def _integer(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type`` for an integer in ``[low, high]``; ``1e5`` is accepted, ``inf``, ``1e400``, ``nan``
+    and ``2.5`` are not (``int(float("inf"))`` would raise OverflowError, which argparse does not catch).
+
+    :param low: the smallest accepted value
+    :param high: the largest accepted value, or None for no bound
+    """
+    expected = f"an integer >= {low}" + ("" if high is None else f" and <= {high}")
+
+    def parse(text: str) -> int:
         try:
-            f = float(text)  # accept 1e5
+            value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid positive integer: {text!r}") from None
-        if f != int(f):
-            raise argparse.ArgumentTypeError(f"invalid positive integer: {text!r}") from None
-        value = int(f)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+            try:
+                number = float(text)  # 1e5-style counts are common in RL scripts
+            except ValueError:
+                number = math.nan
+            if not (math.isfinite(number) and number == int(number)):
+                raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+            value = int(number)
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+_positive_int = _integer(1)
+_nonneg_int = _integer(0)
+_seed = _integer(0, 2**32 - 1)  # numpy's seed range: a larger seed fails inside SB3's set_random_seed
+# more threads than cores never helps, and torch.set_num_threads(100000) crashes the interpreter (SIGSEGV)
+_threads = _integer(0, os.cpu_count() or 1)
 
 
 def _probability(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {value}")
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:  # NaN fails this too
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
     return value
 
 
@@ -103,21 +135,45 @@ def _eval_freq(text: str) -> str | int:
     return _nonneg_int(text)
 
 
-def _check_env(env_id: str) -> None:
-    import gymnasium as gym
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
-    try:
-        gym.spec(env_id)
-    except Exception:
-        raise CLIError(f"unknown environment id {env_id!r} (a Gymnasium id such as Pendulum-v1 or Hopper-v5)") from None
+
+def _device(text: str) -> str:
+    """An argparse ``type`` for ``--device``: the spelling is checked here without importing torch (torch would
+    raise RuntimeError on ``foo`` only once the model is built); availability is :func:`_check_device`'s."""
+    if not _DEVICE.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"expected auto, cpu, cuda or cuda:N, got {text!r}")
+    return text
+
+
+def _check_device(device: str) -> None:
+    """Refuse a CUDA device this machine lacks: SB3 would silently train on the CPU instead.
+
+    :param device: a value :func:`_device` accepted
+    """
+    if not device.startswith("cuda"):
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise CLIError(f"--device {device}: CUDA is not available here (torch {torch.__version__}); use cpu or auto")
+    index = int(device.partition(":")[2] or 0)
+    if index >= torch.cuda.device_count():
+        raise CLIError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
 def _make_env(env_id: str, seed: int | None = None) -> Any:
-    import gymnasium as gym
+    """A monitored env; an unknown id or a non-continuous action space is refused (``CollectError``, the check
+    ``collect`` makes too).
+
+    :param env_id: a Gymnasium id
+    :param seed: seed of the first reset and of the action space
+    """
     from stable_baselines3.common.monitor import Monitor
 
-    _check_env(env_id)
-    env = Monitor(gym.make(env_id))
+    from sb3_cbear.collect import _make_box_env
+
+    env = Monitor(_make_box_env(env_id))
     if seed is not None:
         env.reset(seed=seed)
         env.action_space.seed(seed)
@@ -190,25 +246,146 @@ def _to_jsonable(value: Any) -> Any:
     return value
 
 
+def _reference_problem(refs: tuple[float, float]) -> str | None:
+    """Why a ``(random, expert)`` pair cannot define a normalized score, or None when it can.
+
+    :param refs: the reference returns
+    """
+    low, high = float(refs[0]), float(refs[1])
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return f"reference returns random {low:.6g}, expert {high:.6g} are not finite"
+    if not high > low:  # reversed: the score would rise as the return falls
+        return f"expert reference {high:.6g} is not above the random return {low:.6g}"
+    return None
+
+
 def _normalized(mean_return: float, dataset: Any, env_id: str | None = None) -> float | None:
     """Normalized score of a return: the D4RL reference returns for the MuJoCo tasks, else the dataset's own
-    ``random_return`` / ``expert_return`` metadata (see :func:`sb3_cbear.common.evaluation.normalized_score`);
-    None when neither is known."""
-    try:
-        from sb3_cbear.common.evaluation import normalized_score
-    except ImportError:
-        normalized_score = None
-    if normalized_score is not None:
-        score = normalized_score(mean_return, env_id=env_id, dataset=dataset)
-        return None if score is None else float(score)
-    md = _dataset_metadata(dataset)
-    try:
-        lo, hi = float(md["random_return"]), float(md["expert_return"])
-    except (KeyError, TypeError, ValueError):
+    ``random_return`` / ``expert_return`` metadata (see :func:`sb3_cbear.common.evaluation.normalized_score`).
+
+    :param mean_return: the return to normalize
+    :param dataset: the dataset whose references apply, or None for the D4RL table only
+    :param env_id: the env the return was measured on
+    :return: the score, or None when no references are known or they cannot define one (reversed, non-finite)
+    """
+    from sb3_cbear.common.evaluation import normalized_score, reference_returns_for
+
+    refs = reference_returns_for(env_id, dataset)
+    if refs is None or _reference_problem(refs) is not None:
         return None
-    if not (hi == hi and lo == lo) or hi == lo:
-        return None
-    return 100.0 * (mean_return - lo) / (hi - lo)
+    score = normalized_score(mean_return, env_id=env_id, dataset=dataset)
+    return None if score is None else float(score)
+
+
+def _env_mismatch(env_id: str, dataset: Any, spec: str, allow: bool) -> bool:
+    """Compare ``--env`` with the ``env_id`` the dataset was recorded on.
+
+    Equal spaces do not prove the same task (HalfCheetah-v5 and Walker2d-v5 both have 17 observations and 6
+    actions): training would run, on the wrong hyperparameter file, and be scored with references of a
+    task the data never saw.
+
+    :param env_id: the env of the run
+    :param dataset: the loaded dataset
+    :param spec: the ``--dataset`` value, for the message
+    :param allow: ``--allow-env-mismatch``: warn on stderr instead of refusing
+    :return: True when the ids differ (and ``allow`` let it pass): the dataset's references must not be used
+    """
+    recorded = _dataset_metadata(dataset).get("env_id")
+    if not recorded or str(recorded) == env_id:
+        return False
+    text = f"--env {env_id} differs from the env_id {recorded} recorded in {_resolve_dataset(spec)}"
+    if not allow:
+        raise CLIError(f"{text}; pass --allow-env-mismatch if you mean it")
+    print(f"{PROG}: warning: {text} (--allow-env-mismatch): the dataset's reference returns are not used",
+          file=sys.stderr)
+    return True
+
+
+# set by the command line, so a hyperparameter file may not set them (the constructor would get them twice)
+_COMMAND_LINE_KEYS = {"policy": "fixed to MlpPolicy", "env": "--env", "dataset": "--dataset", "seed": "--seed"}
+
+
+def _check_hyperparam_keys(algo: str, algo_cls: type, hyperparams: dict[str, Any], source: str | None) -> None:
+    """Refuse hyperparameter keys the algorithm's constructor does not take, naming the file, the key and the
+    nearest valid name. The values are checked by the constructor itself (see :func:`_build_model`).
+
+    :param algo: the file's section (``cbear``, ``bear``, ``hybrid``)
+    :param algo_cls: the algorithm class
+    :param hyperparams: the section's mapping
+    :param source: the YAML file the mapping came from
+    """
+    import difflib
+    import inspect
+
+    from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
+
+    known: set[str] = set()
+    for klass in algo_cls.__mro__:  # keyword arguments travel up the chain to OfflineAlgorithm, not beyond
+        if issubclass(klass, OfflineAlgorithm) and "__init__" in vars(klass):
+            params = inspect.signature(klass.__init__).parameters.values()
+            known |= {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    known = {k for k in known if not k.startswith("_") and k not in _COMMAND_LINE_KEYS and k != "self"}
+    for key in hyperparams:
+        if key in _COMMAND_LINE_KEYS:
+            raise CLIError(f"{source}: key {algo}.{key} is set on the command line ({_COMMAND_LINE_KEYS[key]}), "
+                           "not in a hyperparameter file")
+        if key not in known:
+            near = difflib.get_close_matches(str(key), sorted(known), n=1)
+            hint = f"; did you mean {near[0]}?" if near else ""
+            raise CLIError(f"{source}: key {algo}.{key} is not an argument of {algo_cls.__name__}{hint}")
+
+
+def _build_model(algo: str, algo_cls: type, env: Any, dataset: Any, seed: int, kwargs: dict[str, Any],
+                 hyperparams: dict[str, Any], source: str | None) -> Any:
+    """Construct the model; a refused argument becomes a user error naming where it came from.
+
+    The constructors check every argument first thing and raise ValueError / TypeError naming it
+    (``CBEAR: batch_size must be an integer >= 1, got 'abc'``). Such an error is traced back to the
+    hyperparameter file and key, or to ``--device`` / ``--verbose``; one that names none of them is not the
+    user's and goes on as an internal error.
+
+    :param algo: ``cbear``, ``bear`` or ``hybrid``
+    :param algo_cls: its class
+    :param env: the evaluation env the model is built on
+    :param dataset: the loaded dataset
+    :param seed: ``--seed``
+    :param kwargs: the constructor's keyword arguments (hyperparameters plus command-line settings)
+    :param hyperparams: the part of ``kwargs`` read from ``source``
+    :param source: the hyperparameter file
+    """
+    from sb3_cbear.data import DatasetError
+
+    try:
+        return algo_cls("MlpPolicy", env, dataset=dataset, seed=seed, **kwargs)
+    except DatasetError:
+        raise  # names the file and the key already
+    except (TypeError, ValueError) as e:
+        message = _first_line(e)
+
+        def names(key: str) -> bool:
+            return re.search(rf"\b{re.escape(key)}\b", message) is not None
+
+        key = next((k for k in hyperparams if names(k)), None)
+        if key is not None:
+            raise CLIError(f"{source}: key {algo}.{key}: {message}") from e
+        flags = (("device", "--device"), ("verbose", "--verbose"))
+        flag = next((f for k, f in flags if k in kwargs and names(k)), None)
+        if flag is not None:
+            raise CLIError(f"{flag}: {message}") from e
+        raise
+
+
+def _make_run_dir(path: str) -> str | None:
+    """``os.makedirs(path)``, returning the top-most folder it created (None when ``path`` existed), so that a
+    failed set-up removes exactly what it made and never a folder the user had.
+
+    :param path: the run folder
+    """
+    top, probe = None, os.path.abspath(path)
+    while not os.path.exists(probe):
+        top, probe = probe, os.path.dirname(probe)
+    os.makedirs(path, exist_ok=True)
+    return top
 
 
 def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
@@ -338,6 +515,8 @@ def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict
 def cmd_train(args: argparse.Namespace) -> int:
     from sb3_cbear.hyperparams import hyperparams_path, load_hyperparams
 
+    if args.device != AUTO:
+        _check_device(args.device)
     if args.threads > 0:
         import torch
 
@@ -350,14 +529,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     env_id = args.env
     if env_id == AUTO:
         env_id = str(md.get("env_id") or DEFAULT_ENV)
-    _check_env(env_id)
+    mismatch = _env_mismatch(env_id, dataset, args.dataset, args.allow_env_mismatch)
+    score_dataset = None if mismatch else dataset  # its references are another task's
     hp_file = None if args.hyperparams == AUTO else args.hyperparams
-    hyperparams = load_hyperparams(env_id, args.algo, hp_file)
+    try:
+        hyperparams = load_hyperparams(env_id, args.algo, hp_file)
+    except ValueError as e:  # read_hyperparams_file's refusals (not YAML, not a mapping, unknown section) name the file
+        raise CLIError(_first_line(e)) from e
+    hp_source = hp_file or hyperparams_path(env_id)
+    _check_hyperparam_keys(args.algo, algo_cls, hyperparams, hp_source)
     out_dir = args.out if args.out != AUTO else os.path.join("runs", f"{args.algo}-{env_id}-{args.seed}")
-    os.makedirs(out_dir, exist_ok=True)
     eval_freq = args.eval_freq if args.eval_freq != AUTO else max(1, args.steps // 10)
-
-    from stable_baselines3.common.logger import configure
 
     env = _make_env(env_id, seed=args.seed)
     eval_env = _make_env(env_id, seed=args.seed + 1000)
@@ -365,15 +547,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     kwargs.setdefault("verbose", args.verbose)
     if args.device != AUTO:
         kwargs["device"] = args.device
+    model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, hyperparams, hp_source)
+
+    # everything the user gave has been checked: only now is the run folder made
+    from stable_baselines3.common.logger import configure
+
+    created = _make_run_dir(out_dir)
     try:
-        model = algo_cls("MlpPolicy", env, dataset=dataset, seed=args.seed, **kwargs)
-    except TypeError as e:
-        raise CLIError(f"bad hyperparameter for {args.algo}: {e}") from None
-    formats = ["stdout", "csv", "tensorboard"] if args.verbose > 0 else ["csv", "tensorboard"]
-    model.set_logger(configure(out_dir, formats))
+        formats = ["stdout", "csv", "tensorboard"] if args.verbose > 0 else ["csv", "tensorboard"]
+        model.set_logger(configure(out_dir, formats))
+    except BaseException:
+        if created is not None:  # a failed set-up leaves nothing behind (a failed training run keeps its logs)
+            shutil.rmtree(created, ignore_errors=True)
+        raise
 
     history: list[dict] = []
-    eval_cb = _make_eval_callback(eval_env, dataset, env_id, eval_freq, args.eval_episodes, history, args.log_interval)
+    eval_cb = _make_eval_callback(
+        eval_env, score_dataset, env_id, eval_freq, args.eval_episodes, history, args.log_interval
+    )
     callbacks = [eval_cb]
     ood_cb = _make_ood_callback(eval_freq) if eval_freq > 0 else None
     if ood_cb is not None:
@@ -398,7 +589,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
         mean, std = float(mean), float(std)
-        score = _normalized(mean, dataset, env_id)
+        score = _normalized(mean, score_dataset, env_id)
         history.append({"step": int(model.num_timesteps), "mean_reward": mean, "std_reward": std, "normalized_score": score})
     wall = time.time() - t0
 
@@ -411,6 +602,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "algo": args.algo,
         "algo_class": algo_cls.__name__,
         "env": env_id,
+        "dataset_env_id": md.get("env_id"),
         "dataset": dataset_label if args.dataset == EMBEDDED else args.dataset,
         "dataset_path": _resolve_dataset(args.dataset),
         "steps": args.steps,
@@ -457,11 +649,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from sb3_cbear.collect import collect
+    from sb3_cbear.collect import collect  # checks env, policy and output before training (CollectError)
 
-    _check_env(args.env)
-    if args.policy not in ("sac", "random") and not os.path.isfile(args.policy):
-        raise FileNotFoundError(f"policy file not found: {args.policy} (use sac, random or a saved SAC .zip)")
     out = args.out
     if out == AUTO:
         stem = args.env.split("-v")[0].lower()
@@ -510,6 +699,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"model not found: {args.model}")
     if not zipfile.is_zipfile(args.model):
         raise CLIError(f"{args.model} is not a saved model (.zip)")
+    device = "cpu" if args.device == AUTO else args.device
+    _check_device(device)
     env_id = args.env
     if env_id == AUTO:
         results = os.path.join(os.path.dirname(os.path.abspath(args.model)), "results.json")
@@ -518,6 +709,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 env_id = json.load(f)["env"]
         except (OSError, ValueError, KeyError):
             raise CLIError("cannot tell the environment of this model: pass --env ID") from None
+    dataset = None
+    if args.dataset is not None:  # loaded and compared with the env before any episode is run
+        dataset = _load_dataset(args.dataset)
+        if _env_mismatch(env_id, dataset, args.dataset, args.allow_env_mismatch):
+            dataset = None
     env = _make_env(env_id, seed=args.seed)
     classes = _algo_classes()
     order = [args.algo] if args.algo != AUTO else []
@@ -528,11 +724,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     model, errors = None, []
     for name in order:
         try:
-            model = classes[name].load(args.model, env=env, device="cpu" if args.device == AUTO else args.device)
+            model = classes[name].load(args.model, env=env, device=device)
             algo = name
             break
         except Exception as e:  # wrong class: try the next one
-            errors.append(f"{name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+            errors.append(f"{name}: {_first_line(e)}")
     if model is None:
         raise CLIError(f"cannot load {args.model} as {'/'.join(order)} ({'; '.join(errors)[:300]})")
     from sb3_cbear import evaluate_policy
@@ -546,7 +742,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         (f"return ({args.episodes} episodes)", f"{float(mean):.1f} ± {float(std):.1f}"),
     ]
     if args.dataset is not None:
-        score = _normalized(float(mean), _load_dataset(args.dataset), env_id)
+        score = _normalized(float(mean), dataset, env_id)
         rows.append(("normalized score", "n/a" if score is None else f"{score:.1f}"))
     rows.append(("time", f"{time.time() - t0:.1f} s"))
     _print_table(f"evaluation of {algo}", rows)
@@ -556,7 +752,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_info(args: argparse.Namespace) -> int:
     dataset = _load_dataset(args.dataset)
-    print(dataset.summary())
+    refs = dataset.reference_returns()
+    problem = None if refs is None else _reference_problem(refs)
+    shown = dataset
+    if problem is not None:
+        # a file written before collect withheld such pairs: the summary must not score the data with it
+        shown = copy.copy(dataset)
+        shown.metadata = {k: v for k, v in dataset.metadata.items() if k != "expert_return"}
+    print(shown.summary())
+    why = problem or _dataset_metadata(dataset).get("reference_returns_note")
+    if why:
+        print(f"  normalized score:  n/a ({why})")
     return 0
 
 
@@ -569,28 +775,32 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run `sb3-cbear COMMAND --help` for the options of a command. "
         "`python -m sb3_cbear train` trains CBEAR on the embedded Pendulum-v1 dataset.",
     )
-    from sb3_cbear.collect import _package_version
+    from sb3_cbear import __version__  # the package's __init__ is light: no torch
 
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_package_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    p = sub.add_parser(
+    def add_command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        return sub.add_parser(name, formatter_class=_Formatter, **kwargs)
+
+    p = add_command(
         "train",
         help="train an offline agent on a dataset and evaluate it",
         description="Train CBEAR, BEAR or HybridBEAR on an offline dataset (gradient steps only, the env is "
         "used for evaluation), with periodic evaluation, CSV + TensorBoard logs, the model zip, a "
         "learning-curve PNG and a results JSON in --out.",
-        formatter_class=_Formatter,
     )
     p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", help="algorithm")
     p.add_argument("--env", default=AUTO, help=f"Gymnasium env id; auto = the dataset's env_id attribute, else {DEFAULT_ENV}")
+    p.add_argument("--allow-env-mismatch", action="store_true", help=MISMATCH_HELP)
     p.add_argument(
         "--dataset",
         default=EMBEDDED,
         help="D4RL-layout HDF5 / npz file or a Minari dataset id; embedded = the packaged Pendulum-v1 medium dataset",
     )
     p.add_argument("--steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS, help="gradient steps")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed")
     p.add_argument("--out", default=AUTO, help="output directory; auto = runs/<algo>-<env>-<seed>")
     p.add_argument(
         "--hyperparams",
@@ -600,10 +810,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-freq", type=_eval_freq, default=AUTO, help="evaluate every K gradient steps (0: only at the end); auto = steps // 10")
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="episodes per evaluation")
     p.add_argument("--log-interval", type=_positive_int, default=1000, help="dump the logs every K gradient steps")
-    p.add_argument("--device", default=AUTO, help="torch device (cpu, cuda, auto)")
+    p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto, cpu, cuda or cuda:N")
     p.add_argument(
         "--threads",
-        type=_nonneg_int,
+        type=_threads,
         default=1,
         help="torch CPU threads; 0 = torch's default. 1 is fastest for these small networks and never "
         "oversubscribes shared cores (measured: 24 vs 1.6 gradient steps/s with 2 threads on a busy 2-core machine)",
@@ -612,13 +822,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar (shown by default)")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser(
+    p = add_command(
         "collect",
         help="record an offline dataset from a SAC, saved or random behaviour policy",
         description="Train SB3 SAC (or load a saved SAC model, or act at random), pick the 'medium' checkpoint "
         "(evaluation return nearest 70%% of the way from random to the best checkpoint) and record transitions "
         "with epsilon-random actions. Writes the D4RL HDF5 layout (gzip), or a local Minari dataset.",
-        formatter_class=_Formatter,
     )
     p.add_argument("--env", default=DEFAULT_ENV, help="Gymnasium env id (continuous actions)")
     p.add_argument("--policy", default="sac", help="sac (train SB3 SAC), random, or PATH.zip of a saved SB3 SAC model")
@@ -634,39 +843,93 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="if no checkpoint lies within 60-80%% of random->best, record an episode mix of the checkpoints around 70%%",
     )
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bars (shown by default)")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser(
+    p = add_command(
         "evaluate",
         help="evaluate a saved model",
         description="Load a saved model (the algorithm is detected from the zip unless --algo is given) and run it.",
-        formatter_class=_Formatter,
     )
     p.add_argument("model", help="saved model (.zip)")
     p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env of results.json next to the model")
     p.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes")
     p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
     p.add_argument("--dataset", default=None, help="dataset whose reference returns give a normalized score (default: none)")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the evaluation env")
+    p.add_argument("--allow-env-mismatch", action="store_true", help=MISMATCH_HELP)
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the evaluation env")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
-    p.add_argument("--device", default=AUTO, help="torch device; auto = cpu")
+    p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser(
+    p = add_command(
         "info",
         help="print a dataset's summary",
         description="Load a dataset (HDF5, npz, Minari id, or 'embedded') and print its summary.",
-        formatter_class=_Formatter,
     )
     p.add_argument("dataset", help="dataset file, Minari id, or 'embedded'")
     p.set_defaults(func=cmd_info)
+
+    for command in sub.choices.values():  # --debug after the command too, listed last in its --help
+        # SUPPRESS: the command's parser must not reset a --debug given before the command
+        command.add_argument(
+            "--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP + " (default: off)"
+        )
     return parser
 
 
+def _is_user_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is the user's to fix (exit code 2) rather than a bug (exit code 1).
+
+    User errors: :class:`CLIError`; the data layer's :class:`~sb3_cbear.data.DatasetError` (it names the file
+    and the key); :class:`~sb3_cbear.collect.CollectError`; an ``OSError`` (a missing file, a full disk, a
+    permission); a missing optional dependency. A ``ValueError`` or ``KeyError`` from anywhere else is a bug:
+    it is not dressed up as the user's mistake.
+    """
+    if isinstance(exc, (CLIError, OSError)):
+        return True
+    if isinstance(exc, ModuleNotFoundError):
+        return bool(exc.name) and not str(exc.name).startswith("sb3_cbear")
+    # looked up in sys.modules: a module that was never imported cannot have raised its exception, and
+    # importing it here would cost the start-up time the lazy imports save
+    for module, name in (("sb3_cbear.data", "DatasetError"), ("sb3_cbear.collect", "CollectError")):
+        klass = getattr(sys.modules.get(module), name, None)
+        if klass is not None and isinstance(exc, klass):
+            return True
+    return False
+
+
+def _report(args: argparse.Namespace, exc: BaseException) -> int:
+    """Print ``exc`` as one line on stderr (after its full traceback with ``--debug``) and return the exit code.
+
+    :param args: the parsed command line (``command``, ``debug``)
+    :param exc: the exception that ended the command
+    :return: 2 for a user error, 1 for a diverged training run or an internal error
+    """
+    debug = getattr(args, "debug", False)
+    if debug:
+        traceback.print_exception(type(exc), exc, exc.__traceback__)
+    where = f"{PROG} {args.command}"
+    if _is_user_error(exc):
+        print(f"{where}: error: {_first_line(exc)}", file=sys.stderr)
+        return 2
+    if type(exc).__name__ == "DivergenceError":  # not a bug and not a bad argument: the run itself failed
+        print(f"{where}: training diverged: {_first_line(exc)}", file=sys.stderr)
+        return 1
+    frames = traceback.extract_tb(exc.__traceback__)
+    at = f" at {os.path.basename(frames[-1].filename)}:{frames[-1].lineno}" if frames else ""
+    hint = "" if debug else "; a bug in sb3-cbear: rerun with --debug for the traceback, and please report it"
+    print(f"{where}: internal error: {type(exc).__name__}: {_first_line(exc)}{at}{hint}", file=sys.stderr)
+    return 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``sb3-cbear`` and ``python -m sb3_cbear``. Returns the exit code."""
+    """Entry point of ``sb3-cbear`` and ``python -m sb3_cbear``.
+
+    :param argv: the arguments (default: ``sys.argv[1:]``)
+    :return: the exit code: 0, 2 for a user error, 1 for an internal error or a diverged run, 130 on Ctrl-C
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
@@ -678,21 +941,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
-    except RuntimeError as e:
-        if type(e).__name__ != "DivergenceError":
-            raise
-        print(f"{PROG} {args.command}: training diverged: {str(e).splitlines()[0] if str(e) else e!r}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
-    except (CLIError, ValueError, FileNotFoundError, OSError, KeyError, ImportError) as e:
-        msg = str(e).strip().splitlines()
-        text = msg[0] if msg else type(e).__name__
-        if isinstance(e, KeyError) and not isinstance(e, CLIError):
-            text = f"missing key {text}"
-        print(f"{PROG} {args.command}: error: {text}", file=sys.stderr)
-        return 2
+    except Exception as e:
+        return _report(args, e)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,10 @@ expert", §5.1) and records transitions from it: actions sampled stochastically,
 ``policy=PATH.zip`` records a saved SB3 SAC model.
 
 Rows are in episode order: ``terminals`` = terminated (no bootstrap), ``timeouts`` = truncated (bootstrap),
-and the last row is always marked as a timeout. Provenance goes into the dataset's metadata.
+and the last row is always marked as a timeout. Provenance goes into the dataset's metadata; an "expert"
+reference that is not above the random return (a SAC run too short to beat random play) is withheld, so that
+no normalized score is computed from a reversed pair. Every input is checked before SAC trains
+(:class:`CollectError`).
 """
 
 from __future__ import annotations
@@ -28,13 +31,23 @@ MEDIUM_FRACTION = 0.7  # "medium" = nearest 70% of the way from random to best (
 MEDIUM_BAND = (0.6, 0.8)  # a checkpoint outside this band is not "medium": an episode mix is used instead
 
 
+class CollectError(ValueError):
+    """A bad input to :func:`collect` (unknown env, discrete actions, unusable policy file or output path).
+
+    Raised before any training or recording starts; the command line reports it as a user error (one line,
+    exit code 2), whereas any other exception out of :func:`collect` is a bug.
+    """
+
+
 def _package_version() -> str:
     try:
         from importlib.metadata import version
 
         return version("sb3-cbear")
     except Exception:  # not installed (running from a checkout)
-        return "0.1.0"
+        from sb3_cbear import __version__
+
+        return __version__
 
 
 def _command_line() -> str:
@@ -42,6 +55,65 @@ def _command_line() -> str:
     if prog == "__main__.py":  # python -m sb3_cbear
         prog = "python -m sb3_cbear"
     return " ".join([prog] + [shlex.quote(a) for a in sys.argv[1:]])
+
+
+def _make_box_env(env_id: str) -> gym.Env:
+    """``gym.make(env_id)``, refusing unknown ids and non-continuous action spaces.
+
+    :param env_id: a Gymnasium id
+    :raises CollectError: no such id, or the action space is not a ``Box`` (SAC and the offline algorithms
+        need continuous actions)
+    """
+    try:
+        gym.spec(env_id)
+    except Exception as e:  # gymnasium raises several kinds (NameNotFound, VersionNotFound, Error)
+        raise CollectError(f"unknown environment id {env_id!r} ({e.__class__.__name__}); expected a Gymnasium id "
+                           "such as Pendulum-v1 or Hopper-v5") from None
+    env = gym.make(env_id)
+    if not isinstance(env.action_space, gym.spaces.Box):
+        env.close()
+        raise CollectError(f"{env_id}: action space {env.action_space} is not a Box; only continuous actions "
+                           "can be collected")
+    return env
+
+
+def _minari_id(out: str) -> str:
+    """The Minari dataset id ``collect`` writes for ``out``: the namespace ``sb3cbear/`` is added when none is given."""
+    return out if "/" in out else f"sb3cbear/{out}"
+
+
+def _check_output(out: str, format: str) -> None:
+    """Refuse an output that cannot be written, before hours of SAC training are spent.
+
+    :param out: the HDF5 path (``format="d4rl"``) or the Minari dataset id (``format="minari"``)
+    :param format: ``"d4rl"`` or ``"minari"``
+    :raises CollectError: a malformed or existing Minari id (Minari never overwrites one); an HDF5 path that is
+        a folder, below a file, or in a read-only folder
+    """
+    if format == "minari":
+        from minari.dataset.minari_dataset import parse_dataset_id
+        from minari.storage.datasets_root_dir import get_dataset_path
+
+        dataset_id = _minari_id(out)
+        try:
+            parse_dataset_id(dataset_id)
+        except ValueError as e:
+            raise CollectError(str(e).strip().splitlines()[0]) from None
+        if os.path.exists(get_dataset_path(dataset_id)):
+            raise CollectError(f"a Minari dataset {dataset_id} already exists at {get_dataset_path(dataset_id)}; "
+                               "Minari does not overwrite one: choose another name or version")
+        return
+    path = os.path.abspath(out)
+    if os.path.isdir(path):
+        raise CollectError(f"output {out} is a folder; expected an .hdf5 file path")
+    parent = os.path.dirname(path)
+    while not os.path.exists(parent):  # the folders that collect would create
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise CollectError(f"cannot write {out}: {parent} is a file, not a folder")
+    target = path if os.path.exists(path) else parent
+    if not os.access(target, os.W_OK):
+        raise CollectError(f"cannot write {out}: {target} is not writable")
 
 
 def random_return(env_id: str, n_episodes: int = 10, seed: int = 0) -> float:
@@ -113,7 +185,7 @@ def train_sac_behaviour(
     from stable_baselines3.common.callbacks import BaseCallback
 
     if sac_steps < 1:
-        raise ValueError(f"sac_steps must be >= 1, got {sac_steps}")
+        raise CollectError(f"sac_steps must be >= 1, got {sac_steps}")
     if eval_interval is None:
         eval_interval = max(1, sac_steps // 20)
     if rand_return is None:
@@ -199,12 +271,10 @@ def record(
     probability ``epsilon`` a uniform random action is taken instead. ``act`` may also be an episode mix,
     a list of ``(probability, act)``: each episode is driven by one of them, drawn at its start."""
     if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
+        raise CollectError(f"steps must be >= 1, got {steps}")
     if not 0.0 <= epsilon <= 1.0:
-        raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
-    env = gym.make(env_id)
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise ValueError(f"{env_id}: only continuous (Box) action spaces are supported")
+        raise CollectError(f"epsilon must be in [0, 1], got {epsilon}")
+    env = _make_box_env(env_id)
     rng = np.random.default_rng(seed)
     env.action_space.seed(seed)
     obs_dim = int(np.prod(env.observation_space.shape))
@@ -275,6 +345,34 @@ def episode_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.nda
     ends = np.flatnonzero(np.logical_or(terminals, timeouts))
     sums = np.add.reduceat(rewards.astype(np.float64), np.r_[0, ends[:-1] + 1]) if len(ends) else []
     return np.asarray(sums, dtype=np.float64)
+
+
+def _withhold_reversed_references(metadata: dict[str, Any], verbose: int = 1) -> None:
+    """Move an expert reference that is not above the random return out of ``expert_return``.
+
+    A short SAC run (or a poor saved policy) can end below random play. With such a pair the normalized score
+    ``100 * (R - random) / (expert - random)`` rises as the return R falls (a dataset "at 204%"), and whatever
+    reads ``expert_return`` (``OfflineDataset.summary``, ``normalized_score``, the model's logs, Minari's
+    ``ref_max_score``) would use it. So the value is kept as ``withheld_expert_return``, the reason as
+    ``reference_returns_note``, and the dataset has no normalized score.
+
+    :param metadata: the dataset's metadata, edited in place
+    :param verbose: print the reason as a warning
+    """
+    expert, rand = metadata.get("expert_return"), float(metadata["random_return"])
+    if expert is None or float(expert) > rand:  # NaN is withheld too: it compares False
+        return
+    expert = float(metadata.pop("expert_return"))
+    metadata["withheld_expert_return"] = expert
+    if metadata.get("policy") == "sac":
+        source, hint = f"best SAC checkpoint, step {metadata.get('expert_step')}", "; more --sac-steps may get above it"
+    else:
+        source, hint = "evaluation return of the saved policy", ""
+    note = (f"expert reference {expert:.6g} ({source}) is not above the random return {rand:.6g}, "
+            "so no normalized score is defined")
+    metadata["reference_returns_note"] = note
+    if verbose:
+        print(f"Warning: {note}; expert_return is not written{hint}")
 
 
 def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, metadata: dict) -> str:
@@ -374,16 +472,18 @@ def collect(
     :return: the metadata dict written with the dataset, with ``out`` added.
     """
     if format not in ("d4rl", "minari"):
-        raise ValueError(f"format must be 'd4rl' or 'minari', got {format!r}")
+        raise CollectError(f"format must be 'd4rl' or 'minari', got {format!r}")
     if out is None:
         name = env_id.split("-")[0].lower()
         out = f"{name}-{policy if policy in ('sac', 'random') else 'policy'}.hdf5"
         if format == "minari":
             out = f"sb3cbear/{name}-medium-v0"
-    try:
-        gym.spec(env_id)
-    except Exception as e:
-        raise ValueError(f"unknown environment id {env_id!r} ({e.__class__.__name__})") from None
+    # every input is checked before SAC trains, so a bad one costs seconds, not the training run
+    _make_box_env(env_id).close()
+    _check_output(out, format)
+    if policy not in ("sac", "random") and not os.path.isfile(policy):
+        # FileNotFoundError, as open() would raise: an OSError, which the command line also reports in one line
+        raise FileNotFoundError(f"policy file not found: {policy} (use sac, random or a saved SB3 SAC .zip)")
 
     rand_ret = random_return(env_id, seed=seed)
     metadata: dict[str, Any] = dict(
@@ -451,14 +551,13 @@ def collect(
                 )
         else:
             mix_models = None
-            if not os.path.isfile(policy):
-                raise FileNotFoundError(f"policy file not found: {policy}")
             from stable_baselines3 import SAC
 
             try:
                 model = SAC.load(policy, device="cpu")
-            except Exception as e:
-                raise ValueError(f"cannot load {policy} as an SB3 SAC model: {e}") from None
+            except Exception as e:  # a zip of another kind, a corrupt file, another algorithm's model
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise CollectError(f"cannot load {policy} as an SB3 SAC model: {first}") from None
             metadata["behavior_eval_return"] = _eval_return(model, env_id, eval_episodes, seed + 10_000)
             # the saved policy is the only reference we have: its return stands for "expert"
             metadata["expert_return"] = metadata["behavior_eval_return"]
@@ -474,6 +573,7 @@ def collect(
         if policy == "sac" and mix_models is not None:
             act = [(p, sampler(m)) for p, m in mix_models]  # type: ignore[assignment]
 
+    _withhold_reversed_references(metadata, verbose)
     arrays = record(env_id, act, steps, epsilon=epsilon, seed=seed, progress_bar=progress_bar)
     rets = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
     metadata["dataset_episode_return_mean"] = float(np.mean(rets))
@@ -489,7 +589,7 @@ def collect(
             )
 
     if format == "minari":
-        dataset_id = out if "/" in out else f"sb3cbear/{out}"
+        dataset_id = _minari_id(out)
         _save_minari(arrays, env_id, dataset_id, metadata)
         out = dataset_id
     else:
