@@ -99,6 +99,18 @@ def test_reference_returns_precedence():
     assert normalized_score(-200.0, "Pendulum-v1", _Dataset("Pendulum-v1", None)) is None
     # Degenerate references give no score rather than inf.
     assert normalized_score(1.0, "Pendulum-v1", _Dataset("Pendulum-v1", (2.0, 2.0))) is None
+    # Reversed references (an "expert" below "random", issue 10: a short collect run) give no score, not 204.
+    assert normalized_score(-300.0, "Pendulum-v1", _Dataset("Pendulum-v1", (-200.0, -1300.0))) is None
+
+
+def test_summary_has_no_score_for_reversed_references():
+    from tests.algo_fixtures import pendulum_dataset
+
+    dataset = pendulum_dataset()
+    dataset.metadata.update(random_return=-200.0, expert_return=-1300.0)
+    summary = dataset.summary()
+    assert "normalized score: n/a (the expert reference is not above the random one)" in summary
+    assert "normalized score of the data" not in summary
 
 
 def test_model_normalized_score_falls_back_to_env_id():

@@ -104,7 +104,8 @@ def reference_returns_for(env_id: str | None, dataset: Any = None) -> tuple[floa
 
 
 def normalized_score(ret: float, env_id: str | None = None, dataset: Any = None) -> float | None:
-    """D4RL-normalized score ``100 * (ret - random) / (expert - random)``, or ``None`` without references.
+    """D4RL-normalized score ``100 * (ret - random) / (expert - random)``, or ``None`` without usable references
+    (none known, or the expert reference not above the random one).
 
     :param ret: an (undiscounted) episode return, or the mean of several.
     :param env_id: environment id, matched against the D4RL table (see :func:`reference_returns_for`).
@@ -115,8 +116,8 @@ def normalized_score(ret: float, env_id: str | None = None, dataset: Any = None)
         return None
     random_return, expert_return = refs
     span = expert_return - random_return
-    if not np.isfinite(span) or span == 0.0:
-        return None
+    if not np.isfinite(span) or span <= 0.0:
+        return None  # reversed references (an "expert" below "random") would give scores such as 204: no score
     return float(100.0 * (float(ret) - random_return) / span)
 
 

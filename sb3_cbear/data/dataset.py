@@ -513,9 +513,11 @@ class OfflineDataset:
         if refs is not None:
             low, high = refs
             lines.append(f"  reference returns: random {low:.4g}, expert {high:.4g}")
-            if high != low:
+            if high > low:
                 score = 100.0 * (returns.mean() - low) / (high - low)
                 lines.append(f"  normalized score of the data (mean episode return): {score:.1f}")
+            else:
+                lines.append("  normalized score: n/a (the expert reference is not above the random one)")
         else:
             lines.append("  reference returns: unknown")
         if self.metadata.get("next_observations_derived"):
