@@ -99,6 +99,8 @@ PRE_ISSUE13_SNAPSHOTS = {"ed39634", "f8c22cd", "86511a3"}
 FORMER_CBEAR_DEFAULTS = {
     **{commit: LEGACY_CBEAR_DEFAULT for commit in PRE_ISSUE13_SNAPSHOTS},
     **{commit: "pairing=neighbor,max_neighbors=16" for commit in ("f7b8fc8", "2ca0fe5", "4b7e1d3", "36f5b1d")},
+    # Issue 13's first default (filtered_bc, knn pairs) had no actor weight decay.
+    **{commit: "actor_wd=0" for commit in ("1d667df", "4bf1b38", "6dbde58", "2318ade", "0fa7f87")},
 }
 
 
@@ -141,6 +143,7 @@ VARIANT_KEYS: dict[str, tuple[str, type]] = {
     "pairing": ("pairing", str),
     "neighbor_epsilon": ("neighbor_epsilon", float),
     "max_neighbors": ("max_neighbors", int),
+    "actor_wd": ("actor_weight_decay", float),
 }
 
 

@@ -15,7 +15,7 @@ import pytest
 import torch as th
 
 from sb3_cbear import CBEAR, OfflineDataset
-from tests.algo_fixtures import single_thread  # noqa: F401 (single_thread is an autouse fixture)
+from tests.algo_fixtures import make_model, single_thread  # noqa: F401 (single_thread is an autouse fixture)
 
 SMALL = dict(net_arch=[32, 32], classifier_net_arch=[32, 32, 16])
 DATA_HALF_WIDTH = 0.2
@@ -135,3 +135,25 @@ def test_bear_predicts_with_argmax_q_and_the_ood_probe_measures_that_action():
     probe.evaluate()
     model.policy.test_time_action = original
     assert len(measured) == 1 and measured[0].shape == (16, 1)
+
+
+def test_actor_weight_decay_default_follows_the_objective():
+    """filtered_bc's actor decays its weights (AdamW's decoupled decay, 1.0); the paper's eq7 form has none."""
+    cloning = make_model(CBEAR, pairing="policy")
+    group = cloning.actor.optimizer.param_groups[0]
+    assert cloning.actor_weight_decay == 1.0
+    assert group["weight_decay"] == 1.0 and group["decoupled_weight_decay"] is True
+    assert cloning.critic.optimizer.param_groups[0]["weight_decay"] == 0  # only the actor
+    paper = make_model(CBEAR, pairing="policy", actor_objective="eq7")
+    assert paper.actor_weight_decay == 0.0 and paper.actor.optimizer.param_groups[0]["weight_decay"] == 0
+    explicit = make_model(CBEAR, pairing="policy", actor_weight_decay=0.0)
+    assert explicit.actor.optimizer.param_groups[0]["weight_decay"] == 0
+
+
+def test_actor_weight_decay_survives_save_and_load(tmp_path):
+    model = make_model(CBEAR, pairing="policy", actor_weight_decay=0.25)
+    model.learn(2)
+    model.save(tmp_path / "m.zip")
+    loaded = CBEAR.load(tmp_path / "m.zip")
+    assert loaded.actor.optimizer.param_groups[0]["weight_decay"] == 0.25
+    assert loaded.policy.actor_weight_decay == 0.25

@@ -35,7 +35,7 @@ from sb3_cbear.cbear.policies import CBEARPolicy
 from sb3_cbear.common.constraints import ClassifierConstraint
 from sb3_cbear.common.networks import squashed_log_prob, squashed_sample
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
-from sb3_cbear.common.validation import Check, check_arguments, choice, integer, real
+from sb3_cbear.common.validation import OFFLINE_CHECKS, Check, check_arguments, choice, integer, real
 from sb3_cbear.data import NeighborIndex
 
 
@@ -46,6 +46,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "entropy_weight": real(0.0),
     "filter_weight": choice("exp", "binary"),
     "max_filter_weight": real(0.0, low_open=True),
+    "actor_weight_decay": real(0.0, optional=True),
     "clone_loss": choice("log_prob", "mse"),
     "q_weight": real(0.0),
     "q_normalization": choice("none", "mean_abs"),
@@ -91,6 +92,10 @@ class CBEAR(OfflineAlgorithm):
     :param filter_weight: "filtered_bc" only: "exp" (w = min(exp(λ·ℓ), max_filter_weight), AWAC / CRR-exp) or
         "binary" (w = 1[ℓ > 0], CRR-binary)
     :param max_filter_weight: cap of the "exp" weight (20, CRR's)
+    :param actor_weight_decay: decoupled (AdamW) weight decay of the actor's optimizer. None (default): 1.0 with
+        "filtered_bc", 0 with "eq7" (the paper has none). Not in the paper: without it the cloning actor, trained
+        long, fits each dataset action, the ε-random ones included, and its Hopper return falls from ≈ 3300 at 3.6K
+        steps to ≈ 1300 at 18K (README "CBEAR's default objective"); the decay keeps it smooth
     :param clone_loss: "filtered_bc" only: "log_prob" (weighted log-likelihood of the dataset action, as AWAC / CRR)
         or "mse" (the mean fitted by weighted squared error in action space, as a behaviour-cloning MLP; the
         log-likelihood then only fits σ)
@@ -129,6 +134,7 @@ class CBEAR(OfflineAlgorithm):
         entropy_weight: float = 0.01,
         filter_weight: Literal["exp", "binary"] = "exp",
         max_filter_weight: float = 20.0,
+        actor_weight_decay: float | None = None,
         clone_loss: Literal["log_prob", "mse"] = "log_prob",
         q_weight: float = 0.0,
         q_normalization: Literal["none", "mean_abs"] = "none",
@@ -144,6 +150,7 @@ class CBEAR(OfflineAlgorithm):
         **kwargs: Any,
     ) -> None:
         check_arguments(type(self).__name__, CBEAR_CHECKS, locals())
+        check_arguments(type(self).__name__, OFFLINE_CHECKS, kwargs)  # policy_kwargs is read below, before the base does
         if actor_objective == "filtered_bc" and (q_weight != 0 or bc_weight != 0):
             raise ValueError(
                 f"{type(self).__name__}: q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of actor_objective='eq7'; "
@@ -165,6 +172,11 @@ class CBEAR(OfflineAlgorithm):
         self.max_neighbors = max_neighbors
         self.classifier_max_grad_norm = classifier_max_grad_norm
         self.pair_values = pair_values
+        if actor_weight_decay is None:
+            actor_weight_decay = 1.0 if actor_objective == "filtered_bc" else 0.0
+        self.actor_weight_decay = actor_weight_decay
+        # The actor's optimizer is the policy's: the decay travels in policy_kwargs (and is saved with the policy).
+        kwargs["policy_kwargs"] = {"actor_weight_decay": actor_weight_decay, **(kwargs.get("policy_kwargs") or {})}
         self.neighbor_index: NeighborIndex | None = None
         self._pair_partner_actions: th.Tensor | None = None
         super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)

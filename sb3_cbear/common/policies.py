@@ -40,6 +40,8 @@ class OfflinePolicy(BasePolicy):
     :param action_space: action space (a Box; actions are handled in [-1, 1] inside)
     :param lr_schedule: learning-rate schedule of the critic, the classifier and the VAE
     :param actor_learning_rate: the actor's initial learning rate (None: the schedule's)
+    :param actor_weight_decay: decoupled weight decay of the actor's optimizer (0: none; Adam with
+        ``decoupled_weight_decay=True``, i.e. AdamW)
     :param net_arch: hidden widths of actor and critics, a list or {"pi": [...], "qf": [...]} ([256, 256], §5.1)
     :param n_critics: Q-ensemble size
     :param use_classifier: build CBEAR's pairwise classifier C_φ
@@ -61,6 +63,7 @@ class OfflinePolicy(BasePolicy):
         action_space: spaces.Box,
         lr_schedule: Schedule,
         actor_learning_rate: float | None = None,
+        actor_weight_decay: float = 0.0,
         net_arch: list[int] | dict[str, list[int]] | None = None,
         n_critics: int = 2,
         use_classifier: bool = False,
@@ -97,6 +100,7 @@ class OfflinePolicy(BasePolicy):
         self.net_arch = net_arch
         pi_arch, qf_arch = (net_arch["pi"], net_arch["qf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
         self.actor_learning_rate = actor_learning_rate
+        self.actor_weight_decay = actor_weight_decay
         self.n_critics = n_critics
         self.use_classifier, self.classifier_net_arch = use_classifier, classifier_net_arch
         self.use_vae, self.vae_net_arch, self.vae_latent_dim = use_vae, vae_net_arch, vae_latent_dim
@@ -108,7 +112,7 @@ class OfflinePolicy(BasePolicy):
 
         initial_lr = lr_schedule(1.0)
         self.actor = TanhGaussianActor(obs_dim, action_dim, pi_arch)
-        self.actor.optimizer = self._make_optimizer(self.actor, actor_learning_rate or initial_lr)
+        self.actor.optimizer = self._make_optimizer(self.actor, actor_learning_rate or initial_lr, actor_weight_decay)
         self.critic = QEnsemble(obs_dim, action_dim, n_critics, qf_arch)
         self.critic_target = QEnsemble(obs_dim, action_dim, n_critics, qf_arch)
         self.critic_target.load_state_dict(self.critic.state_dict())
@@ -121,8 +125,19 @@ class OfflinePolicy(BasePolicy):
             self.vae = BehaviourVAE(obs_dim, action_dim, vae_net_arch, vae_latent_dim)
             self.vae.optimizer = self._make_optimizer(self.vae, initial_lr)
 
-    def _make_optimizer(self, module: th.nn.Module, lr: float) -> th.optim.Optimizer:
-        optimizer = self.optimizer_class(module.parameters(), lr=lr, **self.optimizer_kwargs)
+    def _make_optimizer(self, module: th.nn.Module, lr: float, weight_decay: float = 0.0) -> th.optim.Optimizer:
+        kwargs = dict(self.optimizer_kwargs)
+        if weight_decay:
+            if self.optimizer_class is th.optim.Adam:
+                # Decoupled (AdamW's) decay: the weights shrink by lr·wd each step, whatever the gradient's scale.
+                kwargs.update(weight_decay=weight_decay, decoupled_weight_decay=True)
+            elif self.optimizer_class is th.optim.AdamW:
+                kwargs.update(weight_decay=weight_decay)
+            else:
+                raise ValueError(
+                    f"actor_weight_decay={weight_decay} needs optimizer_class Adam or AdamW, got {self.optimizer_class.__name__}"
+                )
+        optimizer = self.optimizer_class(module.parameters(), lr=lr, **kwargs)
         for group in optimizer.param_groups:
             # The schedule scales every optimizer from its own starting rate (the actor may start lower).
             group["base_lr"] = lr
@@ -150,6 +165,7 @@ class OfflinePolicy(BasePolicy):
         data = super()._get_constructor_parameters()
         data.update(
             actor_learning_rate=self.actor_learning_rate,
+            actor_weight_decay=self.actor_weight_decay,
             net_arch=self.net_arch,
             n_critics=self.n_critics,
             use_classifier=self.use_classifier,
