@@ -1,5 +1,6 @@
 """Rows 16, 17, 20 and 21 of reliability-tests.md, issue 3 §4: checkpoints load and continue, a resumed run equals a
-straight one, and a save killed half way leaves the previous file loadable.
+straight one (when ``load(..., restore_rng_state=True)`` restores the saved generator states: loading alone never
+changes them, issue 10), and a save killed half way leaves the previous file loadable.
 
 Rows 16 and 17 (round trip: parameters, deterministic actions on the raw env with the normalization statistics
 inside ``policy.pth``, ``learn`` after load, the dataset kept out of the zip) are tested in ``tests/test_save_load.py``;
@@ -62,7 +63,7 @@ def test_resume_equals_straight_run(algo, tmp_path: Path) -> None:
     assert {"torch", "numpy", "python"} <= rng.keys()
     th.manual_seed(12345)  # whatever happens in between must not matter
     np.random.seed(12345)
-    resumed = algo.load(tmp_path / "half.zip", env=env, dataset=data)
+    resumed = algo.load(tmp_path / "half.zip", env=env, dataset=data, restore_rng_state=True)
     resumed.learn(N, reset_num_timesteps=False)
 
     assert resumed.num_timesteps == straight.num_timesteps == 2 * N
@@ -75,7 +76,8 @@ def test_resume_equals_straight_run(algo, tmp_path: Path) -> None:
 
 
 def test_without_the_rng_state_the_runs_differ(tmp_path: Path) -> None:
-    """The control for the test above: the RNG state is what makes the resumed run identical."""
+    """The control for the test above: restoring the saved RNG state is what makes the resumed run identical (by
+    default, loading leaves the process's generators alone, here reseeded as in the test above)."""
     env = gym.make("Pendulum-v1")
     data = tiny_pendulum_dataset()
     straight = tiny_model(CBEAR, env, data)
@@ -83,7 +85,9 @@ def test_without_the_rng_state_the_runs_differ(tmp_path: Path) -> None:
     first = tiny_model(CBEAR, env, data)
     first.learn(N)
     first.save(tmp_path / "half.zip")
-    resumed = CBEAR.load(tmp_path / "half.zip", env=env, dataset=data, restore_rng_state=False)
+    th.manual_seed(12345)
+    np.random.seed(12345)
+    resumed = CBEAR.load(tmp_path / "half.zip", env=env, dataset=data)
     resumed.learn(N, reset_num_timesteps=False)
     assert resumed.num_timesteps == straight.num_timesteps
     assert optimizer_steps(resumed) == optimizer_steps(straight)
@@ -103,7 +107,7 @@ def test_checkpoint_callback_files_load_and_continue(tmp_path: Path) -> None:
     assert files == sorted([f"ckpt_{N}_steps.zip", f"ckpt_{2 * N}_steps.zip"]), files  # no stray temp files
     assert (os.stat(tmp_path / f"ckpt_{N}_steps.zip").st_mode & 0o777) == 0o666 & ~_umask()
 
-    resumed = CBEAR.load(tmp_path / f"ckpt_{N}_steps.zip", env=env, dataset=data)
+    resumed = CBEAR.load(tmp_path / f"ckpt_{N}_steps.zip", env=env, dataset=data, restore_rng_state=True)
     assert resumed.num_timesteps == N
     resumed.learn(N, reset_num_timesteps=False)
     assert resumed.num_timesteps == 2 * N

@@ -79,7 +79,7 @@ def saved(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("key", ["observation_space", "policy_class", "evil_new_entry"])
+@pytest.mark.parametrize("key", ["observation_space", "policy_class", "learning_rate"])
 def test_payload_in_a_needed_data_entry_is_refused(saved: Path, tmp_path: Path, key: str) -> None:
     sentinel = tmp_path / "pwned"
     bad = tmp_path / "bad.zip"
@@ -89,6 +89,16 @@ def test_payload_in_a_needed_data_entry_is_refused(saved: Path, tmp_path: Path, 
     message = str(info.value)
     assert str(bad) in message and f"key '{key}'" in message and "io.open" in message, message
     assert "trust_pickle=True" in message
+    assert not sentinel.exists()
+
+
+def test_payload_under_a_key_the_algorithm_never_saves_is_refused_unread(saved: Path, tmp_path: Path) -> None:
+    sentinel = tmp_path / "pwned"
+    bad = tmp_path / "bad.zip"
+    _inject(saved, bad, "evil_new_entry", sentinel)
+    with pytest.raises(CorruptModelFileError, match=r"bad\.zip: entry 'data', key 'evil_new_entry' \(a pickled value, "
+                       r"refused unread\): not an attribute CBEAR saves"):
+        CBEAR.load(bad)
     assert not sentinel.exists()
 
 
@@ -116,8 +126,9 @@ def test_trust_pickle_and_sb3_load_do_run_the_payload(saved: Path, tmp_path: Pat
     """The control: the payload is live, so the refusals above are real."""
     bad = tmp_path / "bad.zip"
     sentinel = tmp_path / "pwned_trusted"
-    _inject(saved, bad, "evil_new_entry", sentinel)
-    CBEAR.load(bad, trust_pickle=True)
+    _inject(saved, bad, "observation_space", sentinel)
+    with pytest.raises(CorruptModelFileError, match="key 'observation_space': expected Space"):
+        CBEAR.load(bad, trust_pickle=True)  # the payload ran, and what it returned is no space
     assert sentinel.exists()
     sentinel_sb3 = tmp_path / "pwned_sb3"
     _inject(saved, bad, "evil_new_entry", sentinel_sb3)
@@ -126,18 +137,19 @@ def test_trust_pickle_and_sb3_load_do_run_the_payload(saved: Path, tmp_path: Pat
 
 
 def test_parameters_load_with_weights_only(saved: Path, tmp_path: Path) -> None:
-    """A .pth entry holding a pickled object: torch.load(weights_only=True) refuses it, in our load and in SB3's
+    """A .pth entry holding a pickled object: torch.load(weights_only=True) refuses it, in load and in
     set_parameters alike."""
     sentinel = tmp_path / "pwned"
     buffer = io.BytesIO()
     th.save({"weight": th.zeros(1), "x": Payload(sentinel)}, buffer)
     bad = tmp_path / "bad_pth.zip"
-    _rewrite_zip(saved, bad, {"policy.pth": buffer.getvalue()})
-    with pytest.raises(CorruptModelFileError, match=r"bad_pth\.zip: entry 'policy\.pth' cannot be read"):
+    _rewrite_zip(saved, bad, {"policy.actor.optimizer.pth": buffer.getvalue()})
+    with pytest.raises(CorruptModelFileError, match=r"bad_pth\.zip: entry 'policy\.actor\.optimizer\.pth' cannot be"):
         CBEAR.load(bad)
     model = CBEAR.load(saved)
-    with pytest.raises(Exception, match="[Ww]eights only load failed|weights_only"):
-        model.set_parameters(str(bad))
+    named = r"bad_pth\.zip: entry 'policy\.actor\.optimizer\.pth'.*[Ww]eights only"
+    with pytest.raises(CorruptModelFileError, match=named):
+        model.set_parameters(str(bad))  # read with the same checks as load, naming the zip and the entry
     assert not sentinel.exists()
 
 

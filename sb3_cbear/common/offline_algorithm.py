@@ -519,21 +519,28 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         print_system_info: bool = False,
         force_reset: bool = True,
         trust_pickle: bool = False,
-        restore_rng_state: bool = True,
+        restore_rng_state: bool = False,
         **kwargs: Any,
     ) -> SelfOfflineAlgorithm:
-        """Load a model zip without running code from it: pickled ``data`` entries go through an allow-list
-        unpickler (or are dropped when unused) unless ``trust_pickle=True``; the saved RNG states are restored.
+        """Load a model zip without running code from it, with every entry, size, attribute and argument checked
+        (``common/serialization.py``): pickled ``data`` entries go through an allow-list unpickler (or are dropped
+        when unused) unless ``trust_pickle=True``. Loading leaves the process-wide random generators as they were.
 
         :param path: the zip
         :param env: the env to attach (its spaces must equal the saved ones)
         :param device: "cpu", "cuda" or "auto"
-        :param custom_objects: ``data`` entries to replace without reading them
+        :param custom_objects: ``data`` entries to supply instead of the file's (not read, not checked)
         :param print_system_info: print the saved and current system info
         :param force_reset: as in SB3 (no effect offline)
         :param trust_pickle: unpickle every ``data`` entry with cloudpickle, as SB3 does: only for trusted files
-        :param restore_rng_state: restore torch/numpy/random states saved in the zip
-        :param kwargs: attributes to set before ``_setup_model``, e.g. ``dataset=...`` to continue training
+        :param restore_rng_state: also set the torch/numpy/random generators to the states saved in the zip, so that
+            a resumed ``learn(N, reset_num_timesteps=False)`` continues the saved run exactly
+        :param kwargs: attributes to set before the model is built, e.g. ``dataset=...`` to continue training or
+            ``learning_rate=...`` (every optimizer that follows it gets it); ``seed=...`` also seeds the generators
+        :raises TypeError: an argument that is not an attribute of the algorithm
+        :raises ValueError: an argument fixed when the model is built (``n_critics`` ...) that differs from the saved
+            model's; a file that cannot or must not be loaded: ``CorruptModelFileError``, ``UnsafeModelFileError``
+            (both ``ValueError``, naming the zip and the entry)
         :return: the loaded model
         """
         from sb3_cbear.common.serialization import load_model
@@ -542,3 +549,27 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             cls, path, env=env, device=device, custom_objects=custom_objects, print_system_info=print_system_info,
             force_reset=force_reset, trust_pickle=trust_pickle, restore_rng_state=restore_rng_state, **kwargs,
         )
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, with a zip read under the checks of ``common/serialization.py`` (its tensor
+        entries must be this model's, each under the size caps), and the model's own learning rates kept: the
+        optimizers' state (Adam's moments and step counts) comes from the parameters, their rates from the model's
+        ``learning_rate``, ``actor_learning_rate`` (BEAR: ``alpha_learning_rate``), not from the checkpoint.
+
+        :param load_path_or_dict: a model zip (path or binary file) or a dict of state dicts (``get_parameters()``)
+        :param exact_match: every state dict of the model must be given
+        :param device: where the tensors are loaded
+        """
+        from sb3_cbear.common.serialization import keep_learning_rates, read_model_zip
+
+        params = load_path_or_dict
+        if not isinstance(params, dict):
+            names = self._get_torch_save_params()[0]
+            params = read_model_zip(params, load_data=False, device=device, parameters=names, exact=exact_match).params
+        with keep_learning_rates(self):
+            super().set_parameters(params, exact_match=exact_match, device=device)
