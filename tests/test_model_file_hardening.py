@@ -151,12 +151,16 @@ def test_learning_rate_given_at_load_drives_every_optimizer_that_follows_it(save
     assert _rates(model) == pytest.approx(expected)
 
 
-def test_actor_and_alpha_rates_given_at_load(saved) -> None:
+def test_actor_and_alpha_settings_given_at_load(saved) -> None:
     model = BEAR.load(saved[BEAR], actor_learning_rate=5e-5, alpha_learning_rate=2e-3)
     rates = _rates(model)
     assert rates["policy.actor.optimizer"] == pytest.approx(5e-5)
     assert rates["alpha_optimizer"] == pytest.approx(2e-3)
     assert rates["policy.critic.optimizer"] == pytest.approx(3e-4)
+    # CBEAR's actor_weight_decay is an optimizer setting of the policy (saved in policy_kwargs): the model's wins too.
+    model = CBEAR.load(saved[CBEAR], actor_weight_decay=0.25)
+    assert model.actor_weight_decay == model.policy.actor_weight_decay == 0.25
+    assert model.policy.actor.optimizer.param_groups[0]["weight_decay"] == 0.25
 
 
 @pytest.mark.parametrize(

@@ -557,19 +557,20 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         device: th.device | str = "auto",
     ) -> None:
         """SB3's ``set_parameters``, with a zip read under the checks of ``common/serialization.py`` (its tensor
-        entries must be this model's, each under the size caps), and the model's own learning rates kept: the
-        optimizers' state (Adam's moments and step counts) comes from the parameters, their rates from the model's
-        ``learning_rate``, ``actor_learning_rate`` (BEAR: ``alpha_learning_rate``), not from the checkpoint.
+        entries must be this model's, each under the size caps), and the model's own optimizer settings kept: the
+        optimizers' state (Adam's moments and step counts) comes from the parameters, their settings (rates from
+        ``learning_rate``, ``actor_learning_rate``, BEAR's ``alpha_learning_rate``; weight decay ...) from the model,
+        not from the checkpoint.
 
         :param load_path_or_dict: a model zip (path or binary file) or a dict of state dicts (``get_parameters()``)
         :param exact_match: every state dict of the model must be given
         :param device: where the tensors are loaded
         """
-        from sb3_cbear.common.serialization import keep_learning_rates, read_model_zip
+        from sb3_cbear.common.serialization import keep_optimizer_settings, read_model_zip
 
         params = load_path_or_dict
         if not isinstance(params, dict):
             names = self._get_torch_save_params()[0]
             params = read_model_zip(params, load_data=False, device=device, parameters=names, exact=exact_match).params
-        with keep_learning_rates(self):
+        with keep_optimizer_settings(self):
             super().set_parameters(params, exact_match=exact_match, device=device)

@@ -52,12 +52,13 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
    Stable-Baselines3 itself, is a :class:`WrongAlgorithmError` saying which (``this is a BEAR model: use
    BEAR.load``), instead of an error from deep inside the rebuild.
 5. **Arguments of load.** ``load(path, learning_rate=..., dataset=..., ...)`` sets attributes before the model is
-   built, as in SB3; a name that is not an attribute of the algorithm is a ``TypeError``. Learning rates win over the
-   checkpoint's: the optimizers' state (Adam's moments and step counts) comes from the file, their rates from the
-   model (``learning_rate`` for the critic, the classifier and the VAE, ``actor_learning_rate`` or ``learning_rate``
-   for the actor, BEAR's ``alpha_learning_rate``), see :func:`keep_learning_rates`. An argument that only acts when
-   the networks are built (:data:`FIXED_AT_BUILD`: ``n_critics`` ...) and disagrees with the saved model is a
-   ``ValueError`` naming the argument and both values.
+   built, as in SB3; a name that is not an attribute of the algorithm is a ``TypeError``; one the policy also keeps
+   (``actor_learning_rate``, CBEAR's ``actor_weight_decay``) goes into ``policy_kwargs`` too. The optimizers' state
+   (Adam's moments and step counts) comes from the file, their settings from the model, so a rate given at load wins
+   over the checkpoint's (``learning_rate`` for the critic, the classifier and the VAE, ``actor_learning_rate`` or
+   ``learning_rate`` for the actor, BEAR's ``alpha_learning_rate``), see :func:`keep_optimizer_settings`. An argument
+   that only acts when the networks are built (:data:`FIXED_AT_BUILD`: ``n_critics`` ...) and disagrees with the saved
+   model is a ``ValueError`` naming the argument and both values.
 6. **Normalization.** A model saved without a dataset holds identity statistics; given a dataset at load, the
    dataset's freshly fitted statistics are the model's (policy and buffer alike), not the file's identity ones. A
    model that was fitted keeps its own statistics.
@@ -134,7 +135,7 @@ __all__ = [
     "get_rng_state",
     "is_allowed_global",
     "json_to_data_safe",
-    "keep_learning_rates",
+    "keep_optimizer_settings",
     "load_model",
     "read_model_zip",
     "restricted_loads",
@@ -1105,11 +1106,7 @@ def _process_rng_untouched() -> Iterator[None]:
             th.cuda.set_rng_state_all(cuda)
 
 
-# ---------------------------------------------------------------------------------------------- learning rates
-#: Optimizer hyperparameters that are the model's configuration, not training state.
-RATE_KEYS = ("lr", "initial_lr", "base_lr")
-
-
+# ---------------------------------------------------------------------------------------------- optimizer settings
 def _optimizers(model: OfflineAlgorithm) -> dict[str, th.optim.Optimizer]:
     from stable_baselines3.common.save_util import recursive_getattr
 
@@ -1118,25 +1115,28 @@ def _optimizers(model: OfflineAlgorithm) -> dict[str, th.optim.Optimizer]:
 
 
 @contextlib.contextmanager
-def keep_learning_rates(model: OfflineAlgorithm) -> Iterator[None]:
-    """Loading optimizer state dicts inside the block keeps the model's own rates.
+def keep_optimizer_settings(model: OfflineAlgorithm) -> Iterator[None]:
+    """Loading optimizer state dicts inside the block restores their state (Adam's moments and step counts), and
+    keeps the settings the model built its optimizers with: ``lr`` (and our ``base_lr``, from which ``train`` scales
+    the schedule), ``weight_decay``, ``betas`` ...
 
-    ``Optimizer.load_state_dict`` restores the checkpoint's param groups whole, ``lr`` (and our ``base_lr``, from which
-    ``train`` scales the schedule) included, so a rate given at load (``learning_rate=...``, ``custom_objects``,
-    ``actor_learning_rate``, BEAR's ``alpha_learning_rate``) would be lost for good. SB3 has the same intent:
-    its ``train`` sets every ``lr`` from ``lr_schedule``. Here each optimizer gets back the rates the model built it
-    with, for every optimizer it saves: the policy's and BEAR's multiplier's.
+    ``Optimizer.load_state_dict`` restores the checkpoint's param groups whole, so a setting given at load
+    (``learning_rate=...`` or in ``custom_objects``, ``actor_learning_rate``, CBEAR's ``actor_weight_decay``, BEAR's
+    ``alpha_learning_rate``) would be lost for good. SB3 has the same intent for the rate: its ``train`` sets every
+    ``lr`` from ``lr_schedule``. Here every optimizer the model saves (the policy's and BEAR's multiplier's) gets back
+    the param-group settings of the model itself; an ``initial_lr`` (an LR scheduler's) left by the checkpoint follows
+    the model's ``lr``. For settings nobody changed, the two are the same.
 
     :param model: the model whose optimizers are about to be loaded
     """
-    kept = {name: [{key: group[key] for key in RATE_KEYS if key in group} for group in optimizer.param_groups]
+    kept = {name: [{key: value for key, value in group.items() if key != "params"} for group in optimizer.param_groups]
             for name, optimizer in _optimizers(model).items()}
     yield
     for name, optimizer in _optimizers(model).items():
-        for group, rates in zip(optimizer.param_groups, kept.get(name, ())):
-            for key in RATE_KEYS:
-                if key in rates or key in group:  # e.g. an initial_lr the checkpoint's LR scheduler left
-                    group[key] = rates.get(key, rates["lr"])
+        for group, settings in zip(optimizer.param_groups, kept.get(name, ())):
+            group.update(settings)
+            if "initial_lr" in group and "initial_lr" not in settings:
+                group["initial_lr"] = settings["lr"]
 
 
 # ---------------------------------------------------------------------------------------------- saving
@@ -1174,7 +1174,9 @@ def save_model(
 
 # ---------------------------------------------------------------------------------------------- loading
 def _apply_load_arguments(cls: type, data: dict[str, Any], kwargs: dict[str, Any], source: str) -> None:
-    """Check ``load``'s keyword arguments against the saved model, and move those kept in ``policy_kwargs`` there.
+    """Check ``load``'s keyword arguments against the saved model, and write those the policy keeps into its
+    ``policy_kwargs`` (``actor_learning_rate``; CBEAR's ``actor_weight_decay``, an attribute as well), so that the
+    networks are built with them.
 
     :raises TypeError: a name that is not an attribute of ``cls`` (it would only set an attribute nothing reads)
     :raises ValueError: a :data:`FIXED_AT_BUILD` argument, or ``policy_kwargs``, that differs from the saved model's
@@ -1199,9 +1201,12 @@ def _apply_load_arguments(cls: type, data: dict[str, Any], kwargs: dict[str, Any
             raise ValueError(
                 f"{name}={kwargs[name]!r} given to {cls.__name__}.load, but the model in {source} was saved with "
                 f"{name}={saved!r}: {why}. Load it without {name}, or build a new model")
-    moved = {name: kwargs.pop(name) for name in POLICY_ARGUMENTS if name in kwargs}
-    if "policy_kwargs" in data or moved:
-        data["policy_kwargs"] = {**saved_policy_kwargs, **moved}
+    for_policy = {name: value for name, value in kwargs.items()
+                  if name in POLICY_ARGUMENTS or name in saved_policy_kwargs}
+    for name in POLICY_ARGUMENTS:  # not attributes of the algorithm: only the policy keeps them
+        kwargs.pop(name, None)
+    if "policy_kwargs" in data or for_policy:
+        data["policy_kwargs"] = {**saved_policy_kwargs, **for_policy}
 
 
 def _check_saved_networks(model: OfflineAlgorithm, archive: ModelArchive) -> tuple[list[str], list[str]]:
