@@ -22,14 +22,6 @@ def run_cli(*args, timeout=240):
                           timeout=timeout, env=env, cwd=REPO)
 
 
-def _algorithms_available():
-    try:
-        from sb3_cbear import BEAR, CBEAR, HybridBEAR  # noqa: F401
-    except ImportError as e:
-        return str(e)
-    return None
-
-
 def _subparsers():
     parser = cli.build_parser()
     action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
@@ -126,9 +118,6 @@ def test_packaged_hyperparams_load():
 
 
 def test_packaged_hyperparams_match_constructors():
-    reason = _algorithms_available()
-    if reason:
-        pytest.skip(f"algorithms not importable yet: {reason}")
     import inspect
 
     classes = cli._algo_classes()
@@ -143,9 +132,6 @@ def test_packaged_hyperparams_match_constructors():
 
 
 def test_packaged_pendulum_hyperparams_construct(tiny_dataset):
-    reason = _algorithms_available()
-    if reason:
-        pytest.skip(f"algorithms not importable yet: {reason}")
     import gymnasium as gym
 
     for algo, klass in cli._algo_classes().items():
@@ -190,9 +176,6 @@ def test_collect_command(tmp_path):
 
 
 def test_train_and_evaluate_tiny(tiny_dataset, tmp_path):
-    reason = _algorithms_available()
-    if reason:
-        pytest.skip(f"algorithms not importable yet: {reason}")
     out = tmp_path / "run"
     res = run_cli("train", "--dataset", tiny_dataset, "--steps", "40", "--eval-freq", "20", "--eval-episodes", "1",
                   "--log-interval", "10", "--out", str(out), "--no-progress-bar", "--seed", "1")
@@ -214,9 +197,6 @@ def test_train_and_evaluate_tiny(tiny_dataset, tmp_path):
 
 @pytest.mark.parametrize("algo", ["bear", "hybrid"])
 def test_train_other_algos_in_process(algo, tiny_dataset, tmp_path):
-    reason = _algorithms_available()
-    if reason:
-        pytest.skip(f"algorithms not importable yet: {reason}")
     out = tmp_path / algo
     code = cli.main(["train", "--algo", algo, "--dataset", tiny_dataset, "--steps", "10", "--eval-freq", "0",
                      "--eval-episodes", "1", "--out", str(out), "--no-progress-bar", "--verbose", "0"])
@@ -235,11 +215,10 @@ def test_minari_dataset_id(tmp_path, monkeypatch, capsys):
     assert cli.main(["info", dataset_id]) == 0
     assert "400" in capsys.readouterr().out
     assert cli.main(["info", "sb3cbear/no-such-dataset-v0"]) == 2
-    if _algorithms_available() is None:
-        out = tmp_path / "run"
-        assert cli.main(["train", "--dataset", dataset_id, "--steps", "5", "--eval-freq", "0", "--eval-episodes", "1",
-                         "--out", str(out), "--no-progress-bar", "--verbose", "0"]) == 0
-        assert json.loads((out / "results.json").read_text())["env"] == "Pendulum-v1"
+    out = tmp_path / "run"
+    assert cli.main(["train", "--dataset", dataset_id, "--steps", "5", "--eval-freq", "0", "--eval-episodes", "1",
+                     "--out", str(out), "--no-progress-bar", "--verbose", "0"]) == 0
+    assert json.loads((out / "results.json").read_text())["env"] == "Pendulum-v1"
 
 
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5"])

@@ -31,9 +31,13 @@ def test_long_run_script_reports_rss(tmp_path: Path) -> None:
         out = tmp_path / "long_run.json"
         status = long_run.main(["--steps", "40", "--sample-every", "20", "--dataset", str(tmp_path / "tiny.hdf5"),
                                 "--out", str(out), "--max-growth", "1.0"])
+        # The verdict itself can fail: no growth is allowed below -inf, so the same run must be reported as failed.
+        strict = long_run.main(["--steps", "40", "--sample-every", "20", "--dataset", str(tmp_path / "tiny.hdf5"),
+                                "--out", str(tmp_path / "strict.json"), "--max-growth=-inf"])
     finally:
         th.set_num_threads(previous)
     result = json.loads(out.read_text())
+    assert strict == 1 and json.loads((tmp_path / "strict.json").read_text())["passed"] is False
     assert status == 0 and result["passed"]
     assert [s["step"] for s in result["samples"]] == [20, 40]
     assert all(s["rss_mb"] > 0 for s in result["samples"])
