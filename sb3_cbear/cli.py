@@ -674,13 +674,19 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _detect_algo(path: str) -> str | None:
-    """The algorithm of a saved model, from the policy class recorded in the zip's ``data`` entry."""
-    import zipfile
+    """The algorithm of a saved model, from the policy class recorded in the zip's ``data`` entry.
+
+    Read through the package's capped archive reader (an uncapped ``zf.read("data")`` would inflate a zip bomb);
+    any unreadable file gives no guess, and ``load`` then reports the error itself.
+    """
+    from sb3_cbear.common.serialization import ModelArchive
 
     try:
-        with zipfile.ZipFile(path) as zf:
-            data = json.loads(zf.read("data").decode("utf-8"))
-    except (zipfile.BadZipFile, KeyError, ValueError, OSError):
+        with ModelArchive.open(path) as archive:
+            data = json.loads(archive.read("data").decode("utf-8"))
+    except (ValueError, KeyError, OSError):  # CorruptModelFileError is a ValueError
+        return None
+    if not isinstance(data, dict):
         return None
     policy_class = data.get("policy_class")
     module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
