@@ -72,7 +72,9 @@ def test_failed_train_names_env_and_command(tmp_path, capsys):
     assert rc == 1
     assert "train (seed 0) failed for env NoSuchEnv-v0" in err
     assert "sb3_cbear train --algo cbear --env NoSuchEnv-v0" in err
-    assert "unknown environment id 'NoSuchEnv-v0'" in err  # the CLI's own one-line error, from the log
+    # The CLI's own one-line error, from the log: the copied file was recorded on Pendulum-v1, which the CLI checks
+    # before it makes the env.
+    assert "pass --allow-env-mismatch if you mean it" in err
     with open(tmp_path / "unseen_cli.json", encoding="utf-8") as f:
         report = json.load(f)
     assert [r["verdict"] for r in report["runs"]] == ["failed"]
