@@ -1,9 +1,6 @@
 """Shared helpers of the algorithm tests: tiny Pendulum-shaped datasets, small models, log capture, env wrappers.
 
-Import what a test module needs, including the autouse fixture ``single_thread`` (pytest picks up autouse
-fixtures imported into a module's namespace, so no conftest is needed)::
-
-    from tests.algo_fixtures import single_thread  # noqa: F401
+Import what a test module needs; the one-thread autouse fixture lives in ``tests/conftest.py``.
 """
 
 from __future__ import annotations
@@ -13,7 +10,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter, Logger
@@ -27,14 +23,6 @@ ALGO_IDS = tuple(cls.__name__ for cls in ALGOS)
 # Small networks everywhere: every algorithm accepts all three (unused ones are ignored by the policy).
 SMALL_POLICY_KWARGS: dict[str, Any] = dict(net_arch=[32, 32], classifier_net_arch=[32, 32, 16], vae_net_arch=[32, 32])
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Tiny nets on shared cores: one intra-op thread is faster and keeps runs bit-reproducible."""
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
 
 
 @functools.lru_cache(maxsize=8)

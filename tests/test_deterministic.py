@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 
 from sb3_cbear import BEAR, CBEAR, HybridBEAR
-from tests.algo_fixtures import (  # noqa: F401 (single_thread is an autouse fixture)
+from tests.algo_fixtures import (
     make_model,
     policy_state,
     record_logs,
-    single_thread,
     states_equal,
 )
 

@@ -13,7 +13,7 @@ import numpy as np
 import torch as th
 
 from sb3_cbear import BEAR, CBEAR, OfflineDataset
-from tests.algo_fixtures import record_logs, single_thread  # noqa: F401 (single_thread is an autouse fixture)
+from tests.algo_fixtures import record_logs
 
 SMALL = dict(net_arch=[32, 32], classifier_net_arch=[32, 32, 16], vae_net_arch=[32, 32])
 

@@ -34,21 +34,14 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_cbear import BEAR, CBEAR, HybridBEAR
+from sb3_cbear import BEAR, CBEAR
 from sb3_cbear.common import serialization
 from sb3_cbear.common.serialization import CorruptModelFileError, UnsafeModelFileError
+from tests.algo_fixtures import ALGOS
 from tests.fuzz_helpers import TINY_POLICY_KWARGS, optimizer_steps, run_cases, tiny_model, tiny_pendulum_dataset
 
-ALGOS = (CBEAR, BEAR, HybridBEAR)
 PACKAGE_ERRORS = (CorruptModelFileError, UnsafeModelFileError)
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")

@@ -31,7 +31,7 @@ from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
 from sb3_cbear.common.validation import LEARN_CHECKS, OFFLINE_CHECKS
 from sb3_cbear.data import DatasetNotFoundError, OfflineDataset, ShapeError, UnsafeFileError, load_dataset
 from sb3_cbear.hybrid.hybrid_bear import HYBRID_CHECKS
-from tests.algo_fixtures import ALGOS, make_model, single_thread  # noqa: F401  (single_thread: autouse)
+from tests.algo_fixtures import ALGOS, make_model
 from tests.data_fixtures import pendulum_arrays
 
 # Parameters that are not values to range-check: the policy, the env, the dataset (validated by the data layer) and

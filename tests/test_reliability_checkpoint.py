@@ -26,20 +26,13 @@ import pytest
 import torch as th
 from stable_baselines3.common.callbacks import CheckpointCallback
 
-from sb3_cbear import BEAR, CBEAR, HybridBEAR
+from sb3_cbear import BEAR, CBEAR
 from sb3_cbear.common.serialization import RNG_STATE_ENTRY
+from tests.algo_fixtures import ALGOS
 from tests.fuzz_helpers import ROOT, assert_same_state, optimizer_steps, state_of, tiny_model, tiny_pendulum_dataset
 
-ALGOS = [CBEAR, BEAR, HybridBEAR]
 N = 12
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
 
 
 def _extra(algo) -> dict:

@@ -34,20 +34,13 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_cbear import BEAR, CBEAR, HybridBEAR, OfflineDataset
+from sb3_cbear import CBEAR, OfflineDataset
 from sb3_cbear.data import ActionBoundsError, DatasetWarning, NonFiniteError, load_dataset
 from tests.data_fixtures import make_episodes, pendulum_arrays, write_raw_npz
+from tests.algo_fixtures import ALGOS
 from tests.fuzz_helpers import tiny_model
 
-ALGOS = [CBEAR, BEAR, HybridBEAR]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
 
 
 class _Recorder:

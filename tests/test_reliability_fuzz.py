@@ -26,7 +26,6 @@ import concurrent.futures
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch as th
 

@@ -31,13 +31,6 @@ from sb3_cbear.data import DatasetError, UnsafeFileError
 from tests.fuzz_helpers import tiny_model
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
-
 
 class Payload:
     """Unpickling this creates ``path`` (a stand-in for arbitrary code)."""

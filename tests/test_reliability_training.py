@@ -13,21 +13,13 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch as th
 
-from sb3_cbear import BEAR, CBEAR, DivergenceError, HybridBEAR, OfflineDataset, evaluate_policy
+from sb3_cbear import CBEAR, DivergenceError, OfflineDataset, evaluate_policy
+from tests.algo_fixtures import ALGOS
 from tests.fuzz_helpers import assert_same_state, state_of, tiny_model, tiny_pendulum_dataset
 from tests.test_reliability_data import _Recorder
 
-ALGOS = [CBEAR, BEAR, HybridBEAR]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
 
 
 # ---------------------------------------------------------------------------------------------- row 18

@@ -15,7 +15,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_cbear import BEAR, CBEAR, HybridBEAR
-from tests.algo_fixtures import (  # noqa: F401 (single_thread is an autouse fixture)
+from tests.algo_fixtures import (
     ALGO_IDS,
     ALGOS,
     CountingCallback,
@@ -24,7 +24,6 @@ from tests.algo_fixtures import (  # noqa: F401 (single_thread is an autouse fix
     make_model,
     pendulum_dataset,
     record_logs,
-    single_thread,
 )
 from tests.data_fixtures import PENDULUM_ID
 

@@ -14,14 +14,13 @@ from sb3_cbear import BEAR, CBEAR, HybridBEAR
 from sb3_cbear.bear import BEARPolicy
 from sb3_cbear.cbear import CBEARPolicy
 from sb3_cbear.hybrid import HybridBEARPolicy
-from tests.algo_fixtures import (  # noqa: F401 (single_thread is an autouse fixture)
+from tests.algo_fixtures import (
     ALGO_IDS,
     ALGOS,
     make_model,
     optimizer_tensors,
     pendulum_dataset,
     policy_state,
-    single_thread,
     states_equal,
 )
 from tests.data_fixtures import PENDULUM_ID

@@ -15,7 +15,7 @@ import pytest
 import torch as th
 
 from sb3_cbear import CBEAR, OfflineDataset
-from tests.algo_fixtures import make_model, single_thread  # noqa: F401 (single_thread is an autouse fixture)
+from tests.algo_fixtures import make_model
 
 SMALL = dict(net_arch=[32, 32], classifier_net_arch=[32, 32, 16])
 DATA_HALF_WIDTH = 0.2

@@ -13,7 +13,7 @@ from torch.nn import functional as F
 from sb3_cbear import BEAR, CBEAR, HybridBEAR, OfflineDataset
 from sb3_cbear.common.constraints import mmd, soft_labels
 from sb3_cbear.common.networks import PairwiseClassifier, QEnsemble, TanhGaussianActor
-from tests.algo_fixtures import make_model, single_thread  # noqa: F401 (single_thread is an autouse fixture)
+from tests.algo_fixtures import make_model
 from tests.data_fixtures import make_episodes
 
 
