@@ -141,7 +141,7 @@ def mmd_sweep_text() -> str:
     ms = [common.to_float(r["ms_median"]) for r in rows]
     top = float(np.log(ms[-1] / ms[-2]) / np.log(n[-1] / n[-2]))
     return (f"speed_mmd.csv (HalfCheetah, batch 256, commit {rows[0].get('commit', '')}): BEAR ms/step "
-            + ", ".join(f"N={a} {b:.0f}" for a, b in zip(n, ms))
+            + ", ".join(f"N={a} {b:.0f}" for a, b in zip(n, ms, strict=True))
             + f"; log-log slope in N {common.to_float(rows[0]['loglog_slope_vs_n']):.2f} overall, {top:.2f} between "
             f"N={n[-2]} and {n[-1]}: " + ("below 1, so up to this N the cost is dominated by work linear in N (the VAE "
             "decoder's and the actor's B·N samples, GEMMs), not by the B·N² kernel" if top < 1 else
@@ -221,8 +221,10 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             if len(c2) >= 2 and len(b2) >= 2:
                 d2, lo2, hi2 = diff_ci(c2, b2)
                 p2 = float(ttest_ind(c2, b2, equal_var=False).pvalue)
-                ours += (f". At {ob:.0f} s: CBEAR {pm(np.mean(c2), np.std(c2, ddof=1))}, BEAR {pm(np.mean(b2), np.std(b2, ddof=1))} "
-                         f"(n={len(c2)}/{len(b2)}), CBEAR − BEAR {common.fmt(d2)} [{common.fmt(lo2)}, {common.fmt(hi2)}], Welch p = {p2:.3f}")
+                ours += (f". At {ob:.0f} s: CBEAR {pm(np.mean(c2), np.std(c2, ddof=1))}, "
+                         f"BEAR {pm(np.mean(b2), np.std(b2, ddof=1))} "
+                         f"(n={len(c2)}/{len(b2)}), CBEAR − BEAR {common.fmt(d2)} "
+                         f"[{common.fmt(lo2)}, {common.fmt(hi2)}], Welch p = {p2:.3f}")
             ours += default_beside(oc, ds, f" at {ob:.0f} s")
         caveat = f"at our budget ({budget_txt} calibrated training vs the paper's 1M steps; absolute returns not comparable)"
         if lo > 0 and pval < 0.05:
@@ -250,14 +252,16 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
           and common.to_float(r.get("speedup_vs_bear10")) > 0]
     if sp:
         speed_ours.append("speed.csv (batch 256, paired interleaved ratio): CBEAR(neighbor) vs BEAR(m=10) = "
-                          + ", ".join(f"{r['dataset']} {common.to_float(r['speedup_vs_bear10']):.2f}× ({r.get('mode', '')})" for r in sp))
+                          + ", ".join(f"{r['dataset']} {common.to_float(r['speedup_vs_bear10']):.2f}× ({r.get('mode', '')})"
+                                      for r in sp))
     allr = [r for _, r in ratios] + [common.to_float(r["speedup_vs_bear10"]) for r in sp]
     if allr:
         lo_r, hi_r = min(allr), max(allr)
         if lo_r >= PAPER_SPEEDUP[0] * 0.9 and hi_r <= PAPER_SPEEDUP[1] * 1.1:
             v = "reproduced"
         elif lo_r >= PAPER_SPEEDUP[0] * 0.9:
-            v = f"reproduced and exceeded: {lo_r:.1f}–{hi_r:.1f}× (the ratio depends on the configuration, see the two sources)"
+            v = (f"reproduced and exceeded: {lo_r:.1f}–{hi_r:.1f}× "
+                 "(the ratio depends on the configuration, see the two sources)")
         elif hi_r >= PAPER_SPEEDUP[0] * 0.9:
             v = "partly reproduced: 3× or more on some shapes only"
         else:
@@ -279,10 +283,12 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         cb = [s for a, s in slopes.items() if a.startswith("CBEAR")]
         v_parts = []
         if bear:
-            v_parts.append("BEAR O(n²) in batch: not reproduced (slope ≈ 1: the MMD is per state over N samples, O(B·N²), linear in B)"
+            v_parts.append("BEAR O(n²) in batch: not reproduced "
+                           "(slope ≈ 1: the MMD is per state over N samples, O(B·N²), linear in B)"
                            if max(bear) < 1.5 else "BEAR O(n²) in batch: reproduced (slope ≥ 1.5)")
         if cb:
-            v_parts.append("CBEAR O(n): reproduced (slope ≤ 1.2)" if max(cb) <= 1.2 else "CBEAR O(n): not reproduced (slope > 1.2)")
+            v_parts.append("CBEAR O(n): reproduced (slope ≤ 1.2)" if max(cb) <= 1.2
+                           else "CBEAR O(n): not reproduced (slope > 1.2)")
         add("Scaling: CBEAR O(n) vs BEAR O(n²) in batch size n (§3.3.3, Table 2, App. A.3)",
             "O(n) vs O(n²); 'theoretical speedup ≈ 256× at n = 256'",
             f"log-log slope of ms/step against batch (speed.csv, HalfCheetah shapes): {txt}. What grows as N² in BEAR is the "
@@ -296,7 +302,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     # ---- memory ---------------------------------------------------------------------------------------
     mem = {}
     for r in speed:
-        if r.get("batch_size") == "256" and r.get("dataset", "").lower() == "halfcheetah" and common.to_float(r.get("rss_peak_mb")) > 0:
+        if (r.get("batch_size") == "256" and r.get("dataset", "").lower() == "halfcheetah"
+                and common.to_float(r.get("rss_peak_mb")) > 0):
             mem.setdefault(r["algo"], (common.to_float(r["rss_peak_mb"]), common.to_float(r.get("rss_delta_mb"))))
     if "CBEAR(neighbor)" in mem and ("BEAR(m=10)" in mem or "BEAR(m=4)" in mem):
         base = "BEAR(m=10)" if "BEAR(m=10)" in mem else "BEAR(m=4)"
@@ -304,12 +311,15 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         red_peak, red_delta = 1 - cp / bp, (1 - cd / bd) if bd > 0 else float("nan")
         v = ("reproduced" if abs(red_peak - PAPER_MEMORY_REDUCTION) <= 0.10 else
              f"not reproduced: {100 * red_peak:.0f}% less peak RSS")
-        add("Peak memory: CBEAR ≈57% less than BEAR (§3.3.3, §6.1)", "≈57% less (HalfCheetah); App. B.4 gives 3.7–7.0% vs TD3BC",
+        add("Peak memory: CBEAR ≈57% less than BEAR (§3.3.3, §6.1)",
+            "≈57% less (HalfCheetah); App. B.4 gives 3.7–7.0% vs TD3BC",
             f"HalfCheetah shapes, batch 256 (speed.csv): peak RSS CBEAR {cp:.0f} MB vs {base} {bp:.0f} MB "
-            f"({100 * red_peak:.0f}% less); above the import+data base: {cd:.0f} vs {bd:.0f} MB ({common.fmt(100 * red_delta, 0)}% less)",
+            f"({100 * red_peak:.0f}% less); above the import+data base: {cd:.0f} vs {bd:.0f} MB "
+            f"({common.fmt(100 * red_delta, 0)}% less)",
             CMD_SPEED, v)
     else:
-        add("Peak memory: CBEAR ≈57% less than BEAR (§3.3.3)", "≈57% less", "pending", f"pending: {CMD_SPEED_QUICK}", "pending")
+        add("Peak memory: CBEAR ≈57% less than BEAR (§3.3.3)", "≈57% less", "pending", f"pending: {CMD_SPEED_QUICK}",
+            "pending")
 
     # ---- classifier accuracy --------------------------------------------------------------------------
     acc = [(s["dataset"], common.to_float(s["clf_acc_train_final"]), common.to_float(s["clf_acc_train_min"]),
@@ -320,10 +330,12 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         inside = [PAPER_ACC[0] <= a[1] <= PAPER_ACC[1] for a in acc]
         above = [a[0] for a in acc if a[1] > PAPER_ACC[1]]
         below = [a[0] for a in acc if a[1] < PAPER_ACC[0]]
-        ours = "; ".join(f"{d} final {f:.3f} (range over training {mn:.3f}–{mx:.3f}; probe {common.fmt(p, 3)})" for d, f, mn, mx, p in acc)
+        ours = "; ".join(f"{d} final {f:.3f} (range over training {mn:.3f}–{mx:.3f}; probe {common.fmt(p, 3)})"
+                         for d, f, mn, mx, p in acc)
         v = ("reproduced" if all(inside) else
              f"not reproduced on {sum(not x for x in inside)}/{len(inside)} datasets"
-             + (f"; above 85% on {', '.join(above)}" if above else "") + (f"; below 70% on {', '.join(below)}" if below else ""))
+             + (f"; above 85% on {', '.join(above)}" if above else "")
+             + (f"; below 70% on {', '.join(below)}" if below else ""))
         add("Classifier accuracy 70–85% (§5.2.2, §6.1)", "70–85% (Pendulum 75–80, MountainCar 70–75, HalfCheetah 80–85)",
             f"CBEAR ({PAPER_FORM}) training-batch accuracy (mean over the last segment, seed mean): " + ours, cmd_ret,
             v + f" (budget {budget_txt})")
@@ -331,7 +343,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         add("Classifier accuracy 70–85%", "70–85%", "pending", f"pending: {cmd_ret}", "pending")
 
     # ---- transitivity ---------------------------------------------------------------------------------
-    tr = [(s["dataset"], s["label"], common.to_float(s["transitivity_mean"]), common.to_float(s["transitivity_min"]), s["n_seeds"])
+    tr = [(s["dataset"], s["label"], common.to_float(s["transitivity_mean"]), common.to_float(s["transitivity_min"]),
+           s["n_seeds"])
           for s in summary if (s["algo"], summary_variant(s)) in (("cbear", PAPER_FORM), ("hybrid", "default"))]
     tr = [t for t in tr if np.isfinite(t[2])]
     if tr:
@@ -343,7 +356,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         add("Preference transitivity ≥ 99.9% (§4.2.3, App. B.1 Table A1)",
             "HalfCheetah 100.00%, Hopper 99.97%, Walker2d 99.93% (10,000 triplets)",
             "at the end of training, 1000 triplets (dataset action, uniform action, policy sample): "
-            + "; ".join(f"{d} {l} mean {100 * m:.2f}% min {100 * mn:.2f}% (n={n})" for d, l, m, mn, n in tr),
+            + "; ".join(f"{d} {lab} mean {100 * m:.2f}% min {100 * mn:.2f}% (n={n})" for d, lab, m, mn, n in tr),
             cmd_ret, v + " (Table A1's environments; min over seeds ≥ 99.9%; 1000 not 10,000 triplets; "
             "classic control shown for information)")
     else:
@@ -359,7 +372,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             return r[0] <= x <= r[1]
         mj = [o for o in ood if o[0] in R.MUJOCO]  # B.3's figures: HalfCheetah, Hopper, Walker2d
         pattern = [o for o in mj if o[2] > o[1] and o[2] > o[3]]
-        full = [o for o in mj if in_range(o[1], PAPER_OOD["early"]) and in_range(o[2], PAPER_OOD["mid"]) and in_range(o[3], PAPER_OOD["late"])]
+        full = [o for o in mj if in_range(o[1], PAPER_OOD["early"]) and in_range(o[2], PAPER_OOD["mid"])
+                and in_range(o[3], PAPER_OOD["late"])]
         if not mj:
             v = "pending (no MuJoCo cell yet)"
         elif len(full) == len(mj):
@@ -367,11 +381,14 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         else:
             v = (f"not reproduced: rise-then-fall shape on {len(pattern)}/{len(mj)} MuJoCo datasets, "
                  f"the paper's ranges on {len(full)}/{len(mj)}")
-        add("OOD rate over training: 20–30% early, 80–95% mid, 20–40% late (App. B.3)", "20–30% / 80–95% / 20–40% (≈20% Walker2d late)",
-            f"CBEAR ({PAPER_FORM}), θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, 512 probe states; "
+        add("OOD rate over training: 20–30% early, 80–95% mid, 20–40% late (App. B.3)",
+            "20–30% / 80–95% / 20–40% (≈20% Walker2d late)",
+            f"CBEAR ({PAPER_FORM}), θ = 0.1 in scaled action units, nearest of the 10 nearest-state dataset actions, "
+            "512 probe states; "
             "early = 20% of the budget, mid = 40–60%, late = end: "
-            + "; ".join(f"{d} {100 * e:.0f}% / {100 * m:.0f}% / {100 * l:.0f}% (untrained policy at step 0: {common.fmt(100 * i, 0)}%)"
-                        for d, e, m, l, i in ood),
+            + "; ".join(f"{d} {100 * e:.0f}% / {100 * m:.0f}% / {100 * late:.0f}% "
+                        f"(untrained policy at step 0: {common.fmt(100 * i, 0)}%)"
+                        for d, e, m, late, i in ood),
             cmd_ret, v + f" (budget {budget_txt}, the paper's 'training' is 1M steps)")
     else:
         add("OOD rate pattern (App. B.3)", "20–30% / 80–95% / 20–40%", "pending", f"pending: {cmd_ret}", "pending")
@@ -381,7 +398,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     lam_rows = []
     lam_status: list[str] = []
     complete = True
-    for ds, (paper_scores, paper_best) in PAPER_LAMBDA.items():
+    for ds, (_paper_scores, paper_best) in PAPER_LAMBDA.items():
         vals = {}
         for lam in (0.0, 0.5, 1.0):
             variant = PAPER_FORM if lam == 1.0 else f"{PAPER_FORM},lambda={lam}"  # λ within Appendix A.4's form
@@ -404,7 +421,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             txt += f" [best − paper's best {d:.1f}, CI {lo:.1f}, {hi:.1f}, Welch p = {pval:.2f}: {status}]"
         lam_rows.append(txt)
         lam_status.append(status)
-    paper_txt = "; ".join(f"{ds} " + "/".join(f"{v:g}" for v in s.values()) + f" (best λ={b})" for ds, (s, b) in PAPER_LAMBDA.items())
+    paper_txt = "; ".join(f"{ds} " + "/".join(f"{v:g}" for v in s.values()) + f" (best λ={b})"
+                          for ds, (s, b) in PAPER_LAMBDA.items())
     if not complete:
         v = "pending" if all("pending" in r for r in lam_rows) else "partly pending"
         cmd = f"pending: {cmd_ret}" if v == "pending" else cmd_ret
@@ -415,11 +433,13 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         elif contra:
             v = f"not reproduced: another λ is significantly better on {contra}/3 datasets (best λ matches on {matches}/3)"
         else:
-            v = f"inconclusive: best λ matches on {matches}/3, the other differences are within seed noise ({len(sw_seeds)} seeds)"
+            v = (f"inconclusive: best λ matches on {matches}/3, the other differences are within seed noise "
+                 f"({len(sw_seeds)} seeds)")
         cmd = cmd_ret
     add("λ sweep: best λ = 0.0 HalfCheetah, 1.0 Hopper and Walker2d (App. B.5 Table A3)",
         f"final score λ=0/0.5/1: {paper_txt}. (Table A3's Hopper λ=1.0 row repeats HalfCheetah's −3.37 yet is called best.)",
-        f"normalized score at the end, seeds {'/'.join(str(x) for x in sorted(sw_seeds))} (CBEAR in Appendix A.4's form, {PAPER_FORM}; λ=1.0 = its core cells): " + "; ".join(lam_rows), cmd, v)
+        f"normalized score at the end, seeds {'/'.join(str(x) for x in sorted(sw_seeds))} "
+        f"(CBEAR in Appendix A.4's form, {PAPER_FORM}; λ=1.0 = its core cells): " + "; ".join(lam_rows), cmd, v)
 
     # ---- peers ----------------------------------------------------------------------------------------------
     claim = "vs CQL / IQL / TD3+BC: CBEAR highest AUC@30m (§5.6, App. B.2 Table A2)"
@@ -437,7 +457,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         beats_all = True
         for p, v in peers.items():
             d, lo, hi = diff_ci(c, v)
-            part += f", {p.replace('d3rlpy-', '')} {pm(np.mean(v), np.std(v, ddof=1))} (CBEAR − it {common.fmt(d)} [{common.fmt(lo)}, {common.fmt(hi)}])"
+            part += (f", {p.replace('d3rlpy-', '')} {pm(np.mean(v), np.std(v, ddof=1))} "
+                     f"(CBEAR − it {common.fmt(d)} [{common.fmt(lo)}, {common.fmt(hi)}])")
             beats_all &= lo > 0
             losses += hi < 0
         wins += beats_all
@@ -508,7 +529,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         for o in others:
             ov = list(seeds_at(all_cells, ds, *groups(o), at).values())
             d, lo, hi = diff_ci(dv, ov)
-            parts.append(f"{ISSUE13_NAMES[o]} {pm(np.mean(ov), np.std(ov, ddof=1))} (n={len(ov)}), default − {ISSUE13_NAMES[o]} "
+            parts.append(f"{ISSUE13_NAMES[o]} {pm(np.mean(ov), np.std(ov, ddof=1))} (n={len(ov)}), "
+                         f"default − {ISSUE13_NAMES[o]} "
                          + ci_text(d, lo, hi))
             if np.mean(dv) < np.mean(ov):
                 below.append(ISSUE13_NAMES[o])
@@ -520,7 +542,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         if not mujoco:
             # "not worse": refuted only by a difference whose CI lies below 0, not by a lower mean within the noise
             verdict = (f"not met: the default is below {', '.join(significantly_below)} (CI excludes 0)"
-                       if significantly_below else "met" + (f" (mean below {', '.join(below)}, within the CI)" if below else ""))
+                       if significantly_below
+                       else "met" + (f" (mean below {', '.join(below)}, within the CI)" if below else ""))
             add(claim, paper, "; ".join(parts), cell_cmds(keys) + " && python benchmarks/returns.py --aggregate",
                 verdict + f" ({at:.0f} s)")
             continue
@@ -552,7 +575,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             parts.append(txt)
         run = launch_cmd("cbear", variant, list(sc_ds), sc_budget, SCREEN["seeds"])
         if n_done == len(sc_ds):
-            cmd, verdict = cell_cmds(keys) + " && python benchmarks/returns.py --aggregate", "measured (a screen: seeds per dataset as shown, not a significance test)"
+            cmd, verdict = (cell_cmds(keys) + " && python benchmarks/returns.py --aggregate",
+                            "measured (a screen: seeds per dataset as shown, not a significance test)")
         elif n_done:
             cmd, verdict = cell_cmds(keys) + f" ; pending: {run}", "partly pending"
         else:
@@ -579,13 +603,15 @@ def write(path: str, budget: float | None = None) -> None:
     lines = ["# Claims of the Classification-BEAR paper against our measurements", "",
              "Generated by `python benchmarks/claims.py` from `benchmarks/results/` (returns.csv, returns_summary.csv, "
              "speed.csv, data_layer.json, long_run.json); do not edit. Only the paper's numbers are typed in the script.", "",
-             f"Generated {common.utc_now()} at commit {commit}{' (dirty)' if dirty else ''}; {len(cells)} finished return cells.",
+             f"Generated {common.utc_now()} at commit {commit}{' (dirty)' if dirty else ''}; "
+             f"{len(cells)} finished return cells.",
              "Return cells train at equal *calibrated* compute time (see returns_summary.md), far below the paper's 1M steps: "
              "a verdict on returns says what holds at that budget, on these datasets (100K transitions, behaviour weaker than "
              "D4RL's medium), on a 2-core CPU.", "",
              "| claim | paper | ours (95% CI where given) | command | verdict |", "|---|---|---|---|---|"]
     for r in rows:
-        lines.append("| " + " | ".join(r[k].replace("|", "/") for k in ("claim", "paper", "ours", "command", "verdict")) + " |")
+        lines.append("| " + " | ".join(r[k].replace("|", "/") for k in ("claim", "paper", "ours", "command", "verdict"))
+                     + " |")
     lines.append("")
     lines += [f"- {n}" for n in notes]
     with open(path, "w", encoding="utf-8") as f:
@@ -598,7 +624,8 @@ def write(path: str, budget: float | None = None) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=os.path.join(RES, "CLAIMS.md"))
-    ap.add_argument("--budget", type=float, default=None, help="returns budget the verdicts use (default: the one with most cells)")
+    ap.add_argument("--budget", type=float, default=None,
+                    help="returns budget the verdicts use (default: the one with most cells)")
     args = ap.parse_args()
     write(args.out, args.budget)
     return 0

@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                 samples.append(
                     {"step": self.num_timesteps, "rss_mb": rss_bytes() / 2**20, "elapsed_s": round(time.time() - t0, 1)}
                 )
-                print(f"step {self.num_timesteps}: RSS {samples[-1]['rss_mb']:.1f} MB, {samples[-1]['elapsed_s']} s", flush=True)
+                print(f"step {self.num_timesteps}: RSS {samples[-1]['rss_mb']:.1f} MB, {samples[-1]['elapsed_s']} s",
+                      flush=True)
             return True
 
     rss_start = rss_bytes()

@@ -69,14 +69,17 @@ def returns_block() -> str:
         "",
         *_full_matrix_estimate(),
         "",
-        "| dataset | algorithm | seeds | budget s | gradient steps | final score mean ± std | IQM [95% CI] | final return mean ± std | AUC (time-avg. return) | classifier acc. |",
+        "| dataset | algorithm | seeds | budget s | gradient steps | final score mean ± std | IQM [95% CI] "
+        "| final return mean ± std | AUC (time-avg. return) | classifier acc. |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['dataset']} | {r['label']} | {r['n_seeds']} | {_num(r['budget_s'], 0)} | {_num(r['steps_mean'], 0)} | "
-            f"{_num(r['score_mean'])} ± {_num(r['score_std'])} | {_num(r['iqm'])} [{_num(r['iqm_ci_lo'])}, {_num(r['iqm_ci_hi'])}] | "
-            f"{_num(r['return_mean'])} ± {_num(r['return_std'])} | {_num(r.get('auc_return_mean'))} | {_num(r.get('clf_acc_train_final'), 3)} |"
+            f"{_num(r['score_mean'])} ± {_num(r['score_std'])} | "
+            f"{_num(r['iqm'])} [{_num(r['iqm_ci_lo'])}, {_num(r['iqm_ci_hi'])}] | "
+            f"{_num(r['return_mean'])} ± {_num(r['return_std'])} | {_num(r.get('auc_return_mean'))} | "
+            f"{_num(r.get('clf_acc_train_final'), 3)} |"
         )
     return "\n".join(lines)
 
@@ -97,8 +100,10 @@ CMD_AGGREGATE = "python benchmarks/returns.py --aggregate"
 
 def _cbear_label(variant: str, paper_form: str) -> str:
     if variant == "default":
-        return "**CBEAR default** (filtered_bc, knn pairs)"
+        return "**CBEAR default** (filtered_bc, knn pairs, actor weight decay 1.0)"
     name = variant.replace("lambda", "λ")
+    if variant == "actor_wd=0":
+        return f"CBEAR {name} (issue 13's first default, before the actor's weight decay)"
     if variant == paper_form:
         return f"CBEAR {name} (Appendix A.4's form, the pre-issue-13 default)"
     if variant == _bench_modules()[0].EQ7_EXACT:
@@ -154,7 +159,8 @@ def cbear_default_block() -> str:
             order = [("cbear", "default")] + [("cbear", v) for v in cbear] + [(a, "default") for a in CBEAR_DEFAULT_OTHERS]
             dflt = per_seed(ds, "cbear", "default", b, groups[(ds, "cbear", "default", b)])
             lines = [f"**{ds}, {b:.0f} s** (calibrated budget per cell)", "",
-                     "| algorithm | seeds | gradient steps | final score mean ± std | final return mean ± std | AUC (time-avg. return) "
+                     "| algorithm | seeds | gradient steps | final score mean ± std | final return mean ± std "
+                     "| AUC (time-avg. return) "
                      "| final OOD rate | final OOD distance | default − this: final score [95% bootstrap CI] |",
                      "|---|---|---|---|---|---|---|---|---|"]
             for algo, variant in order:
@@ -175,7 +181,8 @@ def cbear_default_block() -> str:
                 label = _cbear_label(variant, paper_form) if algo == "cbear" else (
                     returns.PEER_SPEED_LABEL.get(algo) or {"bear": "BEAR", "hybrid": "HybridBEAR"}.get(algo, algo))
                 lines.append(
-                    f"| {label} | {r['n_seeds']} | {_num(r['steps_mean'], 0)} | {_num(r['score_mean'])} ± {_num(r['score_std'])} | "
+                    f"| {label} | {r['n_seeds']} | {_num(r['steps_mean'], 0)} | "
+                    f"{_num(r['score_mean'])} ± {_num(r['score_std'])} | "
                     f"{_num(r['return_mean'])} ± {_num(r['return_std'])} | {_num(r.get('auc_return_mean'))} | "
                     f"{_num(r.get('ood_late'), 2)} | {_num(r.get('ood_distance_final'), 2)} | {diff} |")
             tables.append("\n".join(lines))
@@ -207,12 +214,14 @@ def speed_block() -> str:
         "shapes (17, 6), batch 256. × floor = measured time ÷ (FLOPs executed ÷ this core's sgemm rate at the step's own "
         "GEMM shapes).",
         "",
-        "| algorithm | implementation | ms / step (median) | GFLOP / step | × floor | BEAR(10 MMD samples) ÷ this | peak RSS − base (MB) |",
+        "| algorithm | implementation | ms / step (median) | GFLOP / step | × floor | BEAR(10 MMD samples) ÷ this "
+        "| peak RSS − base (MB) |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['algo']} | {r['impl']} | {_num(r['ms_median'])} | {_num(r['gflops_per_step'], 2)} | {_num(r['x_floor'], 2)} | "
+            f"| {r['algo']} | {r['impl']} | {_num(r['ms_median'])} | {_num(r['gflops_per_step'], 2)} | "
+            f"{_num(r['x_floor'], 2)} | "
             f"{_num(r.get('speedup_vs_bear10'), 2)} | {_num(r.get('rss_delta_mb'), 0)} |"
         )
     return "\n".join(lines)
@@ -242,7 +251,7 @@ def render(text: str) -> str:
         if not pattern.search(text):
             raise SystemExit(f"README.md has no generated block {name!r}")
         block = make()
-        text = pattern.sub(lambda m: m.group(1) + "\n" + block + "\n" + m.group(2), text)
+        text = pattern.sub(lambda m, block=block: m.group(1) + "\n" + block + "\n" + m.group(2), text)
     return text
 
 

@@ -237,7 +237,8 @@ def train_ms_per_step(model: Any, n: int) -> float:
     return 1000.0 * (time.perf_counter() - t0) / n
 
 
-def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str, block_seconds: float = 0.3) -> dict[str, Any]:
+def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str,
+              block_seconds: float = 0.3) -> dict[str, Any]:
     """Median ms per gradient step of every (algo, dataset), measured in interleaved rounds (:func:`interleaved_blocks`)."""
     import numpy as np
     import torch as th
@@ -328,7 +329,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
         try:
             for w in workers.values():
                 w.wait_ready()
-            runners = {"cbear": lambda n: train_ms_per_step(model, n), **{p: w.steps for p, w in workers.items()}}
+            runners = {"cbear": lambda n, model=model: train_ms_per_step(model, n), **{p: w.steps for p, w in workers.items()}}
             for fn in runners.values():
                 fn(5)  # warm-up, untimed
             blocks, n_rounds = interleaved_blocks(runners, seconds_each, block_seconds)
@@ -410,7 +411,6 @@ def merge_peer_calibration(old: dict[str, Any], new: dict[str, Any], anchor_ms: 
 
 
 def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    import numpy as np
     import torch as th
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -504,9 +504,9 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """
     import numpy as np
 
+    from peers.make_venv import peer_python
     from sb3_cbear.common.callbacks import OODRateCallback, ood_distance, ood_rate
     from sb3_cbear.common.evaluation import normalized_score
-    from peers.make_venv import peer_python
 
     t_start = time.time()
     ds, algo, variant, seed = spec["dataset"], spec["algo"], spec["variant"], int(spec["seed"])
@@ -693,9 +693,11 @@ def launch(args: argparse.Namespace) -> None:
             deadline += dt.timedelta(days=1)
     est_cell = budget * args.slowdown + args.overhead_seconds
     end = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=len(todo) * est_cell / args.workers)
-    print(f"  estimate: {len(todo)} x ({budget:.0f} s x slowdown {args.slowdown} + {args.overhead_seconds:.0f} s set-up/eval) / "
+    print(f"  estimate: {len(todo)} x ({budget:.0f} s x slowdown {args.slowdown} + "
+          f"{args.overhead_seconds:.0f} s set-up/eval) / "
           f"{args.workers} workers = {len(todo) * est_cell / args.workers / 60:.0f} min, ending ~{end:%H:%M} UTC"
-          + (f"; deadline {deadline:%H:%M} UTC" + (" (EXCEEDED: lower --budget-seconds)" if end > deadline else "") if deadline else ""),
+          + (f"; deadline {deadline:%H:%M} UTC" + (" (EXCEEDED: lower --budget-seconds)" if end > deadline else "")
+             if deadline else ""),
           flush=True)
     command = " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]])
     run_id = f"{commit}-{int(time.time())}"
@@ -716,7 +718,8 @@ def launch(args: argparse.Namespace) -> None:
             key = f"{algo}/{ds}"
             spec = {
                 "dataset": ds, "algo": algo, "variant": variant, "seed": seed, "budget_s": budget,
-                "ms_per_step": ms[key], "steps": max(N_SEGMENTS, int(round(budget * 1000.0 / ms[key] / N_SEGMENTS)) * N_SEGMENTS),
+                "ms_per_step": ms[key],
+                "steps": max(N_SEGMENTS, int(round(budget * 1000.0 / ms[key] / N_SEGMENTS)) * N_SEGMENTS),
                 "n_eval_episodes": args.mujoco_episodes if ds in MUJOCO else args.classic_episodes,
                 "snapshot_commit": commit, "snapshot_dir": snap, "command": command, "run_id": run_id, "out_csv": args.out_csv,
             }
@@ -781,7 +784,8 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
     for key, rows in cells.items():
         groups.setdefault((key[0], key[1], key[2], key[4]), []).append(rows)
     summary = []
-    for (ds, algo, variant, b), runs in sorted(groups.items(), key=lambda kv: (DATASETS.index(kv[0][0]) if kv[0][0] in DATASETS else 99, kv[0])):
+    for (ds, algo, variant, b), runs in sorted(
+            groups.items(), key=lambda kv: (DATASETS.index(kv[0][0]) if kv[0][0] in DATASETS else 99, kv[0])):
         finals = [rs[-1] for rs in runs]
         ret = np.array([common.to_float(r["mean_return"]) for r in finals])
         score = np.array([common.to_float(r["normalized_score"]) for r in finals])
@@ -789,7 +793,7 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
                                               [common.to_float(x["mean_return"]) for x in rs], float(b)) for rs in runs])
         use = score if np.isfinite(score).any() else ret
         lo, hi = common.bootstrap_ci(list(use), n_resamples=2000, seed=0)
-        def col(name: str, which: str = "final") -> np.ndarray:
+        def col(name: str, which: str = "final", *, finals=finals, runs=runs) -> np.ndarray:
             if which == "final":
                 return np.array([common.to_float(r[name]) for r in finals])
             return np.array([common.to_float(x[name]) for rs in runs for x in rs])
@@ -801,7 +805,8 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
             return float(x.std(ddof=1)) if x.size > 1 else float("nan")
         ood_by_phase = {}
         for phase, idx in (("init", {0}), ("early", {1}), ("mid", {2, 3}), ("late", {5})):
-            ood_by_phase[phase] = nanmean(np.array([common.to_float(x["ood_rate"]) for rs in runs for x in rs if int(x["eval_index"]) in idx]))
+            ood_by_phase[phase] = nanmean(np.array([common.to_float(x["ood_rate"]) for rs in runs for x in rs
+                                                    if int(x["eval_index"]) in idx]))
         summary.append({
             "dataset": ds, "algo": algo, "variant": variant, "label": label(algo, variant), "budget_s": b,
             "n_seeds": len(runs), "seeds": " ".join(sorted(str(rs[0]["seed"]) for rs in runs)),
@@ -814,11 +819,15 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
             "auc_return_mean": nanmean(auc), "auc_return_std": nanstd(auc),
             "clf_acc_train_final": nanmean(col("clf_acc_train")), "clf_acc_probe_final": nanmean(col("clf_acc_probe")),
             "clf_acc_train_all_mean": nanmean(col("clf_acc_train", "all")),
-            "clf_acc_train_min": float(np.nanmin(col("clf_acc_train", "all"))) if np.isfinite(col("clf_acc_train", "all")).any() else float("nan"),
-            "clf_acc_train_max": float(np.nanmax(col("clf_acc_train", "all"))) if np.isfinite(col("clf_acc_train", "all")).any() else float("nan"),
+            "clf_acc_train_min": (float(np.nanmin(col("clf_acc_train", "all")))
+                                  if np.isfinite(col("clf_acc_train", "all")).any() else float("nan")),
+            "clf_acc_train_max": (float(np.nanmax(col("clf_acc_train", "all")))
+                                  if np.isfinite(col("clf_acc_train", "all")).any() else float("nan")),
             "transitivity_mean": nanmean(col("transitivity")),
-            "transitivity_min": float(np.nanmin(col("transitivity"))) if np.isfinite(col("transitivity")).any() else float("nan"),
-            "ood_init": ood_by_phase["init"], "ood_early": ood_by_phase["early"], "ood_mid": ood_by_phase["mid"], "ood_late": ood_by_phase["late"],
+            "transitivity_min": (float(np.nanmin(col("transitivity")))
+                                 if np.isfinite(col("transitivity")).any() else float("nan")),
+            "ood_init": ood_by_phase["init"], "ood_early": ood_by_phase["early"],
+            "ood_mid": ood_by_phase["mid"], "ood_late": ood_by_phase["late"],
             # final scaled nearest-action distance (empty in rows written before the column existed -> nan)
             "ood_distance_final": nanmean(np.array([common.to_float(r.get("ood_distance")) for r in finals])),
             "train_wall_s_mean": nanmean(col("train_wall_s")),
@@ -855,7 +864,8 @@ def cpu_hours_estimate(cal_path: str) -> list[str]:
         total += h
         per.append(f"{key}: {ms:.1f} ms/step")
     return [f"Full matrix at issue #4's budgets (50K steps MuJoCo, 20K classic control; 3 seeds x 5 datasets x 3 algorithms "
-            f"+ the lambda sweep {len(SWEEP['lambdas'])} lambdas x {len(SWEEP['datasets'])} datasets x {len(SWEEP['seeds'])} seeds) at the calibrated ms/step: **{total:.1f} CPU hours** of "
+            f"+ the lambda sweep {len(SWEEP['lambdas'])} lambdas x {len(SWEEP['datasets'])} datasets x "
+            f"{len(SWEEP['seeds'])} seeds) at the calibrated ms/step: **{total:.1f} CPU hours** of "
             f"training (one thread per cell, evaluation excluded); calibration {cal['date']} on {cal['machine']}, "
             f"load average then {', '.join(f'{x:.1f}' for x in cal.get('load_average', []))}.",
             "Calibrated ms/step: " + "; ".join(per) + "."]
@@ -876,17 +886,20 @@ def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str)
     commands = sorted({r[-1].get("command", "") for r in cells.values()} - {""})
     snaps = sorted({r[-1].get("snapshot_commit", "") for r in cells.values()} - {""})
     lines.append("")
-    lines.append("Command(s): " + "; ".join(f"`{c}`" for c in commands) + f". sb3_cbear snapshot commit(s): {', '.join(snaps)}. "
+    lines.append("Command(s): " + "; ".join(f"`{c}`" for c in commands)
+                 + f". sb3_cbear snapshot commit(s): {', '.join(snaps)}. "
                  "BEAR's warm-up (actor on MMD only) is 20% of its steps (40K in rlkit / d3rlpy, far above these budgets). "
                  "Evaluations: deterministic policy, 10 episodes (classic control) / 5 (MuJoCo).")
     lines.append("")
     lines += cpu_hours_estimate(CALIBRATION_JSON)
     lines.append("")
-    lines.append("| dataset | algorithm | budget (s) | seeds | steps | final return mean ± std | final score mean ± std | IQM score [95% CI] | AUC (return) | clf acc (train, final) | OOD early / mid / late | transitivity |")
+    lines.append("| dataset | algorithm | budget (s) | seeds | steps | final return mean ± std | final score mean ± std "
+                 "| IQM score [95% CI] | AUC (return) | clf acc (train, final) | OOD early / mid / late | transitivity |")
     lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for s in summary:
         lines.append(
-            f"| {s['dataset']} | {s['label']} | {s['budget_s']:.0f} | {s['n_seeds']} | {s['steps_mean']:.0f} | {f(s['return_mean'])} ± {f(s['return_std'])} | "
+            f"| {s['dataset']} | {s['label']} | {s['budget_s']:.0f} | {s['n_seeds']} | {s['steps_mean']:.0f} | "
+            f"{f(s['return_mean'])} ± {f(s['return_std'])} | "
             f"{f(s['score_mean'])} ± {f(s['score_std'])} | {f(s['iqm'])} [{f(s['iqm_ci_lo'])}, {f(s['iqm_ci_hi'])}] | "
             f"{f(s['auc_return_mean'])} | {f(s['clf_acc_train_final'], 3)} | "
             f"{f(s['ood_early'], 2)} / {f(s['ood_mid'], 2)} / {f(s['ood_late'], 2)} | {f(s['transitivity_mean'], 4)} |")
@@ -895,7 +908,8 @@ def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str)
     if peer_cells:
         lines.append(f"Peers (d3rlpy 2.8.1 CQL / IQL / TD3+BC, `benchmarks/peers/d3rlpy_returns.py` in the peer venv): "
                      f"{len(peer_cells)} cells; their calibrated ms/step is their median paired ratio to our CBEAR, "
-                     "timed side by side, times calibration.json's CBEAR ms/step (`benchmarks/results/calibration_peers.json`); "
+                     "timed side by side, times calibration.json's CBEAR ms/step "
+                     "(`benchmarks/results/calibration_peers.json`); "
                      "hyperparameters of d3rlpy's reproduction scripts with hidden [256, 256]; no classifier columns.")
     else:
         lines.append("Peers (d3rlpy CQL / IQL / TD3+BC): no rows yet (`python benchmarks/returns.py --launch --algos "
@@ -924,7 +938,7 @@ def plot_curves(cells: dict, out_dir: str) -> None:
     for ds, by_budget in by_ds.items():
         budgets = sorted(by_budget)
         fig, axes = plt.subplots(1, len(budgets), figsize=(4.2 * len(budgets) + 2.6, 4.2), squeeze=False)
-        for ax, b in zip(axes[0], budgets):
+        for ax, b in zip(axes[0], budgets, strict=True):
             for lab, runs in sorted(by_budget[b].items(), key=lambda kv: labels.index(kv[0])):
                 t = np.array([[common.to_float(x["calib_time_s"]) for x in rs] for rs in runs]).mean(0)
                 y = np.array([[common.to_float(x["mean_return"]) for x in rs] for rs in runs])

@@ -31,8 +31,8 @@ What is measured
 * **FLOPs / × floor**: ``benchmarks/flops.py``: ``profile_step`` (FlopCounterMode) around one ``train(1, batch)``;
   floor = FLOPs / sgemm rate measured with torch.mm/bmm at the step's own GEMM shapes, same thread count;
   × floor = measured ms / floor ms.
-* **Peak memory**: a fresh subprocess per algorithm: peak RSS (VmHWM, see ``_rss_mb``) after the imports and the dataset (base) and
-  after building the model and N train steps (peak); both are reported, and peak - base.
+* **Peak memory**: a fresh subprocess per algorithm: peak RSS (VmHWM, see ``_rss_mb``) after the imports and the dataset
+  (base) and after building the model and N train steps (peak); both are reported, and peak - base.
 * **Slope**: ``np.polyfit(log batch, log ms, 1)`` per algorithm over the batch sweep (HalfCheetah shapes).
 * **MMD samples** (``--mmd-sweep``, ``speed_mmd.csv``): BEAR's per-state cost in N, the number of MMD samples: the
   kernel is O(B·N²·A) elementwise work (which FlopCounterMode does not count: it counts GEMMs) and the VAE decoder and
@@ -183,7 +183,7 @@ def quantiles(values: list[float]) -> tuple[float, float, float]:
 
 def paired_ratio(numerator_blocks: list[float], denominator_blocks: list[float]) -> float | None:
     """Median over rounds of numerator/denominator measured in the same round."""
-    pairs = [a / b for a, b in zip(numerator_blocks, denominator_blocks) if b > 0]
+    pairs = [a / b for a, b in zip(numerator_blocks, denominator_blocks, strict=False) if b > 0]
     return statistics.median(pairs) if pairs else None
 
 
@@ -305,13 +305,14 @@ def peer_worker_main(spec: dict) -> int:
         elif cmd["op"] == "rss":
             send({"peak_rss_mb": _rss_mb()})
         elif cmd["op"] == "flops":
-            import flops as fl
             from collections import Counter
+
+            import flops as fl
 
             total, shapes, k = 0, Counter(), int(cmd.get("steps", 2))
             for _ in range(k):
                 batch = dataset.sample_transition_batch(bs)
-                prof = fl.profile_step(lambda: algo.update(batch))
+                prof = fl.profile_step(lambda batch=batch: algo.update(batch))
                 total += prof.flops
                 shapes.update(prof.shapes)
             rate = fl.sgemm_rate(shapes, threads=a.threads, repeats=int(cmd.get("repeats", 7)))
@@ -472,7 +473,7 @@ def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int,
         with ThreadPoolExecutor(max_workers=cfg.get("memory_parallel", 3)) as ex:
             mems = list(ex.map(lambda row: run_memory(row["algo"], obs_dim, act_dim, batch_size, cfg["memory_steps"],
                                                       cfg["threads"], size), ours))
-        for row, mem in zip(ours, mems):
+        for row, mem in zip(ours, mems, strict=True):
             if mem:
                 row.update(mem)
     for row in rows:
@@ -482,7 +483,7 @@ def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int,
         if row.get("flops_per_step") is not None:
             row["gflops_per_step"] = row["flops_per_step"] / 1e9
         if row["impl"] == "sb3-cbear":
-            for base, col in zip(BEAR_BASELINES, ("speedup_vs_bear10", "speedup_vs_bear4")):
+            for base, col in zip(BEAR_BASELINES, ("speedup_vs_bear10", "speedup_vs_bear4"), strict=True):
                 if base in blocks and row["algo"] != base:
                     row[col] = paired_ratio(blocks[base], blocks[row["algo"]])
             peer = MATCHED_PEER.get(row["algo"])
@@ -567,7 +568,7 @@ def tables(rows: list[dict], slopes: dict[str, float], meta: dict) -> list[tuple
         h = ["ours \\ ms ratio to", *(p["algo"] for p in peers), "speed-up vs BEAR(m=10)", "speed-up vs BEAR(m=4)"]
         blk = ours[0].get("_blocks_of_cell") or {}
 
-        def ratio(o, p):
+        def ratio(o, p, blk=blk):
             if o["algo"] in blk and p["algo"] in blk:
                 return paired_ratio(blk[o["algo"]], blk[p["algo"]])
             return o["ms_median"] / p["ms_median"]
@@ -646,9 +647,10 @@ def write_png(rows: list[dict], meta: dict, path: Path) -> bool:
                      if r["algo"] == algo and r["dataset"] == shown)
         if not pts:
             continue
-        b, m, lo, hi = zip(*pts)
+        b, m, lo, hi = zip(*pts, strict=True)
         peer = not algo.startswith(("BEAR", "CBEAR", "HybridBEAR"))
-        ax.errorbar(b, m, yerr=[[mm - l for mm, l in zip(m, lo)], [h - mm for mm, h in zip(m, hi)]],
+        ax.errorbar(b, m,
+                    yerr=[[mm - low for mm, low in zip(m, lo, strict=True)], [h - mm for mm, h in zip(m, hi, strict=True)]],
                     marker="s" if peer else "o", linestyle="--" if peer else "-", capsize=2, label=algo)
     ax.set_xscale("log", base=2)
     ax.set_yscale("log")
@@ -686,7 +688,7 @@ def run_mmd_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: int =
            "dataset_size": dataset_size}
     rows = measure_cell(dataset, obs_dim, act_dim, batch_size, labels, [], cfg, log=lambda x: print(x, flush=True))
     slope = loglog_slope(counts, [r["ms_median"] for r in rows])
-    for n, r in zip(counts, rows):
+    for n, r in zip(counts, rows, strict=False):
         r["n_mmd_samples"], r["loglog_slope_vs_n"] = n, slope
     print(f"log-log slope of BEAR's ms/step against N (MMD samples per state), N = {counts}: {slope:.2f}")
     path = a.out / "speed_mmd.csv"

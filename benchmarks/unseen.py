@@ -61,7 +61,8 @@ DEFAULT_SEEDS = (0, 1)
 DEFAULT_DATA_DIR = "/tmp/sb3cbear-unseen"
 SHARED_DATASETS = os.path.join(os.path.dirname(common.REPO_ROOT), "shared", "datasets")
 RESULTS_NAME = "unseen_cli"
-QUICK = dict(envs=["Pendulum-v1"], seeds=[0], sac_steps=300, transitions=2000, steps=50, eval_episodes=1, collect_eval_episodes=2)
+QUICK = dict(envs=["Pendulum-v1"], seeds=[0], sac_steps=300, transitions=2000, steps=50, eval_episodes=1,
+             collect_eval_episodes=2)
 
 
 class RunFailed(Exception):
@@ -156,7 +157,8 @@ def verdict(final: float, random_ret: float, behaviour: float) -> tuple[str, flo
     return ("learns" if final >= behaviour else "below behaviour"), ratio
 
 
-def run_record(env_id: str, seed: int, results: dict[str, Any], md: dict[str, Any], command: list[str], wall: float) -> dict[str, Any]:
+def run_record(env_id: str, seed: int, results: dict[str, Any], md: dict[str, Any], command: list[str],
+               wall: float) -> dict[str, Any]:
     hist = results.get("eval_history") or []
     best = max(hist, key=lambda h: _num(h.get("mean_reward"))) if hist else {}
     final, std = _num(results.get("final_mean_return")), _num(results.get("final_std_return"))
@@ -184,7 +186,8 @@ def run_record(env_id: str, seed: int, results: dict[str, Any], md: dict[str, An
         "eval_episodes": results.get("eval_episodes"),
         "hyperparams": results.get("hyperparams"),
         "hyperparams_file": results.get("hyperparams_file"),
-        "eval_history": [{"step": h.get("step"), "mean_reward": h.get("mean_reward"), "std_reward": h.get("std_reward")} for h in hist],
+        "eval_history": [{"step": h.get("step"), "mean_reward": h.get("mean_reward"), "std_reward": h.get("std_reward")}
+                         for h in hist],
         "train_time_s": results.get("train_time_s"),
         "subprocess_wall_s": wall,
         "command": shlex.join(command),
@@ -238,7 +241,8 @@ def benchmark(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
         except RunFailed as e:
             errors.append(str(e))
             print(f"error: {e}", file=sys.stderr, flush=True)
-            report["runs"] += [failed_record(env_id, s, "dataset not collected: " + str(e).splitlines()[0]) for s in args.seeds]
+            report["runs"] += [failed_record(env_id, s, "dataset not collected: " + str(e).splitlines()[0])
+                               for s in args.seeds]
             continue
         md: dict[str, Any] | None = None
         for seed in args.seeds:
@@ -251,7 +255,9 @@ def benchmark(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
                 wall = run_cli(cmd, env_id, f"train (seed {seed})", os.path.join(out, "train.log"))
                 results_path = os.path.join(out, "results.json")
                 if not os.path.isfile(results_path):
-                    raise RunFailed(f"train (seed {seed}) for env {env_id} wrote no {results_path}\n  command: {shlex.join(cmd)}")
+                    raise RunFailed(
+                        f"train (seed {seed}) for env {env_id} wrote no {results_path}\n  command: {shlex.join(cmd)}"
+                    )
                 with open(results_path, encoding="utf-8") as f:
                     results = json.load(f)
                 if md is None:
@@ -267,8 +273,10 @@ def benchmark(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
                 report["runs"].append(failed_record(env_id, seed, str(e)))
                 continue
             report["runs"].append(rec)
-            print(f"[{env_id}] seed {seed}: final {common.fmt(rec['final_mean_return'])} ± {common.fmt(rec['final_std_return'])}"
-                  f" vs behaviour {common.fmt(rec['dataset_episode_return_mean'])} (random {common.fmt(rec['random_return'])}),"
+            print(f"[{env_id}] seed {seed}: final {common.fmt(rec['final_mean_return'])} ± "
+                  f"{common.fmt(rec['final_std_return'])}"
+                  f" vs behaviour {common.fmt(rec['dataset_episode_return_mean'])} "
+                  f"(random {common.fmt(rec['random_return'])}),"
                   f" ratio {common.fmt(rec['ratio'], 2)}: {rec['verdict']} ({wall:.0f} s)", flush=True)
     ok = [r for r in report["runs"] if r["status"] == "ok"]
     report["summary"] = {
@@ -296,13 +304,15 @@ def markdown(report: dict[str, Any]) -> str:
     f = common.fmt
     s = report["summary"]
     lines = [
-        "# Default CBEAR through the CLI on unseen datasets" + (" (quick mode: tiny settings, not a result)" if report["quick"] else ""),
+        "# Default CBEAR through the CLI on unseen datasets"
+        + (" (quick mode: tiny settings, not a result)" if report["quick"] else ""),
         "",
         f"Criterion: {report['criterion']}.",
         "",
         f"**{s['learns']} of {s['runs']} runs learn** ({s['failed']} failed).",
         "",
-        "| env | seed | final return (mean ± std) | best eval (step) | behaviour: dataset mean | behaviour: eval return | random | ratio | verdict |",
+        "| env | seed | final return (mean ± std) | best eval (step) | behaviour: dataset mean | behaviour: eval return "
+        "| random | ratio | verdict |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["runs"]:
@@ -354,8 +364,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="collect --eval-episodes (default: collect's own, 10; quick 2)")
     p.add_argument("--steps", type=int, default=None, help="train --steps, gradient steps (default 5000; quick 50)")
     p.add_argument("--eval-episodes", type=int, default=None, help="train --eval-episodes (default 10; quick 1)")
-    p.add_argument("--data-dir", default=None, help=f"datasets and run folders (default {DEFAULT_DATA_DIR}; quick: OUT_DIR/data)")
-    p.add_argument("--out-dir", default=None, help="where unseen_cli.json/.md go (default benchmarks/results; quick: a new temp dir)")
+    p.add_argument("--data-dir", default=None,
+                   help=f"datasets and run folders (default {DEFAULT_DATA_DIR}; quick: OUT_DIR/data)")
+    p.add_argument("--out-dir", default=None,
+                   help="where unseen_cli.json/.md go (default benchmarks/results; quick: a new temp dir)")
     p.add_argument("--quick", action="store_true", help="tiny settings to check the script (Pendulum-v1, 1 seed)")
     args = p.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)

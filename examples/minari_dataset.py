@@ -71,15 +71,18 @@ def record_episode(env: gym.Env, rng: np.random.Generator, epsilon: float | None
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--steps", type=int, default=1500, help="CBEAR gradient steps")
     parser.add_argument("--episodes", type=int, default=20, help="episodes to record into the Minari dataset")
     parser.add_argument("--episode-length", type=int, default=200, help="steps per recorded episode (Pendulum's limit is 200)")
     parser.add_argument("--epsilon", type=float, default=0.3, help="probability of a uniform random action while recording")
     parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
-    parser.add_argument("--out", default=os.path.join("runs", "examples", "minari"), help="folder for MINARI_DATASETS_PATH and the model")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
+    parser.add_argument("--out", default=os.path.join("runs", "examples", "minari"),
+                        help="folder for MINARI_DATASETS_PATH and the model")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
     parser.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar")
     args = parser.parse_args(argv)
     for name in ("steps", "episodes", "episode_length", "eval_episodes"):

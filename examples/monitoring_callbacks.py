@@ -80,14 +80,19 @@ def fallback_dataset(n_episodes: int = 20, epsilon: float = 0.3, seed: int = 0) 
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--steps", type=int, default=1500, help="CBEAR gradient steps")
-    parser.add_argument("--eval-freq", type=int, default=None, help="gradient steps between measurements (default: steps // 10)")
+    parser.add_argument("--eval-freq", type=int, default=None,
+                        help="gradient steps between measurements (default: steps // 10)")
     parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per return evaluation")
-    parser.add_argument("--dataset", default=None, help="dataset path or Minari id (default: the embedded Pendulum-v1 dataset)")
+    parser.add_argument("--dataset", default=None,
+                        help="dataset path or Minari id (default: the embedded Pendulum-v1 dataset)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
-    parser.add_argument("--out", default=os.path.join("runs", "examples", "monitoring"), help="folder for monitoring.png / .json")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
+    parser.add_argument("--out", default=os.path.join("runs", "examples", "monitoring"),
+                        help="folder for monitoring.png / .json")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
     parser.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.eval_episodes < 1:
@@ -124,7 +129,7 @@ def plot(histories: dict[str, list[dict]], path: str, title: str) -> None:
         ("evaluation return", histories["eval"], "mean_reward", None),
     ]
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
-    for ax, (label, history, key, ylim) in zip(axes.flat, panels):
+    for ax, (label, history, key, ylim) in zip(axes.flat, panels, strict=True):
         steps = [h["step"] for h in history]
         values = [h[key] for h in history]
         ax.plot(steps, values, marker="o")
@@ -165,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
 
     histories = {name: cb.history for name, cb in callbacks.items()}
     print(f"{'step':>6} {'clf acc':>8} {'OOD':>6} {'transit':>8} {'return':>8} {'normalized':>10}")
-    for row in zip(*histories.values()):
+    for row in zip(*histories.values(), strict=False):
         acc, ood, trans, ev = row
         norm = ev["normalized_score"]
         print(f"{acc['step']:>6} {acc['value']:>8.3f} {ood['value']:>6.3f} {trans['value']:>8.3f} "

@@ -63,7 +63,9 @@ def record_episodes(
     env = gym.make(ENV_ID, max_episode_steps=episode_length)
     env.action_space.seed(seed)
     rng = np.random.default_rng(seed)
-    rows: dict[str, list] = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+    rows: dict[str, list] = {
+        k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+    }
     returns = []
     for episode in range(n_episodes):
         obs, _ = env.reset(seed=seed + episode)
@@ -88,15 +90,18 @@ def record_episodes(
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--steps", type=int, default=1500, help="CBEAR gradient steps")
     parser.add_argument("--episodes", type=int, default=20, help="episodes to record for the dataset")
     parser.add_argument("--episode-length", type=int, default=200, help="steps per recorded episode (Pendulum's limit is 200)")
     parser.add_argument("--epsilon", type=float, default=0.3, help="probability of a uniform random action while recording")
     parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
-    parser.add_argument("--out", default=os.path.join("runs", "examples", "own_dataset"), help="folder for the dataset files and the model")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
+    parser.add_argument("--out", default=os.path.join("runs", "examples", "own_dataset"),
+                        help="folder for the dataset files and the model")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
     parser.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar")
     args = parser.parse_args(argv)
     for name in ("steps", "episodes", "episode_length", "eval_episodes"):
@@ -143,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     dataset.save(npz_path)
     from_hdf5, from_npz = load_dataset(hdf5_path), load_dataset(npz_path)
     for name, loaded in (("hdf5", from_hdf5), ("npz", from_npz)):
-        same = all(np.array_equal(a, b) for a, b in zip(dataset.arrays().values(), loaded.arrays().values()))
+        same = all(np.array_equal(a, b) for a, b in zip(dataset.arrays().values(), loaded.arrays().values(), strict=False))
         print(f"reloaded {name}: {loaded.source}: {len(loaded)} transitions, identical arrays: {same}")
 
     # 4. Train without an env: the spaces come from the dataset.

@@ -42,17 +42,20 @@ ENV_ID = "Pendulum-v1"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--algos", default="cbear,bear,hybrid", help="comma-separated, from: cbear, bear, hybrid")
     parser.add_argument(
         "--steps", type=int, default=None,
         help="gradient steps per algorithm (default: " + ", ".join(f"{k} {v}" for k, v in DEFAULT_STEPS.items()) + ")",
     )
-    parser.add_argument("--dataset", default=None, help="dataset path or Minari id (default: the embedded Pendulum-v1 dataset)")
+    parser.add_argument("--dataset", default=None,
+                        help="dataset path or Minari id (default: the embedded Pendulum-v1 dataset)")
     parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per algorithm")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--out", default=os.path.join("runs", "examples", "quickstart"), help="folder for the model zips")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (1 is fastest for these small nets on a shared machine)")
     parser.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar")
     args = parser.parse_args(argv)
     args.algos = [a.strip() for a in args.algos.split(",") if a.strip()]

@@ -29,12 +29,17 @@ _EXPORTS: dict[str, str] = {
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 if TYPE_CHECKING:  # static analysers and IDEs see the real names
-    from sb3_cbear.bear import BEAR
-    from sb3_cbear.cbear import CBEAR
-    from sb3_cbear.common.evaluation import evaluate_policy, normalized_score
-    from sb3_cbear.common.offline_algorithm import DivergenceError, OfflineAlgorithm
-    from sb3_cbear.data import DatasetError, OfflineDataset, load_dataset
-    from sb3_cbear.hybrid import HybridBEAR
+    # (``X as X``: an explicit re-export, as ``__all__`` is computed and linters cannot read it)
+    from sb3_cbear.bear import BEAR as BEAR
+    from sb3_cbear.cbear import CBEAR as CBEAR
+    from sb3_cbear.common.evaluation import evaluate_policy as evaluate_policy
+    from sb3_cbear.common.evaluation import normalized_score as normalized_score
+    from sb3_cbear.common.offline_algorithm import DivergenceError as DivergenceError
+    from sb3_cbear.common.offline_algorithm import OfflineAlgorithm as OfflineAlgorithm
+    from sb3_cbear.data import DatasetError as DatasetError
+    from sb3_cbear.data import OfflineDataset as OfflineDataset
+    from sb3_cbear.data import load_dataset as load_dataset
+    from sb3_cbear.hybrid import HybridBEAR as HybridBEAR
 
 
 def __getattr__(name: str) -> Any:

@@ -431,7 +431,8 @@ def _make_eval_callback(
             if score is not None:
                 self.logger.record("eval/normalized_score", score)
             history.append(
-                {"step": int(self.model.num_timesteps), "mean_reward": float(mean), "std_reward": float(std), "normalized_score": score}
+                {"step": int(self.model.num_timesteps), "mean_reward": float(mean), "std_reward": float(std),
+                 "normalized_score": score}
             )
             if not (log_interval and self.model.num_timesteps % log_interval == 0):
                 # a full log row now (gradient steps, train means, eval and monitor values); on log_interval
@@ -483,7 +484,7 @@ def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict
         ("train/classifier_accuracy", "classifier accuracy"),
         ("monitor/ood_rate", "OOD rate"),
     ]
-    for ax, (key, label) in zip(axes, panels):
+    for ax, (key, label) in zip(axes, panels, strict=True):
         ax.set_title(label)
         ax.set_xlabel("gradient steps")
         data = series(key)
@@ -813,7 +814,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=AUTO,
         help="YAML file with keys cbear/bear/hybrid; auto = the packaged sb3_cbear/hyperparams/<env>.yml",
     )
-    p.add_argument("--eval-freq", type=_eval_freq, default=AUTO, help="evaluate every K gradient steps (0: only at the end); auto = steps // 10")
+    p.add_argument("--eval-freq", type=_eval_freq, default=AUTO,
+                   help="evaluate every K gradient steps (0: only at the end); auto = steps // 10")
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="episodes per evaluation")
     p.add_argument("--log-interval", type=_positive_int, default=1000, help="dump the logs every K gradient steps")
     p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto, cpu, cuda or cuda:N")
@@ -825,7 +827,8 @@ def build_parser() -> argparse.ArgumentParser:
         "oversubscribes shared cores (measured: 24 vs 1.6 gradient steps/s with 2 threads on a busy 2-core machine)",
     )
     p.add_argument("--verbose", type=_nonneg_int, default=1, help="0: quiet, 1: log tables on stdout")
-    p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bar (shown by default)")
+    p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false",
+                   help="hide the progress bar (shown by default)")
     p.set_defaults(func=cmd_train)
 
     p = add_command(
@@ -839,10 +842,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default="sac", help="sac (train SB3 SAC), random, or PATH.zip of a saved SB3 SAC model")
     p.add_argument("--steps", type=_positive_int, default=100_000, help="transitions to record")
     p.add_argument("--epsilon", type=_probability, default=0.1, help="probability of a uniform random action at each step")
-    p.add_argument("--out", default=AUTO, help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or sb3cbear/<env>-<quality>-v0")
+    p.add_argument("--out", default=AUTO,
+                   help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or sb3cbear/<env>-<quality>-v0")
     p.add_argument("--format", choices=("d4rl", "minari"), default="d4rl", help="output format")
-    p.add_argument("--sac-steps", type=_positive_int, default=20_000, help="env steps of SAC behaviour training (--policy sac)")
-    p.add_argument("--eval-interval", type=_nonneg_int, default=0, help="env steps between SAC checkpoints; 0 = sac_steps // 20")
+    p.add_argument("--sac-steps", type=_positive_int, default=20_000,
+                   help="env steps of SAC behaviour training (--policy sac)")
+    p.add_argument("--eval-interval", type=_nonneg_int, default=0,
+                   help="env steps between SAC checkpoints; 0 = sac_steps // 20")
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="evaluation episodes per SAC checkpoint")
     p.add_argument(
         "--medium-mix",
@@ -850,7 +856,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="if no checkpoint lies within 60-80%% of random->best, record an episode mix of the checkpoints around 70%%",
     )
     p.add_argument("--seed", type=_seed, default=0, help="random seed")
-    p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="hide the progress bars (shown by default)")
+    p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false",
+                   help="hide the progress bars (shown by default)")
     p.set_defaults(func=cmd_collect)
 
     p = add_command(

@@ -545,7 +545,8 @@ def collect(
                 )
             elif verbose:
                 print(
-                    f"Behaviour: no checkpoint within {MEDIUM_BAND[0]:.0%}-{MEDIUM_BAND[1]:.0%} of random->best; episode mix of "
+                    f"Behaviour: no checkpoint within {MEDIUM_BAND[0]:.0%}-{MEDIUM_BAND[1]:.0%} of random->best; "
+                    "episode mix of "
                     f"step {run.behaviour_step} (eval {run.behaviour_eval_return:.1f}, p={run.mix_probability:.2f}) and step "
                     f"{run.low_step} (eval {run.low_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
                 )

@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from tests.bench_modules import BENCH, load_benchmark as _load
-
+from tests.bench_modules import BENCH
+from tests.bench_modules import load_benchmark as _load
 
 returns = _load("returns")
 common = _load("common")
@@ -129,7 +129,8 @@ def test_summary_variant_relabels_a_stale_summary():
     assert claims.summary_variant({"algo": "cbear", "variant": "default", "snapshot_commits": old}) == claims.PAPER_FORM
     assert (claims.summary_variant({"algo": "cbear", "variant": "lambda=0.0", "snapshot_commits": old})
             == f"{claims.PAPER_FORM},lambda=0.0")
-    assert claims.summary_variant({"algo": "cbear", "variant": claims.PAPER_FORM, "snapshot_commits": old}) == claims.PAPER_FORM
+    assert (claims.summary_variant({"algo": "cbear", "variant": claims.PAPER_FORM, "snapshot_commits": old})
+            == claims.PAPER_FORM)
     assert claims.summary_variant({"algo": "cbear", "variant": "default", "snapshot_commits": "abc1234"}) == "default"
     assert claims.summary_variant({"algo": "bear", "variant": "default", "snapshot_commits": old}) == "default"
 
@@ -140,7 +141,7 @@ def test_issue13_default_against_bc(tmp_path, monkeypatch, default_returns, verd
     claims = _load("claims")
     tables = _load("readme_tables")
     csv_path = str(tmp_path / "returns.csv")
-    for seed, r in zip((42, 123), default_returns):
+    for seed, r in zip((42, 123), default_returns, strict=True):
         returns.append_rows(csv_path, _rows("halfcheetah", "cbear", seed, r))
     for seed, r in ((42, 300.0), (123, 340.0)):  # final scores 30 and 34 (normalized_score = return / 10)
         returns.append_rows(csv_path, _rows("halfcheetah", "d3rlpy-bc", seed, r))

@@ -11,7 +11,6 @@ import pytest
 
 from tests.bench_modules import load_benchmark as _load
 
-
 unseen = _load("unseen")
 
 RUN_FIELDS = (

@@ -182,7 +182,7 @@ def test_ood_callback_neighbourhood_and_rates_on_stub():
     # The neighbourhood is exactly the 4 nearest z-scored states, the probe row itself included.
     obs = model.replay_buffer.obs.numpy().astype(np.float64)
     z = (obs - obs.mean(0)) / obs.std(0)
-    for p, nbrs in zip(cb.probe_indices, cb.neighbour_indices):
+    for p, nbrs in zip(cb.probe_indices, cb.neighbour_indices, strict=True):
         assert p in nbrs
         d = np.linalg.norm(z - z[p], axis=1)
         assert set(nbrs) == set(np.argsort(d)[:4])
@@ -409,7 +409,8 @@ def test_callbacks_log_during_learn(algo_name, pendulum_dataset):
     ]
     model.learn(200, callback=callbacks)
     model.logger.dump(model.num_timesteps)
-    for cb, key, n in zip(callbacks, ["monitor/classifier_accuracy", "monitor/ood_rate", "monitor/transitivity"], [4, 4, 2]):
+    keys = ["monitor/classifier_accuracy", "monitor/ood_rate", "monitor/transitivity"]
+    for cb, key, n in zip(callbacks, keys, [4, 4, 2], strict=True):
         assert [h["step"] for h in cb.history] == [cb.eval_freq * (i + 1) for i in range(n)], key
         assert all(0.0 <= h["value"] <= 1.0 for h in cb.history), key
         assert _logged(writer, key), f"{key} never reached the logger"
@@ -435,7 +436,7 @@ def test_offline_eval_callback_logs_normalized_score(pendulum_dataset):
     assert [h["step"] for h in cb.history] == [50, 100]
     rows = [row for row in writer.rows if "eval/mean_reward" in row]
     assert len(rows) == 2
-    for row, h in zip(rows, cb.history):
+    for row, h in zip(rows, cb.history, strict=True):
         # In the same row as the mean reward, and computed from the dataset's reference returns.
         assert row["eval/normalized_score"] == pytest.approx(100 * (row["eval/mean_reward"] + 1500.0) / 1350.0)
         assert h["normalized_score"] == pytest.approx(row["eval/normalized_score"])
@@ -453,7 +454,7 @@ def test_monitoring_does_not_change_training(pendulum_dataset):
             TransitivityCallback(n_triplets=32, eval_freq=20),
         ],
     )
-    for (name, p), q in zip(plain.policy.state_dict().items(), monitored.policy.state_dict().values()):
+    for (name, p), q in zip(plain.policy.state_dict().items(), monitored.policy.state_dict().values(), strict=True):
         assert th.equal(p, q), name
 
 

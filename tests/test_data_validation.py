@@ -199,7 +199,8 @@ def test_actions_outside_bounds_error_and_clip(tmp_path: Path) -> None:
     pendulum = gym.make("Pendulum-v1")
     ds = load_dataset(path)
     with pytest.raises(
-        ActionBoundsError, match=r"oob\.hdf5: key 'actions': 2 values .* first at index 6, column 0: 2\.5 not in \[-2\.0, 2\.0\]"
+        ActionBoundsError,
+        match=r"oob\.hdf5: key 'actions': 2 values .* first at index 6, column 0: 2\.5 not in \[-2\.0, 2\.0\]",
     ):
         ds.check_spaces(pendulum.observation_space, pendulum.action_space)
     with pytest.warns(DatasetWarning, match="clipping 2 values"):
@@ -240,7 +241,9 @@ def test_hdf5_external_storage_refused(tmp_path: Path) -> None:
     with h5py.File(tmp_path / "external.hdf5", "w") as f:
         for key in ("observations", "actions", "terminals", "timeouts", "next_observations"):
             f[key] = arrays[key]
-        f.create_dataset("rewards", shape=arrays["rewards"].shape, dtype=np.float32, external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+        f.create_dataset(
+            "rewards", shape=arrays["rewards"].shape, dtype=np.float32, external=[(str(raw), 0, h5py.h5f.UNLIMITED)]
+        )
     with pytest.raises(UnsafeFileError, match=r"external\.hdf5: key 'rewards' uses external storage"):
         load_dataset(tmp_path / "external.hdf5")
 

@@ -35,7 +35,9 @@ def run_example(name: str, *args: str, tmp_path: Path) -> subprocess.CompletedPr
         text=True,
         timeout=TIMEOUT_S,
     )
-    assert proc.returncode == 0, f"{name} exited {proc.returncode}\nstdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 0, (
+        f"{name} exited {proc.returncode}\nstdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-3000:]}"
+    )
     return proc
 
 
@@ -87,7 +89,9 @@ def test_quickstart_missing_dataset_exits_2(tmp_path):
         f"sys.argv = ['quickstart.py', '--steps', '1', '--out', {str(tmp_path / 'out')!r}]\n"
         f"runpy.run_path({str(EXAMPLES / 'quickstart.py')!r}, run_name='__main__')\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=TIMEOUT_S)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=TIMEOUT_S
+    )
     assert proc.returncode == 2, proc.stderr
     assert "python -m sb3_cbear collect" in proc.stderr
     assert "Traceback" not in proc.stderr

@@ -192,7 +192,7 @@ def test_save_killed_half_way_keeps_the_previous_file(tmp_path: Path) -> None:
     for path in paths.values():
         path.parent.mkdir()
     with concurrent.futures.ThreadPoolExecutor(max_workers=3) as pool:
-        firsts = dict(zip(hows, pool.map(lambda how: _save_and_kill(paths[how], how), hows)))
+        firsts = dict(zip(hows, pool.map(lambda how: _save_and_kill(paths[how], how), hows), strict=True))
     for how in ("mid_archive", "fsync"):
         model = CBEAR.load(paths[how])  # the previous checkpoint, intact
         assert _param_sum(model) == pytest.approx(firsts[how], rel=0, abs=1e-4)

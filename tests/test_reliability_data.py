@@ -36,11 +36,9 @@ import torch as th
 
 from sb3_cbear import CBEAR, OfflineDataset
 from sb3_cbear.data import ActionBoundsError, DatasetWarning, NonFiniteError, load_dataset
-from tests.data_fixtures import make_episodes, pendulum_arrays, write_raw_npz
 from tests.algo_fixtures import ALGOS
+from tests.data_fixtures import make_episodes, pendulum_arrays, write_raw_npz
 from tests.fuzz_helpers import tiny_model
-
-
 
 
 class _Recorder:

@@ -24,6 +24,7 @@ from tests.fuzz_helpers import ROOT, tiny_pendulum_dataset
 sys.path.insert(0, str(ROOT))
 from benchmarks import long_run  # noqa: E402
 
+
 def test_long_run_script_reports_rss(tmp_path: Path) -> None:
     previous = th.get_num_threads()
     tiny_pendulum_dataset().save(tmp_path / "tiny.hdf5")

@@ -31,7 +31,6 @@ from sb3_cbear.data import DatasetError, UnsafeFileError
 from tests.fuzz_helpers import tiny_model
 
 
-
 class Payload:
     """Unpickling this creates ``path`` (a stand-in for arbitrary code)."""
 

@@ -20,8 +20,6 @@ from tests.fuzz_helpers import assert_same_state, state_of, tiny_model, tiny_pen
 from tests.test_reliability_data import _Recorder
 
 
-
-
 # ---------------------------------------------------------------------------------------------- row 18
 def test_evaluate_and_load_with_an_env_of_other_spaces(tmp_path: Path) -> None:
     model = tiny_model(CBEAR, gym.make("Pendulum-v1"))

@@ -93,7 +93,7 @@ def test_every_optimizer_restored(trained):
         get = source or (lambda m, n=name: m.policy.optimizers()[n])
         mine, theirs = optimizer_tensors(get(model)), optimizer_tensors(get(loaded))
         assert len(mine) > 0, f"{name} has no state: was it ever stepped?"
-        assert len(mine) == len(theirs) and all(th.equal(a, b) for a, b in zip(mine, theirs)), name
+        assert len(mine) == len(theirs) and all(th.equal(a, b) for a, b in zip(mine, theirs, strict=True)), name
         assert get(loaded).param_groups[0]["lr"] == pytest.approx(get(model).param_groups[0]["lr"]), name
         # The restored optimizer drives the loaded model's own parameters.
         assert original[name]["param_groups"][0]["params"] == get(loaded).state_dict()["param_groups"][0]["params"]

@@ -37,7 +37,7 @@ def _actor_loss_gradient(algo, **kwargs) -> list[th.Tensor]:
 
 
 def _distance(a: list[th.Tensor], b: list[th.Tensor]) -> float:
-    return float(sum((x - y).pow(2).sum() for x, y in zip(a, b)).sqrt())
+    return float(sum((x - y).pow(2).sum() for x, y in zip(a, b, strict=True)).sqrt())
 
 
 def _norm(a: list[th.Tensor]) -> float:
@@ -85,7 +85,7 @@ def test_soft_labels_match_eq_5_and_6():
     q2 = th.tensor([0.0, 0.0, 1.0, 3.5])
     tau, alpha = 0.5, 0.1
     expected = []
-    for a, b in zip(q1.tolist(), q2.tolist()):
+    for a, b in zip(q1.tolist(), q2.tolist(), strict=True):
         p = 1.0 / (1.0 + math.exp(-(a - b) / tau))  # Eq. 5
         expected.append((1 - alpha) * p + 0.5 * alpha)  # Eq. 6
     np.testing.assert_allclose(soft_labels(q1, q2, tau, alpha).numpy(), expected, rtol=1e-6)
@@ -178,7 +178,7 @@ def test_mmd_identical_sets_and_separation(kernel):
     x = th.randn(16, 10, 2)
     np.testing.assert_allclose(mmd(x, x.clone(), kernel, 20.0).numpy(), math.sqrt(1e-6), rtol=1e-3)
     values = [mmd(x, x + shift, kernel, 20.0).mean().item() for shift in (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)]
-    assert all(b > a for a, b in zip(values, values[1:])), values
+    assert all(b > a for a, b in zip(values, values[1:], strict=False)), values
 
 
 @pytest.mark.parametrize("kernel", ["laplacian", "gaussian"])

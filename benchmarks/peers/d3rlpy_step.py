@@ -10,7 +10,8 @@ Runs with the PEER venv's python (d3rlpy pins gymnasium==1.0.0; see make_venv.py
 and prints ONE JSON line on stdout (d3rlpy's own logging goes to stderr)::
 
     {"algo", "ms_per_step_blocks", "median_ms", "median_sample_ms", "median_update_ms",
-     "peak_rss_mb", "base_rss_mb" (RSS before the networks are built), "torch_threads", "batch_size", "obs_dim", "act_dim", "settings",
+     "peak_rss_mb", "base_rss_mb" (RSS before the networks are built), "torch_threads", "batch_size", "obs_dim", "act_dim",
+     "settings",
      "flops_per_step", "floor_ms", "x_floor", "sgemm_gflops", "gemm_shapes"}  # last five with --flops
 
 What is timed: exactly what one iteration of d3rlpy's ``fit`` loop does, i.e.
@@ -244,13 +245,14 @@ def main(argv=None) -> int:
 
         if a.flops:
             sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-            import flops as fl
             from collections import Counter
+
+            import flops as fl
 
             total, shapes, unhandled = 0, Counter(), Counter()
             for _ in range(a.flops_steps):
                 batch = dataset.sample_transition_batch(bs)
-                prof = fl.profile_step(lambda: algo.update(batch))
+                prof = fl.profile_step(lambda batch=batch: algo.update(batch))
                 total += prof.flops
                 shapes.update(prof.shapes)
                 unhandled.update(prof.unhandled)

@@ -105,7 +105,7 @@ def main() -> int:
         if not rs:
             print(f"{algo:7s} (failed)")
             continue
-        med = lambda k: statistics.median(r[k] for r in rs)  # noqa: E731
+        med = lambda k, rs=rs: statistics.median(r[k] for r in rs)  # noqa: E731
         print(f"{algo:7s} {med('median_ms'):8.2f} {med('median_sample_ms'):7.2f} {med('median_update_ms'):7.2f} "
               f"{med('flops_per_step') / 1e9:6.2f} {med('floor_ms'):8.2f} {med('x_floor'):7.2f} "
               f"{med('sgemm_gflops'):10.1f} {max(r['peak_rss_mb'] for r in rs):7.0f}")

@@ -38,7 +38,6 @@ from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
 from sb3_cbear.common.validation import OFFLINE_CHECKS, Check, check_arguments, choice, integer, real
 from sb3_cbear.data import NeighborIndex
 
-
 # CBEAR's own arguments (the shared ones are checked by OfflineAlgorithm); see sb3_cbear.common.validation.
 CBEAR_CHECKS: dict[str, Check] = {
     "actor_objective": choice("filtered_bc", "eq7"),
@@ -153,7 +152,8 @@ class CBEAR(OfflineAlgorithm):
         check_arguments(type(self).__name__, OFFLINE_CHECKS, kwargs)  # policy_kwargs is read below, before the base does
         if actor_objective == "filtered_bc" and (q_weight != 0 or bc_weight != 0):
             raise ValueError(
-                f"{type(self).__name__}: q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of actor_objective='eq7'; "
+                f"{type(self).__name__}: q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of "
+                "actor_objective='eq7'; "
                 "actor_objective='filtered_bc' uses neither (pass actor_objective='eq7' to use them)"
             )
         self.actor_objective = actor_objective

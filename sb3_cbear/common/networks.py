@@ -71,7 +71,7 @@ class QEnsemble(nn.Module):
         hidden = [256, 256] if hidden is None else hidden
         self.n_critics = n_critics
         dims = [obs_dim + action_dim, *hidden, 1]
-        self.layers = nn.ModuleList(EnsembleLinear(n_critics, a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.layers = nn.ModuleList(EnsembleLinear(n_critics, a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """:return: Q-values of shape (n_critics, B)."""
@@ -93,7 +93,11 @@ class TanhGaussianActor(nn.Module):
     """
 
     def __init__(
-        self, obs_dim: int, action_dim: int, hidden: list[int] | None = None, log_std_bounds: tuple[float, float] = (-20.0, 2.0)
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: list[int] | None = None,
+        log_std_bounds: tuple[float, float] = (-20.0, 2.0),
     ) -> None:
         super().__init__()
         hidden = [256, 256] if hidden is None else hidden

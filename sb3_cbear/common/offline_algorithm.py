@@ -17,13 +17,13 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_cbear.common.policies import OfflinePolicy
@@ -231,7 +231,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True, trust_pickle: bool = False
     ) -> None:
         """Load an SB3 replay-buffer pickle as the dataset. Pickles can run code: refused unless ``trust_pickle=True``."""
-        self.load_dataset(OfflineDataset.from_replay_buffer_file(path, trust_pickle=trust_pickle, action_space=self.action_space))
+        self.load_dataset(
+            OfflineDataset.from_replay_buffer_file(path, trust_pickle=trust_pickle, action_space=self.action_space)
+        )
 
     def ensure_replay_buffer(self) -> OfflineReplayBuffer:
         """The replay buffer of the attached dataset (normalized observations, actions in [-1, 1]), built once."""
@@ -363,7 +365,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         owner = type(self).__name__
         total_timesteps = check_total_timesteps(owner, total_timesteps)
         check_arguments(f"{owner}.learn", LEARN_CHECKS, locals())
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         while self.num_timesteps < total_timesteps:
             self.train(gradient_steps=1, batch_size=self.batch_size)
@@ -474,7 +478,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         steps = self._first_nonfinite_step.cpu().numpy()
         if (steps >= 0).any():
             first = int(steps[steps >= 0].min())
-            names = [name for name, step in zip(self._stats_names, steps) if step == first]
+            names = [name for name, step in zip(self._stats_names, steps, strict=True) if step == first]
             raise DivergenceError(
                 f"{type(self).__name__}: {', '.join(names)} became NaN or infinite at gradient step {first}; "
                 f"training stopped. Check the dataset for extreme values, lower the learning rate or enable gradient "
@@ -491,7 +495,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if self._stats_sum is not None and self._stats_count > 0:
             means = (self._stats_sum / self._stats_count).cpu().numpy()
-            for name, value in zip(self._stats_names, means):
+            for name, value in zip(self._stats_names, means, strict=True):
                 self.logger.record(f"train/{name}", float(value))
             self._stats_sum.zero_()
             self._stats_count = 0

@@ -18,9 +18,8 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import get_device
 
-from sb3_cbear.fileio import atomic_write_bytes
 from sb3_cbear.common.networks import BehaviourVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
-
+from sb3_cbear.fileio import atomic_write_bytes
 
 SelfOfflinePolicy = TypeVar("SelfOfflinePolicy", bound="OfflinePolicy")
 
@@ -135,7 +134,8 @@ class OfflinePolicy(BasePolicy):
                 kwargs.update(weight_decay=weight_decay)
             else:
                 raise ValueError(
-                    f"actor_weight_decay={weight_decay} needs optimizer_class Adam or AdamW, got {self.optimizer_class.__name__}"
+                    f"actor_weight_decay={weight_decay} needs optimizer_class Adam or AdamW, "
+                    f"got {self.optimizer_class.__name__}"
                 )
         optimizer = self.optimizer_class(module.parameters(), lr=lr, **kwargs)
         for group in optimizer.param_groups:

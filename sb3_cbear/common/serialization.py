@@ -268,7 +268,7 @@ def _array_bytes(shape: Any, dtype: Any) -> int:
 def _ndarray_rule(args: tuple, kwargs: dict) -> int:
     # ndarray(shape, dtype=float, buffer=None, ...): a view when given a buffer, else a fresh array of that shape.
     names = ("shape", "dtype", "buffer")
-    given = {**dict(zip(names, args)), **kwargs}
+    given = {**dict(zip(names, args, strict=False)), **kwargs}
     if given.get("buffer") is not None:
         _plain_dtype(given.get("dtype", float))
         return 0
@@ -318,7 +318,7 @@ def _generator_ctor_rule(args: tuple, kwargs: dict) -> int:
     from numpy.random.bit_generator import BitGenerator
 
     names = ("bit_generator_name", "bit_generator_ctor")
-    given = {**dict(zip(names, args)), **kwargs}
+    given = {**dict(zip(names, args, strict=False)), **kwargs}
     name = given.get("bit_generator_name", "MT19937")
     ctor = given.get("bit_generator_ctor", getattr(numpy_random_pickle, "__bit_generator_ctor"))
     if not isinstance(name, (str, BitGenerator)) or ctor is not getattr(numpy_random_pickle, "__bit_generator_ctor"):
@@ -1133,7 +1133,7 @@ def keep_optimizer_settings(model: OfflineAlgorithm) -> Iterator[None]:
             for name, optimizer in _optimizers(model).items()}
     yield
     for name, optimizer in _optimizers(model).items():
-        for group, settings in zip(optimizer.param_groups, kept.get(name, ())):
+        for group, settings in zip(optimizer.param_groups, kept.get(name, ()), strict=False):
             group.update(settings)
             if "initial_lr" in group and "initial_lr" not in settings:
                 group["initial_lr"] = settings["lr"]
@@ -1146,7 +1146,7 @@ def _resolve_save_path(path: str | pathlib.Path) -> pathlib.Path:
     if target.suffix == "":
         target = pathlib.Path(f"{target}.zip")
     if target.is_dir():
-        warnings.warn(f"Path '{target}' is a folder. Will save instead to {target}_2")
+        warnings.warn(f"Path '{target}' is a folder. Will save instead to {target}_2", stacklevel=2)
         target = pathlib.Path(f"{target}_2")
     target.parent.mkdir(parents=True, exist_ok=True)
     return target

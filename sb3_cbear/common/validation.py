@@ -157,7 +157,9 @@ def check_spaces(owner: str, observation_space: spaces.Space, action_space: spac
                 "observations with gymnasium.wrappers.FlattenObservation)"
             )
         if int(math.prod(space.shape)) == 0:
-            raise ValueError(f"{owner}: {source} has an empty {what} space (shape {space.shape}); expected at least one dimension")
+            raise ValueError(
+                f"{owner}: {source} has an empty {what} space (shape {space.shape}); expected at least one dimension"
+            )
 
 
 # The arguments every offline algorithm takes (OfflineAlgorithm.__init__); subclasses add their own tables.

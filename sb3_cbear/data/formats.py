@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sb3_cbear.fileio import temporary_sibling
 from sb3_cbear.data.dataset import OPTIONAL_KEYS, REQUIRED_KEYS, OfflineDataset
 from sb3_cbear.data.errors import (
     ActionBoundsError,
@@ -41,6 +40,7 @@ from sb3_cbear.data.errors import (
     ShapeError,
     UnsafeFileError,
 )
+from sb3_cbear.fileio import temporary_sibling
 
 if TYPE_CHECKING:  # pragma: no cover
     from gymnasium import spaces
@@ -394,7 +394,9 @@ def read_npz(
     except Exception as exc:  # noqa: BLE001
         # A fuzzed archive fails in many ways: unsupported compression method (NotImplementedError), bad deflate
         # stream (zlib.error), a .npy header numpy's parser rejects (ValueError, SyntaxError, tokenize.TokenError) ...
-        raise CorruptFileError(f"{source}: cannot be read as npz ({type(exc).__name__}: {exc}); expected an .npz archive") from exc
+        raise CorruptFileError(
+            f"{source}: cannot be read as npz ({type(exc).__name__}: {exc}); expected an .npz archive"
+        ) from exc
     return OfflineDataset.from_arrays(
         arrays["observations"],
         arrays["actions"],
@@ -715,7 +717,9 @@ def load_dataset(spec: Any, **kwargs: Any) -> OfflineDataset:
         pass  # no such file: a Minari id, or the reader says "no such file"
     except OSError as exc:  # e.g. ENAMETOOLONG, EACCES: pathlib's is_dir() would raise it bare
         shown = str(spec) if len(str(spec)) <= 200 else f"{str(spec)[:200]}... ({len(str(spec))} characters)"
-        raise DatasetNotFoundError(f"{shown}: cannot be accessed ({exc.strerror}); expected a .hdf5/.npz file or a Minari id") from exc
+        raise DatasetNotFoundError(
+            f"{shown}: cannot be accessed ({exc.strerror}); expected a .hdf5/.npz file or a Minari id"
+        ) from exc
     if path.is_dir():
         raise DatasetError(f"{spec}: is a folder; expected a .hdf5/.npz file or a Minari id")
     if suffix in HDF5_SUFFIXES:

@@ -60,7 +60,9 @@ class HybridBEAR(CBEAR):
         self.mmd_sigma = mmd_sigma
         self.n_mmd_samples = n_mmd_samples
         if kwargs.setdefault("actor_objective", "eq7") != "eq7":
-            raise ValueError(f"HybridBEAR: the actor loss is §4.5's; actor_objective must be 'eq7', got {kwargs['actor_objective']!r}")
+            raise ValueError(
+                f"HybridBEAR: the actor loss is §4.5's; actor_objective must be 'eq7', got {kwargs['actor_objective']!r}"
+            )
         kwargs.setdefault("q_weight", 1.0)
         # The paper's pairs (§4.2.3, 16 kept neighbours): HybridBEAR is a baseline, kept as it was specified.
         kwargs.setdefault("pairing", "neighbor")
