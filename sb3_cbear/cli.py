@@ -305,14 +305,17 @@ def _env_mismatch(env_id: str, dataset: Any, spec: str, allow: bool) -> bool:
 _COMMAND_LINE_KEYS = {"policy": "fixed to MlpPolicy", "env": "--env", "dataset": "--dataset", "seed": "--seed"}
 
 
+PARAMS_FLAG = "-params"
+
+
 def _check_hyperparam_keys(algo: str, algo_cls: type, hyperparams: dict[str, Any], source: str | None) -> None:
-    """Refuse hyperparameter keys the algorithm's constructor does not take, naming the file, the key and the
-    nearest valid name. The values are checked by the constructor itself (see :func:`_build_model`).
+    """Refuse hyperparameter keys the algorithm's constructor does not take, naming the file (or ``-params``),
+    the key and the nearest valid name. The values are checked by the constructor itself (see :func:`_build_model`).
 
     :param algo: the file's section (``cbear``, ``bear``, ``hybrid``)
     :param algo_cls: the algorithm class
     :param hyperparams: the section's mapping
-    :param source: the YAML file the mapping came from
+    :param source: the YAML file the mapping came from, or :data:`PARAMS_FLAG` for the command line's overrides
     """
     import difflib
     import inspect
@@ -325,18 +328,51 @@ def _check_hyperparam_keys(algo: str, algo_cls: type, hyperparams: dict[str, Any
             params = inspect.signature(klass.__init__).parameters.values()
             known |= {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
     known = {k for k in known if not k.startswith("_") and k not in _COMMAND_LINE_KEYS and k != "self"}
+    where = f"{source}: key {algo}." if source != PARAMS_FLAG else f"{PARAMS_FLAG}: key "
     for key in hyperparams:
         if key in _COMMAND_LINE_KEYS:
-            raise CLIError(f"{source}: key {algo}.{key} is set on the command line ({_COMMAND_LINE_KEYS[key]}), "
-                           "not in a hyperparameter file")
+            place = "a hyperparameter file" if source != PARAMS_FLAG else PARAMS_FLAG
+            raise CLIError(f"{where}{key} is set on the command line ({_COMMAND_LINE_KEYS[key]}), not in {place}")
         if key not in known:
             near = difflib.get_close_matches(str(key), sorted(known), n=1)
             hint = f"; did you mean {near[0]}?" if near else ""
-            raise CLIError(f"{source}: key {algo}.{key} is not an argument of {algo_cls.__name__}{hint}")
+            raise CLIError(f"{where}{key} is not an argument of {algo_cls.__name__}{hint}")
+
+
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+
+
+def _parse_params(items: Sequence[str] | None) -> dict[str, Any]:
+    """``-params key:value ...`` (rl-zoo's spelling) as a mapping; each value is read with YAML's types
+    (``3`` an int, ``true`` a bool, ``[64, 64]`` a list, ``{net_arch: [64]}`` a mapping, ``null`` None), and
+    ``1e-3``, which YAML 1.1 reads as a string, as a float.
+
+    :param items: the ``key:value`` strings
+    :raises CLIError: an item without a colon or key, a value YAML cannot read, a key given twice
+    """
+    import yaml
+
+    params: dict[str, Any] = {}
+    for item in items or ():
+        key, colon, text = item.partition(":")
+        key = key.strip()
+        if not colon or not key:
+            raise CLIError(f"{PARAMS_FLAG}: expected key:value, got {item!r}")
+        if key in params:
+            raise CLIError(f"{PARAMS_FLAG}: key {key} is given twice")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise CLIError(f"{PARAMS_FLAG}: key {key}: cannot read {text!r} as a YAML value "
+                           f"({_first_line(e)})") from None
+        if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
+            value = float(value)
+        params[key] = value
+    return params
 
 
 def _build_model(algo: str, algo_cls: type, env: Any, dataset: Any, seed: int, kwargs: dict[str, Any],
-                 hyperparams: dict[str, Any], source: str | None) -> Any:
+                 hyperparams: dict[str, Any], source: str | None, overrides: dict[str, Any] | None = None) -> Any:
     """Construct the model; a refused argument becomes a user error naming where it came from.
 
     The constructors check every argument first thing and raise ValueError / TypeError naming it
@@ -352,6 +388,7 @@ def _build_model(algo: str, algo_cls: type, env: Any, dataset: Any, seed: int, k
     :param kwargs: the constructor's keyword arguments (hyperparameters plus command-line settings)
     :param hyperparams: the part of ``kwargs`` read from ``source``
     :param source: the hyperparameter file
+    :param overrides: the part of ``kwargs`` given with ``-params`` (named first: they replace the file's values)
     """
     from sb3_cbear.data import DatasetError
 
@@ -365,6 +402,9 @@ def _build_model(algo: str, algo_cls: type, env: Any, dataset: Any, seed: int, k
         def names(key: str) -> bool:
             return re.search(rf"\b{re.escape(key)}\b", message) is not None
 
+        key = next((k for k in overrides or {} if names(k)), None)
+        if key is not None:
+            raise CLIError(f"{PARAMS_FLAG}: key {key}: {message}") from e
         key = next((k for k in hyperparams if names(k)), None)
         if key is not None:
             raise CLIError(f"{source}: key {algo}.{key}: {message}") from e
@@ -539,6 +579,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CLIError(_first_line(e)) from e
     hp_source = hp_file or hyperparams_path(env_id)
     _check_hyperparam_keys(args.algo, algo_cls, hyperparams, hp_source)
+    overrides = _parse_params(args.params)
+    _check_hyperparam_keys(args.algo, algo_cls, overrides, PARAMS_FLAG)
+    file_hyperparams = hyperparams
+    hyperparams = {**hyperparams, **overrides}
     out_dir = args.out if args.out != AUTO else os.path.join("runs", f"{args.algo}-{env_id}-{args.seed}")
     eval_freq = args.eval_freq if args.eval_freq != AUTO else max(1, args.steps // 10)
 
@@ -548,15 +592,25 @@ def cmd_train(args: argparse.Namespace) -> int:
     kwargs.setdefault("verbose", args.verbose)
     if args.device != AUTO:
         kwargs["device"] = args.device
-    model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, hyperparams, hp_source)
+    if args.tensorboard_log is not None:
+        kwargs["tensorboard_log"] = args.tensorboard_log
+    model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, file_hyperparams, hp_source, overrides)
 
     # everything the user gave has been checked: only now is the run folder made
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common import logger as sb3_logger
 
     created = _make_run_dir(out_dir)
+    tb_dir = out_dir
     try:
         formats = ["stdout", "csv", "tensorboard"] if args.verbose > 0 else ["csv", "tensorboard"]
-        model.set_logger(configure(out_dir, formats))
+        if model.tensorboard_log:  # --tensorboard-log (or the file's tensorboard_log): one sub-folder per run
+            tb_dir = os.path.join(model.tensorboard_log, os.path.basename(os.path.normpath(out_dir)))
+            os.makedirs(tb_dir, exist_ok=True)
+            new_logger = sb3_logger.configure(out_dir, [f for f in formats if f != "tensorboard"])
+            new_logger.output_formats.append(sb3_logger.make_output_format("tensorboard", tb_dir))
+        else:
+            new_logger = sb3_logger.configure(out_dir, formats)
+        model.set_logger(new_logger)
     except BaseException:
         if created is not None:  # a failed set-up leaves nothing behind (a failed training run keeps its logs)
             shutil.rmtree(created, ignore_errors=True)
@@ -576,7 +630,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"(dataset: {dataset_label}, seed {args.seed}, evaluation every {eval_freq} steps)"
     )
     if hyperparams:
-        print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items()))
+        print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items())
+              + (f" ({PARAMS_FLAG}: {', '.join(overrides)})" if overrides else ""))
     t0 = time.time()
     model.learn(
         total_timesteps=args.steps, callback=callbacks, log_interval=args.log_interval, progress_bar=args.progress_bar
@@ -618,6 +673,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         "eval_history": history,
         "hyperparams": hyperparams,
         "hyperparams_file": hp_file or hyperparams_path(env_id),
+        "hyperparams_overrides": overrides,
+        "tensorboard_log": tb_dir,
         "train_time_s": train_time,
         "wall_time_s": wall,
         "git_commit": _git_commit(),
@@ -643,7 +700,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         ],
     )
     print(f"model:   {model_path}")
-    print(f"logs:    {csv_path} (TensorBoard: tensorboard --logdir {out_dir})")
+    print(f"logs:    {csv_path} (TensorBoard: tensorboard --logdir {tb_dir})")
     print(f"plot:    {png_path}")
     print(f"results: {results_path}")
     return 0
@@ -789,7 +846,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     def add_command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
-        return sub.add_parser(name, formatter_class=_Formatter, **kwargs)
+        # allow_abbrev=False: a misspelt option (--n-timestep) is an error with a suggestion, never a silent
+        # prefix match that a later option could make ambiguous
+        return sub.add_parser(name, formatter_class=_Formatter, allow_abbrev=False, **kwargs)
 
     p = add_command(
         "train",
@@ -806,7 +865,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=EMBEDDED,
         help="D4RL-layout HDF5 / npz file or a Minari dataset id; embedded = the packaged Pendulum-v1 medium dataset",
     )
-    p.add_argument("--steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS, help="gradient steps")
+    p.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS,
+                   help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed")
     p.add_argument("--out", default=AUTO, help="output directory; auto = runs/<algo>-<env>-<seed>")
     p.add_argument(
@@ -814,6 +874,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=AUTO,
         help="YAML file with keys cbear/bear/hybrid; auto = the packaged sb3_cbear/hyperparams/<env>.yml",
     )
+    p.add_argument(
+        PARAMS_FLAG, "--params", dest="params", nargs="+", metavar="KEY:VALUE", default=None,
+        help="override hyperparameters of the file (rl-zoo's spelling), each value read as YAML: "
+        "-params batch_size:64 learning_rate:1e-4 'policy_kwargs:{net_arch: [64, 64]}'; keys are checked "
+        "against the algorithm's constructor",
+    )
+    p.add_argument("--tensorboard-log", default=None, metavar="DIR",
+                   help="TensorBoard folder (a sub-folder per run, named as the run folder); None: the run folder itself")
     p.add_argument("--eval-freq", type=_eval_freq, default=AUTO,
                    help="evaluate every K gradient steps (0: only at the end); auto = steps // 10")
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="episodes per evaluation")
@@ -937,6 +1005,30 @@ def _report(args: argparse.Namespace, exc: BaseException) -> int:
     return 1
 
 
+def _unrecognized(parser: argparse.ArgumentParser, args: argparse.Namespace, extras: list[str]) -> None:
+    """Exit 2 on arguments no parser took, as the command's own error (``sb3-cbear train: error: ...``), with the
+    nearest option of that command for a misspelt one (``--n-timestep``: did you mean --n-timesteps?).
+
+    :param parser: the top-level parser
+    :param args: what was parsed (``command`` names the sub-parser)
+    :param extras: the arguments left over
+    """
+    import difflib
+
+    scope = parser
+    if getattr(args, "command", None):
+        action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        scope = action.choices[args.command]
+    options = [o for a in scope._actions for o in a.option_strings if o not in ("-h",)]
+    hints = []
+    for extra in extras:
+        if extra.startswith("-") and not _NUMBER.fullmatch(extra):
+            near = difflib.get_close_matches(extra.partition("=")[0], options, n=1, cutoff=0.6)
+            if near:
+                hints.append(f"{extra}: did you mean {near[0]}?")
+    scope.error(f"unrecognized arguments: {' '.join(extras)}" + (f" ({'; '.join(hints)})" if hints else ""))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``sb3-cbear`` and ``python -m sb3_cbear``.
 
@@ -944,7 +1036,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     :return: the exit code: 0, 2 for a user error, 1 for an internal error or a diverged run, 130 on Ctrl-C
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        _unrecognized(parser, args, extras)
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0

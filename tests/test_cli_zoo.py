@@ -1,0 +1,122 @@
+"""Issue 11, rl-zoo-level command line: ``-n`` / ``--n-timesteps``, ``-params key:value``, ``--tensorboard-log``,
+misspelt options with a suggestion; numbered run folders, ``--save-freq`` checkpoints, Ctrl-C / SIGTERM saving the
+model, the final evaluation logged with ``--eval-freq 0``."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from sb3_cbear import cli
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--eval-episodes", "1", "--no-progress-bar", "--verbose", "0", "--eval-freq", "0"]
+
+
+def _main(args, capsys) -> tuple[int, str, str]:
+    try:
+        code = cli.main([str(a) for a in args])
+    except SystemExit as exc:
+        code = exc.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _one_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def pendulum_file(tmp_path_factory) -> str:
+    from sb3_cbear.data import OfflineDataset
+    from tests.data_fixtures import pendulum_arrays
+
+    arrays = pendulum_arrays(n_episodes=2, steps=100)
+    path = str(tmp_path_factory.mktemp("zoo") / "pendulum.hdf5")
+    OfflineDataset.from_arrays(
+        arrays["observations"], arrays["actions"], arrays["rewards"], arrays["terminals"],
+        timeouts=arrays["timeouts"], next_observations=arrays["next_observations"],
+        metadata=dict(env_id="Pendulum-v1", random_return=-1200.0, expert_return=-150.0), source=path,
+    ).save(path)
+    return path
+
+
+SMALL = ["-params", "batch_size:16", "policy_kwargs:{net_arch: [16, 16], classifier_net_arch: [16, 16]}"]
+
+
+# ------------------------------------------------------------------------------ 1. rl-zoo arguments
+@pytest.mark.parametrize("flag", ["-n", "--n-timesteps", "--steps"])
+def test_n_timesteps_aliases(flag):
+    args = cli.build_parser().parse_args(["train", flag, "7"])
+    assert args.steps == 7
+
+
+def test_params_override_file_and_are_recorded(pendulum_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, stdout, err = _main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL,
+                               "learning_rate:1e-3", "n_critics:3"], capsys)
+    assert code == 0, err
+    results = json.loads((out / "results.json").read_text())
+    assert results["steps"] == 3
+    hp = results["hyperparams"]
+    assert hp["batch_size"] == 16 and hp["n_critics"] == 3
+    assert hp["learning_rate"] == pytest.approx(1e-3) and isinstance(hp["learning_rate"], float)
+    assert hp["policy_kwargs"]["net_arch"] == [16, 16]
+    assert set(results["hyperparams_overrides"]) == {"batch_size", "policy_kwargs", "learning_rate", "n_critics"}
+    from sb3_cbear import CBEAR
+
+    model = CBEAR.load(str(out / "model.zip"))
+    assert model.batch_size == 16 and model.policy.n_critics == 3
+
+
+def test_parse_params_yaml_types():
+    parsed = cli._parse_params(["a:3", "b:true", "c:[1, 2]", "d:null", "e:1e-4", "f:hello", "g:{x: 1}", "h:-2.5"])
+    assert parsed == {"a": 3, "b": True, "c": [1, 2], "d": None, "e": 1e-4, "f": "hello", "g": {"x": 1}, "h": -2.5}
+
+
+@pytest.mark.parametrize(
+    ("params", "expected"),
+    [
+        (["batch_sise:16"], ["batch_sise", "did you mean batch_size?"]),
+        (["seed:3"], ["seed", "--seed"]),
+        (["batch_size"], ["key:value"]),
+        (["x:[1,"], ["x", "YAML"]),
+        (["batch_size:abc"], ["-params", "batch_size"]),
+    ],
+)
+def test_bad_params_one_line_exit_2(params, expected, pendulum_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "2", "--out", out, *TINY, "-params", *params],
+                         capsys)
+    assert code == 2
+    line = _one_line(err)
+    for part in expected:
+        assert part in line, line
+    assert not out.exists()
+
+
+def test_misspelt_option_suggests_within_the_command(capsys):
+    code, _, err = _main(["train", "--n-timestep", "5"], capsys)
+    assert code == 2
+    line = _one_line(err)
+    assert line.startswith("sb3-cbear train: error:") and "did you mean --n-timesteps?" in line
+    code, _, err = _main(["evaluate", "model.zip", "--episode", "3"], capsys)
+    assert code == 2 and "sb3-cbear evaluate: error:" in _one_line(err) and "--episodes" in err
+
+
+def test_tensorboard_log_folder(pendulum_file, tmp_path, capsys):
+    out, tb = tmp_path / "run", tmp_path / "tb"
+    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL,
+                          "--tensorboard-log", tb], capsys)
+    assert code == 0, err
+    events = [f for f in os.listdir(tb / "run") if f.startswith("events.out.tfevents")]
+    assert events, os.listdir(tb)
+    assert not [f for f in os.listdir(out) if f.startswith("events.out")]
+    from sb3_cbear import CBEAR
+
+    assert CBEAR.load(str(out / "model.zip")).tensorboard_log == str(tb)
