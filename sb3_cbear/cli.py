@@ -461,7 +461,11 @@ def _make_eval_callback(
                 self.evaluate()
             return True
 
-        def evaluate(self) -> None:
+        def evaluate(self, final: bool = False) -> None:
+            """Evaluate, log and keep the result.
+
+            :param final: the evaluation after ``learn``: its log row is always written (``learn`` dumps no more)
+            """
             from sb3_cbear import evaluate_policy
 
             mean, std = evaluate_policy(self.model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
@@ -474,12 +478,54 @@ def _make_eval_callback(
                 {"step": int(self.model.num_timesteps), "mean_reward": float(mean), "std_reward": float(std),
                  "normalized_score": score}
             )
-            if not (log_interval and self.model.num_timesteps % log_interval == 0):
+            if final or not (log_interval and self.model.num_timesteps % log_interval == 0):
                 # a full log row now (gradient steps, train means, eval and monitor values); on log_interval
                 # steps the learn loop dumps right after this callback, so nothing is done here
                 self.model.dump_logs()
 
     return PeriodicEval()
+
+
+def _make_checkpoint_callback(save_freq: int, out_dir: str, verbose: int) -> Any:
+    """SB3's CheckpointCallback, saving ``checkpoint_<gradient steps>.zip`` in the run folder every ``save_freq``
+    gradient steps (offline, ``num_timesteps`` counts gradient steps and ``n_calls`` equals it)."""
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    class GradientStepCheckpoint(CheckpointCallback):
+        def _checkpoint_path(self, checkpoint_type: str = "", extension: str = "") -> str:
+            return os.path.join(self.save_path, f"{self.name_prefix}_{checkpoint_type}{self.num_timesteps}.{extension}")
+
+    return GradientStepCheckpoint(save_freq, out_dir, name_prefix="checkpoint", verbose=min(verbose, 1))
+
+
+def _numbered_run_dir(path: str) -> str:
+    """The run folder: ``path`` when it is new (or an empty folder), else the first free ``path_1``, ``path_2``, ...
+    (rl-zoo's numbering), so that a run never overwrites an earlier one.
+
+    :param path: the ``--out`` folder
+    """
+    if not os.path.exists(path) or (os.path.isdir(path) and not os.listdir(path)):
+        return path
+    base = os.path.normpath(path)
+    n = 1
+    while os.path.exists(f"{base}_{n}"):
+        n += 1
+    return f"{base}_{n}"
+
+
+def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _install_sigterm_handler() -> Any:
+    """Make SIGTERM stop training as Ctrl-C does (the model and the results are saved); returns the handler to
+    restore, or None where signals cannot be set (not the main thread, no SIGTERM)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGTERM"):
+        return None
+    return signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
 
 
 def _make_ood_callback(eval_freq: int) -> Any | None:
@@ -597,12 +643,80 @@ def cmd_train(args: argparse.Namespace) -> int:
     model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, file_hyperparams, hp_source, overrides)
 
     # everything the user gave has been checked: only now is the run folder made
+    out_dir, tb_dir = _open_run_folder(model, out_dir, args.verbose)
+
+    history: list[dict] = []
+    eval_cb = _make_eval_callback(
+        eval_env, score_dataset, env_id, eval_freq, args.eval_episodes, history, args.log_interval
+    )
+    callbacks = [eval_cb]
+    ood_cb = _make_ood_callback(eval_freq) if eval_freq > 0 else None
+    if ood_cb is not None:
+        callbacks.insert(0, ood_cb)
+    if args.save_freq > 0:
+        callbacks.append(_make_checkpoint_callback(args.save_freq, out_dir, args.verbose))
+
+    previous_sigterm = _install_sigterm_handler()
+    try:
+        t0 = time.time()
+        interrupted = _learn(model, args, algo_cls, env_id, dataset_label, eval_freq, out_dir, callbacks,
+                             hyperparams, overrides)
+        train_time = time.time() - t0
+        if not interrupted and not (history and history[-1]["step"] == int(model.num_timesteps)):
+            eval_cb.evaluate(final=True)  # logged like the periodic ones, also with --eval-freq 0
+        # interrupted: no final evaluation, the last periodic one (if any) stands
+        last = history[-1] if history else {}
+        mean, std, score = last.get("mean_reward"), last.get("std_reward"), last.get("normalized_score")
+        wall = time.time() - t0
+        paths = _save_run(model, args, algo_cls, env_id, md, dataset_label, hp_file, hyperparams, overrides, tb_dir,
+                          out_dir, history, mean, std, score, train_time, wall, interrupted)
+    finally:
+        if previous_sigterm is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous_sigterm)
+    env.close()
+    eval_env.close()
+    model_path, csv_path, png_path, results_path = paths
+    if interrupted:
+        print(f"{PROG} train: interrupted after {model.num_timesteps} of {args.steps} gradient steps; "
+              f"saved {model_path} and {results_path}", file=sys.stderr)
+        return 130
+    _print_table(
+        f"{algo_cls.__name__} on {env_id}",
+        [
+            ("dataset", str(dataset_label if args.dataset == EMBEDDED else args.dataset)),
+            ("gradient steps", str(args.steps)),
+            ("seed", str(args.seed)),
+            (f"return ({args.eval_episodes} episodes)", f"{mean:.1f} ± {std:.1f}"),
+            ("normalized score", "n/a" if score is None else f"{score:.1f}"),
+            ("wall time", f"{wall:.0f} s"),
+        ],
+    )
+    print(f"model:   {model_path}")
+    print(f"logs:    {csv_path} (TensorBoard: tensorboard --logdir {tb_dir})")
+    print(f"plot:    {png_path}")
+    print(f"results: {results_path}")
+    return 0
+
+
+def _open_run_folder(model: Any, out_dir: str, verbose: int) -> tuple[str, str]:
+    """Make the run folder (numbered when ``out_dir`` is taken, see :func:`_numbered_run_dir`) and route the
+    model's logger to it: CSV (and stdout when ``verbose``) there, TensorBoard there or in
+    ``<tensorboard_log>/<run folder name>``. A failed set-up removes the folders it made.
+
+    :return: the run folder and the TensorBoard folder
+    """
     from stable_baselines3.common import logger as sb3_logger
 
+    numbered = _numbered_run_dir(out_dir)
+    if numbered != out_dir:
+        print(f"{out_dir} exists: this run goes to {numbered}")
+        out_dir = numbered
     created = _make_run_dir(out_dir)
     tb_dir = out_dir
     try:
-        formats = ["stdout", "csv", "tensorboard"] if args.verbose > 0 else ["csv", "tensorboard"]
+        formats = ["stdout", "csv", "tensorboard"] if verbose > 0 else ["csv", "tensorboard"]
         if model.tensorboard_log:  # --tensorboard-log (or the file's tensorboard_log): one sub-folder per run
             tb_dir = os.path.join(model.tensorboard_log, os.path.basename(os.path.normpath(out_dir)))
             os.makedirs(tb_dir, exist_ok=True)
@@ -615,39 +729,44 @@ def cmd_train(args: argparse.Namespace) -> int:
         if created is not None:  # a failed set-up leaves nothing behind (a failed training run keeps its logs)
             shutil.rmtree(created, ignore_errors=True)
         raise
+    return out_dir, tb_dir
 
-    history: list[dict] = []
-    eval_cb = _make_eval_callback(
-        eval_env, score_dataset, env_id, eval_freq, args.eval_episodes, history, args.log_interval
-    )
-    callbacks = [eval_cb]
-    ood_cb = _make_ood_callback(eval_freq) if eval_freq > 0 else None
-    if ood_cb is not None:
-        callbacks.insert(0, ood_cb)
 
-    print(
-        f"Training {algo_cls.__name__} on {env_id} for {args.steps} gradient steps "
-        f"(dataset: {dataset_label}, seed {args.seed}, evaluation every {eval_freq} steps)"
-    )
-    if hyperparams:
-        print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items())
-              + (f" ({PARAMS_FLAG}: {', '.join(overrides)})" if overrides else ""))
-    t0 = time.time()
-    model.learn(
-        total_timesteps=args.steps, callback=callbacks, log_interval=args.log_interval, progress_bar=args.progress_bar
-    )
-    train_time = time.time() - t0
+def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, dataset_label: str, eval_freq: int,
+           out_dir: str, callbacks: list, hyperparams: dict[str, Any], overrides: dict[str, Any]) -> bool:
+    """``model.learn`` for ``train``; Ctrl-C (or SIGTERM, see :func:`_install_sigterm_handler`) stops it.
 
-    from sb3_cbear import evaluate_policy
+    :return: whether it was interrupted
+    """
+    try:
+        print(
+            f"Training {algo_cls.__name__} on {env_id} for {args.steps} gradient steps "
+            f"(dataset: {dataset_label}, seed {args.seed}, evaluation every {eval_freq} steps, run folder {out_dir})",
+            flush=True,
+        )
+        if hyperparams:
+            print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items())
+                  + (f" ({PARAMS_FLAG}: {', '.join(overrides)})" if overrides else ""))
+        model.learn(
+            total_timesteps=args.steps, callback=callbacks, log_interval=args.log_interval,
+            progress_bar=args.progress_bar,
+        )
+    except KeyboardInterrupt:
+        print(f"\n{PROG} train: interrupted at gradient step {model.num_timesteps}: saving the model and the results",
+              file=sys.stderr, flush=True)
+        return True
+    return False
 
-    if history and history[-1]["step"] == int(model.num_timesteps):  # the last periodic evaluation is the final one
-        mean, std, score = history[-1]["mean_reward"], history[-1]["std_reward"], history[-1]["normalized_score"]
-    else:
-        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
-        mean, std = float(mean), float(std)
-        score = _normalized(mean, score_dataset, env_id)
-        history.append({"step": int(model.num_timesteps), "mean_reward": mean, "std_reward": std, "normalized_score": score})
-    wall = time.time() - t0
+
+def _save_run(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, md: dict[str, Any],
+              dataset_label: str, hp_file: str | None, hyperparams: dict[str, Any], overrides: dict[str, Any],
+              tb_dir: str, out_dir: str, history: list[dict], mean: float | None, std: float | None,
+              score: float | None, train_time: float, wall: float, interrupted: bool) -> tuple[str, str, str, str]:
+    """Write ``model.zip``, ``learning_curve.png`` and ``results.json`` into the run folder.
+
+    :return: the paths of the model, the CSV log, the plot and the results
+    """
+    from sb3_cbear.hyperparams import hyperparams_path
 
     model_path = os.path.join(out_dir, "model.zip")
     model.save(model_path)
@@ -662,6 +781,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         "dataset": dataset_label if args.dataset == EMBEDDED else args.dataset,
         "dataset_path": _resolve_dataset(args.dataset),
         "steps": args.steps,
+        "steps_done": int(model.num_timesteps),
+        "interrupted": interrupted,
         "seed": args.seed,
         "eval_episodes": args.eval_episodes,
         "final_mean_return": mean,
@@ -685,25 +806,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     results_path = os.path.join(out_dir, "results.json")
     with open(results_path, "w", encoding="utf-8") as f:
         json.dump(_to_jsonable(results), f, indent=2)
-    env.close()
-    eval_env.close()
-
-    _print_table(
-        f"{algo_cls.__name__} on {env_id}",
-        [
-            ("dataset", str(results["dataset"])),
-            ("gradient steps", str(args.steps)),
-            ("seed", str(args.seed)),
-            (f"return ({args.eval_episodes} episodes)", f"{mean:.1f} ± {std:.1f}"),
-            ("normalized score", "n/a" if score is None else f"{score:.1f}"),
-            ("wall time", f"{wall:.0f} s"),
-        ],
-    )
-    print(f"model:   {model_path}")
-    print(f"logs:    {csv_path} (TensorBoard: tensorboard --logdir {tb_dir})")
-    print(f"plot:    {png_path}")
-    print(f"results: {results_path}")
-    return 0
+    return model_path, csv_path, png_path, results_path
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -855,7 +958,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="train an offline agent on a dataset and evaluate it",
         description="Train CBEAR, BEAR or HybridBEAR on an offline dataset (gradient steps only, the env is "
         "used for evaluation), with periodic evaluation, CSV + TensorBoard logs, the model zip, a "
-        "learning-curve PNG and a results JSON in --out.",
+        "learning-curve PNG and a results JSON in --out. Ctrl-C (or SIGTERM) stops training, saves model.zip and "
+        "results.json and exits with code 130.",
     )
     p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", help="algorithm")
     p.add_argument("--env", default=AUTO, help=f"Gymnasium env id; auto = the dataset's env_id attribute, else {DEFAULT_ENV}")
@@ -868,7 +972,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS,
                    help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed")
-    p.add_argument("--out", default=AUTO, help="output directory; auto = runs/<algo>-<env>-<seed>")
+    p.add_argument("--out", default=AUTO,
+                   help="run folder; auto = runs/<algo>-<env>-<seed>. A folder that exists and is not empty is kept: "
+                   "the run goes to <out>_1, <out>_2, ... (the first free one)")
     p.add_argument(
         "--hyperparams",
         default=AUTO,
@@ -885,6 +991,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-freq", type=_eval_freq, default=AUTO,
                    help="evaluate every K gradient steps (0: only at the end); auto = steps // 10")
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="episodes per evaluation")
+    p.add_argument("--save-freq", type=_nonneg_int, default=0,
+                   help="save checkpoint_<steps>.zip in the run folder every K gradient steps; 0 = only model.zip")
     p.add_argument("--log-interval", type=_positive_int, default=1000, help="dump the logs every K gradient steps")
     p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto, cpu, cuda or cuda:N")
     p.add_argument(

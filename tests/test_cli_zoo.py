@@ -120,3 +120,85 @@ def test_tensorboard_log_folder(pendulum_file, tmp_path, capsys):
     from sb3_cbear import CBEAR
 
     assert CBEAR.load(str(out / "model.zip")).tensorboard_log == str(tb)
+
+
+# ------------------------------------------------------------------------------ 2. run management
+def test_existing_run_folder_is_numbered_not_overwritten(pendulum_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["train", "--dataset", pendulum_file, "-n", "2", "--out", out, *TINY, *SMALL]
+    assert _main(base, capsys)[0] == 0
+    first = (out / "results.json").read_text()
+    for n in (1, 2):
+        code, stdout, err = _main(base, capsys)
+        assert code == 0, err
+        assert f"this run goes to {out}_{n}" in stdout
+        assert (tmp_path / f"run_{n}" / "model.zip").is_file()
+    assert (out / "results.json").read_text() == first  # the first run was left alone
+    empty = tmp_path / "empty"
+    empty.mkdir()  # an empty folder is used as it is
+    assert _main(["train", "--dataset", pendulum_file, "-n", "2", "--out", empty, *TINY, *SMALL], capsys)[0] == 0
+    assert (empty / "model.zip").is_file() and not (tmp_path / "empty_1").exists()
+
+
+def test_save_freq_checkpoints(pendulum_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "6", "--save-freq", "2", "--out", out, *TINY,
+                          *SMALL], capsys)
+    assert code == 0, err
+    names = sorted(f for f in os.listdir(out) if f.startswith("checkpoint_"))
+    assert names == ["checkpoint_2.zip", "checkpoint_4.zip", "checkpoint_6.zip"]
+    from sb3_cbear import CBEAR
+
+    assert CBEAR.load(str(out / "checkpoint_4.zip")).num_timesteps == 4
+
+
+def test_eval_freq_0_logs_the_final_evaluation(pendulum_file, tmp_path, capsys):
+    import pandas as pd
+
+    out = tmp_path / "run"
+    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL], capsys)
+    assert code == 0, err
+    df = pd.read_csv(out / "progress.csv")
+    assert "eval/mean_reward" in df.columns, df.columns
+    row = df.dropna(subset=["eval/mean_reward"]).iloc[-1]
+    assert row["time/gradient_steps"] == 3
+    results = json.loads((out / "results.json").read_text())
+    assert row["eval/mean_reward"] == pytest.approx(results["final_mean_return"])
+    assert results["interrupted"] is False and results["steps_done"] == 3
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_interrupt_saves_model_and_results(signame, pendulum_file, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1",
+               PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "sb3_cbear", "train", "--dataset", pendulum_file, "-n", "1000000", "--out", str(out),
+           *TINY, *SMALL]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    try:
+        deadline = time.time() + 120
+        line = ""
+        while time.time() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+            if line.startswith("Training"):
+                break
+        assert line.startswith("Training"), line
+        time.sleep(1.0)  # into the gradient steps
+        proc.send_signal(getattr(signal, signame))
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr and "interrupted" in stderr
+    results = json.loads((out / "results.json").read_text())
+    assert results["interrupted"] is True and 0 < results["steps_done"] < 1_000_000
+    from sb3_cbear import CBEAR
+
+    model = CBEAR.load(str(out / "model.zip"))
+    assert model.num_timesteps == results["steps_done"]
