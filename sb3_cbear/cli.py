@@ -1,4 +1,4 @@
-"""Command-line interface: ``python -m sb3_cbear {train,collect,evaluate,info}`` (console script ``sb3-cbear``).
+"""Command-line interface: ``python -m sb3_cbear {train,collect,evaluate,export,info}`` (console script ``sb3-cbear``).
 
 ``python -m sb3_cbear train`` with no other argument trains CBEAR on the embedded Pendulum-v1 dataset,
 evaluates it, prints a results table and says where the model, the logs and the plot went.
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import importlib.util
 import json
 import math
 import os
@@ -859,13 +860,80 @@ def _detect_algo(path: str) -> str | None:
     return None
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
+def _check_model_file(path: str) -> None:
     import zipfile
 
-    if not os.path.isfile(args.model):
-        raise FileNotFoundError(f"model not found: {args.model}")
-    if not zipfile.is_zipfile(args.model):
-        raise CLIError(f"{args.model} is not a saved model (.zip)")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"model not found: {path}")
+    if not zipfile.is_zipfile(path):
+        raise CLIError(f"{path} is not a saved model (.zip)")
+
+
+def _load_model(path: str, algo: str, env: Any, device: str) -> tuple[Any, str]:
+    """Load a saved model as ``algo``, or (``auto``) as the algorithm its zip names, else as each in turn.
+
+    :return: the model and its algorithm's name
+    """
+    classes = _algo_classes()
+    order = [algo] if algo != AUTO else []
+    if not order:
+        guess = _detect_algo(path)
+        # the zip names its policy's sub-package: try only that one; otherwise try each class
+        order = [guess] if guess else ["hybrid", "cbear", "bear"]
+    errors = []
+    for name in order:
+        try:
+            return classes[name].load(path, env=env, device=device), name
+        except Exception as e:  # wrong class: try the next one
+            errors.append(f"{name}: {_first_line(e)}")
+    raise CLIError(f"cannot load {path} as {'/'.join(order)} ({'; '.join(errors)[:300]})")
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from sb3_cbear.export import ExportError, export_actor
+
+    _check_model_file(args.model)
+    if args.format == "onnx" and importlib.util.find_spec("onnx") is None:  # before loading anything
+        raise CLIError("--format onnx needs the onnx package, which is not installed (pip install onnx)")
+    model, _ = _load_model(args.model, args.algo, None, "cpu")
+    out = args.out
+    if out == AUTO:
+        out = os.path.join(os.path.dirname(os.path.abspath(args.model)), "actor.pt" if args.format == "torchscript"
+                           else "actor.onnx")
+    try:
+        module = export_actor(model, out, format=args.format, mean_action=args.mean_action)
+    except ExportError as e:
+        raise CLIError(str(e)) from e
+    # check the file against predict on observations around the dataset's mean
+    policy = model.policy
+    rng = np.random.default_rng(0)
+    mean, std = policy.obs_mean.cpu().numpy(), policy.obs_std.cpu().numpy()
+    obs = (mean + std * rng.standard_normal((16, mean.shape[0]))).astype(np.float32)
+    exported = torch.jit.load(out) if args.format == "torchscript" else module  # onnx: the module it was made of
+    with torch.no_grad():
+        actions = exported(torch.as_tensor(obs)).numpy()
+    if policy.test_action == "mean":
+        reference = model.predict(obs, deterministic=True)[0]
+        compared = "model.predict(obs, deterministic=True)"
+    else:  # --mean-action on BEAR's argmax_q: compare with the actor's tanh(mean), rescaled
+        with torch.no_grad():
+            squashed = policy.actor.action(policy.normalize_observation(torch.as_tensor(obs)), deterministic=True)
+        reference = policy.unscale_action(squashed.numpy())
+        compared = "tanh(mean) of the actor (not BEAR's argmax_q predict)"
+    error = float(np.max(np.abs(actions - reference)))
+    if not error <= 1e-4:
+        raise RuntimeError(f"the exported actor differs from {compared} by {error:.3g}")
+    print(f"wrote {out} ({args.format}): raw observations float32 (batch, {mean.shape[0]}) -> actions "
+          f"(batch, {actions.shape[1]}) in the env's units; max |difference| from {compared} on 16 observations: "
+          f"{error:.2g}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    _check_model_file(args.model)
     device = "cpu" if args.device == AUTO else args.device
     _check_device(device)
     env_id = args.env
@@ -882,22 +950,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if _env_mismatch(env_id, dataset, args.dataset, args.allow_env_mismatch):
             dataset = None
     env = _make_env(env_id, seed=args.seed)
-    classes = _algo_classes()
-    order = [args.algo] if args.algo != AUTO else []
-    if not order:
-        guess = _detect_algo(args.model)
-        # the zip names its policy's sub-package: try only that one; otherwise try each class
-        order = [guess] if guess else ["hybrid", "cbear", "bear"]
-    model, errors = None, []
-    for name in order:
-        try:
-            model = classes[name].load(args.model, env=env, device=device)
-            algo = name
-            break
-        except Exception as e:  # wrong class: try the next one
-            errors.append(f"{name}: {_first_line(e)}")
-    if model is None:
-        raise CLIError(f"cannot load {args.model} as {'/'.join(order)} ({'; '.join(errors)[:300]})")
+    model, algo = _load_model(args.model, args.algo, env, device)
     from sb3_cbear import evaluate_policy
 
     t0 = time.time()
@@ -1051,6 +1104,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
     p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")
     p.set_defaults(func=cmd_evaluate)
+
+    p = add_command(
+        "export",
+        help="export a saved model's deterministic actor (TorchScript or ONNX)",
+        description="Write the deterministic actor of a saved model as a standalone module: input a batch of raw "
+        "observations (float32, shape (batch, obs_dim)), output the actions in the env's units, with the "
+        "dataset's observation normalization and the rescaling to the action bounds baked in. For CBEAR and "
+        "HybridBEAR it equals model.predict(obs, deterministic=True). BEAR's deterministic action is its argmax-Q "
+        "rule (10 sampled actions ranked by the critics), which is not exported: BEAR models are refused unless "
+        "--mean-action exports tanh(mean) instead. Load a TorchScript file with torch.jit.load.",
+    )
+    p.add_argument("model", help="saved model (.zip)")
+    p.add_argument("--format", choices=("torchscript", "onnx"), default="torchscript",
+                   help="torchscript (torch.jit.script) or onnx (needs the onnx package)")
+    p.add_argument("--out", default=AUTO, help="output file; auto = actor.pt (actor.onnx) next to the model")
+    p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
+    p.add_argument("--mean-action", action="store_true",
+                   help="export tanh(mean) for a model whose deterministic action is BEAR's argmax-Q rule")
+    p.set_defaults(func=cmd_export)
 
     p = add_command(
         "info",
