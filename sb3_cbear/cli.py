@@ -499,13 +499,18 @@ def _make_checkpoint_callback(save_freq: int, out_dir: str, verbose: int) -> Any
     return GradientStepCheckpoint(save_freq, out_dir, name_prefix="checkpoint", verbose=min(verbose, 1))
 
 
+# what a train run writes: a folder holding any of them holds an earlier run
+_RUN_OUTPUTS = re.compile(r"model\.zip|results\.json|progress\.csv|checkpoint_\d+\.zip")
+
+
 def _numbered_run_dir(path: str) -> str:
-    """The run folder: ``path`` when it is new (or an empty folder), else the first free ``path_1``, ``path_2``, ...
-    (rl-zoo's numbering), so that a run never overwrites an earlier one.
+    """The run folder: ``path`` unless it holds an earlier run (a file train writes, see ``_RUN_OUTPUTS``), else
+    the first free ``path_1``, ``path_2``, ... (rl-zoo's numbering), so that a run never overwrites an earlier one.
+    A folder with other files only (a launcher's own log, say) is used as it is.
 
     :param path: the ``--out`` folder
     """
-    if not os.path.exists(path) or (os.path.isdir(path) and not os.listdir(path)):
+    if not os.path.exists(path) or (os.path.isdir(path) and not any(map(_RUN_OUTPUTS.fullmatch, os.listdir(path)))):
         return path
     base = os.path.normpath(path)
     n = 1
@@ -644,7 +649,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, file_hyperparams, hp_source, overrides)
 
     # everything the user gave has been checked: only now is the run folder made
-    out_dir, tb_dir = _open_run_folder(model, out_dir, args.verbose)
+    out_dir, tb_dir = _open_run_folder(model, out_dir, args.verbose, args.overwrite)
 
     history: list[dict] = []
     eval_cb = _make_eval_callback(
@@ -701,7 +706,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_run_folder(model: Any, out_dir: str, verbose: int) -> tuple[str, str]:
+def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False) -> tuple[str, str]:
     """Make the run folder (numbered when ``out_dir`` is taken, see :func:`_numbered_run_dir`) and route the
     model's logger to it: CSV (and stdout when ``verbose``) there, TensorBoard there or in
     ``<tensorboard_log>/<run folder name>``. A failed set-up removes the folders it made.
@@ -710,7 +715,7 @@ def _open_run_folder(model: Any, out_dir: str, verbose: int) -> tuple[str, str]:
     """
     from stable_baselines3.common import logger as sb3_logger
 
-    numbered = _numbered_run_dir(out_dir)
+    numbered = out_dir if overwrite else _numbered_run_dir(out_dir)
     if numbered != out_dir:
         print(f"{out_dir} exists: this run goes to {numbered}")
         out_dir = numbered
@@ -1026,8 +1031,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed")
     p.add_argument("--out", default=AUTO,
-                   help="run folder; auto = runs/<algo>-<env>-<seed>. A folder that exists and is not empty is kept: "
-                   "the run goes to <out>_1, <out>_2, ... (the first free one)")
+                   help="run folder; auto = runs/<algo>-<env>-<seed>. A folder holding an earlier run (model.zip, "
+                   "results.json, progress.csv or checkpoints) is kept: the run goes to <out>_1, <out>_2, ... "
+                   "(the first free one)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into --out even when it holds an earlier run (its files are replaced)")
     p.add_argument(
         "--hyperparams",
         default=AUTO,

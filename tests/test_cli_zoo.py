@@ -134,10 +134,19 @@ def test_existing_run_folder_is_numbered_not_overwritten(pendulum_file, tmp_path
         assert f"this run goes to {out}_{n}" in stdout
         assert (tmp_path / f"run_{n}" / "model.zip").is_file()
     assert (out / "results.json").read_text() == first  # the first run was left alone
-    empty = tmp_path / "empty"
-    empty.mkdir()  # an empty folder is used as it is
-    assert _main(["train", "--dataset", pendulum_file, "-n", "2", "--out", empty, *TINY, *SMALL], capsys)[0] == 0
-    assert (empty / "model.zip").is_file() and not (tmp_path / "empty_1").exists()
+    # a folder without a run's outputs (empty, or a launcher's log: benchmarks/unseen.py writes train.log first)
+    # is used as it is
+    for name, files in (("empty", ()), ("launched", ("train.log",))):
+        folder = tmp_path / name
+        folder.mkdir()
+        for f in files:
+            (folder / f).write_text("log\n")
+        assert _main(["train", "--dataset", pendulum_file, "-n", "2", "--out", folder, *TINY, *SMALL], capsys)[0] == 0
+        assert (folder / "model.zip").is_file() and not (tmp_path / f"{name}_1").exists()
+    # --overwrite: the earlier run's files are replaced
+    code, stdout, _ = _main(base + ["--overwrite"], capsys)
+    assert code == 0 and "this run goes to" not in stdout
+    assert (out / "results.json").read_text() != first and not (tmp_path / "run_3").exists()
 
 
 def test_save_freq_checkpoints(pendulum_file, tmp_path, capsys):
