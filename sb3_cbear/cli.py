@@ -908,6 +908,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     if out == AUTO:
         out = os.path.join(os.path.dirname(os.path.abspath(args.model)), "actor.pt" if args.format == "torchscript"
                            else "actor.onnx")
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):  # torch's writer would raise a RuntimeError, not an OSError
+        raise FileNotFoundError(f"--out {out}: folder {parent} does not exist")
     try:
         module = export_actor(model, out, format=args.format, mean_action=args.mean_action)
     except ExportError as e:

@@ -133,3 +133,11 @@ def test_export_bad_model_file(tmp_path, capsys):
     bad.write_text("not a zip")
     code, _, err = _main(["export", bad], capsys)
     assert code == 2 and "not a saved model" in _one_line(err)
+
+
+def test_export_out_in_a_missing_folder(tmp_path, capsys):
+    from sb3_cbear import CBEAR
+
+    path = _saved(CBEAR, tmp_path)
+    code, _, err = _main(["export", path, "--out", tmp_path / "no" / "actor.pt"], capsys)
+    assert code == 2 and "does not exist" in _one_line(err)
