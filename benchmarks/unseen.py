@@ -145,7 +145,8 @@ def collect_cmd(env_id: str, out: str, args: argparse.Namespace) -> list[str]:
 def train_cmd(env_id: str, dataset: str, seed: int, out: str, args: argparse.Namespace) -> list[str]:
     return [sys.executable, "-m", "sb3_cbear", "train", "--algo", "cbear", "--env", env_id, "--dataset", dataset,
             "--steps", str(args.steps), "--seed", str(seed), "--out", out, "--eval-episodes", str(args.eval_episodes),
-            "--no-progress-bar", "--verbose", "0", "--threads", "1"]
+            "--no-progress-bar", "--verbose", "0", "--threads", "1",
+            "--overwrite"]  # a rerun writes into its own folder (a taken --out would otherwise become <out>_1)
 
 
 def verdict(final: float, random_ret: float, behaviour: float) -> tuple[str, float]:
