@@ -188,7 +188,10 @@ def test_interrupt_saves_model_and_results(signame, pendulum_file, tmp_path):
                PYTHONUNBUFFERED="1")
     cmd = [sys.executable, "-m", "sb3_cbear", "train", "--dataset", pendulum_file, "-n", "1000000", "--out", str(out),
            *TINY, *SMALL]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    # A shell starts background jobs (`.ci/run &`, nohup) with SIGINT ignored, children inherit that, and Python then
+    # never turns SIGINT into KeyboardInterrupt: give the child the default disposition, as a terminal's Ctrl-C has.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 120
         line = ""
