@@ -14,10 +14,13 @@ logit in place of the advantage). ``actor_objective="eq7"`` is the paper's form.
 two dataset actions of nearby states (the ε of §4.2.3 relaxed to the k nearest), each valued by Eq. 4 at its own
 transition, so no label ever asks Q′ about an action outside the data; ``pairing="neighbor"`` is the paper's.
 
-Measured (``benchmarks/results/returns_summary.csv``, 300 s calibrated per cell, 3 seeds, written by
-``python benchmarks/returns.py --launch --algos cbear --variants-only --variants default ...``): final return of the
-default on halfcheetah / hopper / walker2d medium 4381 ± 274 / 3282 ± 21 / 1228 ± 484, where Appendix A.4's form (the
-package's default before issue 13) ends at −695 / 38 / 375 and d3rlpy's TD3+BC at 2580 / 1505 / 805. The paper's form,
+Measured (``benchmarks/results/returns_summary.csv``, written by ``python benchmarks/returns.py --launch --algos cbear
+--variants-only --variants default --budget-seconds 1200 ...``; 1200 s calibrated per cell, 3 seeds): the default's
+final return on hopper / walker2d / halfcheetah medium is ≈ 2400 / 1170 / 3850, against d3rlpy's BC ≈ 920 / 1130 /
+4250 and TD3+BC ≈ 980 / 1120 / 5200. It beats them on Hopper and matches them on Walker2d; on HalfCheetah TD3+BC's
+policy improvement is out of its reach (README "Limitations"). Appendix A.4's form, the package's default before
+issue 13, ends at −346 on HalfCheetah. The actor's weight decay (``actor_weight_decay``) is what holds the Hopper
+return at that budget (≈ 1350 without it). The paper's form,
 one option away: ``CBEAR(..., actor_objective="eq7", pairing="neighbor", max_neighbors=16)`` (add ``q_weight=1`` for
 Appendix A.4's objective).
 """
