@@ -17,7 +17,7 @@ transition, so no label ever asks Q′ about an action outside the data; ``pairi
 Measured (``benchmarks/results/returns_summary.csv``, written by ``python benchmarks/returns.py --launch --algos cbear
 --variants-only --variants default --budget-seconds 1200 ...``; 1200 s calibrated per cell, 3 seeds): the default's
 final return on hopper / walker2d / halfcheetah medium is ≈ 2400 / 1170 / 3850, against d3rlpy's BC ≈ 920 / 1130 /
-4250 and TD3+BC ≈ 980 / 1120 / 5200. It beats them on Hopper and matches them on Walker2d; on HalfCheetah TD3+BC's
+4250 and TD3+BC ≈ 1030 / 920 / 5200. It beats them on Hopper and is level with BC on Walker2d; on HalfCheetah TD3+BC's
 policy improvement is out of its reach (README "Limitations"). Appendix A.4's form, the package's default before
 issue 13, ends at −346 on HalfCheetah. The actor's weight decay (``actor_weight_decay``) is what holds the Hopper
 return at that budget (≈ 1350 without it). The paper's form,
