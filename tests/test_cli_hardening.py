@@ -16,26 +16,12 @@ import numpy as np
 import pytest
 
 from sb3_cbear import cli
+from tests.cli_helpers import one_line, run_main
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COPY_ID = "PendulumCopy-v0"  # same spaces as Pendulum-v1 under another id: a mismatch the shapes cannot reveal
 
 
-def _main(args: list[str], capsys) -> tuple[int, str, str]:
-    """``cli.main(args)`` in-process; argparse's own errors arrive as SystemExit. Returns (code, stdout, stderr)."""
-    try:
-        code = cli.main([str(a) for a in args])
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def _one_line(err: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    return lines[0]
 
 
 def _write_dataset(path, **metadata) -> str:
@@ -71,14 +57,14 @@ TINY_TRAIN = ["--steps", "4", "--eval-freq", "0", "--eval-episodes", "1", "--no-
 # ------------------------------------------------------------------------------ 1. --env vs the dataset's env_id
 def test_env_mismatch_refused_unless_allowed(pendulum_file, copy_env, tmp_path, capsys):
     out = tmp_path / "run"
-    code, _, err = _main(["train", "--dataset", pendulum_file, "--env", copy_env, "--out", out, *TINY_TRAIN], capsys)
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "--env", copy_env, "--out", out, *TINY_TRAIN], capsys)
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     for part in ("Pendulum-v1", copy_env, pendulum_file, "--allow-env-mismatch"):
         assert part in line, line
     assert not out.exists()  # refused before the run folder
 
-    code, _, err = _main(["train", "--dataset", pendulum_file, "--env", copy_env, "--out", out, "--allow-env-mismatch",
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "--env", copy_env, "--out", out, "--allow-env-mismatch",
                           *TINY_TRAIN], capsys)
     assert code == 0, err
     assert "Pendulum-v1" in err and copy_env in err  # the user is still told, on stderr
@@ -86,9 +72,9 @@ def test_env_mismatch_refused_unless_allowed(pendulum_file, copy_env, tmp_path, 
     assert json.loads((out / "results.json").read_text())["normalized_score"] is None
 
     model = str(out / "model.zip")
-    code, _, err = _main(["evaluate", model, "--env", copy_env, "--episodes", "1", "--dataset", pendulum_file], capsys)
-    assert code == 2 and "--allow-env-mismatch" in _one_line(err)
-    code, out_text, err = _main(["evaluate", model, "--env", copy_env, "--episodes", "1", "--dataset", pendulum_file,
+    code, _, err = run_main(["evaluate", model, "--env", copy_env, "--episodes", "1", "--dataset", pendulum_file], capsys)
+    assert code == 2 and "--allow-env-mismatch" in one_line(err)
+    code, out_text, err = run_main(["evaluate", model, "--env", copy_env, "--episodes", "1", "--dataset", pendulum_file,
                                  "--allow-env-mismatch"], capsys)
     assert code == 0, err
     assert "n/a" in out_text
@@ -120,7 +106,7 @@ def test_collect_withholds_reversed_references(tmp_path, monkeypatch, capsys):
     assert float(ds.metadata["withheld_expert_return"]) == -1400.0
     assert "normalized_behavior_return" not in ds.metadata
 
-    code, text, _ = _main(["info", out], capsys)
+    code, text, _ = run_main(["info", out], capsys)
     assert code == 0
     assert "normalized score of the data" not in text
     assert "n/a" in text and "-1400" in text and "-1200" in text  # says why
@@ -130,7 +116,7 @@ def test_info_and_scores_ignore_reversed_references_of_an_existing_file(tmp_path
     from sb3_cbear.data import load_dataset
 
     path = _write_dataset(tmp_path / "old.hdf5", random_return=-100.0, expert_return=-900.0)  # written before the fix
-    code, text, _ = _main(["info", path], capsys)
+    code, text, _ = run_main(["info", path], capsys)
     assert code == 0
     assert "normalized score of the data" not in text  # the summary would print 204-style numbers here
     assert "n/a" in text and "-900" in text
@@ -140,30 +126,30 @@ def test_info_and_scores_ignore_reversed_references_of_an_existing_file(tmp_path
 # ---------------------------------------------------------------------------------- 3. the error contract
 @pytest.mark.parametrize("value", ["inf", "1e400", "nan", "-inf"])
 def test_steps_not_a_finite_integer(value, capsys):
-    code, _, err = _main(["train", f"--steps={value}"], capsys)  # = so that argparse takes -inf as a value
+    code, _, err = run_main(["train", f"--steps={value}"], capsys)  # = so that argparse takes -inf as a value
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     assert "--steps" in line and value in line
 
 
 def test_seed_out_of_range(capsys):
-    code, _, err = _main(["train", "--seed", str(2**32)], capsys)
-    assert code == 2 and "--seed" in _one_line(err)
+    code, _, err = run_main(["train", "--seed", str(2**32)], capsys)
+    assert code == 2 and "--seed" in one_line(err)
 
 
 def test_threads_beyond_the_cores_refused(capsys):
     # torch.set_num_threads(100000) ends the process with SIGSEGV: no message, no exit code 2
-    code, _, err = _main(["train", "--threads", "100000"], capsys)
-    assert code == 2 and "--threads" in _one_line(err)
+    code, _, err = run_main(["train", "--threads", "100000"], capsys)
+    assert code == 2 and "--threads" in one_line(err)
 
 
 @pytest.mark.parametrize("command", ["train", "evaluate"])
 def test_bad_device_refused_at_parse_time(command, tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--out", out] if command == "train" else ["evaluate", tmp_path / "m.zip"]
-    code, _, err = _main([*args, "--device", "foo"], capsys)
+    code, _, err = run_main([*args, "--device", "foo"], capsys)
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     assert "--device" in line and "'foo'" in line and "cpu" in line
     assert not out.exists()
 
@@ -174,8 +160,8 @@ def test_cuda_device_without_cuda(pendulum_file, tmp_path, capsys):
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
     out = tmp_path / "run"
-    code, _, err = _main(["train", "--dataset", pendulum_file, "--device", "cuda", "--out", out, *TINY_TRAIN], capsys)
-    assert code == 2 and "--device" in _one_line(err) and "CUDA" in err
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "--device", "cuda", "--out", out, *TINY_TRAIN], capsys)
+    assert code == 2 and "--device" in one_line(err) and "CUDA" in err
     assert not out.exists()
 
 
@@ -194,9 +180,9 @@ def test_bad_hyperparameter_names_file_and_key_and_leaves_no_run_folder(yaml_tex
     hp = tmp_path / "hp.yml"
     hp.write_text(yaml_text)
     out = tmp_path / "nested" / "run"
-    code, _, err = _main(["train", "--dataset", pendulum_file, "--hyperparams", hp, "--out", out, *TINY_TRAIN], capsys)
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "--hyperparams", hp, "--out", out, *TINY_TRAIN], capsys)
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     for part in [str(hp), "cbear.", *named]:
         assert part in line, line
     assert not (tmp_path / "nested").exists()
@@ -209,13 +195,13 @@ def test_failed_setup_removes_the_folder_it_created(pendulum_file, tmp_path, mon
         raise PermissionError(13, "Permission denied", str(tmp_path / "nested" / "run" / "progress.csv"))
 
     monkeypatch.setattr(logger, "configure", broken_configure)
-    code, _, err = _main(["train", "--dataset", pendulum_file, "--out", tmp_path / "nested" / "run", *TINY_TRAIN],
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "--out", tmp_path / "nested" / "run", *TINY_TRAIN],
                          capsys)
-    assert code == 2 and "Permission denied" in _one_line(err)
+    assert code == 2 and "Permission denied" in one_line(err)
     assert not (tmp_path / "nested").exists()
     # a folder that was already there is never removed
     (tmp_path / "mine").mkdir()
-    code, _, _ = _main(["train", "--dataset", pendulum_file, "--out", tmp_path / "mine", *TINY_TRAIN], capsys)
+    code, _, _ = run_main(["train", "--dataset", pendulum_file, "--out", tmp_path / "mine", *TINY_TRAIN], capsys)
     assert code == 2 and (tmp_path / "mine").is_dir()
 
 
@@ -226,11 +212,11 @@ def test_internal_error_exit_1_with_hint_and_debug_traceback(pendulum_file, monk
         raise KeyError("observation_dim")  # a bug in the package, not the user's fault
 
     monkeypatch.setattr(OfflineDataset, "summary", bug)
-    code, _, err = _main(["info", pendulum_file], capsys)
+    code, _, err = run_main(["info", pendulum_file], capsys)
     assert code == 1
-    line = _one_line(err)
+    line = one_line(err)
     assert "internal error" in line and "KeyError" in line and "--debug" in line
-    code, _, err = _main(["--debug", "info", pendulum_file], capsys)
+    code, _, err = run_main(["--debug", "info", pendulum_file], capsys)
     assert code == 1 and "Traceback" in err and "observation_dim" in err
 
 
@@ -238,7 +224,7 @@ def test_internal_error_exit_1_with_hint_and_debug_traceback(pendulum_file, monk
 def test_debug_shows_the_traceback_of_a_user_error(where, tmp_path, capsys):
     missing = str(tmp_path / "missing.hdf5")
     args = ["--debug", "info", missing] if where == "before" else ["info", missing, "--debug"]
-    code, _, err = _main(args, capsys)
+    code, _, err = run_main(args, capsys)
     assert code == 2
     assert "Traceback" in err and err.strip().splitlines()[-1].startswith("sb3-cbear info: error:")
 
@@ -250,10 +236,10 @@ def test_collect_discrete_env_refused_before_training(tmp_path, monkeypatch, cap
         raise AssertionError("SAC training started on an env collect cannot record")
 
     monkeypatch.setattr(collect_module, "train_sac_behaviour", must_not_train)
-    code, _, err = _main(["collect", "--env", "CartPole-v1", "--steps", "5", "--sac-steps", "10",
+    code, _, err = run_main(["collect", "--env", "CartPole-v1", "--steps", "5", "--sac-steps", "10",
                           "--out", tmp_path / "c.hdf5", "--no-progress-bar"], capsys)
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     assert "CartPole-v1" in line and "Box" in line
 
 
@@ -265,9 +251,9 @@ def test_collect_unwritable_output_refused_before_training(tmp_path, monkeypatch
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
     out = blocker / "data.hdf5"
-    code, _, err = _main(["collect", "--steps", "5", "--sac-steps", "10", "--out", out, "--no-progress-bar"], capsys)
+    code, _, err = run_main(["collect", "--steps", "5", "--sac-steps", "10", "--out", out, "--no-progress-bar"], capsys)
     assert code == 2
-    assert str(out) in _one_line(err)
+    assert str(out) in one_line(err)
 
 
 @pytest.mark.parametrize("dataset_id", ["sb3cbear/taken-v0", "sb3cbear/bad id!"])
@@ -278,17 +264,17 @@ def test_collect_minari_id_checked_before_recording(dataset_id, tmp_path, monkey
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     (tmp_path / "minari" / "sb3cbear" / "taken-v0").mkdir(parents=True)  # Minari never overwrites a dataset
     monkeypatch.setattr(collect_module, "record", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recorded")))
-    code, _, err = _main(["collect", "--policy", "random", "--steps", "5", "--format", "minari", "--out", dataset_id,
+    code, _, err = run_main(["collect", "--policy", "random", "--steps", "5", "--format", "minari", "--out", dataset_id,
                           "--no-progress-bar"], capsys)
-    assert code == 2 and dataset_id in _one_line(err)
+    assert code == 2 and dataset_id in one_line(err)
 
 
 def test_collect_bad_policy_zip_is_a_user_error(tmp_path, capsys):
     bad = tmp_path / "policy.zip"
     bad.write_bytes(b"PK not really a zip")
-    code, _, err = _main(["collect", "--policy", bad, "--steps", "5", "--out", tmp_path / "c.hdf5",
+    code, _, err = run_main(["collect", "--policy", bad, "--steps", "5", "--out", tmp_path / "c.hdf5",
                           "--no-progress-bar"], capsys)
-    assert code == 2 and str(bad) in _one_line(err)
+    assert code == 2 and str(bad) in one_line(err)
 
 
 # --------------------------------------------------------------------------------------- 4. start-up time

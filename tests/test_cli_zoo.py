@@ -10,25 +10,12 @@ import os
 import pytest
 
 from sb3_cbear import cli
+from tests.cli_helpers import one_line, run_main
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--eval-episodes", "1", "--no-progress-bar", "--verbose", "0", "--eval-freq", "0"]
 
 
-def _main(args, capsys) -> tuple[int, str, str]:
-    try:
-        code = cli.main([str(a) for a in args])
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def _one_line(err: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +45,7 @@ def test_n_timesteps_aliases(flag):
 
 def test_params_override_file_and_are_recorded(pendulum_file, tmp_path, capsys):
     out = tmp_path / "run"
-    code, stdout, err = _main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL,
+    code, stdout, err = run_main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL,
                                "learning_rate:1e-3", "n_critics:3"], capsys)
     assert code == 0, err
     results = json.loads((out / "results.json").read_text())
@@ -91,27 +78,27 @@ def test_parse_params_yaml_types():
 )
 def test_bad_params_one_line_exit_2(params, expected, pendulum_file, tmp_path, capsys):
     out = tmp_path / "run"
-    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "2", "--out", out, *TINY, "-params", *params],
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "-n", "2", "--out", out, *TINY, "-params", *params],
                          capsys)
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     for part in expected:
         assert part in line, line
     assert not out.exists()
 
 
 def test_misspelt_option_suggests_within_the_command(capsys):
-    code, _, err = _main(["train", "--n-timestep", "5"], capsys)
+    code, _, err = run_main(["train", "--n-timestep", "5"], capsys)
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     assert line.startswith("sb3-cbear train: error:") and "did you mean --n-timesteps?" in line
-    code, _, err = _main(["evaluate", "model.zip", "--episode", "3"], capsys)
-    assert code == 2 and "sb3-cbear evaluate: error:" in _one_line(err) and "--episodes" in err
+    code, _, err = run_main(["evaluate", "model.zip", "--episode", "3"], capsys)
+    assert code == 2 and "sb3-cbear evaluate: error:" in one_line(err) and "--episodes" in err
 
 
 def test_tensorboard_log_folder(pendulum_file, tmp_path, capsys):
     out, tb = tmp_path / "run", tmp_path / "tb"
-    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL,
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL,
                           "--tensorboard-log", tb], capsys)
     assert code == 0, err
     events = [f for f in os.listdir(tb / "run") if f.startswith("events.out.tfevents")]
@@ -126,10 +113,10 @@ def test_tensorboard_log_folder(pendulum_file, tmp_path, capsys):
 def test_existing_run_folder_is_numbered_not_overwritten(pendulum_file, tmp_path, capsys):
     out = tmp_path / "run"
     base = ["train", "--dataset", pendulum_file, "-n", "2", "--out", out, *TINY, *SMALL]
-    assert _main(base, capsys)[0] == 0
+    assert run_main(base, capsys)[0] == 0
     first = (out / "results.json").read_text()
     for n in (1, 2):
-        code, stdout, err = _main(base, capsys)
+        code, stdout, err = run_main(base, capsys)
         assert code == 0, err
         assert f"this run goes to {out}_{n}" in stdout
         assert (tmp_path / f"run_{n}" / "model.zip").is_file()
@@ -141,17 +128,17 @@ def test_existing_run_folder_is_numbered_not_overwritten(pendulum_file, tmp_path
         folder.mkdir()
         for f in files:
             (folder / f).write_text("log\n")
-        assert _main(["train", "--dataset", pendulum_file, "-n", "2", "--out", folder, *TINY, *SMALL], capsys)[0] == 0
+        assert run_main(["train", "--dataset", pendulum_file, "-n", "2", "--out", folder, *TINY, *SMALL], capsys)[0] == 0
         assert (folder / "model.zip").is_file() and not (tmp_path / f"{name}_1").exists()
     # --overwrite: the earlier run's files are replaced
-    code, stdout, _ = _main(base + ["--overwrite"], capsys)
+    code, stdout, _ = run_main(base + ["--overwrite"], capsys)
     assert code == 0 and "this run goes to" not in stdout
     assert (out / "results.json").read_text() != first and not (tmp_path / "run_3").exists()
 
 
 def test_save_freq_checkpoints(pendulum_file, tmp_path, capsys):
     out = tmp_path / "run"
-    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "6", "--save-freq", "2", "--out", out, *TINY,
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "-n", "6", "--save-freq", "2", "--out", out, *TINY,
                           *SMALL], capsys)
     assert code == 0, err
     names = sorted(f for f in os.listdir(out) if f.startswith("checkpoint_"))
@@ -165,7 +152,7 @@ def test_eval_freq_0_logs_the_final_evaluation(pendulum_file, tmp_path, capsys):
     import pandas as pd
 
     out = tmp_path / "run"
-    code, _, err = _main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL], capsys)
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "-n", "3", "--out", out, *TINY, *SMALL], capsys)
     assert code == 0, err
     df = pd.read_csv(out / "progress.csv")
     assert "eval/mean_reward" in df.columns, df.columns

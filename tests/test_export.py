@@ -9,24 +9,8 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_cbear import cli
 from tests.algo_fixtures import make_model, pendulum_dataset
-
-
-def _main(args, capsys) -> tuple[int, str, str]:
-    try:
-        code = cli.main([str(a) for a in args])
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def _one_line(err: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    return lines[0]
+from tests.cli_helpers import one_line, run_main
 
 
 def _saved(algo_cls, tmp_path, env_id="Pendulum-v1", **kwargs) -> str:
@@ -53,7 +37,7 @@ def test_torchscript_export_matches_predict(algo_name, tmp_path, capsys):
     algo_cls = getattr(sb3_cbear, algo_name)
     path = _saved(algo_cls, tmp_path)
     out = tmp_path / "actor.pt"
-    code, stdout, err = _main(["export", path, "--format", "torchscript", "--out", out], capsys)
+    code, stdout, err = run_main(["export", path, "--format", "torchscript", "--out", out], capsys)
     assert code == 0, err
     assert str(out) in stdout
     actor = th.jit.load(str(out))
@@ -99,12 +83,12 @@ def test_bear_argmax_q_refused_unless_mean_action(tmp_path, capsys):
 
     path = _saved(BEAR, tmp_path)
     out = tmp_path / "bear.pt"
-    code, _, err = _main(["export", path, "--out", out], capsys)
+    code, _, err = run_main(["export", path, "--out", out], capsys)
     assert code == 2
-    line = _one_line(err)
+    line = one_line(err)
     assert "argmax_q" in line and "--mean-action" in line
     assert not out.exists()
-    code, stdout, err = _main(["export", path, "--out", out, "--mean-action"], capsys)
+    code, stdout, err = run_main(["export", path, "--out", out, "--mean-action"], capsys)
     assert code == 0, err
     assert "not BEAR's argmax_q" in stdout
     model = BEAR.load(path)
@@ -115,29 +99,29 @@ def test_bear_argmax_q_refused_unless_mean_action(tmp_path, capsys):
     np.testing.assert_allclose(actions, 2.0 * squashed.numpy(), atol=1e-5)
 
 
-def test_onnx_without_the_package_is_one_line(tmp_path, capsys):
+def test_onnx_without_the_package_isone_line(tmp_path, capsys):
     if importlib.util.find_spec("onnx") is not None:
         pytest.skip("onnx is installed here")
     from sb3_cbear import CBEAR
 
     path = _saved(CBEAR, tmp_path)
-    code, _, err = _main(["export", path, "--format", "onnx", "--out", tmp_path / "a.onnx"], capsys)
+    code, _, err = run_main(["export", path, "--format", "onnx", "--out", tmp_path / "a.onnx"], capsys)
     assert code == 2
-    assert "onnx" in _one_line(err) and "not installed" in err
+    assert "onnx" in one_line(err) and "not installed" in err
 
 
 def test_export_bad_model_file(tmp_path, capsys):
-    code, _, err = _main(["export", tmp_path / "missing.zip"], capsys)
-    assert code == 2 and "not found" in _one_line(err)
+    code, _, err = run_main(["export", tmp_path / "missing.zip"], capsys)
+    assert code == 2 and "not found" in one_line(err)
     bad = tmp_path / "bad.zip"
     bad.write_text("not a zip")
-    code, _, err = _main(["export", bad], capsys)
-    assert code == 2 and "not a saved model" in _one_line(err)
+    code, _, err = run_main(["export", bad], capsys)
+    assert code == 2 and "not a saved model" in one_line(err)
 
 
 def test_export_out_in_a_missing_folder(tmp_path, capsys):
     from sb3_cbear import CBEAR
 
     path = _saved(CBEAR, tmp_path)
-    code, _, err = _main(["export", path, "--out", tmp_path / "no" / "actor.pt"], capsys)
-    assert code == 2 and "does not exist" in _one_line(err)
+    code, _, err = run_main(["export", path, "--out", tmp_path / "no" / "actor.pt"], capsys)
+    assert code == 2 and "does not exist" in one_line(err)
