@@ -202,8 +202,8 @@ class ClassifierConstraint:
             # Both actions valued at the batch state s by Q′ (not Eq. 4): the partner's action is a dataset action of a
             # nearby state, so Q′ is asked about an action near the data, and the two values differ by action only.
             a2 = partner.actions
-            if not every_row_has_partner:
-                a_policy, _, _ = self._policy_pair(obs, data_actions)
+            if not every_row_has_partner:  # only the policy's action is needed: both are valued together below
+                a_policy = self.actor.action(obs, deterministic=False)
                 a2 = th.where((partner_index >= 0).unsqueeze(-1), a2, a_policy)
             q1, q2 = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a2])).min(0).values.chunk(2)
             return obs, data_actions, a2, q1, q2
