@@ -152,7 +152,8 @@ class CBEAR(OfflineAlgorithm):
         **kwargs: Any,
     ) -> None:
         check_arguments(type(self).__name__, CBEAR_CHECKS, locals())
-        check_arguments(type(self).__name__, OFFLINE_CHECKS, kwargs)  # policy_kwargs is read below, before the base does
+        # policy_kwargs is read below, before OfflineAlgorithm checks the shared arguments: check it here.
+        check_arguments(type(self).__name__, {"policy_kwargs": OFFLINE_CHECKS["policy_kwargs"]}, kwargs)
         if actor_objective == "filtered_bc" and (q_weight != 0 or bc_weight != 0):
             raise ValueError(
                 f"{type(self).__name__}: q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of "
