@@ -153,6 +153,31 @@ def test_neighbor_pairs_follow_eq_4():
     th.testing.assert_close(q2[~has], q_policy[~has], atol=1e-5, rtol=1e-5)
 
 
+def test_advantage_pairs_are_eq_4_minus_each_state_value():
+    # pair_values="advantage": each partnered side is its Eq. 4 value minus V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)) at its
+    # own state; partnerless rows keep the policy pair (Appendix A.6), whose two values share a state anyway.
+    model = make_model(CBEAR, None, pairing="neighbor", pair_values="advantage")
+    _deterministic_actor(model)
+    indices = th.arange(0, 12)
+    partner_index = th.tensor([5, -1, 40, -1, 7, 8, -1, 0, 199, 3, -1, 11])
+    model.classifier_constraint.pair_values = "td"
+    _, _, (_, _, a2_td, q1_td, q2_td) = _neighbor_pairs(model, indices, partner_index)
+    model.classifier_constraint.pair_values = "advantage"
+    batch, partner, (_, _, a2, q1, q2) = _neighbor_pairs(model, indices, partner_index)
+
+    def state_value(obs):
+        with th.no_grad():
+            return model.critic_target(obs, model.actor.action(obs, deterministic=True)).min(0).values
+
+    has = partner_index >= 0
+    th.testing.assert_close(a2, a2_td)
+    th.testing.assert_close(q1[has], (q1_td - state_value(batch.observations))[has], atol=1e-5, rtol=1e-5)
+    th.testing.assert_close(q2[has], (q2_td - state_value(partner.observations))[has], atol=1e-5, rtol=1e-5)
+    th.testing.assert_close(q1[~has], q1_td[~has], atol=1e-5, rtol=1e-5)
+    th.testing.assert_close(q2[~has], q2_td[~has], atol=1e-5, rtol=1e-5)
+    assert not th.allclose(q1[has], q1_td[has])  # the state values are not all zero: the test can tell them apart
+
+
 SELF_PAIR_CASES = [
     pytest.param({}, id="default-target"),
     pytest.param(dict(n_target_samples=10, target_min_weight=0.75), id="bear-style-target"),
