@@ -154,11 +154,10 @@ class CBEAR(OfflineAlgorithm):
         check_arguments(type(self).__name__, CBEAR_CHECKS, locals())
         # policy_kwargs is read below, before OfflineAlgorithm checks the shared arguments: check it here.
         check_arguments(type(self).__name__, {"policy_kwargs": OFFLINE_CHECKS["policy_kwargs"]}, kwargs)
-        if actor_objective == "filtered_bc" and (q_weight != 0 or bc_weight != 0):
+        if actor_objective == "filtered_bc" and bc_weight != 0:
             raise ValueError(
-                f"{type(self).__name__}: q_weight={q_weight!r} and bc_weight={bc_weight!r} are terms of "
-                "actor_objective='eq7'; "
-                "actor_objective='filtered_bc' uses neither (pass actor_objective='eq7' to use them)"
+                f"{type(self).__name__}: bc_weight={bc_weight!r} is a term of actor_objective='eq7'; "
+                "actor_objective='filtered_bc' clones the data already (pass actor_objective='eq7' to use it)"
             )
         self.actor_objective = actor_objective
         self.quality_weight = quality_weight
@@ -297,7 +296,15 @@ class CBEAR(OfflineAlgorithm):
         # One reparameterised sample of the same distribution (the same forward) for the entropy estimate.
         _, _, log_prob = squashed_sample(mean, log_std, th.randn_like(mean))
         loss = clone + self.entropy_weight * log_prob.mean()
+        stats = {}
+        if self.q_weight != 0:
+            # TD3+BC's improvement term at the action the policy is evaluated with, tanh μ(s): the clone above is the
+            # support term that keeps it near the data, the classifier's weight chooses which data to stay near.
+            q = self._q_term(obs, th.tanh(mean))
+            loss = loss - self.q_weight * q.mean()
+            stats["policy_q"] = q.detach().mean()
         stats = {
+            **stats,
             "filter_weight_mean": weights.mean(),
             "filter_weight_max": weights.max(),
             "bc_log_prob": data_log_prob.detach().mean(),
