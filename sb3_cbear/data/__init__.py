@@ -3,6 +3,10 @@
 ``load_dataset`` / ``OfflineDataset`` bring data in (D4RL HDF5, Minari, npz, arrays, SB3 buffers) and
 validate it at the door; ``OfflineReplayBuffer`` serves it to SB3; ``NeighborIndex`` pairs states within
 ε for CBEAR. All validation errors derive from ``DatasetError`` (a ``ValueError``).
+
+Modules, each importing only those above it: ``errors`` → ``validation`` (the door's checks and the
+``Columns`` a reader returns) → ``formats`` (one reader / writer per format) → ``dataset``
+(``OfflineDataset``) → ``loading`` (``load_dataset``, the dispatcher) and ``buffer``.
 """
 
 from sb3_cbear.data.buffer import NeighborIndex, OfflineReplayBuffer, scale_actions
@@ -23,7 +27,8 @@ from sb3_cbear.data.errors import (
     SpaceMismatchError,
     UnsafeFileError,
 )
-from sb3_cbear.data.formats import available_memory_bytes, load_dataset
+from sb3_cbear.data.formats import available_memory_bytes
+from sb3_cbear.data.loading import load_dataset
 
 __all__ = [
     "MAX_ABS_VALUE",

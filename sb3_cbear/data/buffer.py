@@ -21,8 +21,9 @@ from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_cbear.data.dataset import OfflineDataset, _box_bounds
+from sb3_cbear.data.dataset import OfflineDataset
 from sb3_cbear.data.errors import DatasetError, ShapeError
+from sb3_cbear.data.validation import box_bounds
 
 # Names of the tensor views; they are dropped from pickles and rebuilt from the numpy arrays.
 _TENSOR_ATTR = "_tensors"
@@ -67,7 +68,7 @@ class OfflineReplayBuffer(ReplayBuffer):
         dataset.check_spaces(observation_space, action_space)  # raises with both shapes / the bad action
         if (obs_mean is None) != (obs_std is None):
             raise ValueError("obs_mean and obs_std must be given together")
-        low, high = _box_bounds(action_space, "action")
+        low, high = box_bounds(action_space, "action")
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low)):
             raise DatasetError(
                 f"{dataset.source}: key 'actions': the action space {action_space} has infinite or empty bounds; "

@@ -8,155 +8,54 @@ A dataset is one row per transition, in episode order:
   was cut by a time limit or by the end of recording: bootstrap),
 - ``metadata`` (``env_id``, ``source``, ``random_return`` / ``expert_return`` when known, file attributes).
 
-Rules applied at the door (:meth:`OfflineDataset.from_arrays`, which every reader goes through):
-
-- float64 / integer / bool arrays are cast to float32; 1-D observations or actions become ``(N, 1)``.
-- NaN, +-inf or ``|x| > MAX_ABS_VALUE`` in a float array is an error naming the first bad index.
-- ``terminals`` / ``timeouts`` must hold only 0/1. No episode end anywhere is an error.
-- A row both terminal and timeout is a terminal (the MDP really ended; bootstrapping it would be wrong),
-  with a :class:`DatasetWarning`.
-- A trailing partial episode (last row neither terminal nor timeout) is kept, its last row marked as a
-  timeout, with a warning.
-- Without ``next_observations`` they are derived inside episodes only: row ``i`` gets ``obs[i + 1]``.
-  A **terminal** row is kept and gets its own observation as a placeholder next observation (its target
-  is never bootstrapped, so the value is unused but finite). A **timeout** row is dropped, because its
-  true successor was never recorded and ``obs[i + 1]`` belongs to the next episode; the row before it
-  (same episode) becomes the episode's last row and inherits the timeout flag.
+Every constructor goes through one door, :meth:`OfflineDataset.from_arrays` (readers reach it through
+:meth:`OfflineDataset.from_columns`); its rules (casts, finite values, 0/1 flags, repairs, derived next
+observations) are listed and applied in :mod:`sb3_cbear.data.validation`.
 
 Arrays already float32 are not copied: a dataset built from arrays may share memory with them.
 """
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping
 from os import PathLike
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sb3_cbear.data.errors import (
-    ActionBoundsError,
-    DatasetError,
-    DatasetWarning,
-    FlagError,
-    LengthMismatchError,
-    MissingKeyError,
-    NonFiniteError,
-    ShapeError,
-    SpaceMismatchError,
+from sb3_cbear.data.errors import SpaceMismatchError
+from sb3_cbear.data.formats import (
+    read_hdf5,
+    read_minari,
+    read_npz,
+    read_replay_buffer,
+    read_replay_buffer_file,
+    write_hdf5,
+    write_npz,
+)
+from sb3_cbear.data.validation import (
+    CHUNK_ROWS,
+    MAX_ABS_VALUE,
+    Columns,
+    box_bounds,
+    check_action_bounds,
+    episode_starts,
+    validate_columns,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
     from gymnasium import spaces
     from stable_baselines3.common.buffers import ReplayBuffer
 
-# Values beyond this are treated as corrupt data (d3rlpy#255: 1e30 rewards from a broken logger).
-MAX_ABS_VALUE = 1e10
-# Rows per chunk for scans over the arrays, so no full-size temporary is ever allocated.
-_CHUNK_ROWS = 65536
-
-REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
-OPTIONAL_KEYS = ("timeouts", "next_observations")
-
-
-def _fail(error: type[DatasetError], source: str, key: str, message: str) -> DatasetError:
-    """Build an error whose message always starts with the source and the key."""
-    return error(f"{source}: key '{key}': {message}")
-
-
-def _as_float2d(value: Any, key: str, source: str) -> np.ndarray:
-    """Convert to a C-contiguous float32 ``(N, dim)`` array (no copy when already so)."""
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "biuf":
-        raise _fail(ShapeError, source, key, f"dtype {arr.dtype} is not numeric; expected float32 values")
-    if arr.ndim == 1:
-        arr = arr.reshape(-1, 1)
-    if arr.ndim != 2:
-        raise _fail(ShapeError, source, key, f"shape {arr.shape}; expected (N, dim) (flat vectors only)")
-    return np.ascontiguousarray(arr, dtype=np.float32)
-
-
-def _own(arr: np.ndarray, given: Any) -> np.ndarray:
-    """``arr``, copied if it still shares memory with the caller's ``given`` (conversion may have copied already)."""
-    if isinstance(given, (list, tuple)):
-        return arr  # np.asarray of a sequence is always a new array
-    return arr.copy() if np.may_share_memory(arr, np.asarray(given)) else arr
-
-
-def _as_float1d(value: Any, key: str, source: str) -> np.ndarray:
-    """Convert to a float32 ``(N,)`` array; ``(N, 1)`` is accepted and flattened."""
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "biuf":
-        raise _fail(ShapeError, source, key, f"dtype {arr.dtype} is not numeric; expected float32 values")
-    if arr.ndim == 2 and arr.shape[1] == 1:
-        arr = arr[:, 0]
-    if arr.ndim != 1:
-        raise _fail(ShapeError, source, key, f"shape {arr.shape}; expected (N,)")
-    return np.ascontiguousarray(arr, dtype=np.float32)
-
-
-def _as_flags(value: Any, key: str, source: str) -> np.ndarray:
-    """Convert 0/1 values to a fresh bool ``(N,)`` array (a copy: the door may edit flags)."""
-    arr = np.asarray(value)
-    if arr.ndim == 2 and arr.shape[1] == 1:
-        arr = arr[:, 0]
-    if arr.ndim != 1:
-        raise _fail(ShapeError, source, key, f"shape {arr.shape}; expected (N,)")
-    if arr.dtype == np.bool_:
-        return arr.copy()
-    if arr.dtype.kind not in "biuf":
-        raise _fail(FlagError, source, key, f"dtype {arr.dtype}; expected bool or 0/1 values")
-    bad = np.flatnonzero((arr != 0) & (arr != 1))
-    if bad.size:
-        i = int(bad[0])
-        raise _fail(FlagError, source, key, f"value {arr[i].item()!r} at index {i}; expected only 0/1 (bool)")
-    return arr.astype(bool)
-
-
-def _check_finite(arr: np.ndarray, key: str, source: str) -> None:
-    """Raise :class:`NonFiniteError` at the first NaN / inf / implausibly large value, scanning in chunks."""
-    for start in range(0, len(arr), _CHUNK_ROWS):
-        chunk = arr[start : start + _CHUNK_ROWS]
-        if chunk.size == 0:
-            continue
-        lo, hi = chunk.min(), chunk.max()  # NaN propagates, so one comparison catches everything
-        if -MAX_ABS_VALUE <= lo and hi <= MAX_ABS_VALUE:
-            continue
-        bad = ~(np.abs(chunk) <= MAX_ABS_VALUE)
-        flat_rows = bad.reshape(len(chunk), -1)
-        row = int(np.flatnonzero(flat_rows.any(axis=1))[0])
-        col = int(np.flatnonzero(flat_rows[row])[0])
-        where = f"index {start + row}" + (f", column {col}" if arr.ndim == 2 else "")
-        value = float(chunk.reshape(len(chunk), -1)[row, col])
-        raise _fail(
-            NonFiniteError,
-            source,
-            key,
-            f"value {value:.7g} at {where}; expected finite values with |x| <= {MAX_ABS_VALUE:g}",
-        )
-
-
-def _episode_starts(terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
-    """Index of the first row of every episode (rows are in episode order, the last row ends one)."""
-    ends = np.flatnonzero(terminals | timeouts)
-    return np.concatenate(([0], ends[:-1] + 1)).astype(np.int64) if ends.size else np.zeros(1, np.int64)
-
-
-def _box_bounds(space: spaces.Space, what: str) -> tuple[np.ndarray, np.ndarray]:
-    """Flat float64 ``(low, high)`` of a Box space."""
-    from gymnasium import spaces as gym_spaces
-
-    if not isinstance(space, gym_spaces.Box):
-        raise SpaceMismatchError(f"the {what} space must be a gymnasium Box, got {space}")
-    return np.asarray(space.low, np.float64).reshape(-1), np.asarray(space.high, np.float64).reshape(-1)
+__all__ = ["MAX_ABS_VALUE", "OfflineDataset"]
 
 
 class OfflineDataset:
     """A validated offline RL dataset (see the module docstring for the rules applied at the door).
 
-    Build one with :meth:`from_arrays`, :meth:`from_hdf5`, :meth:`from_npz`, :meth:`from_minari`,
-    :meth:`from_replay_buffer`, :meth:`from_replay_buffer_file` or :func:`sb3_cbear.data.load_dataset`.
+    Build one with :func:`sb3_cbear.data.load_dataset` (files, Minari ids, SB3 buffers) or :meth:`from_arrays`;
+    :meth:`from_hdf5`, :meth:`from_npz`, :meth:`from_minari`, :meth:`from_replay_buffer` and
+    :meth:`from_replay_buffer_file` are shortcuts to one reader each.
     The plain constructor validates too, but does no repair (``next_observations`` required, flags final).
 
     :param observations: ``(N, obs_dim)`` float32
@@ -251,174 +150,88 @@ class OfflineDataset:
             readers, whose arrays are their own, pass ``False``
         :return: the validated dataset
         """
-        source = str(source)
-        given = {"observations": observations, "actions": actions, "rewards": rewards, "terminals": terminals}
-        for key, value in given.items():
-            if value is None:
-                raise _fail(MissingKeyError, source, key, "missing; required keys are " + ", ".join(REQUIRED_KEYS))
-
-        obs = _as_float2d(observations, "observations", source)
-        act = _as_float2d(actions, "actions", source)
-        rew = _as_float1d(rewards, "rewards", source)
-        term = _as_flags(terminals, "terminals", source)
-        tout = np.zeros(len(term), bool) if timeouts is None else _as_flags(timeouts, "timeouts", source)
-        nxt = None if next_observations is None else _as_float2d(next_observations, "next_observations", source)
-        if copy:
-            obs, act, rew = (_own(a, v) for a, v in ((obs, observations), (act, actions), (rew, rewards)))
-            nxt = None if nxt is None else _own(nxt, next_observations)
-        for key, arr in (("observations", obs), ("actions", act)):
-            if arr.shape[1] == 0:
-                raise _fail(ShapeError, source, key, f"shape {arr.shape}: no columns; expected at least one per row")
-
-        n = len(obs)
-        lengths = {"actions": act, "rewards": rew, "terminals": term, "timeouts": tout}
-        if nxt is not None:
-            lengths["next_observations"] = nxt
-        for key, arr in lengths.items():
-            if len(arr) != n:
-                raise _fail(
-                    LengthMismatchError,
-                    source,
-                    key,
-                    f"has {len(arr)} rows; expected {n} (the length of 'observations')",
-                )
-        if n == 0:
-            raise _fail(ShapeError, source, "observations", "the dataset is empty; expected at least one row")
-        if nxt is not None and nxt.shape[1] != obs.shape[1]:
-            raise _fail(
-                ShapeError,
-                source,
-                "next_observations",
-                f"width {nxt.shape[1]}; expected {obs.shape[1]} (the width of 'observations')",
-            )
-
-        # Checked before any row is dropped, so reported indices are those of the input.
-        for key, arr in (("observations", obs), ("actions", act), ("rewards", rew)):
-            _check_finite(arr, key, source)
-        if nxt is not None:
-            _check_finite(nxt, "next_observations", source)
-
-        ends = term | tout
-        if not ends.any():
-            raise _fail(
-                FlagError,
-                source,
-                "terminals",
-                "no episode end anywhere (terminals and timeouts are all 0); "
-                "expected every episode's last row to be marked terminal or timeout",
-            )
-        both = term & tout
-        if both.any():
-            warnings.warn(
-                f"{source}: {int(both.sum())} rows are both terminal and timeout (first at index "
-                f"{int(np.flatnonzero(both)[0])}); treating them as terminal (no bootstrap)",
-                DatasetWarning,
-                stacklevel=2,
-            )
-            tout &= ~both
-        if not (term[-1] or tout[-1]):
-            last_start = int(np.flatnonzero(ends)[-1]) + 1
-            warnings.warn(
-                f"{source}: the last episode (rows {last_start}..{n - 1}) has no end flag; "
-                "keeping it as truncated (last row marked as timeout)",
-                DatasetWarning,
-                stacklevel=2,
-            )
-            tout[-1] = True
-
-        meta: dict[str, Any] = dict(metadata or {})
-        meta["source"] = source
-        if nxt is None:
-            obs, act, rew, nxt, term, tout, dropped = _derive_next_observations(obs, act, rew, term, tout)
-            meta["next_observations_derived"] = True
-            meta["rows_dropped"] = dropped
-            if len(obs) == 0:
-                raise _fail(
-                    ShapeError,
-                    source,
-                    "next_observations",
-                    "missing, and every episode is a single timeout row, so no transition "
-                    "has a known next observation; expected next_observations",
-                )
-
-        dataset = cls._trusted(obs, act, rew, nxt, term, tout, meta, source)
+        columns = Columns(
+            observations, actions, rewards, terminals, timeouts, next_observations, dict(metadata or {}), str(source)
+        )
+        valid = validate_columns(columns, copy=copy, stacklevel=3)
+        dataset = cls._trusted(
+            valid.observations, valid.actions, valid.rewards, valid.next_observations, valid.terminals,
+            valid.timeouts, valid.metadata, valid.source,
+        )
         if action_space is not None:
-            low, high = _box_bounds(action_space, "action")
-            dataset = dataset._checked_actions(low, high, clip_actions)
+            dataset = dataset.check_actions(action_space, clip_actions, _stacklevel=3)
+            low, high = box_bounds(action_space, "action")
             dataset.metadata["action_low"] = low.tolist()
             dataset.metadata["action_high"] = high.tolist()
         return dataset
 
     @classmethod
-    def from_hdf5(cls, path: str | PathLike, **kwargs: Any) -> OfflineDataset:
-        """Read a D4RL-layout HDF5 file (see :func:`sb3_cbear.data.formats.read_hdf5`).
+    def from_columns(
+        cls, columns: Columns, clip_actions: bool = False, action_space: spaces.Space | None = None
+    ) -> OfflineDataset:
+        """The one step from a reader's columns to a dataset: :meth:`from_arrays` without copies (a reader's arrays
+        are its own).
 
-        :param path: the file
-        :param kwargs: ``clip_actions`` / ``action_space``, forwarded to :meth:`from_arrays`
-        :return: the dataset
+        :param columns: what a reader of :mod:`sb3_cbear.data.formats` returned
+        :param clip_actions: see :meth:`from_arrays`
+        :param action_space: see :meth:`from_arrays`
+        :return: the validated dataset
         """
-        from sb3_cbear.data.formats import read_hdf5
+        return cls.from_arrays(
+            columns.observations,
+            columns.actions,
+            columns.rewards,
+            columns.terminals,
+            timeouts=columns.timeouts,
+            next_observations=columns.next_observations,
+            metadata=columns.metadata,
+            source=columns.source,
+            clip_actions=clip_actions,
+            action_space=action_space,
+            copy=False,
+        )
 
-        return read_hdf5(path, **kwargs)
+    # Shortcuts to one reader each; :func:`sb3_cbear.data.load_dataset` picks the reader by itself.
+    @classmethod
+    def from_hdf5(cls, path: str | PathLike, **kwargs: Any) -> OfflineDataset:
+        """:func:`~sb3_cbear.data.formats.read_hdf5` then :meth:`from_columns` (``kwargs``: ``clip_actions``,
+        ``action_space``)."""
+        return cls.from_columns(read_hdf5(path), **kwargs)
 
     @classmethod
     def from_npz(cls, path: str | PathLike, **kwargs: Any) -> OfflineDataset:
-        """Read an ``.npz`` with the D4RL keys, never unpickling (see :func:`sb3_cbear.data.formats.read_npz`).
-
-        :param path: the file
-        :param kwargs: ``clip_actions`` / ``action_space``, forwarded to :meth:`from_arrays`
-        :return: the dataset
-        """
-        from sb3_cbear.data.formats import read_npz
-
-        return read_npz(path, **kwargs)
+        """:func:`~sb3_cbear.data.formats.read_npz` (never unpickles) then :meth:`from_columns` (``kwargs``:
+        ``clip_actions``, ``action_space``)."""
+        return cls.from_columns(read_npz(path), **kwargs)
 
     @classmethod
     def from_minari(cls, dataset_id: str, **kwargs: Any) -> OfflineDataset:
-        """Read a locally installed Minari dataset; never downloads (see :func:`sb3_cbear.data.formats.read_minari`).
-
-        :param dataset_id: e.g. ``"mujoco/halfcheetah/medium-v0"``
-        :param kwargs: ``clip_actions`` / ``action_space``, forwarded to :meth:`from_arrays`
-        :return: the dataset
-        """
-        from sb3_cbear.data.formats import read_minari
-
-        return read_minari(dataset_id, **kwargs)
+        """:func:`~sb3_cbear.data.formats.read_minari` (local datasets only, never downloads) then
+        :meth:`from_columns` (``kwargs``: ``clip_actions``, ``action_space``)."""
+        return cls.from_columns(read_minari(dataset_id), **kwargs)
 
     @classmethod
     def from_replay_buffer(
-        cls, buffer: ReplayBuffer, action_space: spaces.Space | None = None, **kwargs: Any
+        cls, buffer: ReplayBuffer, action_space: spaces.Space | None = None, clip_actions: bool = False
     ) -> OfflineDataset:
-        """Read an in-memory SB3 ``ReplayBuffer`` (see :func:`sb3_cbear.data.formats.read_replay_buffer`).
+        """:func:`~sb3_cbear.data.formats.read_replay_buffer` then :meth:`from_columns`.
 
         SB3's off-policy algorithms store Box actions scaled to [-1, 1]; pass the env's ``action_space``
         to get them back in the env's units (without it, actions are taken as stored).
-
-        :param buffer: the buffer (``pos`` / ``full`` are respected)
-        :param action_space: the env's action space, to unscale actions
-        :param kwargs: ``clip_actions``, forwarded to :meth:`from_arrays`
-        :return: the dataset
         """
-        from sb3_cbear.data.formats import read_replay_buffer
-
-        return read_replay_buffer(buffer, action_space=action_space, **kwargs)
+        return cls.from_columns(read_replay_buffer(buffer, action_space), clip_actions, action_space)
 
     @classmethod
     def from_replay_buffer_file(
-        cls, path: str | PathLike, trust_pickle: bool = False, **kwargs: Any
+        cls,
+        path: str | PathLike,
+        trust_pickle: bool = False,
+        action_space: spaces.Space | None = None,
+        clip_actions: bool = False,
     ) -> OfflineDataset:
-        """Read a replay buffer saved by SB3 (``save_replay_buffer``), which is a pickle.
-
-        Unpickling runs code chosen by whoever wrote the file, so this refuses unless ``trust_pickle=True``.
-
-        :param path: the ``.pkl`` file
-        :param trust_pickle: set to True only for files you made yourself or fully trust
-        :param kwargs: ``action_space`` / ``clip_actions``, as for :meth:`from_replay_buffer`
-        :return: the dataset
-        """
-        from sb3_cbear.data.formats import read_replay_buffer_file
-
-        return read_replay_buffer_file(path, trust_pickle=trust_pickle, **kwargs)
+        """:func:`~sb3_cbear.data.formats.read_replay_buffer_file` (an SB3 pickle: refused unless
+        ``trust_pickle=True``, since unpickling runs code chosen by whoever wrote the file) then :meth:`from_columns`."""
+        return cls.from_columns(read_replay_buffer_file(path, trust_pickle, action_space), clip_actions, action_space)
 
     # ------------------------------------------------------------------ basic properties
     def __len__(self) -> int:
@@ -457,12 +270,12 @@ class OfflineDataset:
         """
         n = len(self)
         total = np.zeros(self.observation_dim, np.float64)
-        for start in range(0, n, _CHUNK_ROWS):
-            total += self.observations[start : start + _CHUNK_ROWS].sum(axis=0, dtype=np.float64)
+        for start in range(0, n, CHUNK_ROWS):
+            total += self.observations[start : start + CHUNK_ROWS].sum(axis=0, dtype=np.float64)
         mean = total / n
         squares = np.zeros(self.observation_dim, np.float64)
-        for start in range(0, n, _CHUNK_ROWS):
-            centred = self.observations[start : start + _CHUNK_ROWS].astype(np.float64) - mean
+        for start in range(0, n, CHUNK_ROWS):
+            centred = self.observations[start : start + CHUNK_ROWS].astype(np.float64) - mean
             squares += np.einsum("ij,ij->j", centred, centred)
         std = np.maximum(np.sqrt(squares / n), min_std)
         return mean.astype(np.float32), std.astype(np.float32)
@@ -476,7 +289,7 @@ class OfflineDataset:
 
     def episode_starts(self) -> np.ndarray:
         """Index of the first row of every episode."""
-        return _episode_starts(self.terminals, self.timeouts)
+        return episode_starts(self.terminals, self.timeouts)
 
     def episode_lengths(self) -> np.ndarray:
         """Number of rows of every episode, in order."""
@@ -553,44 +366,30 @@ class OfflineDataset:
                 f"(action shape ({self.action_dim},)), but the env's action space has shape "
                 f"{act_shape}; expected them to match"
             )
-        low, high = _box_bounds(action_space, "action")
-        return self._checked_actions(low, high, clip_actions)
+        return self.check_actions(action_space, clip_actions, _stacklevel=3)
 
-    def _checked_actions(self, low: np.ndarray, high: np.ndarray, clip: bool) -> OfflineDataset:
-        """Raise at the first action outside ``[low, high]``, or return a copy with actions clipped."""
-        if low.shape != (self.action_dim,):
-            raise SpaceMismatchError(
-                f"{self.source}: key 'actions': bounds of shape {low.shape}; expected ({self.action_dim},)"
-            )
-        low32, high32 = low.astype(np.float32), high.astype(np.float32)
-        first_bad: tuple[int, int] | None = None
-        n_bad = 0
-        for start in range(0, len(self), _CHUNK_ROWS):
-            chunk = self.actions[start : start + _CHUNK_ROWS]
-            bad = (chunk < low32) | (chunk > high32)
-            count = int(bad.sum())
-            if count and first_bad is None:
-                row = int(np.flatnonzero(bad.any(axis=1))[0])
-                first_bad = (start + row, int(np.flatnonzero(bad[row])[0]))
-            n_bad += count
-        if first_bad is None:
-            return self
-        row, col = first_bad
-        where = (
-            f"{n_bad} values outside the action bounds, the first at index {row}, column {col}: "
-            f"{float(self.actions[row, col])!r} not in [{float(low[col])!r}, {float(high[col])!r}]"
+    def check_actions(
+        self, action_space: spaces.Space, clip_actions: bool = False, _stacklevel: int = 2
+    ) -> OfflineDataset:
+        """Check the actions against the bounds of a Box action space (its width must match the data's).
+
+        :param action_space: the env's action space
+        :param clip_actions: clip out-of-bounds actions (returning a clipped copy, with a warning)
+            instead of raising :class:`ActionBoundsError`
+        :param _stacklevel: of the clipping warning, as for ``warnings.warn`` called here
+        :return: ``self`` when every action is in bounds, else a dataset with clipped actions
+            (``actions_clipped`` in its metadata)
+        """
+        low, high = box_bounds(action_space, "action")
+        actions, n_clipped = check_action_bounds(
+            self.actions, low, high, self.source, clip_actions, stacklevel=_stacklevel + 1
         )
-        if not clip:
-            raise ActionBoundsError(
-                f"{self.source}: key 'actions': {where}; expected low <= action <= high "
-                "(pass clip_actions=True to clip them, with a warning)"
-            )
-        warnings.warn(f"{self.source}: clipping {where}", DatasetWarning, stacklevel=3)
-        clipped = np.clip(self.actions, low32, high32)
+        if not n_clipped:
+            return self
         meta = dict(self.metadata)
-        meta["actions_clipped"] = n_bad
+        meta["actions_clipped"] = n_clipped
         return self._trusted(
-            self.observations, clipped, self.rewards, self.next_observations, self.terminals, self.timeouts,
+            self.observations, actions, self.rewards, self.next_observations, self.terminals, self.timeouts,
             meta, self.source,
         )
 
@@ -659,12 +458,10 @@ class OfflineDataset:
 
         :param path: destination file (``.hdf5`` / ``.h5``, or ``.npz``)
         """
-        from sb3_cbear.data.formats import write_hdf5, write_npz
-
         if str(path).lower().endswith(".npz"):
-            write_npz(self, path)
+            write_npz(self.arrays(), self.metadata, path)
         else:
-            write_hdf5(self, path)
+            write_hdf5(self.arrays(), self.metadata, path)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The six arrays by their D4RL key."""
@@ -677,28 +474,3 @@ class OfflineDataset:
             "timeouts": self.timeouts,
         }
 
-
-def _derive_next_observations(
-    obs: np.ndarray, act: np.ndarray, rew: np.ndarray, term: np.ndarray, tout: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-    """Derive next observations inside episodes (rules in the module docstring).
-
-    :return: the (possibly shortened) arrays and the number of rows dropped
-    """
-    ends = term | tout
-    nxt = np.empty_like(obs)
-    nxt[:-1] = obs[1:]
-    # Terminal rows never bootstrap: a finite placeholder (their own observation) is enough.
-    nxt[term] = obs[term]
-    drop = tout.copy()
-    n_drop = int(drop.sum())
-    if n_drop == 0:
-        return obs, act, rew, nxt, term, tout, 0
-    prev = np.flatnonzero(drop) - 1
-    # The row before a dropped timeout row is in the same episode unless it ends an episode itself.
-    prev = prev[(prev >= 0)]
-    prev = prev[~ends[prev]]
-    tout = tout.copy()
-    tout[prev] = True
-    keep = ~drop
-    return obs[keep], act[keep], rew[keep], nxt[keep], term[keep], tout[keep], n_drop

@@ -1,9 +1,10 @@
-"""Readers (and the writers) of the formats an :class:`OfflineDataset` comes from; one function each.
+"""Readers (and the writers) of the formats an :class:`~sb3_cbear.data.OfflineDataset` comes from; one reader each.
 
-Every reader turns its format into plain arrays plus metadata and hands them to
-:meth:`OfflineDataset.from_arrays`, so all validation rules live in one place (``dataset.py``). What is
-checked here is what only the format knows: missing keys, unsafe file features, sizes in headers,
-corrupt files and Minari episode structure.
+Every reader turns its format into :class:`~sb3_cbear.data.validation.Columns` (plain arrays plus metadata), which
+:meth:`OfflineDataset.from_columns <sb3_cbear.data.OfflineDataset.from_columns>` takes through the door, so all
+validation rules live in one place (``validation.py``). What is checked here is what only the format knows: missing
+keys, unsafe file features, sizes in headers, corrupt files and Minari episode structure. This module does not import
+``dataset.py``: :func:`sb3_cbear.data.load_dataset` picks the reader and builds the dataset.
 
 Safety rules:
 
@@ -21,13 +22,12 @@ import json
 import os
 import warnings
 import zipfile
+from collections.abc import Mapping
 from os import PathLike
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sb3_cbear.data.dataset import OPTIONAL_KEYS, REQUIRED_KEYS, OfflineDataset
 from sb3_cbear.data.errors import (
     ActionBoundsError,
     CorruptFileError,
@@ -40,6 +40,7 @@ from sb3_cbear.data.errors import (
     ShapeError,
     UnsafeFileError,
 )
+from sb3_cbear.data.validation import DATA_KEYS, REQUIRED_KEYS, Columns, box_bounds
 from sb3_cbear.fileio import temporary_sibling
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -58,7 +59,6 @@ MEMORY_ENV_VAR = "SB3_CBEAR_AVAILABLE_MEMORY"
 JSON_KEYS_ATTR = "_json_keys"
 #: npz key holding the metadata as a JSON string.
 NPZ_METADATA_KEY = "metadata_json"
-_DATA_KEYS = REQUIRED_KEYS + OPTIONAL_KEYS
 
 
 # ---------------------------------------------------------------------------------------------- memory
@@ -127,9 +127,9 @@ def _decode_attr(value: Any) -> Any:
     return value
 
 
-def _metadata_to_store(dataset: OfflineDataset) -> dict[str, Any]:
+def _metadata_to_store(metadata: Mapping[str, Any]) -> dict[str, Any]:
     """Metadata worth writing: everything but ``source`` (the written file is its own source)."""
-    return {k: v for k, v in dataset.metadata.items() if k != "source"}
+    return {k: v for k, v in metadata.items() if k != "source"}
 
 
 # ---------------------------------------------------------------------------------------------- HDF5
@@ -182,16 +182,12 @@ def _check_distinct_arrays(objs: dict[str, Any], source: str) -> None:
         seen[obj.id] = key
 
 
-def read_hdf5(
-    path: str | PathLike, clip_actions: bool = False, action_space: spaces.Space | None = None
-) -> OfflineDataset:
+def read_hdf5(path: str | PathLike) -> Columns:
     """Read a D4RL-layout HDF5 file: keys ``observations, actions, rewards, terminals``, optional
     ``timeouts, next_observations``; file attributes become metadata.
 
     :param path: the file
-    :param clip_actions: see :meth:`OfflineDataset.from_arrays`
-    :param action_space: see :meth:`OfflineDataset.from_arrays`
-    :return: the validated dataset
+    :return: the columns, for :meth:`OfflineDataset.from_columns <sb3_cbear.data.OfflineDataset.from_columns>`
     """
     import h5py
 
@@ -205,7 +201,7 @@ def read_hdf5(
     try:
         with f:
             objs = {}
-            for key in _DATA_KEYS:
+            for key in DATA_KEYS:
                 obj = _hdf5_dataset(f, key, source)
                 if obj is None and key in REQUIRED_KEYS:
                     raise MissingKeyError(
@@ -248,19 +244,7 @@ def read_hdf5(
         raise CorruptFileError(
             f"{source}: cannot be read as HDF5 ({type(exc).__name__}: {exc}); expected a D4RL-layout HDF5 file"
         ) from exc
-    return OfflineDataset.from_arrays(
-        arrays["observations"],
-        arrays["actions"],
-        arrays["rewards"],
-        arrays["terminals"],
-        timeouts=arrays.get("timeouts"),
-        next_observations=arrays.get("next_observations"),
-        metadata=metadata,
-        source=source,
-        copy=False,  # the arrays were made by this reader: nobody else holds them
-        clip_actions=clip_actions,
-        action_space=action_space,
-    )
+    return Columns(**arrays, metadata=metadata, source=source)
 
 
 def _atomic_target(path: str | PathLike) -> tuple[str, str]:
@@ -270,13 +254,14 @@ def _atomic_target(path: str | PathLike) -> tuple[str, str]:
     return final, temporary_sibling(final)
 
 
-def write_hdf5(dataset: OfflineDataset, path: str | PathLike) -> None:
-    """Write ``dataset`` in the D4RL HDF5 layout, atomically (temp file, then ``os.replace``).
+def write_hdf5(arrays: Mapping[str, np.ndarray], metadata: Mapping[str, Any], path: str | PathLike) -> None:
+    """Write a dataset's arrays in the D4RL HDF5 layout, atomically (temp file, then ``os.replace``).
 
     Arrays are chunked by rows and gzip-compressed (level 4, shuffle); metadata become attributes,
     JSON-encoded when HDF5 cannot hold them natively (their names listed in ``_json_keys``).
 
-    :param dataset: what to write
+    :param arrays: the arrays by D4RL key (``OfflineDataset.arrays()``)
+    :param metadata: the dataset's metadata (``source`` is not written)
     :param path: destination
     """
     import h5py
@@ -284,11 +269,11 @@ def write_hdf5(dataset: OfflineDataset, path: str | PathLike) -> None:
     final, tmp = _atomic_target(path)
     try:
         with h5py.File(tmp, "w") as f:
-            for key, arr in dataset.arrays().items():
+            for key, arr in arrays.items():
                 chunks = (min(len(arr), 16384),) + arr.shape[1:]
                 f.create_dataset(key, data=arr, chunks=chunks, compression="gzip", compression_opts=4, shuffle=True)
             json_keys = []
-            for key, value in _metadata_to_store(dataset).items():
+            for key, value in _metadata_to_store(metadata).items():
                 stored, encoded = _encode_attr(value)
                 f.attrs[key] = stored
                 if encoded:
@@ -326,69 +311,80 @@ def _npz_header(npz: Any, key: str, source: str) -> tuple[tuple[int, ...], np.dt
     return tuple(shape), np.dtype(dtype)
 
 
-def read_npz(
-    path: str | PathLike, clip_actions: bool = False, action_space: spaces.Space | None = None
-) -> OfflineDataset:
+def _npz_sizes(npz: Any, present: set[str], source: str) -> dict[str, int]:
+    """Bytes each data key takes once loaded, from the .npy headers; refuses missing keys and object arrays."""
+    for key in REQUIRED_KEYS:
+        if key not in present:
+            raise MissingKeyError(
+                f"{source}: key '{key}' is missing (found {sorted(present)}); expected "
+                + ", ".join(REQUIRED_KEYS)
+                + " (and optionally timeouts, next_observations)"
+            )
+    sizes = {}
+    for key in [k for k in DATA_KEYS if k in present]:
+        shape, dtype = _npz_header(npz, key, source)
+        if dtype.hasobject:
+            raise UnsafeFileError(
+                f"{source}: key '{key}' is an object array ({dtype}), which needs pickle to load; refused "
+                "(allow_pickle=False); expected a numeric array"
+            )
+        sizes[key] = _loaded_bytes(key, shape, dtype.itemsize)
+    return sizes
+
+
+def _npz_array(npz: Any, key: str, source: str) -> np.ndarray:
+    """One member of the archive, loaded without pickle."""
+    try:
+        return npz[key]
+    except ValueError as exc:
+        if "pickle" in str(exc):
+            raise UnsafeFileError(f"{source}: key '{key}' needs pickle to load; refused (allow_pickle=False)") from exc
+        raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
+
+
+def _npz_metadata(npz: Any, present: set[str], source: str) -> dict[str, Any]:
+    """The JSON metadata stored under ``metadata_json``, or ``{}``."""
+    if NPZ_METADATA_KEY not in present:
+        return {}
+    try:
+        return json.loads(str(npz[NPZ_METADATA_KEY][()]))
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise CorruptFileError(f"{source}: key '{NPZ_METADATA_KEY}' is not valid JSON ({exc})") from exc
+
+
+def _open_npz(source: str) -> Any:
+    """``np.load`` of an archive without pickle; a single ``.npy`` array is refused."""
+    try:
+        npz = np.load(source, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise CorruptFileError(f"{source}: cannot be read as npz ({exc}); expected an .npz archive") from exc
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise ShapeError(f"{source}: holds a single array; expected an .npz archive with keys " + ", ".join(REQUIRED_KEYS))
+    return npz
+
+
+def read_npz(path: str | PathLike) -> Columns:
     """Read an ``.npz`` archive with the D4RL keys, with ``allow_pickle=False``.
 
     Metadata, if any, is a JSON string under the key ``metadata_json`` (what :func:`write_npz` writes).
 
     :param path: the file
-    :param clip_actions: see :meth:`OfflineDataset.from_arrays`
-    :param action_space: see :meth:`OfflineDataset.from_arrays`
-    :return: the validated dataset
+    :return: the columns, for :meth:`OfflineDataset.from_columns <sb3_cbear.data.OfflineDataset.from_columns>`
     """
     source = os.fspath(path)
     if not os.path.isfile(source):
         raise DatasetNotFoundError(f"{source}: no such file; expected an .npz archive")
     try:
-        try:
-            npz = np.load(source, allow_pickle=False)
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise CorruptFileError(f"{source}: cannot be read as npz ({exc}); expected an .npz archive") from exc
-        if not isinstance(npz, np.lib.npyio.NpzFile):
-            raise ShapeError(f"{source}: holds a single array; expected an .npz archive with keys " + ", ".join(REQUIRED_KEYS))
-        with npz:
+        with _open_npz(source) as npz:
             present = set(npz.files)
-            for key in REQUIRED_KEYS:
-                if key not in present:
-                    raise MissingKeyError(
-                        f"{source}: key '{key}' is missing (found {sorted(present)}); expected "
-                        + ", ".join(REQUIRED_KEYS)
-                        + " (and optionally timeouts, next_observations)"
-                    )
-            sizes = {}
-            for key in [k for k in _DATA_KEYS if k in present]:
-                shape, dtype = _npz_header(npz, key, source)
-                if dtype.hasobject:
-                    raise UnsafeFileError(
-                        f"{source}: key '{key}' is an object array ({dtype}), which needs pickle to load; refused "
-                        "(allow_pickle=False); expected a numeric array"
-                    )
-                sizes[key] = _loaded_bytes(key, shape, dtype.itemsize)
+            sizes = _npz_sizes(npz, present, source)
             if "next_observations" not in sizes:
-                sizes["next_observations"] = sizes["observations"]
+                sizes["next_observations"] = sizes["observations"]  # it will be derived
             _check_memory(source, sizes)
-            arrays = {}
-            for key in sizes:
-                if key not in present:
-                    continue
-                try:
-                    arrays[key] = npz[key]
-                except ValueError as exc:
-                    if "pickle" in str(exc):
-                        raise UnsafeFileError(
-                            f"{source}: key '{key}' needs pickle to load; refused (allow_pickle=False)"
-                        ) from exc
-                    raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
-                except (OSError, EOFError, zipfile.BadZipFile) as exc:
-                    raise CorruptFileError(f"{source}: key '{key}' cannot be read ({exc})") from exc
-            metadata: dict[str, Any] = {}
-            if NPZ_METADATA_KEY in present:
-                try:
-                    metadata = json.loads(str(npz[NPZ_METADATA_KEY][()]))
-                except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-                    raise CorruptFileError(f"{source}: key '{NPZ_METADATA_KEY}' is not valid JSON ({exc})") from exc
+            arrays = {key: _npz_array(npz, key, source) for key in sizes if key in present}
+            metadata = _npz_metadata(npz, present, source)
     except (MemoryError, DatasetError):
         raise
     except Exception as exc:  # noqa: BLE001
@@ -397,25 +393,14 @@ def read_npz(
         raise CorruptFileError(
             f"{source}: cannot be read as npz ({type(exc).__name__}: {exc}); expected an .npz archive"
         ) from exc
-    return OfflineDataset.from_arrays(
-        arrays["observations"],
-        arrays["actions"],
-        arrays["rewards"],
-        arrays["terminals"],
-        timeouts=arrays.get("timeouts"),
-        next_observations=arrays.get("next_observations"),
-        metadata=metadata,
-        source=source,
-        copy=False,  # the arrays were made by this reader: nobody else holds them
-        clip_actions=clip_actions,
-        action_space=action_space,
-    )
+    return Columns(**arrays, metadata=metadata, source=source)
 
 
-def write_npz(dataset: OfflineDataset, path: str | PathLike) -> None:
-    """Write ``dataset`` as an uncompressed ``.npz`` (metadata as JSON under ``metadata_json``), atomically.
+def write_npz(arrays: Mapping[str, np.ndarray], metadata: Mapping[str, Any], path: str | PathLike) -> None:
+    """Write a dataset's arrays as an uncompressed ``.npz`` (metadata as JSON under ``metadata_json``), atomically.
 
-    :param dataset: what to write
+    :param arrays: the arrays by D4RL key (``OfflineDataset.arrays()``)
+    :param metadata: the dataset's metadata (``source`` is not written)
     :param path: destination (``.npz``)
     """
     final, tmp = _atomic_target(path)
@@ -423,8 +408,8 @@ def write_npz(dataset: OfflineDataset, path: str | PathLike) -> None:
         with open(tmp, "wb") as fh:
             np.savez(
                 fh,
-                **dataset.arrays(),
-                **{NPZ_METADATA_KEY: np.array(json.dumps(_metadata_to_store(dataset), default=str))},
+                **arrays,
+                **{NPZ_METADATA_KEY: np.array(json.dumps(_metadata_to_store(metadata), default=str))},
             )
         os.replace(tmp, final)
     except BaseException:
@@ -434,28 +419,14 @@ def write_npz(dataset: OfflineDataset, path: str | PathLike) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- Minari
-def read_minari(
-    dataset_id: str, clip_actions: bool = False, action_space: spaces.Space | None = None
-) -> OfflineDataset:
-    """Read a Minari dataset installed locally (``$MINARI_DATASETS_PATH``); never downloads.
-
-    Each episode's ``observations`` must have ``len(actions) + 1`` rows; row ``t`` becomes the
-    transition ``(obs[t], action[t], reward[t], obs[t + 1])``, terminations → ``terminals``,
-    truncations → ``timeouts``. An episode whose last step has neither flag is kept as truncated, with a
-    warning. Minari's ``ref_min_score`` / ``ref_max_score`` become ``random_return`` / ``expert_return``.
-
-    :param dataset_id: e.g. ``"mujoco/halfcheetah/medium-v0"``
-    :param clip_actions: see :meth:`OfflineDataset.from_arrays`
-    :param action_space: see :meth:`OfflineDataset.from_arrays`
-    :return: the validated dataset
-    """
-    source = f"minari:{dataset_id}"
+def _open_minari(dataset_id: str, source: str) -> Any:
+    """``minari.load_dataset(dataset_id, download=False)``, its failures as dataset errors."""
     try:
         import minari
     except ImportError as exc:  # pragma: no cover
         raise DatasetError(f"{source}: the minari package is not installed ({exc})") from exc
     try:
-        ds = minari.load_dataset(dataset_id, download=False)
+        return minari.load_dataset(dataset_id, download=False)
     except FileNotFoundError as exc:
         raise DatasetNotFoundError(
             f"{dataset_id}: no such file, and no local Minari dataset with that id ({exc}); "
@@ -465,56 +436,50 @@ def read_minari(
     except Exception as exc:  # noqa: BLE001 - minari raises many kinds on a broken dataset folder
         raise CorruptFileError(f"{source}: cannot be opened by minari ({type(exc).__name__}: {exc})") from exc
 
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next", "act", "rew", "term", "tout")}
-    unflagged = []
-    try:
-        episodes = list(ds.iterate_episodes())
-    except Exception as exc:  # noqa: BLE001
-        raise CorruptFileError(f"{source}: episodes cannot be read ({type(exc).__name__}: {exc})") from exc
-    for ep in episodes:
-        if isinstance(ep.observations, dict) or isinstance(ep.actions, dict):
-            raise ShapeError(
-                f"{source}: episode {ep.id}: key 'observations': dict observations/actions are not supported; "
-                "expected flat Box observations and actions"
-            )
-        obs = np.asarray(ep.observations)
-        act = np.asarray(ep.actions)
-        steps = len(act)
-        if len(obs) != steps + 1:
-            raise MinariEpisodeError(
-                f"{source}: episode {ep.id}: key 'observations' has {len(obs)} rows for {steps} actions; "
-                f"expected {steps + 1} (len(actions) + 1: the first observation plus one per step)"
-            )
-        fields = {"rewards": ep.rewards, "terminations": ep.terminations, "truncations": ep.truncations}
-        for key, value in fields.items():
-            if len(value) != steps:
-                raise MinariEpisodeError(
-                    f"{source}: episode {ep.id}: key '{key}' has {len(value)} rows; expected {steps} (len(actions))"
-                )
-        if steps == 0:
-            continue
-        term = np.asarray(ep.terminations, bool)
-        tout = np.asarray(ep.truncations, bool).copy()
-        if not (term[-1] or tout[-1]):
-            # Each Minari episode is its own record: without this, it would merge with the next one.
-            tout[-1] = True
-            unflagged.append(int(ep.id))
-        parts["obs"].append(obs[:-1])
-        parts["next"].append(obs[1:])
-        parts["act"].append(act)
-        parts["rew"].append(np.asarray(ep.rewards))
-        parts["term"].append(term)
-        parts["tout"].append(tout)
-    if not parts["obs"]:
-        raise ShapeError(f"{source}: key 'observations': no episode with at least one step; expected data")
-    if unflagged:
-        warnings.warn(
-            f"{source}: {len(unflagged)} episodes end with neither termination nor truncation (first: episode "
-            f"{unflagged[0]}); keeping them as truncated",
-            DatasetWarning,
-            stacklevel=2,
-        )
 
+def _minari_episode(ep: Any, source: str) -> tuple[dict[str, np.ndarray] | None, bool]:
+    """One episode as six D4RL columns (None when it has no step), its last row flagged as an episode end; and
+    whether that flag had to be added (the episode ends with neither termination nor truncation)."""
+    if isinstance(ep.observations, dict) or isinstance(ep.actions, dict):
+        raise ShapeError(
+            f"{source}: episode {ep.id}: key 'observations': dict observations/actions are not supported; "
+            "expected flat Box observations and actions"
+        )
+    obs = np.asarray(ep.observations)
+    act = np.asarray(ep.actions)
+    steps = len(act)
+    if len(obs) != steps + 1:
+        raise MinariEpisodeError(
+            f"{source}: episode {ep.id}: key 'observations' has {len(obs)} rows for {steps} actions; "
+            f"expected {steps + 1} (len(actions) + 1: the first observation plus one per step)"
+        )
+    fields = {"rewards": ep.rewards, "terminations": ep.terminations, "truncations": ep.truncations}
+    for key, value in fields.items():
+        if len(value) != steps:
+            raise MinariEpisodeError(
+                f"{source}: episode {ep.id}: key '{key}' has {len(value)} rows; expected {steps} (len(actions))"
+            )
+    if steps == 0:
+        return None, False
+    term = np.asarray(ep.terminations, bool)
+    tout = np.asarray(ep.truncations, bool).copy()
+    unflagged = not (term[-1] or tout[-1])
+    if unflagged:
+        # Each Minari episode is its own record: without this, it would merge with the next one.
+        tout[-1] = True
+    piece = {
+        "observations": obs[:-1],
+        "actions": act,
+        "rewards": np.asarray(ep.rewards),
+        "terminals": term,
+        "timeouts": tout,
+        "next_observations": obs[1:],
+    }
+    return piece, unflagged
+
+
+def _minari_metadata(ds: Any, dataset_id: str) -> dict[str, Any]:
+    """``dataset_id``, the env id, the scalar entries of the stored metadata, reference returns when known."""
     metadata: dict[str, Any] = {"dataset_id": dataset_id}
     env_spec = ds.env_spec
     if env_spec is not None:
@@ -529,28 +494,107 @@ def read_minari(
     if stored.get("ref_min_score") is not None and stored.get("ref_max_score") is not None:
         metadata["random_return"] = float(stored["ref_min_score"])
         metadata["expert_return"] = float(stored["ref_max_score"])
-    return OfflineDataset.from_arrays(
-        np.concatenate(parts["obs"]),
-        np.concatenate(parts["act"]),
-        np.concatenate(parts["rew"]),
-        np.concatenate(parts["term"]),
-        timeouts=np.concatenate(parts["tout"]),
-        next_observations=np.concatenate(parts["next"]),
-        metadata=metadata,
-        source=source,
-        copy=False,  # the arrays were made by this reader: nobody else holds them
-        clip_actions=clip_actions,
-        action_space=action_space,
-    )
+    return metadata
+
+
+def read_minari(dataset_id: str) -> Columns:
+    """Read a Minari dataset installed locally (``$MINARI_DATASETS_PATH``); never downloads.
+
+    Each episode's ``observations`` must have ``len(actions) + 1`` rows; row ``t`` becomes the
+    transition ``(obs[t], action[t], reward[t], obs[t + 1])``, terminations → ``terminals``,
+    truncations → ``timeouts``. An episode whose last step has neither flag is kept as truncated, with a
+    warning. Minari's ``ref_min_score`` / ``ref_max_score`` become ``random_return`` / ``expert_return``.
+
+    :param dataset_id: e.g. ``"mujoco/halfcheetah/medium-v0"``
+    :return: the columns, for :meth:`OfflineDataset.from_columns <sb3_cbear.data.OfflineDataset.from_columns>`
+    """
+    source = f"minari:{dataset_id}"
+    ds = _open_minari(dataset_id, source)
+    try:
+        episodes = list(ds.iterate_episodes())
+    except Exception as exc:  # noqa: BLE001
+        raise CorruptFileError(f"{source}: episodes cannot be read ({type(exc).__name__}: {exc})") from exc
+    pieces = []
+    unflagged = []
+    for ep in episodes:
+        piece, added_end = _minari_episode(ep, source)
+        if piece is None:
+            continue
+        if added_end:
+            unflagged.append(int(ep.id))
+        pieces.append(piece)
+    if not pieces:
+        raise ShapeError(f"{source}: key 'observations': no episode with at least one step; expected data")
+    if unflagged:
+        warnings.warn(
+            f"{source}: {len(unflagged)} episodes end with neither termination nor truncation (first: episode "
+            f"{unflagged[0]}); keeping them as truncated",
+            DatasetWarning,
+            stacklevel=2,
+        )
+    return Columns.concatenate(pieces, _minari_metadata(ds, dataset_id), source)
 
 
 # ---------------------------------------------------------------------------------------------- SB3 buffers
+def _buffer_order(buffer: ReplayBuffer, source: str) -> np.ndarray:
+    """Rows of the filled part of an SB3 buffer, oldest first (``pos`` / ``full``; see :func:`read_replay_buffer`)."""
+    size, pos = int(buffer.buffer_size), int(buffer.pos)
+    if buffer.full:
+        order = np.concatenate((np.arange(pos, size), np.arange(0, pos)))
+        if getattr(buffer, "optimize_memory_usage", False):
+            order = order[1:]  # that row's observation was overwritten by its predecessor's next obs
+    else:
+        order = np.arange(pos)
+    if len(order) == 0:
+        raise ShapeError(f"{source}: key 'observations': the buffer is empty; expected at least one transition")
+    return order
+
+
+def _buffer_stream(buffer: ReplayBuffer, order: np.ndarray, env: int) -> dict[str, np.ndarray]:
+    """One env's stream of a buffer as six D4RL columns; its last row ends an episode."""
+    n, size = len(order), int(buffer.buffer_size)
+    obs = buffer.observations[order, env].reshape(n, -1)
+    if getattr(buffer, "optimize_memory_usage", False):
+        nxt = buffer.observations[(order + 1) % size, env].reshape(n, -1)
+    else:
+        nxt = buffer.next_observations[order, env].reshape(n, -1)
+    dones = buffer.dones[order, env].astype(bool)
+    if getattr(buffer, "handle_timeout_termination", True):
+        tout = buffer.timeouts[order, env].astype(bool)
+    else:
+        tout = np.zeros(n, bool)
+    term = dones & ~tout
+    tout = tout.copy()
+    if not term[-1]:
+        tout[-1] = True  # recording stopped here: the episode continues beyond the buffer
+    return {
+        "observations": obs,
+        "actions": buffer.actions[order, env].reshape(n, -1),
+        "rewards": buffer.rewards[order, env],
+        "terminals": term,
+        "timeouts": tout,
+        "next_observations": nxt,
+    }
+
+
+def _unscaled_actions(actions: np.ndarray, action_space: spaces.Space, source: str) -> tuple[np.ndarray, dict]:
+    """SB3's [-1, 1] actions mapped back to the env's units, and the bounds used (for the metadata)."""
+    low, high = box_bounds(action_space, "action")
+    outside = np.flatnonzero(np.abs(actions).max(axis=1) > 1.0 + 1e-5)
+    if outside.size:
+        i = int(outside[0])
+        raise ActionBoundsError(
+            f"{source}: key 'actions': row {i} holds {actions[i].tolist()}, outside [-1, 1]; expected actions "
+            "scaled to [-1, 1] as SB3 stores them (pass action_space=None if they are in env units)"
+        )
+    unscaled = low + (actions.astype(np.float64) + 1.0) * 0.5 * (high - low)
+    # Only float rounding can leave [low, high] here; clip so the bounds check at the door does not trip on it.
+    return np.clip(unscaled, low, high).astype(np.float32), {"low": low.tolist(), "high": high.tolist()}
+
+
 def read_replay_buffer(
-    buffer: ReplayBuffer,
-    action_space: spaces.Space | None = None,
-    clip_actions: bool = False,
-    source: str | None = None,
-) -> OfflineDataset:
+    buffer: ReplayBuffer, action_space: spaces.Space | None = None, source: str | None = None
+) -> Columns:
     """Read an in-memory SB3 ``ReplayBuffer``.
 
     - Only the filled part is read (``pos`` / ``full``), oldest first; with several envs, each env's
@@ -566,10 +610,10 @@ def read_replay_buffer(
       taken as stored.
 
     :param buffer: the buffer
-    :param action_space: the env's action space, to unscale actions
-    :param clip_actions: see :meth:`OfflineDataset.from_arrays`
+    :param action_space: the env's action space, to unscale actions (pass it to the door as well, which then
+        checks the bounds and records them)
     :param source: name used in messages (default: a description of the buffer)
-    :return: the validated dataset
+    :return: the columns, for :meth:`OfflineDataset.from_columns <sb3_cbear.data.OfflineDataset.from_columns>`
     """
     from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
@@ -578,85 +622,25 @@ def read_replay_buffer(
         raise ShapeError(f"{source}: key 'observations': dict observations are not supported; expected a Box")
     if not isinstance(buffer, ReplayBuffer):
         raise DatasetError(f"{source}: expected a stable_baselines3 ReplayBuffer, got {type(buffer).__name__}")
-    size, pos = int(buffer.buffer_size), int(buffer.pos)
-    optimize = bool(getattr(buffer, "optimize_memory_usage", False))
-    if buffer.full:
-        order = np.concatenate((np.arange(pos, size), np.arange(0, pos)))
-        if optimize:
-            order = order[1:]  # that row's observation was overwritten by its predecessor's next obs
-    else:
-        order = np.arange(pos)
-    if len(order) == 0:
-        raise ShapeError(f"{source}: key 'observations': the buffer is empty; expected at least one transition")
-
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next", "act", "rew", "term", "tout")}
-    n = len(order)
-    for env in range(int(buffer.n_envs)):
-        obs = buffer.observations[order, env].reshape(n, -1)
-        if optimize:
-            nxt = buffer.observations[(order + 1) % size, env].reshape(n, -1)
-        else:
-            nxt = buffer.next_observations[order, env].reshape(n, -1)
-        dones = buffer.dones[order, env].astype(bool)
-        if getattr(buffer, "handle_timeout_termination", True):
-            tout = buffer.timeouts[order, env].astype(bool)
-        else:
-            tout = np.zeros(n, bool)
-        term = dones & ~tout
-        tout = tout.copy()
-        if not term[-1]:
-            tout[-1] = True  # recording stopped here: the episode continues beyond the buffer
-        columns["obs"].append(obs)
-        columns["next"].append(nxt)
-        columns["act"].append(buffer.actions[order, env].reshape(n, -1))
-        columns["rew"].append(buffer.rewards[order, env])
-        columns["term"].append(term)
-        columns["tout"].append(tout)
-    actions = np.concatenate(columns["act"]).astype(np.float32)
-    metadata: dict[str, Any] = {"format": "sb3-replay-buffer"}
+    order = _buffer_order(buffer, source)
+    pieces = [_buffer_stream(buffer, order, env) for env in range(int(buffer.n_envs))]
+    columns = Columns.concatenate(pieces, {"format": "sb3-replay-buffer"}, source)
+    columns.actions = columns.actions.astype(np.float32)
     if action_space is not None:
-        from sb3_cbear.data.dataset import _box_bounds
-
-        low, high = _box_bounds(action_space, "action")
-        outside = np.flatnonzero(np.abs(actions).max(axis=1) > 1.0 + 1e-5)
-        if outside.size:
-            i = int(outside[0])
-            raise ActionBoundsError(
-                f"{source}: key 'actions': row {i} holds {actions[i].tolist()}, outside [-1, 1]; expected actions "
-                "scaled to [-1, 1] as SB3 stores them (pass action_space=None if they are in env units)"
-            )
-        actions = low + (actions.astype(np.float64) + 1.0) * 0.5 * (high - low)
-        # Only float rounding can leave [low, high] here; clip so the bounds check below does not trip on it.
-        actions = np.clip(actions, low, high).astype(np.float32)
-        metadata["actions_unscaled_with"] = {"low": low.tolist(), "high": high.tolist()}
-    return OfflineDataset.from_arrays(
-        np.concatenate(columns["obs"]),
-        actions,
-        np.concatenate(columns["rew"]),
-        np.concatenate(columns["term"]),
-        timeouts=np.concatenate(columns["tout"]),
-        next_observations=np.concatenate(columns["next"]),
-        metadata=metadata,
-        source=source,
-        copy=False,  # the arrays were made by this reader: nobody else holds them
-        clip_actions=clip_actions,
-        action_space=action_space,
-    )
+        columns.actions, bounds = _unscaled_actions(columns.actions, action_space, source)
+        columns.metadata["actions_unscaled_with"] = bounds
+    return columns
 
 
 def read_replay_buffer_file(
-    path: str | PathLike,
-    trust_pickle: bool = False,
-    action_space: spaces.Space | None = None,
-    clip_actions: bool = False,
-) -> OfflineDataset:
+    path: str | PathLike, trust_pickle: bool = False, action_space: spaces.Space | None = None
+) -> Columns:
     """Read a replay buffer saved by SB3's ``save_replay_buffer`` (a pickle, possibly zipped).
 
     :param path: the ``.pkl`` file
     :param trust_pickle: unpickling runs code chosen by whoever wrote the file: refused unless True
     :param action_space: see :func:`read_replay_buffer`
-    :param clip_actions: see :meth:`OfflineDataset.from_arrays`
-    :return: the validated dataset
+    :return: the columns, for :meth:`OfflineDataset.from_columns <sb3_cbear.data.OfflineDataset.from_columns>`
     """
     source = os.fspath(path)
     if not trust_pickle:
@@ -673,67 +657,4 @@ def read_replay_buffer_file(
         buffer = load_from_pkl(source)
     except Exception as exc:  # noqa: BLE001 - unpickling can raise anything
         raise CorruptFileError(f"{source}: cannot be unpickled ({type(exc).__name__}: {exc})") from exc
-    return read_replay_buffer(buffer, action_space=action_space, clip_actions=clip_actions, source=source)
-
-
-# ---------------------------------------------------------------------------------------------- dispatch
-def load_dataset(spec: Any, **kwargs: Any) -> OfflineDataset:
-    """Load a dataset from whatever it is given.
-
-    - an :class:`OfflineDataset`: returned as is (``action_space`` / ``clip_actions`` in ``kwargs``
-      check it with :meth:`OfflineDataset.check_spaces`-like bounds checking);
-    - an SB3 ``ReplayBuffer``: :func:`read_replay_buffer`;
-    - a path ending in ``.hdf5`` / ``.h5``: :func:`read_hdf5`; ``.npz``: :func:`read_npz`;
-      ``.pkl`` / ``.pickle``: :func:`read_replay_buffer_file` (needs ``trust_pickle=True``);
-      an existing file with another suffix is sniffed (HDF5 signature, zip);
-    - anything else that names no existing file: a local Minari dataset id (:func:`read_minari`).
-
-    :param spec: see above
-    :param kwargs: forwarded to the reader (``clip_actions``, ``action_space``, ``trust_pickle``)
-    :return: the validated dataset
-    """
-    from stable_baselines3.common.buffers import ReplayBuffer
-
-    if isinstance(spec, OfflineDataset):
-        action_space = kwargs.get("action_space")
-        if action_space is not None:
-            from sb3_cbear.data.dataset import _box_bounds
-
-            low, high = _box_bounds(action_space, "action")
-            return spec._checked_actions(low, high, bool(kwargs.get("clip_actions", False)))  # noqa: SLF001
-        return spec
-    if isinstance(spec, ReplayBuffer):
-        return read_replay_buffer(spec, **kwargs)
-    if not isinstance(spec, (str, PathLike)):
-        raise DatasetError(
-            f"cannot load a dataset from a {type(spec).__name__}; expected a path, a Minari id, "
-            "an OfflineDataset or an SB3 ReplayBuffer"
-        )
-    path = Path(spec)
-    suffix = path.suffix.lower()
-    try:
-        path.stat()
-    except (FileNotFoundError, NotADirectoryError):
-        pass  # no such file: a Minari id, or the reader says "no such file"
-    except OSError as exc:  # e.g. ENAMETOOLONG, EACCES: pathlib's is_dir() would raise it bare
-        shown = str(spec) if len(str(spec)) <= 200 else f"{str(spec)[:200]}... ({len(str(spec))} characters)"
-        raise DatasetNotFoundError(
-            f"{shown}: cannot be accessed ({exc.strerror}); expected a .hdf5/.npz file or a Minari id"
-        ) from exc
-    if path.is_dir():
-        raise DatasetError(f"{spec}: is a folder; expected a .hdf5/.npz file or a Minari id")
-    if suffix in HDF5_SUFFIXES:
-        return read_hdf5(path, **kwargs)
-    if suffix in NPZ_SUFFIXES:
-        return read_npz(path, **kwargs)
-    if suffix in PICKLE_SUFFIXES:
-        return read_replay_buffer_file(path, **kwargs)
-    if path.is_file():
-        import h5py
-
-        if h5py.is_hdf5(path):
-            return read_hdf5(path, **kwargs)
-        if zipfile.is_zipfile(path):
-            return read_npz(path, **kwargs)
-        raise CorruptFileError(f"{spec}: unknown format (suffix {suffix!r}); expected .hdf5, .h5, .npz or .pkl")
-    return read_minari(str(spec), **kwargs)
+    return read_replay_buffer(buffer, action_space=action_space, source=source)
