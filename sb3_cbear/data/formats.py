@@ -84,7 +84,12 @@ def available_memory_bytes() -> int | None:
 
 
 def _check_memory(source: str, sizes: dict[str, int]) -> None:
-    """Refuse before reading when the arrays (sizes from the header, in bytes) would not fit in memory."""
+    """Refuse before reading when the arrays (sizes from the header, in bytes) would not fit in memory.
+
+    Without ``next_observations`` in the file, the door derives them: they count as large as ``observations``.
+    """
+    sizes = dict(sizes)
+    sizes.setdefault("next_observations", sizes["observations"])
     needed = sum(sizes.values())
     available = available_memory_bytes()
     if available is not None and needed > available:
@@ -94,6 +99,23 @@ def _check_memory(source: str, sizes: dict[str, int]) -> None:
             f"('{biggest}' alone {sizes[biggest] / 1e9:.2f} GB), but only {available / 1e9:.2f} GB of memory "
             f"is available; expected a dataset that fits (override with ${MEMORY_ENV_VAR})"
         )
+
+
+def _existing_file(path: str | PathLike, expected: str) -> str:
+    """``path`` as a string (the source named in messages); :class:`DatasetNotFoundError` when no file is there."""
+    source = os.fspath(path)
+    if not os.path.isfile(source):
+        raise DatasetNotFoundError(f"{source}: no such file; expected {expected}")
+    return source
+
+
+def _missing_key(source: str, key: str, found: Any) -> MissingKeyError:
+    """The error for a required key absent from a file holding the keys ``found``."""
+    return MissingKeyError(
+        f"{source}: key '{key}' is missing (found {sorted(found)}); expected "
+        + ", ".join(REQUIRED_KEYS)
+        + " (and optionally timeouts, next_observations)"
+    )
 
 
 def _loaded_bytes(key: str, shape: tuple[int, ...], itemsize: int) -> int:
@@ -191,9 +213,7 @@ def read_hdf5(path: str | PathLike) -> Columns:
     """
     import h5py
 
-    source = os.fspath(path)
-    if not os.path.isfile(source):
-        raise DatasetNotFoundError(f"{source}: no such file; expected a D4RL-layout HDF5 file")
+    source = _existing_file(path, "a D4RL-layout HDF5 file")
     try:
         f = h5py.File(source, "r")
     except OSError as exc:
@@ -204,17 +224,11 @@ def read_hdf5(path: str | PathLike) -> Columns:
             for key in DATA_KEYS:
                 obj = _hdf5_dataset(f, key, source)
                 if obj is None and key in REQUIRED_KEYS:
-                    raise MissingKeyError(
-                        f"{source}: key '{key}' is missing (found {sorted(f.keys())}); expected "
-                        + ", ".join(REQUIRED_KEYS)
-                        + " (and optionally timeouts, next_observations)"
-                    )
+                    raise _missing_key(source, key, f.keys())
                 if obj is not None:
                     objs[key] = obj
             _check_distinct_arrays(objs, source)
             sizes = {key: _loaded_bytes(key, obj.shape, obj.dtype.itemsize) for key, obj in objs.items()}
-            if "next_observations" not in objs:
-                sizes["next_observations"] = sizes["observations"]  # it will be derived
             _check_memory(source, sizes)
             arrays: dict[str, np.ndarray] = {}
             for key, obj in objs.items():
@@ -315,11 +329,7 @@ def _npz_sizes(npz: Any, present: set[str], source: str) -> dict[str, int]:
     """Bytes each data key takes once loaded, from the .npy headers; refuses missing keys and object arrays."""
     for key in REQUIRED_KEYS:
         if key not in present:
-            raise MissingKeyError(
-                f"{source}: key '{key}' is missing (found {sorted(present)}); expected "
-                + ", ".join(REQUIRED_KEYS)
-                + " (and optionally timeouts, next_observations)"
-            )
+            raise _missing_key(source, key, present)
     sizes = {}
     for key in [k for k in DATA_KEYS if k in present]:
         shape, dtype = _npz_header(npz, key, source)
@@ -373,17 +383,13 @@ def read_npz(path: str | PathLike) -> Columns:
     :param path: the file
     :return: the columns, for :meth:`OfflineDataset.from_columns <sb3_cbear.data.OfflineDataset.from_columns>`
     """
-    source = os.fspath(path)
-    if not os.path.isfile(source):
-        raise DatasetNotFoundError(f"{source}: no such file; expected an .npz archive")
+    source = _existing_file(path, "an .npz archive")
     try:
         with _open_npz(source) as npz:
             present = set(npz.files)
             sizes = _npz_sizes(npz, present, source)
-            if "next_observations" not in sizes:
-                sizes["next_observations"] = sizes["observations"]  # it will be derived
             _check_memory(source, sizes)
-            arrays = {key: _npz_array(npz, key, source) for key in sizes if key in present}
+            arrays = {key: _npz_array(npz, key, source) for key in sizes}
             metadata = _npz_metadata(npz, present, source)
     except (MemoryError, DatasetError):
         raise
@@ -649,8 +655,7 @@ def read_replay_buffer_file(
             "put in it. Pass trust_pickle=True only for a file you saved yourself or fully trust "
             "(or convert it once with OfflineDataset.save to HDF5)"
         )
-    if not os.path.isfile(source):
-        raise DatasetNotFoundError(f"{source}: no such file; expected an SB3 replay-buffer pickle")
+    _existing_file(source, "an SB3 replay-buffer pickle")
     from stable_baselines3.common.save_util import load_from_pkl
 
     try:
