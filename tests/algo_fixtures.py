@@ -51,7 +51,10 @@ def small_kwargs(**overrides: Any) -> dict[str, Any]:
 
 
 def make_model(algo, env=None, dataset: Any = "default", **overrides: Any):
-    """``algo("MlpPolicy", env, dataset=...)`` with small nets; ``dataset="default"`` is :func:`pendulum_dataset`."""
+    """``algo("MlpPolicy", env, dataset=...)`` with small nets; ``dataset="default"`` is :func:`pendulum_dataset`.
+
+    The one model factory of the tests (the reliability tests included); ``dataset=None`` builds a model without data.
+    """
     if isinstance(dataset, str) and dataset == "default":
         dataset = pendulum_dataset()
     return algo("MlpPolicy", env, dataset=dataset, **small_kwargs(**overrides))

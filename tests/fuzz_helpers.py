@@ -191,28 +191,8 @@ if __name__ == "__main__":  # pragma: no cover - manual use
     print("returncode", result.returncode, "timed_out", result.timed_out, "stuck_on", result.stuck_on)
 
 
-# ---------------------------------------------------------------------------------------------- tiny models
-# Shared by the tests/test_reliability_*.py files (kept here, not in the lead's algo fixtures, so the reliability
-# suite depends only on the package's public API).
-
-TINY_POLICY_KWARGS = dict(net_arch=[16, 16], classifier_net_arch=[16, 16, 8], vae_net_arch=[16, 16])
-
-
-def tiny_pendulum_dataset(n_episodes: int = 3, steps: int = 20, seed: int = 0):
-    """Real Pendulum-v1 random-action transitions with ``env_id`` recorded (exact spaces at inference)."""
-    from sb3_cbear import OfflineDataset
-    from tests.data_fixtures import pendulum_arrays
-
-    return OfflineDataset.from_arrays(
-        **pendulum_arrays(n_episodes, steps, seed), metadata={"env_id": "Pendulum-v1"}, source="pendulum-tiny"
-    )
-
-
-def tiny_model(algo, env=None, dataset=None, **overrides):
-    """``algo("MlpPolicy", env, dataset)`` with 16-wide nets, batch 16, seed 0, CPU."""
-    kwargs = dict(batch_size=16, seed=0, device="cpu", policy_kwargs=dict(TINY_POLICY_KWARGS))
-    kwargs.update(overrides)
-    return algo("MlpPolicy", env, dataset=tiny_pendulum_dataset() if dataset is None else dataset, **kwargs)
+# ---------------------------------------------------------------------------------------------- model state
+# Shared by the tests/test_reliability_*.py files; the models themselves come from tests.algo_fixtures.make_model.
 
 
 def state_of(model) -> dict:

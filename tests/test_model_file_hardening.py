@@ -37,8 +37,8 @@ import torch as th
 from sb3_cbear import BEAR, CBEAR
 from sb3_cbear.common import serialization
 from sb3_cbear.common.serialization import CorruptModelFileError, UnsafeModelFileError
-from tests.algo_fixtures import ALGOS
-from tests.fuzz_helpers import TINY_POLICY_KWARGS, optimizer_steps, run_cases, tiny_model, tiny_pendulum_dataset
+from tests.algo_fixtures import ALGOS, SMALL_POLICY_KWARGS, make_model, pendulum_dataset
+from tests.fuzz_helpers import optimizer_steps, run_cases
 
 PACKAGE_ERRORS = (CorruptModelFileError, UnsafeModelFileError)
 
@@ -50,7 +50,7 @@ def saved(tmp_path_factory: pytest.TempPathFactory) -> dict[type, Path]:
     folder = tmp_path_factory.mktemp("hardening")
     paths = {}
     for algo in ALGOS:
-        model = tiny_model(algo, gym.make("Pendulum-v1"))
+        model = make_model(algo, gym.make("Pendulum-v1"))
         model.learn(2)
         paths[algo] = folder / f"{algo.__name__}.zip"
         model.save(paths[algo])
@@ -132,7 +132,7 @@ def _rates(model) -> dict[str, float]:
 @pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
 def test_learning_rate_given_at_load_drives_every_optimizer_that_follows_it(saved, algo, how: str) -> None:
     given = {"learning_rate": 1e-2} if how == "keyword" else {"custom_objects": {"learning_rate": 1e-2}}
-    model = algo.load(saved[algo], dataset=tiny_pendulum_dataset(), **given)
+    model = algo.load(saved[algo], dataset=pendulum_dataset(), **given)
     # The actor follows learning_rate unless the algorithm gives it its own rate (BEAR: actor_learning_rate=1e-4);
     # BEAR's multiplier has alpha_learning_rate (1e-3). The critic, the classifier and the VAE follow learning_rate.
     expected = {name: 1e-2 for name in model.policy.optimizers()}
@@ -177,10 +177,10 @@ def test_unknown_argument_of_load_is_refused(saved) -> None:
 # ---------------------------------------------------------------------------------------------- 2. statistics
 def test_dataset_given_at_load_is_normalized_when_the_saved_model_never_saw_one(tmp_path: Path) -> None:
     model = CBEAR("MlpPolicy", gym.make("Pendulum-v1"), batch_size=16, seed=0, device="cpu",
-                  policy_kwargs=dict(TINY_POLICY_KWARGS))
+                  policy_kwargs=dict(SMALL_POLICY_KWARGS))
     assert th.all(model.policy.obs_mean == 0) and th.all(model.policy.obs_std == 1)  # no dataset: identity
     model.save(tmp_path / "m.zip")
-    data = tiny_pendulum_dataset()
+    data = pendulum_dataset()
     loaded = CBEAR.load(tmp_path / "m.zip", dataset=data)
     mean, std = data.observation_mean_std()
     np.testing.assert_allclose(loaded.policy.obs_mean.numpy(), mean, rtol=1e-6)
@@ -189,7 +189,7 @@ def test_dataset_given_at_load_is_normalized_when_the_saved_model_never_saw_one(
     np.testing.assert_array_equal(buffer.obs_mean, loaded.policy.obs_mean.numpy())
     np.testing.assert_array_equal(buffer.obs_std, loaded.policy.obs_std.numpy())
     loaded.save(tmp_path / "again.zip")  # from now on they are the model's, kept by the next save and load
-    again = CBEAR.load(tmp_path / "again.zip", dataset=tiny_pendulum_dataset(seed=5))
+    again = CBEAR.load(tmp_path / "again.zip", dataset=pendulum_dataset(seed=5))
     assert th.equal(again.policy.obs_mean, loaded.policy.obs_mean)
 
 
@@ -387,7 +387,7 @@ def test_loading_never_reseeds_the_process_generators(saved) -> None:
     np.random.set_state(states[1])
     th.set_rng_state(states[2])
     for algo in ALGOS:
-        algo.load(saved[algo], dataset=tiny_pendulum_dataset())
+        algo.load(saved[algo], dataset=pendulum_dataset())
     assert (random.random(), np.random.random(), th.rand(1).item()) == without_load
 
 

@@ -28,8 +28,8 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 
 from sb3_cbear import BEAR, CBEAR
 from sb3_cbear.common.serialization import RNG_STATE_ENTRY
-from tests.algo_fixtures import ALGOS
-from tests.fuzz_helpers import ROOT, assert_same_state, optimizer_steps, state_of, tiny_model, tiny_pendulum_dataset
+from tests.algo_fixtures import ALGOS, make_model, pendulum_dataset
+from tests.fuzz_helpers import ROOT, assert_same_state, optimizer_steps, state_of
 
 N = 12
 
@@ -44,11 +44,11 @@ def _extra(algo) -> dict:
 def test_resume_equals_straight_run(algo, tmp_path: Path) -> None:
     """learn(N), save, load, learn(N, reset_num_timesteps=False) == learn(2N): timesteps, optimizer steps, weights."""
     env = gym.make("Pendulum-v1")
-    data = tiny_pendulum_dataset()
-    straight = tiny_model(algo, env, data, **_extra(algo))
+    data = pendulum_dataset()
+    straight = make_model(algo, env, data, **_extra(algo))
     straight.learn(2 * N)
 
-    first = tiny_model(algo, env, data, **_extra(algo))
+    first = make_model(algo, env, data, **_extra(algo))
     first.learn(N)
     first.save(tmp_path / "half.zip")
     with zipfile.ZipFile(tmp_path / "half.zip") as archive:
@@ -72,10 +72,10 @@ def test_without_the_rng_state_the_runs_differ(tmp_path: Path) -> None:
     """The control for the test above: restoring the saved RNG state is what makes the resumed run identical (by
     default, loading leaves the process's generators alone, here reseeded as in the test above)."""
     env = gym.make("Pendulum-v1")
-    data = tiny_pendulum_dataset()
-    straight = tiny_model(CBEAR, env, data)
+    data = pendulum_dataset()
+    straight = make_model(CBEAR, env, data)
     straight.learn(2 * N)
-    first = tiny_model(CBEAR, env, data)
+    first = make_model(CBEAR, env, data)
     first.learn(N)
     first.save(tmp_path / "half.zip")
     th.manual_seed(12345)
@@ -90,11 +90,11 @@ def test_without_the_rng_state_the_runs_differ(tmp_path: Path) -> None:
 
 def test_checkpoint_callback_files_load_and_continue(tmp_path: Path) -> None:
     env = gym.make("Pendulum-v1")
-    data = tiny_pendulum_dataset()
-    straight = tiny_model(CBEAR, env, data)
+    data = pendulum_dataset()
+    straight = make_model(CBEAR, env, data)
     straight.learn(2 * N)
 
-    model = tiny_model(CBEAR, env, data)
+    model = make_model(CBEAR, env, data)
     model.learn(2 * N, callback=CheckpointCallback(save_freq=N, save_path=str(tmp_path), name_prefix="ckpt"))
     files = sorted(p.name for p in tmp_path.iterdir())
     assert files == sorted([f"ckpt_{N}_steps.zip", f"ckpt_{2 * N}_steps.zip"]), files  # no stray temp files
@@ -124,9 +124,9 @@ KILL_SCRIPT = textwrap.dedent(
     import gymnasium as gym
     from stable_baselines3.common.base_class import BaseAlgorithm
     from sb3_cbear import CBEAR
-    from tests.fuzz_helpers import tiny_model
+    from tests.algo_fixtures import make_model
     path, how = sys.argv[1], sys.argv[2]
-    model = tiny_model(CBEAR, gym.make("Pendulum-v1"))
+    model = make_model(CBEAR, gym.make("Pendulum-v1"))
     model.learn(2)
     model.save(path)
     with torch.no_grad():

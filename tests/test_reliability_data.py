@@ -36,9 +36,8 @@ import torch as th
 
 from sb3_cbear import CBEAR, OfflineDataset
 from sb3_cbear.data import ActionBoundsError, DatasetWarning, NonFiniteError, load_dataset
-from tests.algo_fixtures import ALGOS
+from tests.algo_fixtures import ALGOS, make_model
 from tests.data_fixtures import make_episodes, pendulum_arrays, write_raw_npz
-from tests.fuzz_helpers import tiny_model
 
 
 class _Recorder:
@@ -78,7 +77,7 @@ def test_algorithm_refuses_non_finite_data(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- row 9
 def test_log_prob_finite_when_the_actor_saturates() -> None:
     """Actions exactly at ±1 (tanh saturated in float32): the log-probability stays finite."""
-    model = tiny_model(CBEAR)
+    model = make_model(CBEAR)
     actor = model.policy.actor
     with th.no_grad():
         actor.head.weight.zero_()
@@ -99,7 +98,7 @@ def test_dataset_actions_exactly_at_the_bounds_train_finite(algo) -> None:
     arrays = pendulum_arrays(3, 20)
     arrays["actions"] = np.where(arrays["actions"] >= 0, 2.0, -2.0).astype(np.float32)  # Pendulum's bounds: ±2
     data = OfflineDataset.from_arrays(**arrays, metadata={"env_id": "Pendulum-v1"})
-    model = tiny_model(algo, gym.make("Pendulum-v1"), data)
+    model = make_model(algo, gym.make("Pendulum-v1"), data)
     assert set(np.unique(model.ensure_replay_buffer().actions)) == {-1.0, 1.0}
     recorder = _Recorder(model)
     model.learn(20)  # would raise DivergenceError on a NaN/inf loss
@@ -118,7 +117,7 @@ def test_asymmetric_action_bounds_train() -> None:
     class Env(gym.Env):
         observation_space, action_space = obs_space, space
 
-    model = tiny_model(CBEAR, Env(), data)
+    model = make_model(CBEAR, Env(), data)
     buffer = model.ensure_replay_buffer()
     assert buffer.actions.min() == -1.0 and buffer.actions.max() == 1.0
     recorder = _Recorder(model)
@@ -134,9 +133,9 @@ def test_out_of_bounds_dataset_refused_or_clipped_with_a_warning() -> None:
     data = OfflineDataset.from_arrays(**arrays, source="oob")
     env = gym.make("Pendulum-v1")
     with pytest.raises(ActionBoundsError, match=r"oob: key 'actions': 1 values outside.*index 3, column 0: 2\.5"):
-        tiny_model(CBEAR, env, data)
+        make_model(CBEAR, env, data)
     with pytest.warns(DatasetWarning, match="clipping"):
-        model = tiny_model(CBEAR, env, data, clip_dataset_actions=True)
+        model = make_model(CBEAR, env, data, clip_dataset_actions=True)
     model.learn(5)
     assert model.ensure_replay_buffer().actions.max() <= 1.0
 
@@ -152,7 +151,7 @@ def test_float64_and_integer_data_train(algo) -> None:
     arrays["terminals"] = arrays["terminals"].astype(np.int8)
     arrays["timeouts"] = arrays["timeouts"].astype(np.float64)
     data = OfflineDataset.from_arrays(**arrays, metadata={"env_id": "Pendulum-v1"})
-    model = tiny_model(algo, gym.make("Pendulum-v1"), data)
+    model = make_model(algo, gym.make("Pendulum-v1"), data)
     buffer = model.ensure_replay_buffer()
     assert buffer.observations.dtype == buffer.actions.dtype == buffer.rewards.dtype == np.float32
     recorder = _Recorder(model)

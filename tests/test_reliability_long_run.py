@@ -19,7 +19,8 @@ from pathlib import Path
 import pytest
 import torch as th
 
-from tests.fuzz_helpers import ROOT, tiny_pendulum_dataset
+from tests.algo_fixtures import pendulum_dataset
+from tests.fuzz_helpers import ROOT
 
 sys.path.insert(0, str(ROOT))
 from benchmarks import long_run  # noqa: E402
@@ -27,7 +28,7 @@ from benchmarks import long_run  # noqa: E402
 
 def test_long_run_script_reports_rss(tmp_path: Path) -> None:
     previous = th.get_num_threads()
-    tiny_pendulum_dataset().save(tmp_path / "tiny.hdf5")
+    pendulum_dataset().save(tmp_path / "tiny.hdf5")
     try:
         out = tmp_path / "long_run.json"
         status = long_run.main(["--steps", "40", "--sample-every", "20", "--dataset", str(tmp_path / "tiny.hdf5"),

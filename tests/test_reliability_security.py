@@ -28,7 +28,7 @@ from sb3_cbear.common.serialization import (
     restricted_loads,
 )
 from sb3_cbear.data import DatasetError, UnsafeFileError
-from tests.fuzz_helpers import tiny_model
+from tests.algo_fixtures import make_model
 
 
 class Payload:
@@ -65,7 +65,7 @@ def _inject(src: Path, dst: Path, key: str, sentinel: Path) -> None:
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("security") / "model.zip"
-    model = tiny_model(CBEAR, gym.make("Pendulum-v1"))
+    model = make_model(CBEAR, gym.make("Pendulum-v1"))
     model.learn(2)
     model.save(path)
     return path
@@ -149,7 +149,7 @@ def test_replay_buffer_pickle_refused_unless_trusted(tmp_path: Path) -> None:
     sentinel = tmp_path / "pwned_buffer"
     path = tmp_path / "buffer.pkl"
     path.write_bytes(pickle.dumps(Payload(sentinel)))
-    model = tiny_model(CBEAR)
+    model = make_model(CBEAR)
     with pytest.raises(UnsafeFileError, match=r"buffer\.pkl: refusing to unpickle"):
         model.load_replay_buffer(path)
     assert not sentinel.exists()
@@ -209,7 +209,7 @@ def test_restricted_unpickler_round_trips_what_sb3_stores() -> None:
 @pytest.mark.parametrize("algo", [CBEAR, BEAR, HybridBEAR], ids=lambda a: a.__name__)
 def test_every_algorithm_loads_without_trusting_pickle(algo, tmp_path: Path) -> None:
     """Our own zips need nothing outside the allow-list (including policy_kwargs with an optimizer class)."""
-    model = tiny_model(
+    model = make_model(
         algo, gym.make("Pendulum-v1"),
         policy_kwargs=dict(net_arch=[16, 16], vae_net_arch=[16, 16], classifier_net_arch=[16, 16, 8],
                            optimizer_class=th.optim.AdamW),

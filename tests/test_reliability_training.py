@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 
 from sb3_cbear import CBEAR, DivergenceError, OfflineDataset, evaluate_policy
-from tests.algo_fixtures import ALGOS
-from tests.fuzz_helpers import assert_same_state, state_of, tiny_model, tiny_pendulum_dataset
+from tests.algo_fixtures import ALGOS, make_model, pendulum_dataset
+from tests.fuzz_helpers import assert_same_state, state_of
 from tests.test_reliability_data import _Recorder
 
 
 # ---------------------------------------------------------------------------------------------- row 18
 def test_evaluate_and_load_with_an_env_of_other_spaces(tmp_path: Path) -> None:
-    model = tiny_model(CBEAR, gym.make("Pendulum-v1"))
+    model = make_model(CBEAR, gym.make("Pendulum-v1"))
     model.learn(2)
     model.save(tmp_path / "m.zip")
     loaded = CBEAR.load(tmp_path / "m.zip")
@@ -45,7 +45,7 @@ def test_evaluate_and_load_with_an_env_of_other_spaces(tmp_path: Path) -> None:
 def test_two_seeded_runs_are_identical(algo) -> None:
     runs = []
     for _ in range(2):
-        model = tiny_model(algo, gym.make("Pendulum-v1"), seed=7)
+        model = make_model(algo, gym.make("Pendulum-v1"), seed=7)
         recorder = _Recorder(model)
         model.learn(15)
         obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)
@@ -59,7 +59,7 @@ def test_two_seeded_runs_are_identical(algo) -> None:
 # ---------------------------------------------------------------------------------------------- row 22
 def _poisoned(value: float) -> OfflineDataset:
     """The tiny dataset with every reward replaced by ``value``, bypassing the validation at the door."""
-    good = tiny_pendulum_dataset()
+    good = pendulum_dataset()
     return OfflineDataset._trusted(
         good.observations, good.actions, np.full_like(good.rewards, value), good.next_observations, good.terminals,
         good.timeouts, dict(good.metadata), "poisoned",
@@ -69,7 +69,7 @@ def _poisoned(value: float) -> OfflineDataset:
 @pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
 @pytest.mark.parametrize("value", [np.nan, np.inf], ids=["nan", "inf"])
 def test_non_finite_loss_stops_training_naming_algorithm_step_and_loss(algo, value: float) -> None:
-    model = tiny_model(algo, gym.make("Pendulum-v1"))
+    model = make_model(algo, gym.make("Pendulum-v1"))
     model.learn(7, log_interval=5)  # healthy steps 1..7
     model.load_dataset(_poisoned(value))  # validation switched off: the dataset was built with _trusted
     with pytest.raises(DivergenceError) as info:
@@ -83,6 +83,6 @@ def test_non_finite_loss_stops_training_naming_algorithm_step_and_loss(algo, val
 
 
 def test_divergence_detected_at_the_end_of_learn_without_a_log_interval() -> None:
-    model = tiny_model(CBEAR, gym.make("Pendulum-v1"), dataset=_poisoned(np.nan))
+    model = make_model(CBEAR, gym.make("Pendulum-v1"), dataset=_poisoned(np.nan))
     with pytest.raises(DivergenceError, match=r"CBEAR: .*critic_loss.* at gradient step 1\b"):
         model.learn(3, log_interval=0)
