@@ -30,9 +30,13 @@ setup(
         "tensorboard>=2.14",
         "tqdm",
         "rich",
+        "optuna>=4",  # train --optimize (issue 11); brings SQLAlchemy, the default SQLite study storage included
     ],
     extras_require={
         "tests": ["pytest>=7", "pytest-timeout"],
+        # a PostgreSQL study storage (--storage postgresql://...): SQLAlchemy 2.1 reads postgresql:// with psycopg 3,
+        # SQLAlchemy 2.0 with psycopg2
+        "tune-postgres": ["psycopg[binary]>=3.1", "psycopg2-binary>=2.9"],
     },
     entry_points={"console_scripts": ["sb3-cbear=sb3_cbear.cli:main"]},
 )

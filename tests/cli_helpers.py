@@ -21,3 +21,19 @@ def one_line(err: str) -> str:
     assert len(lines) == 1, err
     assert "Traceback" not in err
     return lines[0]
+
+
+def write_tiny_pendulum(path) -> str:
+    """A 200-row Pendulum-v1 dataset (2 episodes of 100 steps, with reference returns) written as D4RL HDF5 at
+    ``path``, for CLI runs that take seconds. Returns the path."""
+    from sb3_cbear.data import OfflineDataset
+    from tests.data_fixtures import pendulum_arrays
+
+    arrays = pendulum_arrays(n_episodes=2, steps=100)
+    path = str(path)
+    OfflineDataset.from_arrays(
+        arrays["observations"], arrays["actions"], arrays["rewards"], arrays["terminals"],
+        timeouts=arrays["timeouts"], next_observations=arrays["next_observations"],
+        metadata=dict(env_id="Pendulum-v1", random_return=-1200.0, expert_return=-150.0), source=path,
+    ).save(path)
+    return path

@@ -1,0 +1,447 @@
+"""Hyperparameter tuning with Optuna: ``sb3-cbear train --optimize`` (issue 11, part 2).
+
+After rl-baselines3-zoo's ``--optimize`` (``rl_zoo3/exp_manager.py``): one Optuna study, maximized; each trial
+samples the algorithm's search space (``sb3_cbear/hyperparams/search_spaces.yml``, or ``--search-space FILE``)
+on top of the env's hyperparameter file, trains ``n_timesteps`` gradient steps on the dataset, evaluates
+every ``eval_freq`` steps with the package's :func:`~sb3_cbear.common.evaluation.evaluate_policy` and reports
+each mean return to the trial, so that the pruner can stop it; the objective is the mean evaluation return at
+the end. A trial whose training diverges is pruned (rl-zoo prunes its NaN trials too).
+
+The study lives in an Optuna RDB storage: by default a SQLite file in the run folder, or any URL
+(``postgresql://user:pw@host/db``, ``mysql+pymysql://...``), so that workers on many machines, each running
+the same command, share one study (``load_if_exists``). Each worker runs ``n_trials`` trials.
+
+This module imports Optuna, torch and Stable-Baselines3 at the top: the CLI imports it only for ``--optimize``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import optuna
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
+
+SEARCH_SPACES_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hyperparams", "search_spaces.yml")
+SAMPLERS = ("tpe", "random")
+PRUNERS = ("median", "none")
+BEST_FILE = "best_hyperparams.yml"
+TRIALS_FILE = "trials.csv"
+STUDY_FILE = "study.db"
+_TYPES = ("float", "int", "categorical")
+_SCALES = ("n_timesteps",)
+
+
+class TuningError(ValueError):
+    """A user error of the tuning set-up (search space, storage, study): its message names the argument."""
+
+
+# ---------------------------------------------------------------------------------------- search space
+def _check_distribution(where: str, spec: Any) -> dict[str, Any]:
+    """Check one search-space entry and return it with its defaults filled in.
+
+    :param where: ``FILE: key ALGO.NAME``, for the messages
+    :param spec: the entry read from the YAML file
+    :raises TuningError: an entry Optuna could not sample
+    """
+    if not isinstance(spec, dict):
+        raise TuningError(f"{where}: expected a mapping with a type ({', '.join(_TYPES)}), got {spec!r}")
+    kind = spec.get("type")
+    if kind not in _TYPES:
+        raise TuningError(f"{where}: type must be one of {', '.join(_TYPES)}, got {kind!r}")
+    allowed = {"type", "choices"} if kind == "categorical" else {"type", "low", "high", "log", "step", "scale"}
+    unknown = sorted(set(spec) - allowed)
+    if unknown:
+        raise TuningError(f"{where}: unknown field(s) {', '.join(map(str, unknown))} for type {kind}")
+    if kind == "categorical":
+        choices = spec.get("choices")
+        if not isinstance(choices, list) or not choices:
+            raise TuningError(f"{where}: choices must be a non-empty list")
+        if not all(c is None or isinstance(c, (bool, int, float, str)) for c in choices):
+            raise TuningError(f"{where}: choices must be scalars (Optuna stores None, bool, int, float, str)")
+        return dict(spec)
+    return _check_range(where, kind, {"log": False, "step": None, "scale": None, **spec})
+
+
+def _check_range(where: str, kind: str, out: dict[str, Any]) -> dict[str, Any]:
+    """The checks of an int or float entry of :func:`_check_distribution` (defaults filled in)."""
+    for bound in ("low", "high"):
+        value = out.get(bound)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise TuningError(f"{where}: {bound} must be a finite number, got {value!r}")
+    if not out["low"] <= out["high"]:
+        raise TuningError(f"{where}: low {out['low']} is above high {out['high']}")
+    if not isinstance(out["log"], bool):
+        raise TuningError(f"{where}: log must be true or false, got {out['log']!r}")
+    if out["log"] and out["low"] <= 0:
+        raise TuningError(f"{where}: a log-scale range needs low > 0, got {out['low']}")
+    if out["log"] and out["step"] is not None:
+        raise TuningError(f"{where}: step and log cannot be combined (Optuna refuses it)")
+    if out["step"] is not None and (isinstance(out["step"], bool) or not isinstance(out["step"], (int, float))
+                                    or not out["step"] > 0):
+        raise TuningError(f"{where}: step must be a number > 0, got {out['step']!r}")
+    if out["scale"] is not None and out["scale"] not in _SCALES:
+        raise TuningError(f"{where}: scale must be {' or '.join(_SCALES)}, got {out['scale']!r}")
+    if kind == "int" and out["scale"] is None and not all(float(out[b]).is_integer() for b in ("low", "high")):
+        raise TuningError(f"{where}: an int range needs integer bounds (or scale: n_timesteps)")
+    return out
+
+
+def load_search_space(algo: str, path: str | None = None) -> dict[str, dict[str, Any]]:
+    """The search space of ``algo``: a mapping of constructor argument to a checked distribution.
+
+    :param algo: ``cbear``, ``bear`` or ``hybrid``
+    :param path: a YAML file of the layout of :data:`SEARCH_SPACES_PATH`; None for that packaged file
+    :raises FileNotFoundError: no such file
+    :raises TuningError: not YAML, not that layout, no entry for ``algo``, or an entry Optuna cannot sample
+    """
+    path = path or SEARCH_SPACES_PATH
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"--search-space: file not found: {path}")
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise TuningError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise TuningError(f"{path}: expected a mapping with keys cbear, bear, hybrid")
+    space = data.get(algo)
+    if not isinstance(space, dict) or not space:
+        raise TuningError(f"{path}: no search space for {algo} (a non-empty mapping under the key {algo})")
+    return {str(name): _check_distribution(f"{path}: key {algo}.{name}", spec) for name, spec in space.items()}
+
+
+def suggest(trial: optuna.Trial, space: dict[str, dict[str, Any]], n_timesteps: int) -> dict[str, Any]:
+    """Sample one value of each entry of ``space`` (checked by :func:`load_search_space`).
+
+    :param trial: the Optuna trial
+    :param space: the search space
+    :param n_timesteps: the trial's gradient steps, the unit of ``scale: n_timesteps`` bounds
+    :return: the sampled constructor arguments
+    """
+    params: dict[str, Any] = {}
+    for name, spec in space.items():
+        kind = spec["type"]
+        if kind == "categorical":
+            params[name] = trial.suggest_categorical(name, spec["choices"])
+            continue
+        low, high = spec["low"], spec["high"]
+        if spec["scale"] == "n_timesteps":
+            low, high = low * n_timesteps, high * n_timesteps
+        if kind == "int":
+            low, high = int(math.ceil(low)), int(math.floor(high))
+            high = max(low, high)
+            step = int(spec["step"]) if spec["step"] else 1
+            params[name] = trial.suggest_int(name, low, high, step=max(1, step), log=spec["log"])
+        else:
+            params[name] = trial.suggest_float(name, float(low), float(high), step=spec["step"], log=spec["log"])
+    return params
+
+
+# ------------------------------------------------------------------------------ sampler, pruner, storage
+def make_sampler(name: str, seed: int | None = None, n_startup_trials: int = 5) -> optuna.samplers.BaseSampler:
+    """``tpe`` (multivariate, as rl-zoo) or ``random``.
+
+    :param name: the ``--sampler`` value
+    :param seed: the sampler's seed; None (the CLI's choice) lets workers sharing a study draw different points
+    :param n_startup_trials: TPE's random trials before it models the results
+    :raises TuningError: an unknown name
+    """
+    if name == "tpe":
+        return optuna.samplers.TPESampler(n_startup_trials=n_startup_trials, seed=seed, multivariate=True)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    raise TuningError(f"--sampler: expected one of {', '.join(SAMPLERS)}, got {name!r}")
+
+
+def make_pruner(name: str, n_startup_trials: int = 5, n_warmup_steps: int = 0) -> optuna.pruners.BasePruner:
+    """``median`` (rl-zoo's: no pruning in the first ``n_startup_trials`` trials nor before ``n_warmup_steps``
+    gradient steps) or ``none``.
+
+    :raises TuningError: an unknown name
+    """
+    if name == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=n_startup_trials, n_warmup_steps=n_warmup_steps)
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    raise TuningError(f"--pruner: expected one of {', '.join(PRUNERS)}, got {name!r}")
+
+
+def shown_url(url: str) -> str:
+    """``url`` with its password masked (``postgresql://user:***@host/db``), for messages and files."""
+    try:
+        from sqlalchemy.engine import make_url
+
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # not a URL: shown as given (it holds no parsable password)
+        return url
+
+
+_DRIVER_HINTS = {"psycopg2": "pip install 'sb3-cbear[tune-postgres]'", "psycopg": "pip install 'sb3-cbear[tune-postgres]'",
+                 "pymysql": "pip install pymysql", "MySQLdb": "pip install mysqlclient"}
+
+
+def check_storage_url(url: str) -> None:
+    """Refuse what is not a database URL SQLAlchemy can use, before anything is made.
+
+    :raises TuningError: naming ``--storage``
+    """
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    try:
+        parsed = make_url(url)
+    except (ArgumentError, ValueError):
+        raise TuningError(f"--storage {url}: not a database URL (expected e.g. sqlite:///study.db or "
+                          "postgresql://user:password@host:5432/db)") from None
+    try:
+        dialect = parsed.get_dialect()
+    except NoSuchModuleError:
+        raise TuningError(f"--storage {shown_url(url)}: unknown database {parsed.drivername!r} (expected sqlite, "
+                          "postgresql, mysql, ... as SQLAlchemy names them)") from None
+    try:  # the driver (psycopg2 for postgresql://, pymysql for mysql+pymysql://), before anything is made
+        dialect.import_dbapi()
+    except ImportError as e:
+        name = getattr(e, "name", None) or str(e)
+        hint = _DRIVER_HINTS.get(str(name), f"pip install {name}")
+        raise TuningError(f"--storage {shown_url(url)}: the database driver {name} is not installed ({hint})") from None
+    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
+        folder = os.path.dirname(os.path.abspath(parsed.database))
+        if not os.path.isdir(folder):
+            raise TuningError(f"--storage {url}: folder {folder} does not exist")
+
+
+def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
+    """An Optuna RDB storage on ``url``; a missing driver or a database that cannot be reached is a
+    :class:`TuningError` naming ``--storage``. Workers starting together may race to create the tables: an
+    operational error is retried a few times.
+
+    SQLite waits up to 60 s for a lock (two processes write one file); other databases get a heartbeat, so that
+    a trial of a worker that died (a machine lost) is marked failed instead of running for ever.
+    """
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import OperationalError
+
+    check_storage_url(url)
+    sqlite = make_url(url).get_backend_name() == "sqlite"
+    kwargs: dict[str, Any] = {}
+    if sqlite:
+        kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
+    else:
+        kwargs.update(heartbeat_interval=60, grace_period=180)
+    for attempt in range(retries):
+        try:
+            with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4 and 5
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                return optuna.storages.RDBStorage(url, **kwargs)
+        except OperationalError as e:
+            if attempt == retries - 1 or not sqlite:
+                detail = str(e.orig).strip().splitlines()[0] if e.orig is not None else type(e).__name__
+                raise TuningError(f"--storage {shown_url(url)}: cannot open the database ({detail})") from None
+            time.sleep(0.5 + attempt)
+    raise AssertionError("unreachable")
+
+
+# ------------------------------------------------------------------------------------------- a trial
+@dataclass
+class TuningConfig:
+    """What every trial of one worker shares.
+
+    :param algo: ``cbear``, ``bear`` or ``hybrid``
+    :param algo_cls: its class
+    :param env_id: the evaluation env
+    :param dataset: the loaded dataset (shared by the trials, read only)
+    :param make_env: ``make_env(env_id, seed)`` -> a monitored env
+    :param base_hyperparams: the env file's hyperparameters with ``-params`` applied; the sampled values replace them
+    :param search_space: from :func:`load_search_space`
+    :param search_space_path: the file it came from, for the messages
+    :param n_timesteps: gradient steps per trial
+    :param eval_freq: evaluate (and report to the pruner) every K gradient steps; 0: only at the end
+    :param eval_episodes: episodes per evaluation
+    :param seed: seed of every trial's model (the trials differ in their hyperparameters only) and of its env
+    :param model_kwargs: constructor settings that are not hyperparameters (device)
+    """
+
+    algo: str
+    algo_cls: type
+    env_id: str
+    dataset: Any
+    make_env: Callable[[str, int], Any]
+    base_hyperparams: dict[str, Any]
+    search_space: dict[str, dict[str, Any]]
+    search_space_path: str
+    n_timesteps: int
+    eval_freq: int
+    eval_episodes: int
+    seed: int = 0
+    model_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+class TrialEvalCallback(BaseCallback):
+    """Evaluate every ``eval_freq`` gradient steps, report the mean return to the trial and stop training when
+    the pruner says so (rl-zoo's ``TrialEvalCallback``, with the package's offline evaluation)."""
+
+    def __init__(self, trial: optuna.Trial, eval_env: Any, eval_freq: int, n_eval_episodes: int):
+        super().__init__()
+        self.trial = trial
+        self.eval_env = eval_env
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.evaluations: list[tuple[int, float]] = []
+        self.is_pruned = False
+
+    def evaluate(self) -> float:
+        """Evaluate the model now, report the mean return at the current gradient step and return it."""
+        from sb3_cbear.common.evaluation import evaluate_policy
+
+        mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True)
+        step = int(self.model.num_timesteps)
+        self.evaluations.append((step, float(mean)))
+        self.trial.report(float(mean), step)
+        return float(mean)
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self.evaluate()
+            if self.trial.should_prune():
+                self.is_pruned = True
+                return False  # stops learn()
+        return True
+
+
+def _sampled_error(config: TuningConfig, sampled: dict[str, Any], exc: Exception) -> TuningError | None:
+    """A constructor's refusal of a sampled value, as a user error naming the search-space key (else None)."""
+    import re
+
+    message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    key = next((k for k in sampled if re.search(rf"\b{re.escape(k)}\b", message)), None)
+    if key is None:
+        return None
+    return TuningError(f"{config.search_space_path}: key {config.algo}.{key}: sampled {sampled[key]!r}: {message}")
+
+
+def objective(trial: optuna.Trial, config: TuningConfig) -> float:
+    """Train one trial and return its mean evaluation return at the end.
+
+    :raises optuna.TrialPruned: the pruner stopped it, or its training diverged
+    :raises TuningError: the constructor refused a sampled value (the search space is wrong)
+    """
+    from sb3_cbear.common.offline_algorithm import DivergenceError
+
+    sampled = suggest(trial, config.search_space, config.n_timesteps)
+    hyperparams = {**config.base_hyperparams, **sampled}
+    trial.set_user_attr("hyperparams", _plain(hyperparams))
+    trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+    env = config.make_env(config.env_id, config.seed)
+    eval_env = config.make_env(config.env_id, config.seed + 1000)
+    try:
+        try:
+            kwargs = {**hyperparams, "verbose": 0, **config.model_kwargs}
+            model = config.algo_cls("MlpPolicy", env, dataset=config.dataset, seed=config.seed, **kwargs)
+        except (TypeError, ValueError) as e:
+            error = _sampled_error(config, sampled, e)
+            if error is not None:
+                raise error from e
+            raise
+        model.set_logger(Logger(folder=None, output_formats=[]))  # no log folder per trial
+        callback = TrialEvalCallback(trial, eval_env, config.eval_freq, config.eval_episodes)
+        try:
+            model.learn(total_timesteps=config.n_timesteps, callback=callback, progress_bar=False)
+        except DivergenceError as e:
+            trial.set_user_attr("diverged", str(e).splitlines()[0] if str(e) else "diverged")
+            raise optuna.TrialPruned(f"training diverged: {e}") from e
+        trial.set_user_attr("evaluations", callback.evaluations)
+        if callback.is_pruned:
+            raise optuna.TrialPruned()
+        if not callback.evaluations or callback.evaluations[-1][0] != int(model.num_timesteps):
+            callback.evaluate()
+            trial.set_user_attr("evaluations", callback.evaluations)
+        return callback.evaluations[-1][1]
+    finally:
+        env.close()
+        eval_env.close()
+
+
+def _plain(value: Any) -> Any:
+    """A JSON/YAML-safe copy (tuples as lists, numpy scalars as Python numbers)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):
+        try:
+            return value.item()
+        except (TypeError, ValueError):
+            return value
+    return value
+
+
+# ------------------------------------------------------------------------------------------- a study
+def open_study(storage: optuna.storages.RDBStorage, study_name: str, sampler: optuna.samplers.BaseSampler,
+               pruner: optuna.pruners.BasePruner, attrs: dict[str, Any], notes: dict[str, Any] | None = None
+               ) -> optuna.Study:
+    """Create the study, or load it when another worker made it already. ``attrs`` (algorithm, env, budget) are
+    recorded on a new study and compared with those of a loaded one: a worker cannot add its trials to a study
+    of another algorithm, env or budget (their returns do not compare). ``notes`` (the dataset: its path differs
+    from machine to machine) are recorded by the first worker and not compared.
+
+    :raises TuningError: naming ``--study-name``
+    """
+    study = optuna.create_study(storage=storage, study_name=study_name, sampler=sampler, pruner=pruner,
+                                direction="maximize", load_if_exists=True)
+    recorded = study.user_attrs
+    for key, value in (notes or {}).items():
+        if key not in recorded:
+            study.set_user_attr(key, value)
+    for key, value in attrs.items():
+        if key not in recorded:
+            study.set_user_attr(key, value)
+        elif recorded[key] != value:
+            raise TuningError(f"--study-name {study_name}: the study in this storage has {key} {recorded[key]!r}, "
+                              f"this run {value!r}; use another --study-name")
+    return study
+
+
+def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+    """The best completed trial, or None when none has completed."""
+    done = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
+    return max(done, key=lambda t: t.value) if done else None
+
+
+def best_hyperparams_text(study: optuna.Study, trial: optuna.trial.FrozenTrial, algo: str, storage_url: str,
+                          n_timesteps: int) -> str:
+    """The best trial's full hyperparameters as a YAML file that ``sb3-cbear train --hyperparams FILE`` reads
+    (one key, ``algo``: the base hyperparameters with the sampled values), with a comment saying where it came
+    from."""
+    hyperparams = trial.user_attrs.get("hyperparams") or dict(trial.params)
+    header = (
+        f"# best trial of Optuna study {study.study_name!r} ({shown_url(storage_url)}): trial {trial.number}, "
+        f"mean evaluation return {trial.value:.6g} after {n_timesteps} gradient steps\n"
+        f"# sampled: {', '.join(f'{k}={v:.6g}' if isinstance(v, float) else f'{k}={v}' for k, v in trial.params.items())}\n"
+        f"# train with it: sb3-cbear train --algo {algo} -n {n_timesteps} --hyperparams {BEST_FILE} "
+        "(with the run's --env and --dataset)\n"
+    )
+    return header + yaml.safe_dump({algo: _plain(hyperparams)}, sort_keys=False, default_flow_style=None)
+
+
+def write_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: workers sharing a folder never leave a
+    half-written file."""
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_trials_csv(study: optuna.Study, path: str) -> None:
+    """The study's trials as a CSV table (Optuna's ``trials_dataframe``), written atomically."""
+    frame = study.trials_dataframe(attrs=("number", "value", "state", "params", "user_attrs", "datetime_start",
+                                          "datetime_complete"))
+    write_atomic(path, frame.to_csv(index=False))
