@@ -10,7 +10,7 @@ Modules, each importing only those above it: ``errors`` → ``validation`` (the 
 """
 
 from sb3_cbear.data.buffer import NeighborIndex, OfflineReplayBuffer, scale_actions
-from sb3_cbear.data.dataset import MAX_ABS_VALUE, OfflineDataset
+from sb3_cbear.data.dataset import OfflineDataset
 from sb3_cbear.data.errors import (
     ActionBoundsError,
     CorruptFileError,
@@ -29,6 +29,7 @@ from sb3_cbear.data.errors import (
 )
 from sb3_cbear.data.formats import available_memory_bytes
 from sb3_cbear.data.loading import load_dataset
+from sb3_cbear.data.validation import MAX_ABS_VALUE
 
 __all__ = [
     "MAX_ABS_VALUE",

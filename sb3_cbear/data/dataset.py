@@ -12,7 +12,8 @@ Every constructor goes through one door, :meth:`OfflineDataset.from_arrays` (rea
 :meth:`OfflineDataset.from_columns`); its rules (casts, finite values, 0/1 flags, repairs, derived next
 observations) are listed and applied in :mod:`sb3_cbear.data.validation`.
 
-Arrays already float32 are not copied: a dataset built from arrays may share memory with them.
+Through :meth:`OfflineDataset.from_columns` (the readers) arrays already float32 are not copied; ``from_arrays``
+copies what still shares memory with the caller's arrays unless ``copy=False``.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ from sb3_cbear.data.formats import (
 )
 from sb3_cbear.data.validation import (
     CHUNK_ROWS,
-    MAX_ABS_VALUE,
     Columns,
     box_bounds,
     check_action_bounds,
@@ -46,9 +46,6 @@ from sb3_cbear.data.validation import (
 if TYPE_CHECKING:  # pragma: no cover
     from gymnasium import spaces
     from stable_baselines3.common.buffers import ReplayBuffer
-
-__all__ = ["MAX_ABS_VALUE", "OfflineDataset"]
-
 
 class OfflineDataset:
     """A validated offline RL dataset (see the module docstring for the rules applied at the door).
@@ -146,8 +143,8 @@ class OfflineDataset:
         :param action_space: when given, actions are checked against its bounds and the bounds are
             recorded in the metadata (``action_low`` / ``action_high``) for :meth:`infer_spaces`
         :param copy: copy any array that still shares memory with what the caller passed, so editing the caller's
-            arrays afterwards cannot put NaN or out-of-bounds values into a dataset that passed validation; the
-            readers, whose arrays are their own, pass ``False``
+            arrays afterwards cannot put NaN or out-of-bounds values into a dataset that passed validation;
+            :meth:`from_columns` (the readers, whose arrays are their own) passes ``False``
         :return: the validated dataset
         """
         columns = Columns(
