@@ -605,6 +605,70 @@ def plot_learning_curve(progress_csv: str, out_png: str, eval_history: list[dict
 
 
 # ------------------------------------------------------------------------------------------ commands
+def _dataset_spec(spec: str) -> str:
+    """The dataset as a zip records it: ``embedded``, an existing file as an absolute path, else (a Minari id) as given."""
+    if spec == EMBEDDED or not os.path.exists(spec):
+        return spec
+    return os.path.abspath(spec)
+
+
+def _saved_data(path: str) -> dict[str, Any]:
+    """The JSON of a model zip's ``data`` entry, read through the package's capped archive reader (nothing is
+    unpickled: the serialized values stay base64 strings); ``{}`` for a file that is not such a zip."""
+    from sb3_cbear.common.serialization import ModelArchive
+
+    try:
+        with ModelArchive.open(path) as archive:
+            data = json.loads(archive.read("data").decode("utf-8"))
+    except (ValueError, KeyError, OSError):  # CorruptModelFileError is a ValueError
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _resume_settings(args: argparse.Namespace) -> str:
+    """``train -i MODEL.zip``: take the algorithm, the env and the dataset the zip records, unless typed.
+
+    :return: the model's path
+    :raises CLIError: not a model, another algorithm than ``--algo``, no dataset recorded and none given, or
+        ``--hyperparams`` (the hyperparameters are the model's)
+    """
+    path = args.trained_agent
+    _check_model_file(path)
+    if args.hyperparams != AUTO:
+        raise CLIError(f"-i {path}: the hyperparameters are the saved model's; change some with -params, "
+                       "not --hyperparams")
+    data = _saved_data(path)
+    algo = _detect_algo(path)
+    if algo is None:
+        raise CLIError(f"-i {path}: not a saved sb3-cbear model (no CBEAR, BEAR or HybridBEAR policy in its data)")
+    if "algo" in args.given and args.algo != algo:
+        raise CLIError(f"-i {path}: a {algo} model cannot be continued as --algo {args.algo}")
+    args.algo = algo
+    if args.env == AUTO and isinstance(data.get("train_env_id"), str):
+        args.env = data["train_env_id"]
+    if "dataset" not in args.given:
+        recorded = data.get("train_dataset")
+        if not isinstance(recorded, str) or not recorded:
+            raise CLIError(f"-i {path}: the model records no dataset (it was not saved by sb3-cbear train): "
+                           "pass --dataset")
+        args.dataset = recorded
+    return path
+
+
+def _load_to_continue(path: str, algo_cls: type, env: Any, dataset: Any, kwargs: dict[str, Any],
+                      overrides: dict[str, Any]) -> Any:
+    """Load the model of ``train -i`` with ``-params`` (and ``--verbose``, ``--device``, ``--tensorboard-log``) set
+    at load; a refused one is a user error naming it."""
+    try:
+        return algo_cls.load(path, env=env, dataset=dataset, **kwargs)
+    except (TypeError, ValueError) as e:
+        message = _first_line(e)
+        key = next((k for k in overrides if re.search(rf"\b{re.escape(k)}\b", message)), None)
+        if key is not None:
+            raise CLIError(f"{PARAMS_FLAG}: key {key}: {message}") from e
+        raise CLIError(f"-i {path}: {message}") from e
+
+
 def _check_tuning_flags(args: argparse.Namespace) -> None:
     """Refuse tuning options without ``--optimize`` and single-run options with it (before anything is loaded)."""
     if not args.optimize:
@@ -612,7 +676,7 @@ def _check_tuning_flags(args: argparse.Namespace) -> None:
             raise CLIError(f"{args.tuning_given[0]} is a tuning option: add --optimize")
         return
     for flag, given in (("--save-freq", args.save_freq > 0), ("--tensorboard-log", args.tensorboard_log is not None),
-                        ("--overwrite", args.overwrite)):
+                        ("--overwrite", args.overwrite), ("-i", args.trained_agent is not None)):
         if given:
             raise CLIError(f"{flag} is not used with --optimize (the trials keep no models or logs)")
 
@@ -621,6 +685,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from sb3_cbear.hyperparams import hyperparams_path, load_hyperparams
 
     _check_tuning_flags(args)
+    resumed_from = _resume_settings(args) if args.trained_agent is not None else None
     if args.device != AUTO:
         _check_device(args.device)
     if args.threads > 0:
@@ -638,11 +703,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     mismatch = _env_mismatch(env_id, dataset, args.dataset, args.allow_env_mismatch)
     score_dataset = None if mismatch else dataset  # its references are another task's
     hp_file = None if args.hyperparams == AUTO else args.hyperparams
-    try:
-        hyperparams = load_hyperparams(env_id, args.algo, hp_file)
-    except ValueError as e:  # read_hyperparams_file's refusals (not YAML, not a mapping, unknown section) name the file
-        raise CLIError(_first_line(e)) from e
-    hp_source = hp_file or hyperparams_path(env_id)
+    if resumed_from is not None:  # the hyperparameters are the saved model's (-params may change some)
+        hyperparams, hp_source = {}, None
+    else:
+        try:
+            hyperparams = load_hyperparams(env_id, args.algo, hp_file)
+        except ValueError as e:  # read_hyperparams_file's refusals (not YAML, not a mapping, unknown section)
+            raise CLIError(_first_line(e)) from e
+        hp_source = hp_file or hyperparams_path(env_id)
     _check_hyperparam_keys(args.algo, algo_cls, hyperparams, hp_source)
     overrides = _parse_params(args.params)
     _check_hyperparam_keys(args.algo, algo_cls, overrides, PARAMS_FLAG)
@@ -661,7 +729,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         kwargs["device"] = args.device
     if args.tensorboard_log is not None:
         kwargs["tensorboard_log"] = args.tensorboard_log
-    model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, file_hyperparams, hp_source, overrides)
+    if resumed_from is None:
+        model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, file_hyperparams, hp_source,
+                             overrides)
+    else:
+        model = _load_to_continue(resumed_from, algo_cls, env, dataset, kwargs, overrides)
+    # recorded in the zip (and the checkpoints): `evaluate MODEL.zip` and `train -i MODEL.zip` need no --env, --dataset
+    model.train_env_id = env_id
+    model.train_dataset = _dataset_spec(args.dataset)
 
     # everything the user gave has been checked: only now is the run folder made
     out_dir, tb_dir = _open_run_folder(model, out_dir, args.verbose, args.overwrite)
@@ -768,9 +843,11 @@ def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, da
         if hyperparams:
             print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items())
                   + (f" ({PARAMS_FLAG}: {', '.join(overrides)})" if overrides else ""))
+        if args.trained_agent is not None:
+            print(f"Continuing {args.trained_agent} from gradient step {model.num_timesteps}", flush=True)
         model.learn(
             total_timesteps=args.steps, callback=callbacks, log_interval=args.log_interval,
-            progress_bar=args.progress_bar,
+            progress_bar=args.progress_bar, reset_num_timesteps=args.trained_agent is None,
         )
     except KeyboardInterrupt:
         print(f"\n{PROG} train: interrupted at gradient step {model.num_timesteps}: saving the model and the results",
@@ -814,8 +891,9 @@ def _save_run(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str,
         "behavior_eval_return": md.get("behavior_eval_return"),
         "eval_history": history,
         "hyperparams": hyperparams,
-        "hyperparams_file": hp_file or hyperparams_path(env_id),
+        "hyperparams_file": None if args.trained_agent else hp_file or hyperparams_path(env_id),
         "hyperparams_overrides": overrides,
+        "trained_agent": args.trained_agent,
         "tensorboard_log": tb_dir,
         "train_time_s": train_time,
         "wall_time_s": wall,
@@ -959,15 +1037,7 @@ def _detect_algo(path: str) -> str | None:
     Read through the package's capped archive reader (an uncapped ``zf.read("data")`` would inflate a zip bomb);
     any unreadable file gives no guess, and ``load`` then reports the error itself.
     """
-    from sb3_cbear.common.serialization import ModelArchive
-
-    try:
-        with ModelArchive.open(path) as archive:
-            data = json.loads(archive.read("data").decode("utf-8"))
-    except (ValueError, KeyError, OSError):  # CorruptModelFileError is a ValueError
-        return None
-    if not isinstance(data, dict):
-        return None
+    data = _saved_data(path)
     policy_class = data.get("policy_class")
     module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
     # sb3_cbear.<algo>.policies: the sub-package names the algorithm
@@ -1053,18 +1123,29 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recorded_env(model_path: str) -> str:
+    """The env of a saved model: the one ``train`` recorded in the zip, else the ``env`` of ``results.json`` next to
+    it (a model saved before the zip recorded it).
+
+    :raises CLIError: neither says
+    """
+    recorded = _saved_data(model_path).get("train_env_id")
+    if isinstance(recorded, str) and recorded:
+        return recorded
+    results = os.path.join(os.path.dirname(os.path.abspath(model_path)), "results.json")
+    try:
+        with open(results, encoding="utf-8") as f:
+            return str(json.load(f)["env"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise CLIError("cannot tell the environment of this model (the zip records none and no results.json is next "
+                       "to it): pass --env ID") from None
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     _check_model_file(args.model)
     device = "cpu" if args.device == AUTO else args.device
     _check_device(device)
-    env_id = args.env
-    if env_id == AUTO:
-        results = os.path.join(os.path.dirname(os.path.abspath(args.model)), "results.json")
-        try:
-            with open(results, encoding="utf-8") as f:
-                env_id = json.load(f)["env"]
-        except (OSError, ValueError, KeyError):
-            raise CLIError("cannot tell the environment of this model: pass --env ID") from None
+    env_id = args.env if args.env != AUTO else _recorded_env(args.model)
     dataset = None
     if args.dataset is not None:  # loaded and compared with the env before any episode is run
         dataset = _load_dataset(args.dataset)
@@ -1112,6 +1193,16 @@ TUNING_SAMPLERS = ("tpe", "random")  # sb3_cbear.tuning.SAMPLERS / PRUNERS (not 
 TUNING_PRUNERS = ("median", "none")
 
 
+class _Given(argparse._StoreAction):
+    """An option stored as usual and noted in ``given`` (its dest), so that a command can tell a value typed on the
+    command line from the default (``train -i`` takes the model's algorithm and dataset unless they are typed)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        super().__call__(parser, namespace, values, option_string)
+        namespace.given = {*getattr(namespace, "given", ()), self.dest}
+
+
 class _TuningOption(argparse._StoreAction):
     """A ``--optimize``-only option: stored as usual and noted in ``tuning_given``, so that train can refuse it
     without ``--optimize`` while its help shows the real default."""
@@ -1153,7 +1244,7 @@ def _add_tuning_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--search-space", default=AUTO, metavar="FILE", action=_TuningOption,
                    help="YAML search spaces (keys cbear/bear/hybrid); auto = the packaged "
                    "sb3_cbear/hyperparams/search_spaces.yml")
-    p.set_defaults(tuning_given=())
+    p.set_defaults(tuning_given=(), given=frozenset())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1183,14 +1274,21 @@ def build_parser() -> argparse.ArgumentParser:
         "learning-curve PNG and a results JSON in --out. Ctrl-C (or SIGTERM) stops training, saves model.zip and "
         "results.json and exits with code 130.",
     )
-    p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", help="algorithm")
-    p.add_argument("--env", default=AUTO, help=f"Gymnasium env id; auto = the dataset's env_id attribute, else {DEFAULT_ENV}")
+    p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", action=_Given,
+                   help="algorithm (with -i: the model's)")
+    p.add_argument("--env", default=AUTO, help=f"Gymnasium env id; auto = the dataset's env_id attribute, else {DEFAULT_ENV} "
+                   "(with -i: the env recorded in the model)")
     p.add_argument("--allow-env-mismatch", action="store_true", help=MISMATCH_HELP)
     p.add_argument(
         "--dataset",
-        default=EMBEDDED,
-        help="D4RL-layout HDF5 / npz file or a Minari dataset id; embedded = the packaged Pendulum-v1 medium dataset",
+        default=EMBEDDED, action=_Given,
+        help="D4RL-layout HDF5 / npz file or a Minari dataset id; embedded = the packaged Pendulum-v1 medium dataset "
+        "(with -i: the dataset recorded in the model)",
     )
+    p.add_argument("-i", "--trained-agent", default=None, metavar="MODEL.zip",
+                   help="continue training a saved model (rl-zoo's spelling): its algorithm, hyperparameters, env and "
+                   "dataset come from the zip (-params, --env and --dataset replace them); -n more gradient steps are "
+                   "counted on from its saved step count")
     p.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS,
                    help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed")
@@ -1268,7 +1366,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Load a saved model (the algorithm is detected from the zip unless --algo is given) and run it.",
     )
     p.add_argument("model", help="saved model (.zip)")
-    p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env of results.json next to the model")
+    p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env recorded in the zip by train, else "
+                   "the env of results.json next to the model")
     p.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes")
     p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
     p.add_argument("--dataset", default=None, help="dataset whose reference returns give a normalized score (default: none)")

@@ -201,3 +201,124 @@ def test_interrupt_saves_model_and_results(signame, pendulum_file, tmp_path):
 
     model = CBEAR.load(str(out / "model.zip"))
     assert model.num_timesteps == results["steps_done"]
+
+
+# ------------------------------------------------------------------------------ 3. a zip alone: evaluate, -i
+def _train(pendulum_file, out, capsys, *extra) -> None:
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "-n", "6", "--out", out, *TINY, *SMALL, *extra],
+                            capsys)
+    assert code == 0, err
+
+
+def test_zip_records_env_and_dataset(pendulum_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    _train(pendulum_file, out, capsys, "--save-freq", "3")
+    for name in ("model.zip", "checkpoint_3.zip"):
+        data = cli._saved_data(str(out / name))
+        assert data["train_env_id"] == "Pendulum-v1"
+        assert data["train_dataset"] == os.path.abspath(pendulum_file)
+    from sb3_cbear import CBEAR
+
+    model = CBEAR.load(str(out / "model.zip"))  # the loader's allow-list takes them
+    assert model.train_env_id == "Pendulum-v1" and model.train_dataset == os.path.abspath(pendulum_file)
+
+
+def _edited_zip(src, dst, **changes) -> str:
+    import zipfile
+
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            content = zin.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                for key, value in changes.items():
+                    if value is None:
+                        data.pop(key, None)
+                    else:
+                        data[key] = value
+                content = json.dumps(data).encode()
+            zout.writestr(item, content)
+    return str(dst)
+
+
+def test_recorded_attributes_of_the_wrong_type_are_refused(pendulum_file, tmp_path, capsys):
+    from sb3_cbear import CBEAR
+    from sb3_cbear.common.serialization import CorruptModelFileError
+
+    out = tmp_path / "run"
+    _train(pendulum_file, out, capsys)
+    for key in ("train_env_id", "train_dataset"):
+        bad = _edited_zip(out / "model.zip", tmp_path / f"bad-{key}.zip", **{key: ["not", "a", "string"]})
+        with pytest.raises(CorruptModelFileError, match=key):
+            CBEAR.load(bad)
+
+
+def test_evaluate_a_lonely_zip_needs_no_env(pendulum_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    _train(pendulum_file, out, capsys)
+    lonely = tmp_path / "elsewhere"
+    lonely.mkdir()
+    os.replace(out / "model.zip", lonely / "model.zip")  # no results.json next to it
+    code, stdout, err = run_main(["evaluate", lonely / "model.zip", "--episodes", "1"], capsys)
+    assert code == 0, err
+    assert "Pendulum-v1" in stdout
+    # a zip that records no env, without results.json: one line asking for --env
+    bare = _edited_zip(lonely / "model.zip", lonely / "bare.zip", train_env_id=None)
+    code, _, err = run_main(["evaluate", bare, "--episodes", "1"], capsys)
+    assert code == 2 and "--env" in one_line(err)
+
+
+def test_train_i_continues_from_the_zip(pendulum_file, tmp_path, capsys):
+    import torch
+
+    from sb3_cbear import CBEAR
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    _train(pendulum_file, first, capsys)
+    saved = CBEAR.load(str(first / "model.zip"))
+    # no --algo, --env, --dataset: the zip's; -params changes a hyperparameter of the saved model
+    code, stdout, err = run_main(["train", "-i", first / "model.zip", "-n", "4", "--out", second, *TINY,
+                                  "-params", "learning_rate:1e-3"], capsys)
+    assert code == 0, err
+    assert "Continuing" in stdout and "from gradient step 6" in stdout
+    results = json.loads((second / "results.json").read_text())
+    assert results["steps"] == 4 and results["steps_done"] == 10
+    assert results["dataset"] == os.path.abspath(pendulum_file) and results["env"] == "Pendulum-v1"
+    assert results["trained_agent"] == str(first / "model.zip")
+    model = CBEAR.load(str(second / "model.zip"))
+    assert model.num_timesteps == 10 and model.learning_rate == pytest.approx(1e-3)
+    assert model.batch_size == 16  # the saved model's hyperparameters, not the packaged file's 256
+    before, after = saved.policy.actor.state_dict(), model.policy.actor.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # it trained on
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        (["--algo", "bear"], ["a cbear model cannot be continued as --algo bear"]),
+        (["--hyperparams", "x.yml"], ["-params", "not --hyperparams"]),
+        (["-params", "n_critics:5"], ["-params: key n_critics"]),
+        (["--optimize"], ["-i is not used with --optimize"]),
+    ],
+)
+def test_train_i_errors(extra, expected, pendulum_file, tmp_path, capsys):
+    first = tmp_path / "first"
+    _train(pendulum_file, first, capsys)
+    code, _, err = run_main(["train", "-i", first / "model.zip", "-n", "2", "--out", tmp_path / "second", *TINY,
+                             *extra], capsys)
+    assert code == 2, err
+    line = one_line(err)
+    for part in expected:
+        assert part in line, line
+    assert not (tmp_path / "second").exists()
+
+
+def test_train_i_without_a_recorded_dataset(pendulum_file, tmp_path, capsys):
+    first = tmp_path / "first"
+    _train(pendulum_file, first, capsys)
+    bare = _edited_zip(first / "model.zip", tmp_path / "bare.zip", train_dataset=None)
+    code, _, err = run_main(["train", "-i", bare, "-n", "2", "--out", tmp_path / "a", *TINY], capsys)
+    assert code == 2 and "records no dataset" in one_line(err) and "--dataset" in err
+    code, _, err = run_main(["train", "-i", bare, "-n", "2", "--out", tmp_path / "b", "--dataset", pendulum_file, *TINY],
+                            capsys)
+    assert code == 0, err

@@ -646,6 +646,11 @@ _BASE_ATTRIBUTES: Mapping[str, Expected] = {
     "dataset_reference_returns": _e(list, types.NoneType),
     "dataset_env_id": _e(str, types.NoneType),
     "_stats_names": _e(list),
+    # set by `sb3-cbear train` before it saves (issue 11): the env the model was trained and evaluated on, and the
+    # dataset as the command line named it (an absolute path, a Minari id or "embedded"), so that `evaluate MODEL.zip`
+    # and `train -i MODEL.zip` need neither --env nor --dataset again; absent from other models' files
+    "train_env_id": _e(str, types.NoneType),
+    "train_dataset": _e(str, types.NoneType),
 }
 
 #: Constructor parameters that are not saved as attributes of the same name.
