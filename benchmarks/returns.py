@@ -144,7 +144,10 @@ VARIANT_KEYS: dict[str, tuple[str, type]] = {
     "neighbor_epsilon": ("neighbor_epsilon", float),
     "max_neighbors": ("max_neighbors", int),
     "actor_wd": ("actor_weight_decay", float),
+    "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
 }
+
+POLICY_VARIANT_KEYS = {"test_action"}
 
 
 def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
@@ -158,7 +161,10 @@ def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
             raise ValueError(f"unknown variant {variant!r}: expected 'default' or KEY=VALUE[,KEY=VALUE...] with KEY in "
                              f"{sorted(VARIANT_KEYS)}")
         name, cast = VARIANT_KEYS[key]
-        kwargs[name] = cast(value)
+        if key in POLICY_VARIANT_KEYS:
+            kwargs.setdefault("policy_kwargs", {})[name] = cast(value)
+        else:
+            kwargs[name] = cast(value)
     return kwargs
 
 

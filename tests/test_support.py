@@ -137,6 +137,31 @@ def test_bear_predicts_with_argmax_q_and_the_ood_probe_measures_that_action():
     assert len(measured) == 1 and measured[0].shape == (16, 1)
 
 
+def test_classifier_test_action_executes_the_candidate_that_wins_most_pairwise_comparisons():
+    """test_action="classifier": of the N candidates (the same ones as argmax_q), the executed action is the one with
+    the highest mean C(s, a_i, a_j) over the others, recomputed here one pair at a time; BEAR has no classifier."""
+    from sb3_cbear import BEAR
+
+    model = make_model(CBEAR, pairing="policy", policy_kwargs=dict(test_action="classifier", n_test_samples=5), seed=0)
+    model.learn(30)
+    policy = model.policy
+    obs = th.as_tensor(model.ensure_replay_buffer().observations[:8, 0])
+    with th.no_grad():
+        executed = policy.test_time_action(obs)
+        candidates, _, _ = policy.actor.sample(obs, 5, generator=th.Generator().manual_seed(0))
+        for row in range(obs.shape[0]):
+            state = obs[row : row + 1]
+            wins = [
+                np.mean([float(policy.classifier.prob(state, candidates[row, i : i + 1], candidates[row, j : j + 1]))
+                         for j in range(5)])
+                for i in range(5)
+            ]
+            np.testing.assert_allclose(executed[row].numpy(), candidates[row, int(np.argmax(wins))].numpy(), atol=1e-6)
+            assert len(set(np.round(wins, 6))) > 1  # the classifier discriminates: the choice is not a tie-break
+    with pytest.raises(ValueError, match="test_action='classifier'.*use_classifier=False"):
+        make_model(BEAR, None, policy_kwargs=dict(test_action="classifier"))
+
+
 def test_actor_weight_decay_default_follows_the_objective():
     """filtered_bc's actor decays its weights (AdamW's decoupled decay, 1.0); the paper's eq7 form has none."""
     cloning = make_model(CBEAR, pairing="policy")

@@ -48,10 +48,12 @@ class OfflinePolicy(BasePolicy):
     :param use_vae: build BEAR's behaviour VAE
     :param vae_net_arch: its encoder and decoder widths ([750, 750], BEAR authors)
     :param vae_latent_dim: latent size (None: 2·action_dim, BEAR authors)
-    :param test_action: "mean" (tanh of the Gaussian mean) or "argmax_q" (BEAR's test-time rule: sample
-        ``n_test_samples`` actions and take the one the critic ensemble rates highest; BEAR's default); used when
-        deterministic
-    :param n_test_samples: candidates for "argmax_q" (BEAR authors: 10)
+    :param test_action: "mean" (tanh of the Gaussian mean), "argmax_q" (BEAR's test-time rule: sample
+        ``n_test_samples`` actions and take the one the critic ensemble rates highest; BEAR's default) or
+        "classifier" (the same candidates, and the one that wins most of the classifier's pairwise comparisons
+        against the others: the paper's "choose better actions within the support", §3.4; needs the classifier);
+        used when deterministic
+    :param n_test_samples: candidates for "argmax_q" and "classifier" (BEAR authors: 10)
     :param optimizer_class: optimizer of every network (Adam, §5.1)
     :param optimizer_kwargs: its extra arguments
     """
@@ -70,7 +72,7 @@ class OfflinePolicy(BasePolicy):
         use_vae: bool = False,
         vae_net_arch: list[int] | None = None,
         vae_latent_dim: int | None = None,
-        test_action: Literal["mean", "argmax_q"] = "mean",
+        test_action: Literal["mean", "argmax_q", "classifier"] = "mean",
         n_test_samples: int = 10,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -80,8 +82,13 @@ class OfflinePolicy(BasePolicy):
             raise ValueError(f"Offline policies need a flat Box observation space, got {observation_space}")
         if not isinstance(action_space, spaces.Box):
             raise ValueError(f"Offline policies need a Box action space, got {action_space}")
-        if test_action not in ("mean", "argmax_q"):
-            raise ValueError(f"test_action must be 'mean' or 'argmax_q', got {test_action!r}")
+        if test_action not in ("mean", "argmax_q", "classifier"):
+            raise ValueError(f"test_action must be 'mean', 'argmax_q' or 'classifier', got {test_action!r}")
+        if test_action == "classifier" and not use_classifier:
+            raise ValueError(
+                f"{type(self).__name__}: test_action='classifier' ranks actions with CBEAR's pairwise classifier, "
+                "which this policy does not have (use_classifier=False); use 'mean' or 'argmax_q'"
+            )
         super().__init__(
             observation_space,
             action_space,
@@ -234,19 +241,35 @@ class OfflinePolicy(BasePolicy):
     def test_time_action(self, obs: th.Tensor) -> th.Tensor:
         """The deterministic action executed at test time, for z-scored observations (``predict`` normalizes first).
 
-        "mean": tanh of the Gaussian mean; "argmax_q": BEAR's rule (below). The OOD callbacks measure this action.
+        "mean": tanh of the Gaussian mean; "argmax_q": BEAR's rule, "classifier": the classifier's (below). The OOD
+        callbacks measure this action.
         """
+        if self.test_action == "mean":
+            return self.actor.action(obs, deterministic=True)
+        # N candidates per state drawn from π, the best kept. The candidates' noise comes from a generator seeded
+        # afresh on every call, so that a deterministic predict is deterministic (the same observation, the same
+        # action) and never draws from the training RNG.
+        generator = th.Generator(device=obs.device).manual_seed(0)
+        candidates, _, _ = self.actor.sample(obs, self.n_test_samples, generator=generator)  # (B, N, A)
+        batch, n, action_dim = candidates.shape
         if self.test_action == "argmax_q":
-            # BEAR's test-time rule: N candidates per state, keep the one with the highest mean ensemble Q. The
-            # candidates' noise comes from a generator seeded afresh on every call, so that a deterministic predict is
-            # deterministic (the same observation, the same action) and never draws from the training RNG.
-            generator = th.Generator(device=obs.device).manual_seed(0)
-            candidates, _, _ = self.actor.sample(obs, self.n_test_samples, generator=generator)  # (B, N, A)
-            batch, n, action_dim = candidates.shape
-            q = self.critic(obs.repeat_interleave(n, 0), candidates.reshape(batch * n, action_dim)).mean(0)
-            best = q.view(batch, n).argmax(dim=1)
-            return candidates[th.arange(batch), best]
-        return self.actor.action(obs, deterministic=True)
+            # BEAR's rule: the highest mean ensemble Q.
+            scores = self.critic(obs.repeat_interleave(n, 0), candidates.reshape(batch * n, action_dim)).mean(0)
+        else:
+            scores = self._classifier_wins(obs, candidates)
+        best = scores.view(batch, n).argmax(dim=1)
+        return candidates[th.arange(batch), best]
+
+    def _classifier_wins(self, obs: th.Tensor, candidates: th.Tensor) -> th.Tensor:
+        """Each candidate's mean C(s, a_i, a_j) over the N candidates j (a Borda count; C(s, a, a) = ½ for all).
+
+        :param candidates: (B, N, A) :return: (B, N)
+        """
+        batch, n, action_dim = candidates.shape
+        first = candidates.unsqueeze(2).expand(batch, n, n, action_dim).reshape(-1, action_dim)
+        second = candidates.unsqueeze(1).expand(batch, n, n, action_dim).reshape(-1, action_dim)
+        states = obs.repeat_interleave(n * n, 0)
+        return self.classifier.prob(states, first, second).view(batch, n, n).mean(2)
 
     def set_training_mode(self, mode: bool) -> None:
         # nn.Module.train recurses into actor, critics, classifier and VAE alike (SACPolicy only toggles two).
