@@ -33,7 +33,11 @@ setup(
         "optuna>=4",  # train --optimize (issue 11); brings SQLAlchemy, the default SQLite study storage included
     ],
     extras_require={
-        "tests": ["pytest>=7", "pytest-timeout"],
+        # moviepy and pygame: the tests of `enjoy --record-video` run with them (and skip without)
+        "tests": ["pytest>=7", "pytest-timeout", "moviepy>=1.0", "pygame>=2.1"],
+        # `sb3-cbear enjoy --record-video`: gymnasium's RecordVideo writes MP4 with moviepy; the classic-control envs
+        # (Pendulum, MountainCarContinuous) render rgb_array frames with pygame; MuJoCo envs render with mujoco itself
+        "video": ["moviepy>=1.0", "pygame>=2.1"],
         # a PostgreSQL study storage (--storage postgresql://...): SQLAlchemy 2.1 reads postgresql:// with psycopg 3,
         # SQLAlchemy 2.0 with psycopg2
         "tune-postgres": ["psycopg[binary]>=3.1", "psycopg2-binary>=2.9"],

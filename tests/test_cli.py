@@ -12,7 +12,7 @@ from sb3_cbear import cli
 from sb3_cbear.hyperparams import ALGOS, available_envs, load_hyperparams, read_hyperparams_file
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SUBCOMMANDS = ("train", "collect", "evaluate", "export", "info")
+SUBCOMMANDS = ("train", "collect", "evaluate", "enjoy", "export", "info")
 
 
 def run_cli(*args, timeout=240):

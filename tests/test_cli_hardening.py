@@ -282,7 +282,8 @@ HEAVY = ("torch", "stable_baselines3", "gymnasium")
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["--version"], ["train", "--help"], ["collect", "--help"],
-                                  ["evaluate", "--help"], ["info", "--help"]], ids=" ".join)
+                                  ["evaluate", "--help"], ["enjoy", "--help"], ["export", "--help"],
+                                  ["info", "--help"]], ids=" ".join)
 def test_help_and_version_import_no_torch(argv):
     code = (
         "import sys\n"
