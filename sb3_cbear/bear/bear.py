@@ -1,7 +1,7 @@
 """BEAR: Bootstrapping Error Accumulation Reduction (Kumar et al., NeurIPS 2019), as the authors built it.
 
 The MMD itself (paper Eq. 8) and the Lagrange multiplier's dual step live in ``common/constraints.py``
-(``mmd``, ``MMDConstraint``); the train step below composes them. Defaults and their sources: bear-reference.md.
+(``mmd``, ``MMDConstraint``); the train step below composes them. Defaults and their sources: ``docs/bear-reference.md``.
 """
 
 from __future__ import annotations
@@ -45,8 +45,15 @@ class BEAR(OfflineAlgorithm):
     :param alpha_learning_rate: Adam learning rate of log α (1e-3; d3rlpy wrongly uses the actor's)
     :param initial_log_alpha: log α at the start (0: α = 1, as rlkit)
     :param warmup_steps: gradient steps in which the actor minimises MMD only (rlkit and d3rlpy: 40K)
-    :param kwargs: the shared arguments of :class:`OfflineAlgorithm`; BEAR's defaults differ from CBEAR's where the
-        sources do: actor_learning_rate 1e-4 (rlkit, d3rlpy), no gradient clipping, 10 target samples, λ = 0.75
+    :param actor_learning_rate: the actor's Adam learning rate (1e-4, rlkit and d3rlpy; the critic's is
+        ``learning_rate``, 3e-4)
+    :param n_target_samples: actions sampled at s′ for the critic target, which takes the max over them (10, the
+        authors')
+    :param target_min_weight: λ in λ·min + (1 − λ)·max over the critic ensemble in the target (0.75, the authors')
+    :param critic_max_grad_norm: gradient clipping of the critic (None: off, as in all three sources)
+    :param actor_max_grad_norm: gradient clipping of the actor (None: off, as in all three sources)
+    :param kwargs: the other shared arguments of :class:`OfflineAlgorithm`. The five above are shared too; BEAR's
+        defaults differ from CBEAR's where the sources do (``docs/bear-reference.md``)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": BEARPolicy}
@@ -64,15 +71,15 @@ class BEAR(OfflineAlgorithm):
         alpha_learning_rate: float = 1e-3,
         initial_log_alpha: float = 0.0,
         warmup_steps: int = 40_000,
+        actor_learning_rate: float | None = 1e-4,
+        n_target_samples: int = 10,
+        target_min_weight: float = 0.75,
+        critic_max_grad_norm: float | None = None,
+        actor_max_grad_norm: float | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
         check_arguments(type(self).__name__, BEAR_CHECKS, locals())
-        kwargs.setdefault("actor_learning_rate", 1e-4)
-        kwargs.setdefault("n_target_samples", 10)
-        kwargs.setdefault("target_min_weight", 0.75)
-        kwargs.setdefault("critic_max_grad_norm", None)
-        kwargs.setdefault("actor_max_grad_norm", None)
         self.mmd_kernel = mmd_kernel
         self.mmd_sigma = mmd_sigma
         self.n_mmd_samples = n_mmd_samples
@@ -80,7 +87,18 @@ class BEAR(OfflineAlgorithm):
         self.alpha_learning_rate = alpha_learning_rate
         self.initial_log_alpha = initial_log_alpha
         self.warmup_steps = warmup_steps
-        super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)
+        super().__init__(
+            policy,
+            env,
+            dataset,
+            actor_learning_rate=actor_learning_rate,
+            n_target_samples=n_target_samples,
+            target_min_weight=target_min_weight,
+            critic_max_grad_norm=critic_max_grad_norm,
+            actor_max_grad_norm=actor_max_grad_norm,
+            _init_setup_model=_init_setup_model,
+            **kwargs,
+        )
 
     def _setup_constraints(self) -> None:
         self.log_alpha = th.full((1,), float(self.initial_log_alpha), device=self.device, requires_grad=True)

@@ -25,7 +25,7 @@ def mmd(x: th.Tensor, y: th.Tensor, kernel: Literal["laplacian", "gaussian"], si
 
     MMD(π(·|s), β(·|s)) = ‖E_π[φ(a)] − E_β[φ(a)]‖_H (paper Eq. 8), estimated per state with the kernel trick:
     sqrt(k(x,x) + k(y,y) − 2 k(x,y) + 1e-6), each k the mean over the N×N sample pairs. Cost O(B·N²·A): linear in
-    the batch size B, quadratic only in the per-state sample count N (bear-reference.md).
+    the batch size B, quadratic only in the per-state sample count N (``docs/bear-reference.md``).
     Laplacian kernel exp(−‖x−y‖₁ / (2σ)); Gaussian exp(−‖x−y‖₂² / (2σ)) (σ, not σ², as the authors wrote it).
 
     :param x: (B, N, A) policy samples (pre-tanh)

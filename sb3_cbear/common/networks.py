@@ -170,7 +170,7 @@ def squashed_log_prob(mean: th.Tensor, log_std: th.Tensor, actions: th.Tensor, b
 
 
 class BehaviourVAE(nn.Module):
-    """BEAR's conditional VAE of the behaviour policy (authors' algos.py; bear-reference.md).
+    """BEAR's conditional VAE of the behaviour policy (authors' algos.py; ``docs/bear-reference.md``).
 
     Encoder (s, a) -> 750 -> 750 -> (μ, log σ), log σ clamped to (-4, 15); decoder (s, z) -> 750 -> 750 -> a.
     Latent size 2·|A|. At sampling time z ~ N(0, 1) clamped to ±0.5, as the authors do, so samples stay near the
