@@ -26,7 +26,10 @@ _EXPORTS: dict[str, str] = {
     "normalized_score": "sb3_cbear.common.evaluation",
 }
 
-__all__ = sorted(_EXPORTS) + ["__version__"]
+#: algorithm name (the hyperparameter files' keys, the command line's ``--algo``) -> the public class it names
+ALGORITHMS: dict[str, str] = {"cbear": "CBEAR", "bear": "BEAR", "hybrid": "HybridBEAR"}
+
+__all__ = sorted(_EXPORTS) + ["ALGORITHMS", "__version__", "algorithm_class"]
 
 if TYPE_CHECKING:  # static analysers and IDEs see the real names
     # (``X as X``: an explicit re-export, as ``__all__`` is computed and linters cannot read it)
@@ -54,6 +57,17 @@ def __getattr__(name: str) -> Any:
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value  # later look-ups no longer reach __getattr__
     return value
+
+
+def algorithm_class(name: str) -> type:
+    """The class an algorithm name stands for: ``"cbear"`` -> CBEAR, ``"bear"`` -> BEAR, ``"hybrid"`` -> HybridBEAR.
+
+    :param name: a key of :data:`ALGORITHMS`
+    :raises ValueError: an unknown name (the message lists the known ones)
+    """
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; expected one of {list(ALGORITHMS)}")
+    return __getattr__(ALGORITHMS[name])
 
 
 def __dir__() -> list[str]:

@@ -44,6 +44,7 @@ __all__ = [
     "env_base_name",
     "evaluate_policy",
     "model_normalized_score",
+    "normalize_return",
     "normalized_score",
     "reference_returns_for",
 ]
@@ -114,11 +115,21 @@ def normalized_score(ret: float, env_id: str | None = None, dataset: Any = None)
     refs = reference_returns_for(env_id, dataset)
     if refs is None:
         return None
-    random_return, expert_return = refs
-    span = expert_return - random_return
+    return normalize_return(ret, *refs)
+
+
+def normalize_return(ret: float, random_return: float, expert_return: float) -> float | None:
+    """The normalized score formula, ``100 * (ret - random_return) / (expert_return - random_return)``; ``None``
+    unless the expert reference is finitely above the random one.
+
+    :param ret: an (undiscounted) episode return, or the mean of several
+    :param random_return: the return that scores 0
+    :param expert_return: the return that scores 100
+    """
+    span = float(expert_return) - float(random_return)
     if not np.isfinite(span) or span <= 0.0:
         return None  # reversed references (an "expert" below "random") would give scores such as 204: no score
-    return float(100.0 * (float(ret) - random_return) / span)
+    return float(100.0 * (float(ret) - float(random_return)) / span)
 
 
 def _env_id_of(env: gym.Env | VecEnv) -> str | None:

@@ -323,8 +323,10 @@ class OfflineDataset:
         if refs is not None:
             low, high = refs
             lines.append(f"  reference returns: random {low:.4g}, expert {high:.4g}")
-            if high > low:
-                score = 100.0 * (returns.mean() - low) / (high - low)
+            from sb3_cbear.common.evaluation import normalize_return
+
+            score = normalize_return(returns.mean(), low, high)
+            if score is not None:
                 lines.append(f"  normalized score of the data (mean episode return): {score:.1f}")
             else:
                 lines.append("  normalized score: n/a (the expert reference is not above the random one)")

@@ -13,7 +13,9 @@ from typing import Any
 
 import yaml
 
-ALGOS = ("cbear", "bear", "hybrid")
+from sb3_cbear import ALGORITHMS
+
+ALGOS = tuple(ALGORITHMS)  # the top-level keys of a file
 HYPERPARAMS_DIR = os.path.dirname(os.path.abspath(__file__))
 
 
