@@ -1,7 +1,13 @@
-"""Shared helpers of ``benchmarks/returns.py`` and ``benchmarks/claims.py``.
+"""Shared helpers of the benchmark scripts.
 
-Provenance (git commit, machine), CSV reading, and the statistics of the aggregates: interquartile mean
-(IQM) with a seeded percentile-bootstrap confidence interval, and the normalized trapezoid AUC.
+- Provenance of a result (the one place for it): :func:`git_commit`, :func:`machine`, :func:`load_average`,
+  :func:`utc_now`.
+- Dataset paths: :func:`datasets_dir` / :func:`dataset_file` (``$SB3_CBEAR_DATASETS``, else ``shared/datasets``
+  beside the checkout).
+- CSV reading, and the statistics of the aggregates: interquartile mean (IQM) with a seeded percentile-bootstrap
+  confidence interval, and the normalized trapezoid AUC.
+
+Timing (interleaved blocks, paired ratios) is ``timing.py``; the d3rlpy peer protocol is ``peers/protocol.py``.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import numpy as np
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_DIR = os.path.join(REPO_ROOT, "benchmarks", "results")
+DATASETS_ENV = "SB3_CBEAR_DATASETS"  # directory of the shared <name>-medium.hdf5 files
 
 
 def git_commit(repo: str = REPO_ROOT) -> tuple[str, bool]:
@@ -52,6 +59,53 @@ def machine() -> str:
 
 def utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def load_average() -> list[float]:
+    """The 1-, 5- and 15-minute load averages (the machine is shared: a result records how busy it was)."""
+    return [float(x) for x in os.getloadavg()]
+
+
+def _checkout_roots(repo: str = REPO_ROOT) -> list[str]:
+    """This checkout and, when it is a linked git worktree, the main checkout it belongs to."""
+    roots = [repo]
+    try:
+        common_dir = subprocess.run(
+            ["git", "rev-parse", "--path-format=absolute", "--git-common-dir"], cwd=repo, capture_output=True, text=True,
+            check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return roots
+    main = os.path.dirname(common_dir)
+    if common_dir and os.path.basename(common_dir) == ".git" and os.path.realpath(main) != os.path.realpath(repo):
+        roots.append(main)
+    return roots
+
+
+def datasets_dir() -> str:
+    """The directory of the shared datasets (``<name>-medium.hdf5``: pendulum, mountaincarcontinuous, halfcheetah,
+    hopper, walker2d): ``$SB3_CBEAR_DATASETS`` when set, else ``shared/datasets`` beside the checkout (or beside the
+    main checkout of a git worktree).
+
+    :raises FileNotFoundError: naming ``SB3_CBEAR_DATASETS`` and the directories tried, when there is none
+    """
+    from_env = os.environ.get(DATASETS_ENV)
+    if from_env:
+        if not os.path.isdir(from_env):
+            raise FileNotFoundError(f"{DATASETS_ENV}={from_env}: no such directory (expected the directory holding "
+                                    "<name>-medium.hdf5 for pendulum, mountaincarcontinuous, halfcheetah, hopper, walker2d)")
+        return from_env
+    tried = [os.path.join(os.path.dirname(root), "shared", "datasets") for root in _checkout_roots()]
+    for path in tried:
+        if os.path.isdir(path):
+            return path
+    raise FileNotFoundError(f"no datasets directory: set {DATASETS_ENV} to the directory holding <name>-medium.hdf5 "
+                            f"(pendulum, mountaincarcontinuous, halfcheetah, hopper, walker2d); tried {', '.join(tried)}")
+
+
+def dataset_file(name: str, quality: str = "medium") -> str:
+    """``<datasets_dir()>/<name>-<quality>.hdf5`` (the file itself may be missing; the directory may not)."""
+    return os.path.join(datasets_dir(), f"{name}-{quality}.hdf5")
 
 
 def read_csv(path: str) -> list[dict[str, str]]:

@@ -4,7 +4,7 @@
 - peak memory of loading a synthetic 1M-transition HalfCheetah-shaped HDF5 file, measured in a fresh
   subprocess as (peak RSS after loading - RSS before loading) / raw array bytes (target <= 1.3);
 - ``OfflineReplayBuffer.sample(256)`` vs SB3's ``ReplayBuffer.sample(256)`` on the same data, timed in
-  interleaved blocks, median of the blocks (target: at least as fast);
+  interleaved blocks (``timing.interleaved_blocks``), median of the blocks (target: at least as fast);
 - for information: ``NeighborIndex`` build time on the 100K HalfCheetah states (z-scored, ε = 0.01) and
   ``partners`` time at batch 256.
 
@@ -15,10 +15,7 @@ Run: ``python benchmarks/data_layer.py`` (from the repository root). Writes
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -28,7 +25,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_FILE = ROOT / ".." / "shared" / "datasets" / "halfcheetah-medium.hdf5"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import common  # noqa: E402
+from timing import interleaved_blocks  # noqa: E402
+
 RESULT = ROOT / "benchmarks" / "results" / "data_layer.json"
 
 # Runs in a fresh interpreter so that nothing else held in memory blurs the peak.
@@ -48,28 +48,6 @@ _MEMORY_SCRIPT = textwrap.dedent(
     print(json.dumps({"rss_before": before_rss, "peak_after": peak, "raw_bytes": raw, "n": len(ds)}))
     """
 )
-
-
-def _machine() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"platform": platform.platform(), "cpu": cpu, "nproc": os.cpu_count(), "python": platform.python_version()}
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def bench_load(path: Path, repeats: int) -> dict:
@@ -142,18 +120,18 @@ def bench_sampling(path: Path, batch_size: int, blocks: int, calls: int) -> dict
     sb3.timeouts[:] = ours.timeouts
     sb3.full = True
 
-    def per_call(fn) -> float:
+    def per_call(fn, n: int = calls) -> float:
         start = time.perf_counter()
-        for _ in range(calls):
+        for _ in range(n):
             fn()
-        return (time.perf_counter() - start) / calls
+        return (time.perf_counter() - start) / n
 
     ours_fn, sb3_fn = (lambda: ours.sample(batch_size)), (lambda: sb3.sample(batch_size))
     per_call(ours_fn), per_call(sb3_fn)  # warm-up
-    ours_t, sb3_t = [], []
-    for _ in range(blocks):
-        ours_t.append(per_call(ours_fn))
-        sb3_t.append(per_call(sb3_fn))
+    # interleaved blocks, the order rotated each round (timing.py); runners give ms per call
+    runners = {"ours": lambda n: per_call(ours_fn, n) * 1e3, "sb3": lambda n: per_call(sb3_fn, n) * 1e3}
+    ms, _ = interleaved_blocks(runners, block_steps={"ours": calls, "sb3": calls}, rounds=blocks)
+    ours_t, sb3_t = [t / 1e3 for t in ms["ours"]], [t / 1e3 for t in ms["sb3"]]
 
     start = time.perf_counter()
     index = NeighborIndex(ours.observations[:, 0], epsilon=0.01, max_neighbors=16)
@@ -182,19 +160,26 @@ def bench_sampling(path: Path, batch_size: int, blocks: int, calls: int) -> dict
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--file", type=Path, default=DEFAULT_FILE, help="the 100K HalfCheetah file")
+    parser.add_argument("--file", type=Path, default=None,
+                        help="the 100K HalfCheetah file (default: halfcheetah-medium.hdf5 in $SB3_CBEAR_DATASETS or "
+                        "shared/datasets beside the checkout)")
     parser.add_argument("--load-repeats", type=int, default=7)
     parser.add_argument("--memory-transitions", type=int, default=1_000_000)
     parser.add_argument("--blocks", type=int, default=15)
     parser.add_argument("--calls", type=int, default=500)
     parser.add_argument("--out", type=Path, default=RESULT)
     args = parser.parse_args()
+    if args.file is None:
+        args.file = Path(common.dataset_file("halfcheetah"))
+    commit, dirty = common.git_commit()
 
     results = {
         "benchmark": "data_layer",
-        "git_commit": _git_commit(),
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "machine": _machine(),
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "date": common.utc_now(),
+        "machine": common.machine(),
+        "load_average": common.load_average(),
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "load": bench_load(args.file, args.load_repeats),
         "memory": bench_memory(args.memory_transitions),

@@ -54,15 +54,14 @@ from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
+from peers.protocol import PeerWorker  # noqa: E402
+from timing import interleaved_blocks, paired_ratio, train_ms_per_step  # noqa: E402
 
-DATASET_DIR = os.path.join(os.path.dirname(common.REPO_ROOT), "shared", "datasets")
-if not os.path.isdir(DATASET_DIR):
-    DATASET_DIR = "/work/shared/datasets"
 DATASETS = ["pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"]
 MUJOCO = {"halfcheetah", "hopper", "walker2d"}
 ALGOS = ["cbear", "bear", "hybrid"]
 # d3rlpy 2.8.1 peers (optional; benchmarks/peers/d3rlpy_returns.py in the peer venv): returns.py name -> runner --algo,
-# and the label of the same algorithm in speed.py's PeerWorker, which calibration times
+# and the label of the same algorithm in peers/protocol.py's PeerWorker, which calibration times
 PEERS = {"d3rlpy-cql": "cql", "d3rlpy-iql": "iql", "d3rlpy-td3bc": "td3bc", "d3rlpy-bc": "bc"}
 PEER_SPEED_LABEL = {"d3rlpy-cql": "d3rlpy CQL", "d3rlpy-iql": "d3rlpy IQL", "d3rlpy-td3bc": "d3rlpy TD3+BC",
                     "d3rlpy-bc": "d3rlpy BC"}
@@ -88,7 +87,7 @@ COLUMNS = [
 
 
 def dataset_path(name: str) -> str:
-    return os.path.join(DATASET_DIR, f"{name}-medium.hdf5")
+    return common.dataset_file(name)  # $SB3_CBEAR_DATASETS or shared/datasets beside the checkout
 
 
 # What CBEAR's "default" ran in the snapshots of sb3_cbear taken before today's default, in today's variant terms.
@@ -190,7 +189,7 @@ def build_model(algo: str, dataset: str, seed: int, variant: str = "default", st
     import gymnasium as gym
     from stable_baselines3.common.logger import KVWriter, Logger
 
-    from sb3_cbear import BEAR, CBEAR, HybridBEAR, load_dataset
+    from sb3_cbear import algorithm_class, load_dataset
     from sb3_cbear.hyperparams import load_hyperparams
 
     data = load_dataset(dataset_path(dataset))
@@ -199,7 +198,7 @@ def build_model(algo: str, dataset: str, seed: int, variant: str = "default", st
     kwargs.update(variant_kwargs(algo, variant))
     if algo == "bear":
         kwargs["warmup_steps"] = int(round(0.2 * steps))
-    cls = {"cbear": CBEAR, "bear": BEAR, "hybrid": HybridBEAR}[algo]
+    cls = algorithm_class(algo)
     env = gym.make(env_id)
     model = cls("MlpPolicy", env, dataset=data, seed=seed, verbose=0, device="cpu", **kwargs)
     writer = type("CaptureWriter", (_CaptureWriter, KVWriter), {})()
@@ -210,37 +209,6 @@ def build_model(algo: str, dataset: str, seed: int, variant: str = "default", st
 # ------------------------------------------------------------------------------------------------------
 # Calibration
 # ------------------------------------------------------------------------------------------------------
-
-
-def interleaved_blocks(runners: dict[Any, Any], seconds_each: float, block_seconds: float,
-                       min_rounds: int = 5) -> tuple[dict[Any, list[float]], int]:
-    """ms/step blocks of every runner (``runner(n)`` runs n steps and returns ms/step), in interleaved rounds.
-
-    Every round runs one block of every runner (order rotated each round), each block sized to about
-    ``block_seconds`` from that runner's running median, so all runners are sampled over the same stretches of time:
-    a change of machine load hits them all alike. Rounds continue until about ``seconds_each`` per runner has passed
-    (at least ``min_rounds``); every runner gets the same number of rounds. :return: (blocks, rounds)
-    """
-    import numpy as np
-
-    keys = list(runners)
-    blocks: dict[Any, list[float]] = {k: [] for k in keys}
-    size = {k: 3 for k in keys}
-    t0, n_rounds = time.time(), 0
-    while time.time() - t0 < seconds_each * len(keys) or n_rounds < min_rounds:
-        shift = n_rounds % len(keys)
-        for k in keys[shift:] + keys[:shift]:
-            blocks[k].append(float(runners[k](size[k])))
-            size[k] = int(min(200, max(2, round(block_seconds * 1000.0 / float(np.median(blocks[k]))))))
-        n_rounds += 1
-    return blocks, n_rounds
-
-
-def train_ms_per_step(model: Any, n: int) -> float:
-    """Wall ms per step of ``n`` consecutive gradient steps of one of our models."""
-    t0 = time.perf_counter()
-    model.train(gradient_steps=n, batch_size=model.batch_size)
-    return 1000.0 * (time.perf_counter() - t0) / n
 
 
 def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str,
@@ -271,8 +239,7 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
         if f"cbear/{ds}" in ms:
             for algo in algos:
                 # median of per-round paired ratios: the load-robust version of the ratio of medians
-                r = np.array(blocks[(algo, ds)]) / np.array(blocks[("cbear", ds)])
-                ratio[f"{algo}/{ds}"] = float(np.median(r))
+                ratio[f"{algo}/{ds}"] = paired_ratio(blocks[(algo, ds)], blocks[("cbear", ds)])
     result = {
         "date": common.utc_now(),
         "machine": common.machine(),
@@ -286,7 +253,7 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
         "rounds": n_rounds,
         "build_s": build_s,
         "timing_s": time.time() - t_all,
-        "load_average": os.getloadavg(),
+        "load_average": common.load_average(),
         "note": "ms per gradient step: median over interleaved rounds (one block of every model per round, rotated order); "
                 "batch and hyperparameters from the packaged YAML files; BEAR timed post-warm-up",
         "ms_per_step": ms,
@@ -305,17 +272,15 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
 
     Our cells' budgets come from ``calibration.json``, measured at one moment's machine load. To give a peer cell the
     same calibrated time, the peer is timed *beside our CBEAR* now (per dataset: the CBEAR model in this process, each
-    peer in a persistent worker of the peer venv, ``speed.PeerWorker``; one block of each per round, order rotated),
+    peer in a persistent worker of the peer venv, ``peers.protocol.PeerWorker``; one block of each per round, order rotated),
     and its ms/step is ``median over rounds(peer block / CBEAR block) x calibration.json's CBEAR ms/step``: a
     load-robust ratio times the anchor every other cell used. The peer timed is speed.py's matched build (hidden
     [256, 256], batch 256, no scalers); the scalers of the returns runner add O(batch x obs) work per step.
     The peers timed now replace their entries in ``out``; the others are kept (:func:`merge_peer_calibration`).
     Returns None, after printing why, when the peer venv cannot be made.
     """
-    import numpy as np
     import torch as th
 
-    import speed
     from peers.make_venv import ensure_peer_venv
 
     if not ensure_peer_venv(quiet=True):
@@ -331,7 +296,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
         model, data, *_ = build_model("cbear", ds, seed=0, steps=10_000)
         model.ensure_replay_buffer()
         obs_dim, act_dim = int(data.observations.shape[1]), int(data.actions.shape[1])
-        workers = {p: speed.PeerWorker(PEER_SPEED_LABEL[p], obs_dim, act_dim, model.batch_size) for p in peers}
+        workers = {p: PeerWorker(PEER_SPEED_LABEL[p], obs_dim, act_dim, model.batch_size) for p in peers}
         try:
             for w in workers.values():
                 w.wait_ready()
@@ -343,7 +308,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
             for w in workers.values():
                 w.close()
         for p in peers:
-            ratios[f"{p}/{ds}"] = float(np.median(np.array(blocks[p]) / np.array(blocks["cbear"])))
+            ratios[f"{p}/{ds}"] = paired_ratio(blocks[p], blocks["cbear"])
             blocks_out[f"{p}/{ds}"] = [round(x, 3) for x in blocks[p]]
         blocks_out[f"cbear/{ds}"] = [round(x, 3) for x in blocks["cbear"]]
         rounds_done[ds] = n_rounds
@@ -354,7 +319,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
         "command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]]),
         "sb3_cbear": sys.modules["sb3_cbear"].__file__,
         "torch_threads": th.get_num_threads(), "seconds_each": seconds_each, "rounds": rounds_done,
-        "load_average": os.getloadavg(), "anchor": os.path.relpath(base_calibration, common.REPO_ROOT),
+        "load_average": common.load_average(), "anchor": os.path.relpath(base_calibration, common.REPO_ROOT),
         "anchor_date": base.get("date", ""),
         "note": "peer ms/step = median over interleaved rounds of (peer block ms / our CBEAR block ms), same dataset "
                 "shapes and batch, times the anchor calibration's CBEAR ms/step",

@@ -19,11 +19,11 @@ What is measured
   Synthetic states are spread out, so CBEAR's ε-neighbour index finds (almost) no partners: "neighbor" pairing
   then falls back to the policy pair for (almost) every state (``neighbor_pair_rate`` column).
 * **Interleaving** (noisy shared machine): all our models of one (shape, batch) cell live in this process; each d3rlpy
-  peer lives in a persistent worker subprocess of its own venv (``benchmarks/.peer-venv``, see ``benchmarks/peers``;
-  this file run as ``--peer-worker``, building the algorithm with ``peers/d3rlpy_step.py``'s own functions). Every
-  round runs one block of every algorithm, ours and peers alike, in an order rotated each round, so every
-  algorithm sees the same load. Every ratio (CBEAR / BEAR, ours / d3rlpy) is the median over rounds of the
-  ratio of the two blocks of the same round.
+  peer lives in a persistent worker subprocess of its own venv (``benchmarks/.peer-venv``; ``peers/protocol.py``,
+  building the algorithm with ``peers/d3rlpy_step.py``'s own functions). Every round runs one block of every
+  algorithm, ours and peers alike, in an order rotated each round, so every algorithm sees the same load
+  (``timing.interleaved_blocks``). Every ratio (CBEAR / BEAR, ours / d3rlpy) is the median over rounds of the
+  ratio of the two blocks of the same round (``timing.paired_ratio``).
 * **Matched settings**: hidden [256, 256] for actor and critics, 2 critics, same batch, Adam; BEAR: VAE 750-750,
   10 target samples, λ = 0.75, laplacian σ = 20, timed after warm-up (``warmup_steps=0`` on both sides). Our BEAR
   runs with 4 MMD samples (d3rlpy's default; the "ours / d3rlpy BEAR" ratio is 4 vs 4) and 10 (the authors' and
@@ -31,8 +31,9 @@ What is measured
 * **FLOPs / × floor**: ``benchmarks/flops.py``: ``profile_step`` (FlopCounterMode) around one ``train(1, batch)``;
   floor = FLOPs / sgemm rate measured with torch.mm/bmm at the step's own GEMM shapes, same thread count;
   × floor = measured ms / floor ms.
-* **Peak memory**: a fresh subprocess per algorithm: peak RSS (VmHWM, see ``_rss_mb``) after the imports and the dataset
-  (base) and after building the model and N train steps (peak); both are reported, and peak - base.
+* **Peak memory**: a fresh subprocess per algorithm: peak RSS (VmHWM, see ``peers.protocol.peak_rss_mb``) after the
+  imports and the dataset (base) and after building the model and N train steps (peak); both are reported, and
+  peak - base.
 * **Slope**: ``np.polyfit(log batch, log ms, 1)`` per algorithm over the batch sweep (HalfCheetah shapes).
 * **MMD samples** (``--mmd-sweep``, ``speed_mmd.csv``): BEAR's per-state cost in N, the number of MMD samples: the
   kernel is O(B·N²·A) elementwise work (which FlopCounterMode does not count: it counts GEMMs) and the VAE decoder and
@@ -47,9 +48,6 @@ import datetime
 import gc
 import json
 import os
-import platform
-import resource
-import statistics
 import subprocess
 import sys
 import time
@@ -61,6 +59,10 @@ RESULTS = HERE / "results"
 for _p in (str(ROOT), str(HERE)):
     if _p not in sys.path:
         sys.path.insert(0, _p)
+
+import common  # noqa: E402
+from peers.protocol import PEERS, PeerWorker, peak_rss_mb, thread_env  # noqa: E402
+from timing import interleaved_blocks, paired_ratio, quantiles, steps_for, train_ms_per_step, warm_up  # noqa: E402
 
 DATASETS: dict[str, tuple[int, int]] = {
     "Pendulum": (3, 1),
@@ -88,14 +90,6 @@ OURS: dict[str, tuple[str, dict]] = {
     "CBEAR(policy)": ("CBEAR", {"pairing": "policy", "actor_objective": "eq7", "q_weight": 1.0}),
 }
 VAE_ALGOS = {"BEAR", "HybridBEAR"}
-# label -> (d3rlpy_step.py --algo, extra flags, rough ms/step at batch 256 on this machine to size the blocks)
-PEERS: dict[str, tuple[str, list[str], float]] = {
-    "d3rlpy BEAR(m=4)": ("bear", ["--bear-n-mmd-samples", "4", "--bear-warmup-steps", "0"], 63.0),
-    "d3rlpy CQL": ("cql", [], 96.0),
-    "d3rlpy IQL": ("iql", [], 13.4),
-    "d3rlpy TD3+BC": ("td3bc", [], 9.5),
-    "d3rlpy BC": ("bc", [], 3.0),
-}
 BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
 MATCHED_PEER = {"BEAR(m=4)": "d3rlpy BEAR(m=4)"}  # like-for-like pairs for the "ours / d3rlpy" column
 MMD_SWEEP = [2, 4, 10, 20, 40]  # BEAR's MMD samples per state in --mmd-sweep (authors: 10; d3rlpy: 4)
@@ -161,32 +155,8 @@ def neighbor_pair_rate(model) -> float | None:
 
 
 # ------------------------------------------------------------------------------------------------------------------
-# timing helpers
+# scaling and floor
 # ------------------------------------------------------------------------------------------------------------------
-def time_steps(model, steps: int, batch_size: int) -> float:
-    """ms per step of ``steps`` consecutive train steps."""
-    t0 = time.perf_counter()
-    model.train(steps, batch_size)
-    return (time.perf_counter() - t0) * 1e3 / steps
-
-
-def steps_for(ms_per_step: float, block_seconds: float, min_steps: int = 2) -> int:
-    return max(min_steps, int(round(block_seconds * 1e3 / max(ms_per_step, 1e-3))))
-
-
-def quantiles(values: list[float]) -> tuple[float, float, float]:
-    import numpy as np
-
-    q25, q50, q75 = np.percentile(np.asarray(values, dtype=float), [25, 50, 75])
-    return float(q50), float(q25), float(q75)
-
-
-def paired_ratio(numerator_blocks: list[float], denominator_blocks: list[float]) -> float | None:
-    """Median over rounds of numerator/denominator measured in the same round."""
-    pairs = [a / b for a, b in zip(numerator_blocks, denominator_blocks, strict=False) if b > 0]
-    return statistics.median(pairs) if pairs else None
-
-
 def loglog_slope(batches: list[int], ms: list[float]) -> float | None:
     """Slope of log(ms) against log(batch) (np.polyfit, degree 1); None with fewer than 2 batch sizes."""
     import numpy as np
@@ -208,22 +178,6 @@ def floor_of(model, batch_size: int, threads: int, repeats: int = 7) -> dict:
 # ------------------------------------------------------------------------------------------------------------------
 # memory: a fresh subprocess per algorithm
 # ------------------------------------------------------------------------------------------------------------------
-def _rss_mb() -> float:
-    """Peak RSS of this process so far, MB: VmHWM of /proc/self/status (ru_maxrss where there is no /proc).
-
-    Not ``ru_maxrss`` on Linux: exec() carries the parent's RSS at spawn time into the child's ru_maxrss (the
-    kernel folds the old address space's high-water mark into it), so a child of this large benchmark process would
-    report the parent's ~500 MB as its own baseline. VmHWM is the high-water mark of the child's own address space.
-    """
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0  # kB
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-
 def memory_worker(spec: dict) -> dict:
     """Body of the fresh process: base RSS after imports + dataset, peak after building and ``steps`` train steps."""
     import torch
@@ -232,10 +186,10 @@ def memory_worker(spec: dict) -> dict:
     import sb3_cbear  # noqa: F401  (imports count in the base, as d3rlpy's import does in the peer's)
 
     dataset = make_dataset(spec["obs_dim"], spec["act_dim"], spec.get("size", DATASET_SIZE))
-    base = _rss_mb()
+    base = peak_rss_mb()
     model = build_ours(spec["algo"], dataset, spec["batch_size"])
     model.train(spec["steps"], spec["batch_size"])
-    peak = _rss_mb()
+    peak = peak_rss_mb()
     return {"rss_base_mb": base, "rss_peak_mb": peak, "rss_delta_mb": peak - base, "memory_steps": spec["steps"]}
 
 
@@ -243,159 +197,22 @@ def run_memory(label: str, obs_dim: int, act_dim: int, batch_size: int, steps: i
                size: int = DATASET_SIZE, timeout: float = 900) -> dict | None:
     spec = {"algo": label, "obs_dim": obs_dim, "act_dim": act_dim, "batch_size": batch_size, "steps": steps,
             "threads": threads, "size": size}
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--memory-worker", json.dumps(spec)],
-                       capture_output=True, text=True, timeout=timeout, env=env, cwd=str(ROOT))
+                       capture_output=True, text=True, timeout=timeout, env=thread_env(threads), cwd=str(ROOT))
     if r.returncode != 0:
         print(f"[memory] {label} failed:\n{r.stderr[-2000:]}", file=sys.stderr)
         return None
     return json.loads(r.stdout.strip().splitlines()[-1])
 
-# ------------------------------------------------------------------------------------------------------------------
-# d3rlpy peers: one persistent worker process per peer (peer venv), driven block by block
-# ------------------------------------------------------------------------------------------------------------------
-def peer_worker_main(spec: dict) -> int:
-    """Body of a peer worker (runs with the PEER venv's python; this module's top level imports only the stdlib).
-
-    Builds the algorithm exactly as ``benchmarks/peers/d3rlpy_step.py`` does (its parse_args / make_dataset /
-    make_algo), then answers one JSON command per stdin line with one JSON line:
-    ``{"op": "steps", "n": k}`` -> ms/step of k steps of ``sample_transition_batch`` + ``update`` (d3rlpy's fit loop);
-    ``{"op": "rss"}`` -> peak RSS so far; ``{"op": "flops", "steps": 2}`` -> FLOPs/step and the sgemm floor (as
-    d3rlpy_step.py --flops: averaged over consecutive updates); ``{"op": "quit"}``.
-    """
-    sys.path.insert(0, str(HERE / "peers"))
-    import d3rlpy_step as peer
-
-    a = peer.parse_args(spec["argv"])
-    out = os.fdopen(os.dup(1), "w", buffering=1)
-    os.dup2(2, 1)  # d3rlpy's structlog output (and anything else on fd 1) goes to stderr
-    sys.stdout = sys.stderr
-
-    def send(obj):
-        out.write(json.dumps(obj) + "\n")
-        out.flush()
-
-    import numpy as np
-    import torch
-
-    torch.set_num_threads(a.threads)
-    torch.manual_seed(a.seed)
-    np.random.seed(a.seed)
-    import d3rlpy
-
-    d3rlpy.seed(a.seed)
-    dataset = peer.make_dataset(a.obs_dim, a.act_dim, a.dataset_size, a.episode_length, a.seed)
-    base = _rss_mb()  # interpreter + torch + d3rlpy + dataset, before any network exists
-    cfg, algo = peer.make_algo(a)
-    algo.build_with_dataset(dataset)
-    bs = cfg.batch_size
-    send({"ready": True, "impl": "d3rlpy " + d3rlpy.__version__, "settings": peer.settings_of(cfg),
-          "base_rss_mb": base, "torch_threads": torch.get_num_threads()})
-    while True:
-        line = sys.stdin.readline()
-        if not line:
-            return 0
-        cmd = json.loads(line)
-        if cmd["op"] == "steps":
-            n = int(cmd["n"])
-            t0 = time.perf_counter()
-            for _ in range(n):
-                algo.update(dataset.sample_transition_batch(bs))
-            send({"ms": (time.perf_counter() - t0) * 1e3 / n})
-        elif cmd["op"] == "rss":
-            send({"peak_rss_mb": _rss_mb()})
-        elif cmd["op"] == "flops":
-            from collections import Counter
-
-            import flops as fl
-
-            total, shapes, k = 0, Counter(), int(cmd.get("steps", 2))
-            for _ in range(k):
-                batch = dataset.sample_transition_batch(bs)
-                prof = fl.profile_step(lambda batch=batch: algo.update(batch))
-                total += prof.flops
-                shapes.update(prof.shapes)
-            rate = fl.sgemm_rate(shapes, threads=a.threads, repeats=int(cmd.get("repeats", 7)))
-            send({"flops_per_step": total / k, "sgemm_gflops": rate / 1e9, "floor_ms": total / k / rate * 1e3})
-        elif cmd["op"] == "quit":
-            send({"bye": True})
-            return 0
-
-
-class PeerWorker:
-    """Main-env handle of one peer worker process (started in the peer venv; see :func:`peer_worker_main`)."""
-
-    def __init__(self, label: str, obs_dim: int, act_dim: int, batch_size: int, threads: int = 1,
-                 dataset_size: int = DATASET_SIZE, timeout: float = 600):
-        import tempfile
-
-        from peers.make_venv import peer_python
-
-        algo, extra, _ = PEERS[label]
-        argv = ["--algo", algo, "--obs-dim", str(obs_dim), "--act-dim", str(act_dim), "--batch-size",
-                str(batch_size), "--threads", str(threads), "--dataset-size", str(dataset_size), *extra]
-        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-        self.label, self.timeout = label, timeout
-        self.log = tempfile.TemporaryFile(mode="w+")
-        self.proc = subprocess.Popen([str(peer_python()), str(Path(__file__).resolve()), "--peer-worker",
-                                      json.dumps({"argv": argv})], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=self.log, text=True, env=env, cwd=str(ROOT))
-        self.info: dict = {}
-
-    def wait_ready(self) -> "PeerWorker":
-        """Block until the worker has built its algorithm (workers boot in parallel, before anything is timed)."""
-        if not self.info:
-            self.info = self._read()
-        return self
-
-    def _read(self) -> dict:
-        line = self.proc.stdout.readline()
-        if not line:
-            self.proc.wait(timeout=30)
-            self.log.seek(0)
-            raise RuntimeError(f"peer {self.label} exited ({self.proc.returncode}):\n{self.log.read()[-3000:]}")
-        return json.loads(line)
-
-    def ask(self, **cmd) -> dict:
-        self.proc.stdin.write(json.dumps(cmd) + "\n")
-        self.proc.stdin.flush()
-        return self._read()
-
-    def steps(self, n: int) -> float:
-        return self.ask(op="steps", n=n)["ms"]
-
-    def close(self) -> None:
-        if self.log.closed:
-            return
-        try:
-            if self.proc.poll() is None and self.info:
-                self.ask(op="quit")
-                self.proc.wait(timeout=30)
-        except Exception:  # noqa: BLE001
-            pass
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=30)
-        self.log.close()
-
-
 class OursRunner:
+    """One of our models as a runner (``runner.steps(n)`` -> ms/step of n train steps)."""
+
     def __init__(self, label: str, dataset, batch_size: int):
         self.label, self.batch_size = label, batch_size
         self.model = build_ours(label, dataset, batch_size)
 
     def steps(self, n: int) -> float:
-        return time_steps(self.model, n, self.batch_size)
-
-
-def warm_up(runner, seconds: float, min_steps: int = 3) -> tuple[int, float]:
-    """Untimed steps until ``seconds`` have passed (at least ``min_steps``). :return: (steps, last ms/step)."""
-    t0 = time.perf_counter()
-    ms, done = runner.steps(min_steps), min_steps
-    while time.perf_counter() - t0 < seconds:
-        ms = runner.steps(1)
-        done += 1
-    return done, ms
+        return train_ms_per_step(self.model, n, self.batch_size)
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -412,7 +229,7 @@ def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int,
     cfg keys: blocks, block_seconds, warmup_seconds, threads, flops (bool), memory (bool), memory_steps,
     dataset_size, sgemm_repeats.
     """
-    load = os.getloadavg()[0]
+    load = common.load_average()[0]
     size = cfg.get("dataset_size", DATASET_SIZE)
     dataset = make_dataset(obs_dim, act_dim, size)
     booting = {}
@@ -432,13 +249,10 @@ def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int,
     try:
         warm, block_steps = {}, {}
         for label in labels:
-            warm[label], ms = warm_up(runners[label], cfg["warmup_seconds"])
+            warm[label], ms = warm_up(runners[label].steps, cfg["warmup_seconds"])
             block_steps[label] = steps_for(ms, cfg["block_seconds"], cfg.get("min_block_steps", 2))
-        blocks: dict[str, list[float]] = {label: [] for label in labels}
-        for rnd in range(cfg["blocks"]):
-            k = rnd % len(labels)
-            for label in labels[k:] + labels[:k]:
-                blocks[label].append(runners[label].steps(block_steps[label]))
+        blocks, _ = interleaved_blocks({label: runners[label].steps for label in labels}, block_steps=block_steps,
+                                       rounds=cfg["blocks"])
         rows = []
         for label in labels:
             r = runners[label]
@@ -511,31 +325,8 @@ def add_slopes(rows: list[dict]) -> dict[str, float]:
 
 
 # ------------------------------------------------------------------------------------------------------------------
-# provenance and output
+# output
 # ------------------------------------------------------------------------------------------------------------------
-def git_info() -> tuple[str, bool]:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                                text=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                                    capture_output=True, text=True).stdout.strip())
-    except OSError:
-        return "unknown", False
-    return commit or "unknown", dirty
-
-
-def machine_info() -> str:
-    cpu = platform.processor() or "unknown cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.platform()} | {cpu} | nproc {os.cpu_count()}"
-
-
 def _fmt(v, nd=2) -> str:
     if v is None or v == "":
         return ""
@@ -730,7 +521,6 @@ def parse_args(argv=None):
     ap.add_argument("--memory-steps", type=int, default=None, help="train steps in the memory subprocess (10 / 20)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--memory-worker", help=argparse.SUPPRESS)
-    ap.add_argument("--peer-worker", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.blocks is None:
         a.blocks = 5 if a.quick else 7
@@ -748,8 +538,6 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     a = parse_args(argv)
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(a.threads)
-    if a.peer_worker:  # peer venv: no sb3_cbear here
-        return peer_worker_main(json.loads(a.peer_worker))
     import torch
 
     torch.set_num_threads(a.threads)
@@ -762,9 +550,9 @@ def main(argv=None) -> int:
         return 0
 
     t_start = time.perf_counter()
-    commit, dirty = git_info()
+    commit, dirty = common.git_commit()
     meta = {"mode": "quick" if a.quick else "full", "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "commit": commit, "dirty": dirty, "machine": machine_info(), "torch_version": torch.__version__,
+            "commit": commit, "dirty": dirty, "machine": common.machine(), "torch_version": torch.__version__,
             "torch_threads": torch.get_num_threads(),
             "command": " ".join(["python", os.path.relpath(__file__, ROOT), *(argv if argv is not None else sys.argv[1:])])}
     if a.mmd_sweep:

@@ -37,7 +37,7 @@ def test_helpers(speed):
     cells = speed.plan(a)
     assert ("HalfCheetah", 256, True, True) in cells and len(cells) == 3
     assert len(speed.plan(speed.parse_args([]))) == 7 + 4
-    assert speed._rss_mb() > 0
+    assert speed.peak_rss_mb() > 0
 
 
 def test_cell_tables_and_outputs(speed, tmp_path):
@@ -59,7 +59,7 @@ def test_cell_tables_and_outputs(speed, tmp_path):
         r["dataset"] = speed.SWEEP_DATASET
     slopes = speed.add_slopes(rows)
     assert set(slopes) == set(algos) and all(np.isfinite(list(slopes.values())))
-    meta = {"mode": "test", "date": "2026-01-01", "commit": "abc", "dirty": False, "machine": speed.machine_info(),
+    meta = {"mode": "test", "date": "2026-01-01", "commit": "abc", "dirty": False, "machine": speed.common.machine(),
             "torch_version": torch.__version__, "torch_threads": 1, "command": "pytest"}
     tbls = speed.tables(rows, slopes, meta)
     assert "CBEAR(policy)" in speed.render_text(tbls)

@@ -48,7 +48,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
 import sys
 import time
@@ -172,53 +171,93 @@ def settings_of(cfg) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    a = parse_args(argv)
-    os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
+def build(a, rss_mb):
+    """Seed, make the synthetic dataset and build the algorithm as ``fit`` does (no training).
+
+    :param rss_mb: callable giving the process's peak RSS in MB, read after the dataset and before any network
+    :return: (the d3rlpy module, dataset, config, algorithm, base RSS MB)
+    """
     import numpy as np
     import torch
 
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)  # d3rlpy's sampler uses np.random
-    rss_mb = lambda: round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)  # noqa: E731
+    import d3rlpy
+
+    d3rlpy.seed(a.seed)
+    dataset = make_dataset(a.obs_dim, a.act_dim, a.dataset_size, a.episode_length, a.seed)
+    base = rss_mb()  # interpreter + torch + d3rlpy + dataset, before any network exists
+    cfg, algo = make_algo(a)
+    algo.build_with_dataset(dataset)
+    return d3rlpy, dataset, cfg, algo, base
+
+
+def time_block(algo, dataset, batch_size: int, n: int) -> tuple[float, float, float]:
+    """``n`` iterations of d3rlpy's fit loop (``sample_transition_batch`` + ``update``).
+
+    :return: ms per step of the whole block, and of which sampling and updating
+    """
+    ts = tu = 0.0
+    t0 = time.perf_counter()
+    for _ in range(n):
+        s0 = time.perf_counter()
+        batch = dataset.sample_transition_batch(batch_size)
+        s1 = time.perf_counter()
+        algo.update(batch)
+        tu += time.perf_counter() - s1
+        ts += s1 - s0
+    return (time.perf_counter() - t0) * 1e3 / n, ts * 1e3 / n, tu * 1e3 / n
+
+
+def flops_of(algo, dataset, batch_size: int, steps: int, threads: int, repeats: int) -> dict:
+    """FLOPs per update (``benchmarks/flops.py``'s FlopCounterMode, averaged over ``steps`` consecutive updates, so
+    TD3+BC's actor update every 2nd step counts at its true rate) and the sgemm floor at those GEMM shapes.
+
+    :return: flops_per_step, sgemm_gflops, floor_ms, shapes (Counter), unhandled (Counter)
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from collections import Counter
+
+    import flops as fl
+
+    total, shapes, unhandled = 0, Counter(), Counter()
+    for _ in range(steps):
+        batch = dataset.sample_transition_batch(batch_size)
+        prof = fl.profile_step(lambda batch=batch: algo.update(batch))
+        total += prof.flops
+        shapes.update(prof.shapes)
+        unhandled.update(prof.unhandled)
+    rate = fl.sgemm_rate(shapes, threads=threads, repeats=repeats)
+    return {"flops_per_step": total / steps, "sgemm_gflops": rate / 1e9, "floor_ms": total / steps / rate * 1e3,
+            "shapes": shapes, "unhandled": unhandled}
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from protocol import peak_rss_mb
+
+    rss_mb = lambda: round(peak_rss_mb(), 1)  # noqa: E731
 
     # keep stdout for the JSON line only: d3rlpy logs through structlog to stdout
     real_stdout = sys.stdout
     sys.stdout = sys.stderr
     try:
-        import d3rlpy
-
-        d3rlpy.seed(a.seed)
-        dataset = make_dataset(a.obs_dim, a.act_dim, a.dataset_size, a.episode_length, a.seed)
-        base_rss = rss_mb()  # interpreter + torch + d3rlpy + dataset, before any network exists
-        cfg, algo = make_algo(a)
-        algo.build_with_dataset(dataset)
-
+        d3rlpy, dataset, cfg, algo, base_rss = build(a, rss_mb)
         bs = cfg.batch_size
-
-        def step():
-            batch = dataset.sample_transition_batch(bs)
-            algo.update(batch)
-
-        for _ in range(a.warmup):
-            step()
+        if a.warmup:  # untimed
+            time_block(algo, dataset, bs, a.warmup)
 
         blocks, sample_ms, update_ms = [], [], []
         for _ in range(a.blocks):
-            ts = tu = 0.0
-            t0 = time.perf_counter()
-            for _ in range(a.block_steps):
-                s0 = time.perf_counter()
-                batch = dataset.sample_transition_batch(bs)
-                s1 = time.perf_counter()
-                algo.update(batch)
-                s2 = time.perf_counter()
-                ts += s1 - s0
-                tu += s2 - s1
-            blocks.append((time.perf_counter() - t0) * 1e3 / a.block_steps)
-            sample_ms.append(ts * 1e3 / a.block_steps)
-            update_ms.append(tu * 1e3 / a.block_steps)
+            ms, sample, update = time_block(algo, dataset, bs, a.block_steps)
+            blocks.append(ms)
+            sample_ms.append(sample)
+            update_ms.append(update)
 
         result = {
             "algo": a.algo,
@@ -244,31 +283,20 @@ def main(argv=None) -> int:
         result["base_rss_mb"] = base_rss
 
         if a.flops:
-            sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-            from collections import Counter
-
             import flops as fl
 
-            total, shapes, unhandled = 0, Counter(), Counter()
-            for _ in range(a.flops_steps):
-                batch = dataset.sample_transition_batch(bs)
-                prof = fl.profile_step(lambda batch=batch: algo.update(batch))
-                total += prof.flops
-                shapes.update(prof.shapes)
-                unhandled.update(prof.unhandled)
-            flops_per_step = total / a.flops_steps
-            rate = fl.sgemm_rate(shapes, threads=a.threads, repeats=a.sgemm_repeats)
-            floor_ms = flops_per_step / rate * 1e3
+            f = flops_of(algo, dataset, bs, a.flops_steps, a.threads, a.sgemm_repeats)
+            shapes = f["shapes"]
             result.update(
-                flops_per_step=int(flops_per_step),
-                sgemm_gflops=round(rate / 1e9, 2),
-                floor_ms=round(floor_ms, 4),
-                x_floor=round(result["median_ms"] / floor_ms, 3),
-                x_floor_update_only=round(result["median_update_ms"] / floor_ms, 3),
+                flops_per_step=int(f["flops_per_step"]),
+                sgemm_gflops=round(f["sgemm_gflops"], 2),
+                floor_ms=round(f["floor_ms"], 4),
+                x_floor=round(result["median_ms"] / f["floor_ms"], 3),
+                x_floor_update_only=round(result["median_update_ms"] / f["floor_ms"], 3),
                 gemms_per_step=sum(shapes.values()) / a.flops_steps,
                 # GEMM FLOPs seen by the shape recorder (should equal flops_per_step)
                 gemm_flops_recorded=int(sum(fl.gemm_flops(k) * c for k, c in shapes.items()) / a.flops_steps),
-                unhandled_flop_ops=dict(unhandled),
+                unhandled_flop_ops=dict(f["unhandled"]),
                 # [kind, batch, m, k, n, a_transposed, b_transposed, count over flops_steps]:
                 # lets speed.py re-time these shapes with flops.sgemm_rate in the main env
                 gemm_shapes=[list(k) + [c] for k, c in sorted(shapes.items())],
