@@ -54,7 +54,7 @@ from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
-from peers.protocol import PeerWorker  # noqa: E402
+from peers.protocol import PeerPool  # noqa: E402
 from timing import interleaved_blocks, paired_ratio, train_ms_per_step  # noqa: E402
 
 DATASETS = ["pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"]
@@ -272,7 +272,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
 
     Our cells' budgets come from ``calibration.json``, measured at one moment's machine load. To give a peer cell the
     same calibrated time, the peer is timed *beside our CBEAR* now (per dataset: the CBEAR model in this process, each
-    peer in a persistent worker of the peer venv, ``peers.protocol.PeerWorker``; one block of each per round, order rotated),
+    peer in a persistent worker of the peer venv, ``peers.protocol.PeerPool``; one block of each per round, order rotated),
     and its ms/step is ``median over rounds(peer block / CBEAR block) x calibration.json's CBEAR ms/step``: a
     load-robust ratio times the anchor every other cell used. The peer timed is speed.py's matched build (hidden
     [256, 256], batch 256, no scalers); the scalers of the returns runner add O(batch x obs) work per step.
@@ -296,17 +296,12 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
         model, data, *_ = build_model("cbear", ds, seed=0, steps=10_000)
         model.ensure_replay_buffer()
         obs_dim, act_dim = int(data.observations.shape[1]), int(data.actions.shape[1])
-        workers = {p: PeerWorker(PEER_SPEED_LABEL[p], obs_dim, act_dim, model.batch_size) for p in peers}
-        try:
-            for w in workers.values():
-                w.wait_ready()
+        with PeerPool({p: PEER_SPEED_LABEL[p] for p in peers}, obs_dim, act_dim, model.batch_size) as pool:
+            workers = pool.ready()
             runners = {"cbear": lambda n, model=model: train_ms_per_step(model, n), **{p: w.steps for p, w in workers.items()}}
             for fn in runners.values():
                 fn(5)  # warm-up, untimed
             blocks, n_rounds = interleaved_blocks(runners, seconds_each, block_seconds)
-        finally:
-            for w in workers.values():
-                w.close()
         for p in peers:
             ratios[f"{p}/{ds}"] = paired_ratio(blocks[p], blocks["cbear"])
             blocks_out[f"{p}/{ds}"] = [round(x, 3) for x in blocks[p]]

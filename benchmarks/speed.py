@@ -61,7 +61,7 @@ for _p in (str(ROOT), str(HERE)):
         sys.path.insert(0, _p)
 
 import common  # noqa: E402
-from peers.protocol import PEERS, PeerWorker, peak_rss_mb, thread_env  # noqa: E402
+from peers.protocol import PEERS, PeerPool, peak_rss_mb, thread_env  # noqa: E402
 from timing import interleaved_blocks, paired_ratio, quantiles, steps_for, train_ms_per_step, warm_up  # noqa: E402
 
 DATASETS: dict[str, tuple[int, int]] = {
@@ -204,6 +204,7 @@ def run_memory(label: str, obs_dim: int, act_dim: int, batch_size: int, steps: i
         return None
     return json.loads(r.stdout.strip().splitlines()[-1])
 
+
 class OursRunner:
     """One of our models as a runner (``runner.steps(n)`` -> ms/step of n train steps)."""
 
@@ -232,21 +233,12 @@ def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int,
     load = common.load_average()[0]
     size = cfg.get("dataset_size", DATASET_SIZE)
     dataset = make_dataset(obs_dim, act_dim, size)
-    booting = {}
-    for p in peers:  # started first: they boot (import d3rlpy, build) while we build ours
-        try:
-            booting[p] = PeerWorker(p, obs_dim, act_dim, batch_size, cfg["threads"], size)
-        except Exception as e:  # noqa: BLE001 - peers are optional rows
-            print(f"[peers] {p} unavailable: {e}", file=sys.stderr)
-    runners: dict = {label: OursRunner(label, dataset, batch_size) for label in algos}
-    for p, w in booting.items():
-        try:
-            runners[p] = w.wait_ready()
-        except Exception as e:  # noqa: BLE001
-            print(f"[peers] {p} unavailable: {e}", file=sys.stderr)
-            w.close()
-    labels = list(runners)
+    # peers started first: they boot (import d3rlpy, build) while we build ours; they are optional rows
+    pool = PeerPool(peers, obs_dim, act_dim, batch_size, cfg["threads"], size, optional=True)
     try:
+        runners: dict = {label: OursRunner(label, dataset, batch_size) for label in algos}
+        runners.update(pool.ready())
+        labels = list(runners)
         warm, block_steps = {}, {}
         for label in labels:
             warm[label], ms = warm_up(runners[label].steps, cfg["warmup_seconds"])
@@ -276,9 +268,8 @@ def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int,
             rows.append(row)
             log(f"    {label:18s} {med:9.2f} ms/step  IQR {q75 - q25:7.2f}  ({len(blocks[label])} x {block_steps[label]})")
     finally:
-        for r in booting.values():
-            r.close()
-        del runners
+        pool.close()
+        runners = None
         gc.collect()
     if cfg["memory"]:  # after the timing: a few fresh processes at a time (RSS does not depend on the load)
         from concurrent.futures import ThreadPoolExecutor

@@ -3,6 +3,7 @@ of ``benchmarks/common.py``, and the peer protocol of ``benchmarks/peers/protoco
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -57,25 +58,44 @@ def test_provenance():
     assert "nproc=" in common.machine() and len(common.load_average()) == 3
 
 
-def test_peer_worker_answers_the_protocol():
+def test_peer_pool_workers_answer_the_protocol(capsys):
     sys.path.insert(0, BENCH)
     from peers.make_venv import is_ready
 
     if not is_ready():
         pytest.skip("no peer venv (python benchmarks/peers/make_venv.py)")
     protocol = _load("peers/protocol")
-    worker = protocol.PeerWorker("d3rlpy BC", 3, 1, 8, threads=1, dataset_size=200).wait_ready()
-    try:
+    with pytest.raises(KeyError):  # not optional: a worker that cannot start raises
+        protocol.PeerPool(["no such peer"], 3, 1, 8)
+    with protocol.PeerPool({"bc": "d3rlpy BC", "bad": "no such peer"}, 3, 1, 8, dataset_size=200, optional=True) as pool:
+        workers = pool.ready()
+        assert list(workers) == ["bc"] and "[peers] bad unavailable" in capsys.readouterr().err
+        worker = workers["bc"]
         assert worker.info["ready"] and worker.info["impl"].startswith("d3rlpy ")
         assert worker.info["settings"]["batch_size"] == 8 and worker.info["base_rss_mb"] > 0
         assert worker.steps(2) > 0
         assert worker.ask(op="rss")["peak_rss_mb"] >= worker.info["base_rss_mb"]
-    finally:
-        worker.close()
-    assert worker.proc.returncode == 0
+    assert worker.proc.returncode == 0 and worker.log.closed  # closed on leaving the block, after a clean quit
 
 
 def test_the_worker_refuses_a_bad_command_line():
     proc = subprocess.run([sys.executable, os.path.join(BENCH, "peers", "protocol.py")], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode != 0 and "usage" in proc.stderr
+
+
+def test_one_shot_peer_step_shares_the_workers_functions():
+    sys.path.insert(0, BENCH)
+    from peers.make_venv import is_ready, peer_python
+
+    if not is_ready():
+        pytest.skip("no peer venv (python benchmarks/peers/make_venv.py)")
+    cmd = [str(peer_python()), os.path.join(BENCH, "peers", "d3rlpy_step.py"), "--algo", "td3bc", "--obs-dim", "3",
+           "--act-dim", "1", "--batch-size", "8", "--blocks", "2", "--block-steps", "2", "--warmup", "1",
+           "--dataset-size", "200", "--flops", "--sgemm-repeats", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(row["ms_per_step_blocks"]) == 2 and row["median_ms"] >= row["median_update_ms"] > 0
+    assert row["peak_rss_mb"] >= row["base_rss_mb"] > 0
+    assert row["flops_per_step"] == row["gemm_flops_recorded"] > 0 and row["x_floor"] > 0

@@ -283,9 +283,8 @@ def main(argv=None) -> int:
         result["base_rss_mb"] = base_rss
 
         if a.flops:
-            import flops as fl
-
             f = flops_of(algo, dataset, bs, a.flops_steps, a.threads, a.sgemm_repeats)
+            import flops as fl  # on the path since flops_of
             shapes = f["shapes"]
             result.update(
                 flops_per_step=int(f["flops_per_step"]),

@@ -5,8 +5,9 @@ Both ends of the pipe live here:
 - :func:`serve` is the worker (it runs with the PEER venv's python, ``benchmarks/.peer-venv``; this module's top
   level imports only the standard library): ``benchmarks/.peer-venv/bin/python benchmarks/peers/protocol.py SPEC``
   builds the algorithm with ``d3rlpy_step.py``'s own functions and answers one JSON command per stdin line;
-- :class:`PeerWorker` is its handle in the main env (``speed.py``'s cells, ``returns.py``'s peer calibration):
-  start it, ``wait_ready()``, then ``steps(n)`` is a runner for ``timing.interleaved_blocks``.
+- :class:`PeerWorker` is its handle in the main env: start it, ``wait_ready()``, then ``steps(n)`` is a runner for
+  ``timing.interleaved_blocks``; :class:`PeerPool` starts, waits for and closes the workers of one timing cell
+  (``speed.py``'s cells, ``returns.py``'s peer calibration).
 
 Commands (one JSON line each, one JSON line back): ``{"op": "steps", "n": k}`` -> ``{"ms": ms/step}`` of k steps
 of ``sample_transition_batch`` + ``update`` (d3rlpy's fit loop); ``{"op": "rss"}`` -> ``{"peak_rss_mb"}``;
@@ -155,6 +156,57 @@ class PeerWorker:
             self.proc.kill()
             self.proc.wait(timeout=30)
         self.log.close()
+
+
+
+class PeerPool:
+    """Peer workers of one timing cell: all started at once (they boot in parallel, while the caller builds its own
+    models), :meth:`ready` waits for them, and leaving the ``with`` block closes every one.
+
+    :param labels: labels of :data:`PEERS`, or a mapping ``key -> label`` (the keys then name the workers)
+    :param optional: a worker that fails to start or to build is left out, with a line on stderr, instead of raising
+    """
+
+    def __init__(self, labels, obs_dim: int, act_dim: int, batch_size: int, threads: int = 1,
+                 dataset_size: int = DATASET_SIZE, optional: bool = False):
+        self.optional = optional
+        self.workers: dict = {}
+        named = dict(labels) if isinstance(labels, dict) else {label: label for label in labels}
+        try:
+            for key, label in named.items():
+                try:
+                    self.workers[key] = PeerWorker(label, obs_dim, act_dim, batch_size, threads, dataset_size)
+                except Exception as e:  # noqa: BLE001 - optional peers are optional rows
+                    self._drop(key, e)
+        except BaseException:
+            self.close()
+            raise
+
+    def _drop(self, key, error: Exception) -> None:
+        if not self.optional:
+            raise error
+        print(f"[peers] {key} unavailable: {error}", file=sys.stderr)
+
+    def ready(self) -> dict:
+        """``{key: worker}`` of every worker that has built its algorithm (blocks until each has)."""
+        for key, worker in list(self.workers.items()):
+            try:
+                worker.wait_ready()
+            except Exception as e:  # noqa: BLE001
+                worker.close()
+                del self.workers[key]
+                self._drop(key, e)
+        return dict(self.workers)
+
+    def close(self) -> None:
+        for worker in self.workers.values():
+            worker.close()
+
+    def __enter__(self) -> PeerPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 if __name__ == "__main__":
