@@ -87,18 +87,9 @@ class BEAR(OfflineAlgorithm):
         self.alpha_learning_rate = alpha_learning_rate
         self.initial_log_alpha = initial_log_alpha
         self.warmup_steps = warmup_steps
-        super().__init__(
-            policy,
-            env,
-            dataset,
-            actor_learning_rate=actor_learning_rate,
-            n_target_samples=n_target_samples,
-            target_min_weight=target_min_weight,
-            critic_max_grad_norm=critic_max_grad_norm,
-            actor_max_grad_norm=actor_max_grad_norm,
-            _init_setup_model=_init_setup_model,
-            **kwargs,
-        )
+        super().__init__(policy, env, dataset, actor_learning_rate=actor_learning_rate, n_target_samples=n_target_samples,
+                         target_min_weight=target_min_weight, critic_max_grad_norm=critic_max_grad_norm,
+                         actor_max_grad_norm=actor_max_grad_norm, _init_setup_model=_init_setup_model, **kwargs)
 
     def _setup_constraints(self) -> None:
         self.log_alpha = th.full((1,), float(self.initial_log_alpha), device=self.device, requires_grad=True)
