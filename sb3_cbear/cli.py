@@ -955,17 +955,24 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.INFO if args.verbose > 0 else optuna.logging.WARNING)
+    tuning.quiet_interrupts()
     print(f"Tuning {algo_cls.__name__} on {env_id}: {args.n_trials} trial(s) of {args.steps} gradient steps in study "
           f"{study_name!r} ({tuning.shown_url(storage_url)}), {args.sampler} sampler, {args.pruner} pruner, "
           f"search space {space_path} ({', '.join(space)})", flush=True)
     interrupted = False
     t0 = time.time()
+    previous_sigterm = _install_sigterm_handler()  # SIGTERM as Ctrl-C: the running trial is marked failed, not left
     try:
         study.optimize(lambda trial: tuning.objective(trial, config), n_trials=args.n_trials, n_jobs=args.n_jobs,
                        gc_after_trial=True)
     except KeyboardInterrupt:  # the running trial is marked failed by Optuna; the finished ones stand
         interrupted = True
         print(f"\n{PROG} train --optimize: interrupted: writing the study's results so far", file=sys.stderr)
+    finally:
+        if previous_sigterm is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous_sigterm)
     return _report_study(args, study, storage_url, out_dir, env_id, time.time() - t0, interrupted)
 
 

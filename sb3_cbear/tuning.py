@@ -16,6 +16,7 @@ This module imports Optuna, torch and Stable-Baselines3 at the top: the CLI impo
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import socket
@@ -221,26 +222,29 @@ def check_storage_url(url: str) -> None:
 def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
     """An Optuna RDB storage on ``url``; a missing driver or a database that cannot be reached is a
     :class:`TuningError` naming ``--storage``. Workers starting together may race to create the tables: an
-    operational error is retried a few times.
+    integrity error (the other's tables appeared), or with SQLite an operational error (locked), is retried a few times.
 
-    SQLite waits up to 60 s for a lock (two processes write one file); other databases get a heartbeat, so that
-    a trial of a worker that died (a machine lost) is marked failed instead of running for ever.
+    SQLite waits up to 60 s for a lock (two processes write one file). Every storage gets a heartbeat, so that a
+    trial of a worker that died (killed, a machine lost) is marked failed by the next worker's next trial instead of
+    staying "running" for ever.
     """
     from sqlalchemy.engine import make_url
-    from sqlalchemy.exc import OperationalError
+    from sqlalchemy.exc import IntegrityError, OperationalError
 
     check_storage_url(url)
     sqlite = make_url(url).get_backend_name() == "sqlite"
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"heartbeat_interval": 60, "grace_period": 180}
     if sqlite:
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
-    else:
-        kwargs.update(heartbeat_interval=60, grace_period=180)
     for attempt in range(retries):
         try:
             with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4 and 5
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
                 return optuna.storages.RDBStorage(url, **kwargs)
+        except IntegrityError:  # two workers creating the tables at once: one wins, the other retries and finds them
+            if attempt == retries - 1:
+                raise
+            time.sleep(0.5 + attempt)
         except OperationalError as e:
             if attempt == retries - 1 or not sqlite:
                 detail = str(e.orig).strip().splitlines()[0] if e.orig is not None else type(e).__name__
@@ -384,6 +388,23 @@ def _plain(value: Any) -> Any:
 
 
 # ------------------------------------------------------------------------------------------- a study
+class _InterruptWithoutTraceback(logging.Filter):
+    """Optuna logs a trial stopped by Ctrl-C (or SIGTERM) as failed, with the KeyboardInterrupt's traceback: keep the
+    line, drop the traceback (Ctrl-C is not an error of the package)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and record.exc_info[0] is KeyboardInterrupt:
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
+def quiet_interrupts() -> None:
+    """Install :class:`_InterruptWithoutTraceback` on Optuna's handlers (once)."""
+    for handler in logging.getLogger("optuna").handlers:
+        if not any(isinstance(f, _InterruptWithoutTraceback) for f in handler.filters):
+            handler.addFilter(_InterruptWithoutTraceback())
+
+
 def open_study(storage: optuna.storages.RDBStorage, study_name: str, sampler: optuna.samplers.BaseSampler,
                pruner: optuna.pruners.BasePruner, attrs: dict[str, Any], notes: dict[str, Any] | None = None
                ) -> optuna.Study:

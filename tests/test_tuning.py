@@ -329,3 +329,33 @@ def test_two_workers_share_one_postgresql_study(data_file):
     finally:
         pg("pg_ctl", "-D", data, "-m", "immediate", "stop")
         shutil.rmtree(root, ignore_errors=True)
+
+
+def test_sigterm_marks_the_running_trial_failed(data_file, tmp_path):
+    """SIGTERM (or Ctrl-C) stops the worker with exit code 130 and no traceback; the trial it was running is marked
+    failed in the study, not left running for ever."""
+    import signal
+
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1",
+               PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "sb3_cbear", "train", "--optimize", "--dataset", data_file, "-n", "1000000",
+           "--eval-freq", "100000", "--eval-episodes", "1", *QUIET, *SMALL, "--n-trials", "2", "--storage", storage,
+           "--study-name", "stopped", "--out", str(tmp_path / "out")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    try:
+        line = ""
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None and not line.startswith("Tuning"):
+            line = proc.stdout.readline()
+        assert line.startswith("Tuning"), line
+        time.sleep(1.5)  # into the first trial's gradient steps
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr and "interrupted" in stderr, stderr[-3000:]
+    states = [t.state for t in optuna.load_study(study_name="stopped", storage=storage).trials]
+    assert states == [optuna.trial.TrialState.FAIL], states
