@@ -1225,8 +1225,13 @@ def cmd_enjoy(args: argparse.Namespace) -> int:
     if args.record_video is not None:
         if os.path.exists(args.record_video) and not os.path.isdir(args.record_video):
             raise CLIError(f"--record-video {args.record_video}: not a folder")
-        if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and "mujoco" not in sys.modules:
-            os.environ["MUJOCO_GL"] = "egl"  # offscreen; read when mujoco is imported (by gym.make below)
+        if not os.environ.get("DISPLAY"):
+            if "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules:
+                os.environ["MUJOCO_GL"] = "egl"  # offscreen; read when mujoco is imported (by gym.make below)
+            # pygame (classic control) draws rgb_array frames on a plain Surface: no video device, and without this
+            # SDL prints "error: XDG_RUNTIME_DIR is invalid" on a headless machine
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame's greeting would go into enjoy's output
     algo = args.algo if args.algo != AUTO else (_detect_algo(args.model) or "model")
     prefix = f"{algo}-{env_id.replace('/', '-')}"
     env = _enjoy_env(env_id, args.record_video, args.max_episode_steps, prefix)

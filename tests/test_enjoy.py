@@ -63,12 +63,17 @@ def test_enjoy_prints_each_episode(pendulum_model, capsys):
 
 
 @needs_video
-def test_record_video_pendulum_headless(pendulum_model, tmp_path, capsys, monkeypatch):
+def test_record_video_pendulum_headless(pendulum_model, tmp_path, capfd, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
+    for name in ("SDL_VIDEODRIVER", "PYGAME_HIDE_SUPPORT_PROMPT"):  # enjoy sets them: start without
+        monkeypatch.delenv(name, raising=False)
     videos = tmp_path / "videos"
+    # capfd: SDL writes to the process's file descriptor 2, past sys.stderr
     code, stdout, err = run_main(["enjoy", pendulum_model, "-n", "2", "--max-episode-steps", "20",
-                                  "--record-video", videos], capsys)
+                                  "--record-video", videos], capfd)
     assert code == 0, err
+    assert not err.strip(), err  # no SDL complaint about a missing display
+    assert "pygame" not in stdout.lower(), stdout  # nor pygame's greeting
     files = sorted(os.listdir(videos))
     assert files == ["cbear-Pendulum-v1-episode-0.mp4", "cbear-Pendulum-v1-episode-1.mp4"], files
     for name in files:
