@@ -446,10 +446,10 @@ def best_hyperparams_text(study: optuna.Study, trial: optuna.trial.FrozenTrial, 
         f"# best trial of Optuna study {study.study_name!r} ({shown_url(storage_url)}): trial {trial.number}, "
         f"mean evaluation return {trial.value:.6g} after {n_timesteps} gradient steps\n"
         f"# sampled: {', '.join(f'{k}={v:.6g}' if isinstance(v, float) else f'{k}={v}' for k, v in trial.params.items())}\n"
-        f"# train with it: sb3-cbear train --algo {algo} -n {n_timesteps} --hyperparams {BEST_FILE} "
-        "(with the run's --env and --dataset)\n"
+        f"# train with it: sb3-cbear train --algo {algo} --env {study.user_attrs.get('env_id', 'ENV')} --dataset "
+        f"{study.user_attrs.get('dataset', 'DATASET')} -n {n_timesteps} --hyperparams {BEST_FILE}\n"
     )
-    return header + yaml.safe_dump({algo: _plain(hyperparams)}, sort_keys=False, default_flow_style=None)
+    return header + yaml.safe_dump({algo: _plain(hyperparams)}, sort_keys=False, default_flow_style=False)
 
 
 def write_atomic(path: str, text: str) -> None:
