@@ -78,8 +78,9 @@ def _check_shared_study(storage: str, outs: list[str], n_trials: int) -> optuna.
     assert len({t.user_attrs["worker"] for t in trials}) == 2  # both processes ran trials
     for t in trials:
         steps = sorted(t.intermediate_values)
-        # the pruner saw every evaluation: step 10, and step 20 unless it pruned the trial at step 10
-        assert steps == ([10, 20] if t.state == optuna.trial.TrialState.COMPLETE else steps[:1]) and steps[0] == 10
+        # the pruner saw every evaluation: steps 10 and 20, or 10 only when it pruned the trial there (a trial pruned at
+        # its last evaluation, step 20, has both)
+        assert steps == [10, 20] or (steps == [10] and t.state == optuna.trial.TrialState.PRUNED), (t.state, steps)
         if t.state == optuna.trial.TrialState.COMPLETE:
             assert t.value == pytest.approx(t.intermediate_values[20])  # the objective is the last evaluation
     assert study.user_attrs["algo"] == "cbear" and study.user_attrs["n_timesteps"] == 20
