@@ -360,3 +360,24 @@ def test_sigterm_marks_the_running_trial_failed(data_file, tmp_path):
     assert "Traceback" not in stderr and "interrupted" in stderr, stderr[-3000:]
     states = [t.state for t in optuna.load_study(study_name="stopped", storage=storage).trials]
     assert states == [optuna.trial.TrialState.FAIL], states
+
+
+def test_default_storage_in_out_continues_and_n_jobs(data_file, tmp_path, capsys):
+    """Without --storage the study is <out>/study.db; a second --optimize into the same --out (not numbered) adds its
+    trials to it, here two at once in threads (--n-jobs 2)."""
+    out = tmp_path / "study"
+    base = ["train", "--optimize", "--dataset", data_file, "-n", "10", "--eval-freq", "5", "--eval-episodes", "1",
+            *QUIET, *SMALL, "--out", out, "--pruner", "none"]
+    code, stdout, err = run_main(base + ["--n-trials", "1"], capsys)
+    assert code == 0, err
+    assert (out / "study.db").is_file() and (out / tuning.BEST_FILE).is_file()
+    code, stdout, err = run_main(base + ["--n-trials", "2", "--n-jobs", "2"], capsys)
+    assert code == 0, err
+    assert not (tmp_path / "study_1").exists()
+    study = optuna.load_study(study_name="cbear-Pendulum-v1", storage=f"sqlite:///{out / 'study.db'}")
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 3
+    assert "3 trial(s): 3 complete" in stdout
+    import csv
+
+    with open(out / "trials.csv", encoding="utf-8") as f:
+        assert len(list(csv.DictReader(f))) == 3
