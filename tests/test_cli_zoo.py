@@ -10,7 +10,7 @@ import os
 import pytest
 
 from sb3_cbear import cli
-from tests.cli_helpers import one_line, run_main
+from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--eval-episodes", "1", "--no-progress-bar", "--verbose", "0", "--eval-freq", "0"]
@@ -20,17 +20,7 @@ TINY = ["--eval-episodes", "1", "--no-progress-bar", "--verbose", "0", "--eval-f
 
 @pytest.fixture(scope="module")
 def pendulum_file(tmp_path_factory) -> str:
-    from sb3_cbear.data import OfflineDataset
-    from tests.data_fixtures import pendulum_arrays
-
-    arrays = pendulum_arrays(n_episodes=2, steps=100)
-    path = str(tmp_path_factory.mktemp("zoo") / "pendulum.hdf5")
-    OfflineDataset.from_arrays(
-        arrays["observations"], arrays["actions"], arrays["rewards"], arrays["terminals"],
-        timeouts=arrays["timeouts"], next_observations=arrays["next_observations"],
-        metadata=dict(env_id="Pendulum-v1", random_return=-1200.0, expert_return=-150.0), source=path,
-    ).save(path)
-    return path
+    return write_tiny_pendulum(tmp_path_factory.mktemp("zoo") / "pendulum.hdf5")
 
 
 SMALL = ["-params", "batch_size:16", "policy_kwargs:{net_arch: [16, 16], classifier_net_arch: [16, 16]}"]
