@@ -72,6 +72,22 @@ def finals(cells: dict, ds: str, algo: str, variant: str = "default", seeds: set
     return [x for x in out if np.isfinite(x)]
 
 
+# BEAR's cells of the snapshots before its argmax-Q test action (returns.FORMER_BEAR_DEFAULTS) executed tanh of the mean.
+BEAR_BEFORE_ARGMAX = "test_action=mean"
+
+
+def bear_finals(cells: dict, ds: str) -> list[float]:
+    """BEAR's final returns for the paper-claim rows: today's default (argmax-Q action) where it has ≥ 2 seeds, else the
+    tanh-mean cells run before it (the paper-claim comparisons were run then; their rows say which)."""
+    today = finals(cells, ds, "bear")
+    return today if len(today) >= 2 else finals(cells, ds, "bear", BEAR_BEFORE_ARGMAX)
+
+
+def bear_note(cells: dict, ds: str) -> str:
+    """What :func:`bear_finals` took, for the text beside its numbers."""
+    return "" if len(finals(cells, ds, "bear")) >= 2 else " (tanh-mean test action: cells run before the argmax-Q default)"
+
+
 PAPER_TABLE_A2_DATASETS = ("halfcheetah", "hopper", "walker2d")
 TABLE_A2_PEERS = ("d3rlpy-cql", "d3rlpy-iql", "d3rlpy-td3bc")  # Table A2's peers (the paper has no BC)
 
@@ -186,7 +202,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     from scipy.stats import ttest_ind
 
     def default_beside(cc: dict, ds: str, at: str) -> str:
-        dc, db = finals(cc, ds, "cbear", "default"), finals(cc, ds, "bear")
+        dc, db = finals(cc, ds, "cbear", "default"), bear_finals(cc, ds)
         if len(dc) < 2:
             return ""
         txt = f". {DEFAULT_LABEL}{at}: {pm(np.mean(dc), np.std(dc, ddof=1))} (n={len(dc)})"
@@ -196,7 +212,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         return txt
 
     for ds in R.DATASETS:
-        c, b, h = finals(cells, ds, "cbear", PAPER_FORM), finals(cells, ds, "bear"), finals(cells, ds, "hybrid")
+        c, b, h = finals(cells, ds, "cbear", PAPER_FORM), bear_finals(cells, ds), finals(cells, ds, "hybrid")
         paper = ""
         if ds in PAPER_TABLE4:
             (bm, bs), (cm, cs), (hm, hs) = PAPER_TABLE4[ds]
@@ -211,13 +227,14 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         d, lo, hi = diff_ci(c, b)
         pval = float(ttest_ind(c, b, equal_var=False).pvalue)
         ours = (f"final return CBEAR in the paper's form ({PAPER_FORM}: Appendix A.4, the pre-issue-13 default) "
-                f"{pm(np.mean(c), np.std(c, ddof=1))} (n={len(c)}), BEAR {pm(np.mean(b), np.std(b, ddof=1))} "
-                f"(n={len(b)})" + (f", Hybrid {pm(np.mean(h), np.std(h, ddof=1))} (n={len(h)})" if len(h) > 1 else "")
+                f"{pm(np.mean(c), np.std(c, ddof=1))} (n={len(c)}), BEAR{bear_note(cells, ds)} "
+                f"{pm(np.mean(b), np.std(b, ddof=1))} (n={len(b)})"
+                + (f", Hybrid {pm(np.mean(h), np.std(h, ddof=1))} (n={len(h)})" if len(h) > 1 else "")
                 + f"; CBEAR − BEAR {common.fmt(d)} [95% bootstrap CI {common.fmt(lo)}, {common.fmt(hi)}], Welch p = {pval:.3f}"
                 + default_beside(cells, ds, ""))
         for ob in sorted({k[4] for k in other_cells}):
             oc = {k: v for k, v in other_cells.items() if k[4] == ob}
-            c2, b2 = finals(oc, ds, "cbear", PAPER_FORM), finals(oc, ds, "bear")
+            c2, b2 = finals(oc, ds, "cbear", PAPER_FORM), bear_finals(oc, ds)
             if len(c2) >= 2 and len(b2) >= 2:
                 d2, lo2, hi2 = diff_ci(c2, b2)
                 p2 = float(ttest_ind(c2, b2, equal_var=False).pvalue)
@@ -241,7 +258,8 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
     by_sum = {(s["dataset"], s["algo"], summary_variant(s)): s for s in summary}
     ratios = []
     for ds in R.DATASETS:
-        sc, sb = by_sum.get((ds, "cbear", PAPER_FORM)), by_sum.get((ds, "bear", "default"))
+        sc = by_sum.get((ds, "cbear", PAPER_FORM))
+        sb = by_sum.get((ds, "bear", "default")) or by_sum.get((ds, "bear", BEAR_BEFORE_ARGMAX))  # the same step
         if sc and sb:
             ratios.append((ds, common.to_float(sb["ms_per_step"]) / common.to_float(sc["ms_per_step"])))
     speed_ours = []

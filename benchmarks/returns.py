@@ -118,10 +118,16 @@ def merge_variant(base: str, variant: str) -> str:
     return ",".join(f"{k}={v}" for k, v in merged.items()) or "default"
 
 
+# BEAR's test-time action became the authors' argmax of Q over 10 policy samples in 93a4623; the BEAR cells of the
+# snapshots before it executed tanh of the mean.
+FORMER_BEAR_DEFAULTS = {commit: "test_action=mean" for commit in PRE_ISSUE13_SNAPSHOTS}
+FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
+
+
 def row_variant(row: dict[str, Any]) -> str:
-    """A row's variant in today's terms: CBEAR cells of a former default are relabelled (the CSV is left as written)."""
+    """A row's variant in today's terms: cells of a former default are relabelled (the CSV is left as written)."""
     variant = str(row["variant"])
-    former = FORMER_CBEAR_DEFAULTS.get(str(row.get("snapshot_commit", ""))) if row.get("algo") == "cbear" else None
+    former = FORMER_DEFAULTS.get(str(row.get("algo")), {}).get(str(row.get("snapshot_commit", "")))
     return variant if former is None else merge_variant(former, variant)
 
 

@@ -203,3 +203,13 @@ def test_interleaved_blocks_rotates_and_sizes():
     assert rounds == 5 and blocks == {"a": [1.0] * 5, "b": [100.0] * 5}
     assert [k for k, _ in calls[:4]] == ["a", "b", "b", "a"]  # order rotated each round
     assert dict(calls[-2:]) == {"a": 50, "b": 2}  # blocks sized to ~block_seconds from the running median
+
+
+def test_former_defaults_relabel_cells_in_todays_terms():
+    """BEAR cells run before its argmax-Q test action (93a4623) are 'test_action=mean', later ones its default;
+    CBEAR cells of issue 13's first default keep their actor_wd=0 label; other algorithms are never relabelled."""
+    row = dict(algo="bear", variant="default", snapshot_commit="86511a3")
+    assert returns.row_variant(row) == "test_action=mean"
+    assert returns.row_variant({**row, "snapshot_commit": "2318ade"}) == "default"
+    assert returns.row_variant(dict(algo="cbear", variant="lambda=0.0", snapshot_commit="0fa7f87")) == "actor_wd=0,lambda=0.0"
+    assert returns.row_variant(dict(algo="d3rlpy-bc", variant="default", snapshot_commit="86511a3")) == "default"
