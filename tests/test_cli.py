@@ -109,8 +109,7 @@ def test_bad_hyperparams_file(tmp_path):
 
 def test_packaged_hyperparams_load():
     envs = available_envs()
-    for stem in ("pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"):
-        assert stem in envs
+    assert envs == sorted(["pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"])  # no search_spaces
     for env_id in ("Pendulum-v1", "MountainCarContinuous-v0", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5"):
         for algo in ALGOS:
             assert isinstance(load_hyperparams(env_id, algo), dict)

@@ -32,9 +32,13 @@ def hyperparams_path(env_id: str) -> str | None:
     return path if os.path.isfile(path) else None
 
 
+#: Packaged YAML files that are not an environment's hyperparameters (``train --optimize``'s search spaces).
+NOT_ENV_FILES = ("search_spaces.yml",)
+
+
 def available_envs() -> list[str]:
-    """Stems of the packaged hyperparameter files."""
-    return sorted(f[:-4] for f in os.listdir(HYPERPARAMS_DIR) if f.endswith(".yml"))
+    """Stems of the packaged per-environment hyperparameter files."""
+    return sorted(f[:-4] for f in os.listdir(HYPERPARAMS_DIR) if f.endswith(".yml") and f not in NOT_ENV_FILES)
 
 
 def read_hyperparams_file(path: str) -> dict[str, Any]:
