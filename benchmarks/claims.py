@@ -111,13 +111,13 @@ ISSUE13_NAMES = {"d3rlpy-bc": "BC", "d3rlpy-td3bc": "TD3+BC", "bear": "BEAR", PA
 def summary_variant(s: dict[str, str]) -> str:
     """A ``returns_summary.csv`` row's variant in today's terms (as ``returns.row_variant`` for ``returns.csv`` rows).
 
-    A summary aggregated before issue 13's relabelling still calls the pre-issue-13 CBEAR cells "default"; its
+    A summary aggregated before issue 13's relabeling still calls the pre-issue-13 CBEAR cells "default"; its
     ``snapshot_commits`` column says which they are.
     """
     variant = s.get("variant", "")
     formers = {R.FORMER_CBEAR_DEFAULTS.get(c) for c in s.get("snapshot_commits", "").split()}
     if s.get("algo") == "cbear" and len(formers) == 1 and None not in formers:
-        return R.merge_variant(formers.pop(), variant)  # idempotent: a relabelled summary stays as it is
+        return R.merge_variant(formers.pop(), variant)  # idempotent: a relabeled summary stays as it is
     return variant
 
 
@@ -216,7 +216,7 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
         paper = ""
         if ds in PAPER_TABLE4:
             (bm, bs), (cm, cs), (hm, hs) = PAPER_TABLE4[ds]
-            paper = f"Table 4: BEAR {bm} ± {bs}, CBEAR {cm} ± {cs}, unlabelled 3rd column (Hybrid?) {hm} ± {hs}"
+            paper = f"Table 4: BEAR {bm} ± {bs}, CBEAR {cm} ± {cs}, unlabeled 3rd column (Hybrid?) {hm} ± {hs}"
         else:
             paper = "App. B.2: 'the same superiority trend' (no BEAR number given)"
         claim = f"Returns, {ds}: CBEAR > BEAR (Table 4 / B.2)"
@@ -624,7 +624,7 @@ def write(path: str, budget: float | None = None) -> None:
              f"Generated {common.utc_now()} at commit {commit}{' (dirty)' if dirty else ''}; "
              f"{len(cells)} finished return cells.",
              "Return cells train at equal *calibrated* compute time (see returns_summary.md), far below the paper's 1M steps: "
-             "a verdict on returns says what holds at that budget, on these datasets (100K transitions, behaviour weaker than "
+             "a verdict on returns says what holds at that budget, on these datasets (100K transitions, behavior weaker than "
              "D4RL's medium), on a 2-core CPU.", "",
              "| claim | paper | ours (95% CI where given) | command | verdict |", "|---|---|---|---|---|"]
     for r in rows:

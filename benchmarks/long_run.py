@@ -1,7 +1,7 @@
 """Long run: 50K gradient steps of CBEAR on the HalfCheetah dataset, resident memory sampled every 5K steps.
 
 The claim checked (issue 3 §6, reliability-tests row "long run"): after the first 5K steps (allocator warm-up, the
-neighbour index, optimizer state), resident memory does not grow by more than 5% — no leak per gradient step.
+neighbor index, optimizer state), resident memory does not grow by more than 5% — no leak per gradient step.
 
 RSS is read from ``/proc/self/statm`` (resident pages × page size) by a callback at every ``--sample-every`` steps.
 The result goes to ``benchmarks/results/long_run.json`` with the git commit, machine, date and command.

@@ -62,7 +62,7 @@ def returns_block() -> str:
         "Equal *calibrated compute time* per cell, so BEAR gets far fewer gradient steps than CBEAR (d3rlpy's CQL / IQL / "
         "TD3+BC rows: peer cells, `benchmarks/peers/d3rlpy_returns.py`); AUC: the return averaged over the calibrated "
         "training time (the paper's AUC@time, Table A2); score: D4RL-normalized "
-        "for the MuJoCo sets, the dataset's random/behaviour-best references otherwise. Budgets are calibrated seconds and "
+        "for the MuJoCo sets, the dataset's random/behavior-best references otherwise. Budgets are calibrated seconds and "
         "the batches were calibrated at different machine loads (`benchmarks/results/calibration*.json`): across batches, "
         "compare the gradient-steps column. Full table with OOD rates and "
         "transitivity: `benchmarks/results/returns_summary.md`.",
@@ -127,7 +127,7 @@ def cbear_default_block() -> str:
         f"`{returns.EQ7_EXACT}`: Eq. 7 exactly), then d3rlpy's BC and TD3+BC, our BEAR and HybridBEAR, d3rlpy's IQL "
         "and CQL, at equal calibrated compute time. AUC: the return averaged over the calibrated training time; OOD: "
         "the final θ = 0.1 rate (saturates near 1 on the MuJoCo action spaces) and the final mean distance to the nearest "
-        "neighbourhood dataset action in action stds (— where a cell predates that column). Last column: mean final "
+        "neighborhood dataset action in action stds (— where a cell predates that column). Last column: mean final "
         "score of the default minus this row's, 95% percentile bootstrap CI (each group resampled on its own, 2000 "
         "resamples, seed 0; with 2–3 seeds a rough guide)."
     )

@@ -92,7 +92,7 @@ def dataset_path(name: str) -> str:
 
 # What CBEAR's "default" ran in the snapshots of sb3_cbear taken before today's default, in today's variant terms.
 # Before issue 13: Appendix A.4's −Q − λ·C − β·H (actor_objective="eq7", q_weight=1). Then, during issue 13's
-# screening: classifier-filtered cloning with the paper's ε-neighbour pairs (16 kept; on MuJoCo all policy pairs).
+# screening: classifier-filtered cloning with the paper's ε-neighbor pairs (16 kept; on MuJoCo all policy pairs).
 LEGACY_CBEAR_DEFAULT = "pairing=neighbor,max_neighbors=16,objective=eq7,q_weight=1"
 PRE_ISSUE13_SNAPSHOTS = {"ed39634", "f8c22cd", "86511a3"}
 FORMER_CBEAR_DEFAULTS = {
@@ -103,7 +103,7 @@ FORMER_CBEAR_DEFAULTS = {
 }
 
 
-# The paper's Eq. 7 exactly (no Q term, the paper's ε-neighbour pairs): the screening cells ran it as
+# The paper's Eq. 7 exactly (no Q term, the paper's ε-neighbor pairs): the screening cells ran it as
 # "objective=eq7,q_weight=0" on a snapshot whose pairing default was the paper's.
 EQ7_EXACT = "pairing=neighbor,max_neighbors=16,objective=eq7,q_weight=0"
 
@@ -125,7 +125,7 @@ FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
 
 
 def row_variant(row: dict[str, Any]) -> str:
-    """A row's variant in today's terms: cells of a former default are relabelled (the CSV is left as written)."""
+    """A row's variant in today's terms: cells of a former default are relabeled (the CSV is left as written)."""
     variant = str(row["variant"])
     former = FORMER_DEFAULTS.get(str(row.get("algo")), {}).get(str(row.get("snapshot_commit", "")))
     return variant if former is None else merge_variant(former, variant)
@@ -470,9 +470,9 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """One d3rlpy peer cell: the peer venv trains and evaluates (peers/d3rlpy_returns.py); scores and OOD rates here.
 
     The OOD probe is our own: an ``OODRateCallback`` set up on a (never trained) CBEAR model of the same dataset
-    gives the 512 probe rows and their k = 10 z-scored-state neighbourhoods; the runner reports its deterministic
+    gives the 512 probe rows and their k = 10 z-scored-state neighborhoods; the runner reports its deterministic
     actions at those rows' raw states, in [-1, 1] units, and :func:`ood_rate` compares them with the same
-    neighbourhood actions as for our algorithms.
+    neighborhood actions as for our algorithms.
     """
     import numpy as np
 
@@ -509,8 +509,8 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     for e in evals:
         score = normalized_score(float(e["mean_return"]), env_id, data)
         probe_actions = np.asarray(e["probe_actions"], dtype=np.float32)
-        rate = ood_rate(probe_actions, ood.neighbour_actions, ood.threshold)
-        distance = ood_distance(probe_actions, ood.neighbour_actions, ood.action_std)
+        rate = ood_rate(probe_actions, ood.neighbor_actions, ood.threshold)
+        distance = ood_distance(probe_actions, ood.neighbor_actions, ood.action_std)
         rows.append({
             "eval_index": e["eval_index"], "step": e["step"], "calib_time_s": e["step"] * ms / 1000.0,
             "train_wall_s": e["train_wall_s"], "wall_s": setup_s + e["wall_s"],
@@ -893,7 +893,7 @@ def write_summary_md(summary: list[dict], cells: dict, path: str, csv_path: str)
 
 
 def plot_curves(cells: dict, out_dir: str) -> None:
-    """One PNG per dataset, one panel per budget; each algorithm (and variant) keeps one colour in every figure."""
+    """One PNG per dataset, one panel per budget; each algorithm (and variant) keeps one color in every figure."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -902,7 +902,7 @@ def plot_curves(cells: dict, out_dir: str) -> None:
 
     labels = sorted({label(k[1], k[2]) for k in cells}, key=lambda x: (x.startswith("d3rlpy"), x))
     palette = list(plt.get_cmap("tab10").colors) + list(plt.get_cmap("tab20").colors[1::2])  # distinct hues first
-    colour = {lab: palette[i % len(palette)] for i, lab in enumerate(labels)}
+    color = {lab: palette[i % len(palette)] for i, lab in enumerate(labels)}
     by_ds: dict[str, dict[float, dict[str, list]]] = {}
     for key, rows in cells.items():
         if len(rows) == N_SEGMENTS + 1:
@@ -914,9 +914,9 @@ def plot_curves(cells: dict, out_dir: str) -> None:
             for lab, runs in sorted(by_budget[b].items(), key=lambda kv: labels.index(kv[0])):
                 t = np.array([[common.to_float(x["calib_time_s"]) for x in rs] for rs in runs]).mean(0)
                 y = np.array([[common.to_float(x["mean_return"]) for x in rs] for rs in runs])
-                ax.plot(t, y.mean(0), marker="o", ms=3, color=colour[lab], label=f"{lab} (n={len(y)})")
+                ax.plot(t, y.mean(0), marker="o", ms=3, color=color[lab], label=f"{lab} (n={len(y)})")
                 if len(y) > 1:
-                    ax.fill_between(t, y.min(0), y.max(0), alpha=0.12, color=colour[lab])
+                    ax.fill_between(t, y.min(0), y.max(0), alpha=0.12, color=color[lab])
             ax.set_title(f"budget {b:.0f} s", fontsize=9)
             ax.set_xlabel("calibrated training time (s)")
             ax.grid(alpha=0.3)

@@ -16,7 +16,7 @@ What is measured
   network; d3rlpy's rows likewise time ``sample_transition_batch`` + ``update``), per block of k steps; median and
   IQR over >= 5 blocks after a warm-up. Data: synthetic, 10K rows (standard normal observations and rewards,
   actions uniform in [-1, 1], a timeout every 1000 rows), the five datasets' (obs, act) sizes, no file needed.
-  Synthetic states are spread out, so CBEAR's ε-neighbour index finds (almost) no partners: "neighbor" pairing
+  Synthetic states are spread out, so CBEAR's ε-neighbor index finds (almost) no partners: "neighbor" pairing
   then falls back to the policy pair for (almost) every state (``neighbor_pair_rate`` column).
 * **Interleaving** (noisy shared machine): all our models of one (shape, batch) cell live in this process; each d3rlpy
   peer lives in a persistent worker subprocess of its own venv (``benchmarks/.peer-venv``; ``peers/protocol.py``,
@@ -84,7 +84,7 @@ OURS: dict[str, tuple[str, dict]] = {
     "BEAR(m=10)": ("BEAR", {"warmup_steps": 0, "n_mmd_samples": 10}),
     "HybridBEAR": ("HybridBEAR", {}),
     # The default since issue 13 (classifier-filtered cloning, k-NN dataset pairs) and the paper's form as every
-    # earlier speed row measured it (Eq. 7 + Appendix A.4's Q term, ε-neighbour or policy pairs).
+    # earlier speed row measured it (Eq. 7 + Appendix A.4's Q term, ε-neighbor or policy pairs).
     "CBEAR(default)": ("CBEAR", {}),
     "CBEAR(neighbor)": ("CBEAR", {"pairing": "neighbor", "actor_objective": "eq7", "q_weight": 1.0}),
     "CBEAR(policy)": ("CBEAR", {"pairing": "policy", "actor_objective": "eq7", "q_weight": 1.0}),
@@ -578,7 +578,7 @@ def main(argv=None) -> int:
              if r["algo"] == "CBEAR(neighbor)" and r.get("neighbor_pair_rate") is not None}
     meta["notes"] = ("1-minute load average at the start of each cell (2 cores; other jobs share them): "
                      + ", ".join(f"{k} {v:.1f}" for k, v in loads.items())
-                     + ". CBEAR(neighbor)'s share of states with an ε-neighbour partner on this synthetic data: "
+                     + ". CBEAR(neighbor)'s share of states with an ε-neighbor partner on this synthetic data: "
                      + (", ".join(f"{k} {v:.2f}" for k, v in rates.items()) or "n/a")
                      + " (no partner: the policy pair is used, so neighbor ≈ policy pairing + the index lookup).")
     tbls = tables(rows, slopes, meta)

@@ -1,7 +1,7 @@
 """Unseen-environment benchmark: the DEFAULT CBEAR, run by the CLI, on datasets it was never tuned on.
 
 Issue 13, "Done when": the default CBEAR, run by the CLI on datasets it has never seen, learns
-(behaviour-level returns within 5000 gradient steps). For each env of ``--envs`` (default
+(behavior-level returns within 5000 gradient steps). For each env of ``--envs`` (default
 InvertedDoublePendulum-v5, Reacher-v5, Swimmer-v5: MuJoCo tasks with no packaged hyperparameter YAML in
 ``sb3_cbear/hyperparams/`` and no dataset in ``../shared/datasets``; both are checked and recorded):
 
@@ -17,13 +17,13 @@ InvertedDoublePendulum-v5, Reacher-v5, Swimmer-v5: MuJoCo tasks with no packaged
            --out DATA_DIR/run-<envkey>-<S> --eval-episodes 10 --no-progress-bar --verbose 0 --threads 1
 
 3. the ``results.json`` each train run writes is read, with the dataset's attributes (written by collect):
-   ``dataset_episode_return_mean`` (the behaviour level the verdict uses), ``behavior_eval_return`` (the
-   behaviour checkpoint's deterministic evaluation), ``random_return``, ``expert_return`` (best SAC
+   ``dataset_episode_return_mean`` (the behavior level the verdict uses), ``behavior_eval_return`` (the
+   behavior checkpoint's deterministic evaluation), ``random_return``, ``expert_return`` (best SAC
    checkpoint). A run "learns" iff its final mean return >= the dataset's episode-return mean; the ratio
-   ``(final - random) / (behaviour - random)`` is reported beside it (1.0 = behaviour level).
+   ``(final - random) / (behavior - random)`` is reported beside it (1.0 = behavior level).
 
 Results: ``benchmarks/results/unseen_cli.json`` and ``unseen_cli.md`` (per env and seed: final mean ± std,
-best evaluation, behaviour level, random return, ratio, verdict; provenance: command line, git commit
+best evaluation, behavior level, random return, ratio, verdict; provenance: command line, git commit
 (+dirty), machine, date, torch version, load average at start and end). Subprocesses run one at a time
 with ``OMP_NUM_THREADS=1`` (at most one CPU-heavy process); their output goes to ``*.log`` files next to
 the dataset / in the run folder. A failed subprocess is reported on stderr with its env and command, the
@@ -149,13 +149,13 @@ def train_cmd(env_id: str, dataset: str, seed: int, out: str, args: argparse.Nam
             "--overwrite"]  # a rerun writes into its own folder (a taken --out would otherwise become <out>_1)
 
 
-def verdict(final: float, random_ret: float, behaviour: float) -> tuple[str, float]:
-    """``("learns" | "below behaviour" | "n/a", ratio)``; ratio = (final - random) / (behaviour - random)."""
-    if not (math.isfinite(final) and math.isfinite(behaviour)):
+def verdict(final: float, random_ret: float, behavior: float) -> tuple[str, float]:
+    """``("learns" | "below behavior" | "n/a", ratio)``; ratio = (final - random) / (behavior - random)."""
+    if not (math.isfinite(final) and math.isfinite(behavior)):
         return "n/a", float("nan")
-    span = behaviour - random_ret if math.isfinite(random_ret) else float("nan")
+    span = behavior - random_ret if math.isfinite(random_ret) else float("nan")
     ratio = (final - random_ret) / span if math.isfinite(span) and span != 0 else float("nan")
-    return ("learns" if final >= behaviour else "below behaviour"), ratio
+    return ("learns" if final >= behavior else "below behavior"), ratio
 
 
 def run_record(env_id: str, seed: int, results: dict[str, Any], md: dict[str, Any], command: list[str],
@@ -163,9 +163,9 @@ def run_record(env_id: str, seed: int, results: dict[str, Any], md: dict[str, An
     hist = results.get("eval_history") or []
     best = max(hist, key=lambda h: _num(h.get("mean_reward"))) if hist else {}
     final, std = _num(results.get("final_mean_return")), _num(results.get("final_std_return"))
-    behaviour = _num(md.get("dataset_episode_return_mean"))
+    behavior = _num(md.get("dataset_episode_return_mean"))
     rand = _num(md.get("random_return"))
-    v, ratio = verdict(final, rand, behaviour)
+    v, ratio = verdict(final, rand, behavior)
     _, ratio_eval = verdict(final, rand, _num(md.get("behavior_eval_return")))
     return {
         "env": env_id,
@@ -175,7 +175,7 @@ def run_record(env_id: str, seed: int, results: dict[str, Any], md: dict[str, An
         "final_std_return": std,
         "best_eval_return": _num(best.get("mean_reward")),
         "best_eval_step": best.get("step"),
-        "dataset_episode_return_mean": behaviour,
+        "dataset_episode_return_mean": behavior,
         "behavior_eval_return": _num(md.get("behavior_eval_return")),
         "random_return": rand,
         "expert_return": _num(md.get("expert_return")),
@@ -203,7 +203,7 @@ def benchmark(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     commit, dirty = common.git_commit()
     report: dict[str, Any] = {
         "benchmark": "unseen datasets, default CBEAR through the CLI (issue 13)",
-        "criterion": "learns iff final mean return >= dataset_episode_return_mean (behaviour level); "
+        "criterion": "learns iff final mean return >= dataset_episode_return_mean (behavior level); "
         "ratio = (final - random_return) / (dataset_episode_return_mean - random_return)",
         "command": shlex.join(["python", os.path.relpath(os.path.abspath(__file__), common.REPO_ROOT)] + list(args.argv)),
         "quick": bool(args.quick),
@@ -276,7 +276,7 @@ def benchmark(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
             report["runs"].append(rec)
             print(f"[{env_id}] seed {seed}: final {common.fmt(rec['final_mean_return'])} ± "
                   f"{common.fmt(rec['final_std_return'])}"
-                  f" vs behaviour {common.fmt(rec['dataset_episode_return_mean'])} "
+                  f" vs behavior {common.fmt(rec['dataset_episode_return_mean'])} "
                   f"(random {common.fmt(rec['random_return'])}),"
                   f" ratio {common.fmt(rec['ratio'], 2)}: {rec['verdict']} ({wall:.0f} s)", flush=True)
     ok = [r for r in report["runs"] if r["status"] == "ok"]
@@ -312,7 +312,7 @@ def markdown(report: dict[str, Any]) -> str:
         "",
         f"**{s['learns']} of {s['runs']} runs learn** ({s['failed']} failed).",
         "",
-        "| env | seed | final return (mean ± std) | best eval (step) | behaviour: dataset mean | behaviour: eval return "
+        "| env | seed | final return (mean ± std) | best eval (step) | behavior: dataset mean | behavior: eval return "
         "| random | ratio | verdict |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -331,7 +331,7 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(
             f"- {env_id}: `{info['file']}` ({'collected now' if info.get('collected') else 'reused'}); packaged YAML: "
             f"{info['packaged_yaml'] or 'none'}; shared dataset: {info['shared_dataset'] or 'none'}; "
-            f"SAC steps {md.get('sac_steps', 'n/a')}, behaviour checkpoint at step {md.get('behavior_step', 'n/a')} "
+            f"SAC steps {md.get('sac_steps', 'n/a')}, behavior checkpoint at step {md.get('behavior_step', 'n/a')} "
             f"(normalized {f(_num(md.get('normalized_behavior_return')), 2)} of random→best), best SAC checkpoint "
             f"{f(_num(md.get('expert_return')))}, {md.get('dataset_episodes', 'n/a')} episodes"
         )

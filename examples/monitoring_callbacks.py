@@ -5,7 +5,7 @@ What it shows:
 - ``ClassifierAccuracyCallback``: how often the pairwise classifier C(s, a1, a2) orders a fixed probe of
   action pairs the way the target critic's Q does (``monitor/classifier_accuracy``);
 - ``OODRateCallback``: the fraction of probe states whose policy action is farther than theta = 0.1 (in
-  [-1, 1] action units) from every action of the state's 10 nearest dataset neighbours (paper Appendix B.3,
+  [-1, 1] action units) from every action of the state's 10 nearest dataset neighbors (paper Appendix B.3,
   ``monitor/ood_rate``);
 - ``TransitivityCallback``: the fraction of action triplets whose three pairwise preferences do not form a
   cycle (Appendix B.1, ``monitor/transitivity``);

@@ -116,11 +116,11 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(args.out, exist_ok=True)
 
     # 1. Record the data, and the two reference returns of the normalized score (random actions, clean controller).
-    arrays, behaviour_returns = record_episodes(args.episodes, args.episode_length, args.epsilon, args.seed)
+    arrays, behavior_returns = record_episodes(args.episodes, args.episode_length, args.epsilon, args.seed)
     _, random_returns = record_episodes(REFERENCE_EPISODES, 200, None, args.seed + 10_000)
     _, expert_returns = record_episodes(REFERENCE_EPISODES, 200, 0.0, args.seed + 20_000)
     print(f"recorded {args.episodes} episodes x {args.episode_length} steps (epsilon {args.epsilon}): "
-          f"mean return {np.mean(behaviour_returns):.1f}")
+          f"mean return {np.mean(behavior_returns):.1f}")
 
     # 2. Arrays -> a validated dataset. Flags are 0/1 per row; every episode's last row is a terminal or a timeout.
     dataset = OfflineDataset.from_arrays(
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
             "env_id": ENV_ID,  # lets CBEAR(env=None) take the exact spaces from gymnasium.make(env_id)
             "random_return": float(np.mean(random_returns)),  # 200-step episodes, uniform random actions
             "expert_return": float(np.mean(expert_returns)),  # 200-step episodes, the controller without noise
-            "behaviour": f"swing-up controller, epsilon {args.epsilon}",
+            "behavior": f"swing-up controller, epsilon {args.epsilon}",
         },
         source="swing-up controller (numpy arrays)",
         action_space=gym.make(ENV_ID).action_space,  # checks the action bounds and records them
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     score_text = "n/a" if score is None else f"{score:.1f}"
     print(f"evaluation: return {mean_return:.1f} +/- {std_return:.1f} over {args.eval_episodes} episodes, "
           f"normalized score {score_text} (random {np.mean(random_returns):.1f} = 0, controller "
-          f"{np.mean(expert_returns):.1f} = 100; the data's episodes average {np.mean(behaviour_returns):.1f})")
+          f"{np.mean(expert_returns):.1f} = 100; the data's episodes average {np.mean(behavior_returns):.1f})")
     print(f"dataset files and model in {os.path.abspath(args.out)}")
     env.close()
     return 0

@@ -3,7 +3,7 @@
 What it shows, in the order a new user needs it:
 
 1. ``gym.make("Pendulum-v1")`` and the embedded default dataset (``sb3_cbear.assets.default_dataset_path()``,
-   100K transitions of a medium-quality SAC behaviour policy), loaded once with ``load_dataset``;
+   100K transitions of a medium-quality SAC behavior policy), loaded once with ``load_dataset``;
 2. ``CBEAR("MlpPolicy", env, dataset=...)`` and ``learn(steps, progress_bar=True)``: offline, ``steps``
    counts *gradient steps* and the env is never stepped during training;
 3. ``model.save(...)`` / ``CBEAR.load(..., env=env)``;

@@ -1430,7 +1430,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add_command(
         "collect",
-        help="record an offline dataset from a SAC, saved or random behaviour policy",
+        help="record an offline dataset from a SAC, saved or random behavior policy",
         description="Train SB3 SAC (or load a saved SAC model, or act at random), pick the 'medium' checkpoint "
         "(evaluation return nearest 70%% of the way from random to the best checkpoint) and record transitions "
         "with epsilon-random actions. Writes the D4RL HDF5 layout (gzip), or a local Minari dataset.",
@@ -1443,7 +1443,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or sb3cbear/<env>-<quality>-v0")
     p.add_argument("--format", choices=("d4rl", "minari"), default="d4rl", help="output format")
     p.add_argument("--sac-steps", type=_positive_int, default=20_000,
-                   help="env steps of SAC behaviour training (--policy sac)")
+                   help="env steps of SAC behavior training (--policy sac)")
     p.add_argument("--eval-interval", type=_nonneg_int, default=0,
                    help="env steps between SAC checkpoints; 0 = sac_steps // 20")
     p.add_argument("--eval-episodes", type=_positive_int, default=10, help="evaluation episodes per SAC checkpoint")

@@ -1,4 +1,4 @@
-"""Behaviour-policy training and recording of offline datasets (SB3 SAC).
+"""Behavior-policy training and recording of offline datasets (SB3 SAC).
 
 ``collect(env_id, policy="sac", ...)`` trains Stable-Baselines3 SAC (its defaults, ``MlpPolicy``) with
 checkpoints and periodic evaluation, picks the "medium" checkpoint (the one whose evaluation return is
@@ -145,12 +145,12 @@ def _eval_return(model: Any, env_id: str, n_episodes: int, seed: int) -> float:
 
 
 @dataclass
-class BehaviourRun:
-    """Result of training the SAC behaviour policy."""
+class BehaviorRun:
+    """Result of training the SAC behavior policy."""
 
     model: Any
-    behaviour_step: int
-    behaviour_eval_return: float
+    behavior_step: int
+    behavior_eval_return: float
     expert_return: float
     expert_step: int
     checkpoints: list[tuple[int, float]]
@@ -163,7 +163,7 @@ class BehaviourRun:
     mix_probability: float | None = None  # probability that an episode is driven by ``model``
 
 
-def train_sac_behaviour(
+def train_sac_behavior(
     env_id: str,
     sac_steps: int,
     seed: int = 0,
@@ -174,7 +174,7 @@ def train_sac_behaviour(
     sac_kwargs: dict[str, Any] | None = None,
     workdir: str | None = None,
     medium_mix: bool = False,
-) -> BehaviourRun:
+) -> BehaviorRun:
     """Train SAC for ``sac_steps`` env steps with checkpoints every ``eval_interval`` steps and return the
     "medium" checkpoint (evaluation return nearest 70% of the way from random to the best checkpoint).
 
@@ -192,7 +192,7 @@ def train_sac_behaviour(
         rand_return = random_return(env_id, seed=seed)
     if workdir is None:  # checkpoints in a temporary folder, removed once the chosen ones are loaded
         with tempfile.TemporaryDirectory(prefix="sb3_cbear_sac_") as tmp:
-            return train_sac_behaviour(
+            return train_sac_behavior(
                 env_id, sac_steps, seed=seed, eval_interval=eval_interval, eval_episodes=eval_episodes,
                 rand_return=rand_return, progress_bar=progress_bar, sac_kwargs=sac_kwargs, workdir=tmp,
                 medium_mix=medium_mix,
@@ -219,10 +219,10 @@ def train_sac_behaviour(
 
     best_step, best_ret, _ = max(checkpoints, key=lambda c: c[1])
     hi, lo, p = choose_medium([(st, r) for st, r, _ in checkpoints], rand_return, medium_mix=medium_mix)
-    run = BehaviourRun(
+    run = BehaviorRun(
         model=SAC.load(checkpoints[hi][2], device="cpu"),
-        behaviour_step=int(checkpoints[hi][0]),
-        behaviour_eval_return=float(checkpoints[hi][1]),
+        behavior_step=int(checkpoints[hi][0]),
+        behavior_eval_return=float(checkpoints[hi][1]),
         expert_return=float(best_ret),
         expert_step=int(best_step),
         checkpoints=[(int(st), float(r)) for st, r, _ in checkpoints],
@@ -236,7 +236,7 @@ def train_sac_behaviour(
 def choose_medium(
     checkpoints: list[tuple[int, float]], rand_return: float, medium_mix: bool = False
 ) -> tuple[int, int | None, float | None]:
-    """Pick the "medium" behaviour among ``(step, eval_return)`` checkpoints.
+    """Pick the "medium" behavior among ``(step, eval_return)`` checkpoints.
 
     :return: ``(index, None, None)``: the checkpoint whose return is nearest ``MEDIUM_FRACTION`` of the way from
         ``rand_return`` to the best (earliest on ties); with ``medium_mix`` and no checkpoint inside
@@ -267,7 +267,7 @@ def record(
     seed: int = 0,
     progress_bar: bool = True,
 ) -> dict[str, np.ndarray]:
-    """Record ``steps`` transitions. ``act(obs)`` gives the behaviour action (None: uniform random); with
+    """Record ``steps`` transitions. ``act(obs)`` gives the behavior action (None: uniform random); with
     probability ``epsilon`` a uniform random action is taken instead. ``act`` may also be an episode mix,
     a list of ``(probability, act)``: each episode is driven by one of them, drawn at its start."""
     if steps < 1:
@@ -451,7 +451,7 @@ def collect(
     medium_mix: bool = False,
     verbose: int = 1,
 ) -> dict[str, Any]:
-    """Train (or load) a behaviour policy and record an offline dataset.
+    """Train (or load) a behavior policy and record an offline dataset.
 
     :param env_id: Gymnasium id (continuous actions).
     :param policy: ``"sac"`` (train SB3 SAC and record its medium checkpoint), ``"random"`` or a path to a
@@ -504,7 +504,7 @@ def collect(
         if policy == "sac":
             if verbose:
                 print(f"Training SAC on {env_id} for {sac_steps} env steps (random return {rand_ret:.1f})")
-            run = train_sac_behaviour(
+            run = train_sac_behavior(
                 env_id,
                 sac_steps,
                 seed=seed,
@@ -521,18 +521,18 @@ def collect(
                 metadata.update(
                     behavior="episode mix",
                     mix_probability=run.mix_probability,
-                    mix_high_step=run.behaviour_step,
-                    mix_high_eval_return=run.behaviour_eval_return,
+                    mix_high_step=run.behavior_step,
+                    mix_high_eval_return=run.behavior_eval_return,
                     mix_low_step=run.low_step,
                     mix_low_eval_return=run.low_eval_return,
                 )
             metadata.update(
                 sac_steps=int(sac_steps),
                 checkpoint_eval_episodes=int(eval_episodes),
-                behavior_step=run.behaviour_step,
-                behavior_eval_return=run.behaviour_eval_return
+                behavior_step=run.behavior_step,
+                behavior_eval_return=run.behavior_eval_return
                 if run.mix_probability is None
-                else run.mix_probability * run.behaviour_eval_return + (1 - run.mix_probability) * run.low_eval_return,
+                else run.mix_probability * run.behavior_eval_return + (1 - run.mix_probability) * run.low_eval_return,
                 expert_return=run.expert_return,
                 expert_step=run.expert_step,
                 checkpoint_steps=np.array([s for s, _ in run.checkpoints], dtype=np.int64),
@@ -540,14 +540,14 @@ def collect(
             )
             if verbose and mix_models is None:
                 print(
-                    f"Behaviour: checkpoint at step {run.behaviour_step} (eval return "
-                    f"{run.behaviour_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
+                    f"Behavior: checkpoint at step {run.behavior_step} (eval return "
+                    f"{run.behavior_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
                 )
             elif verbose:
                 print(
-                    f"Behaviour: no checkpoint within {MEDIUM_BAND[0]:.0%}-{MEDIUM_BAND[1]:.0%} of random->best; "
+                    f"Behavior: no checkpoint within {MEDIUM_BAND[0]:.0%}-{MEDIUM_BAND[1]:.0%} of random->best; "
                     "episode mix of "
-                    f"step {run.behaviour_step} (eval {run.behaviour_eval_return:.1f}, p={run.mix_probability:.2f}) and step "
+                    f"step {run.behavior_step} (eval {run.behavior_eval_return:.1f}, p={run.mix_probability:.2f}) and step "
                     f"{run.low_step} (eval {run.low_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
                 )
         else:
@@ -565,7 +565,7 @@ def collect(
 
         def sampler(m: Any) -> Callable[[np.ndarray], np.ndarray]:
             def act_fn(obs: np.ndarray) -> np.ndarray:
-                a, _ = m.predict(obs, deterministic=False)  # stochastic sampling of the behaviour
+                a, _ = m.predict(obs, deterministic=False)  # stochastic sampling of the behavior
                 return a
 
             return act_fn

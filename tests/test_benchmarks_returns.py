@@ -207,7 +207,7 @@ def test_interleaved_blocks_rotates_and_sizes():
 
 def test_former_defaults_relabel_cells_in_todays_terms():
     """BEAR cells run before its argmax-Q test action (93a4623) are 'test_action=mean', later ones its default;
-    CBEAR cells of issue 13's first default keep their actor_wd=0 label; other algorithms are never relabelled."""
+    CBEAR cells of issue 13's first default keep their actor_wd=0 label; other algorithms are never relabeled."""
     row = dict(algo="bear", variant="default", snapshot_commit="86511a3")
     assert returns.row_variant(row) == "test_action=mean"
     assert returns.row_variant({**row, "snapshot_commit": "2318ade"}) == "default"

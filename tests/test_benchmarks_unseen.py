@@ -28,7 +28,7 @@ def test_default_envs_are_unseen():
 def test_verdict():
     assert unseen.verdict(-100.0, -1000.0, -200.0) == ("learns", pytest.approx(900 / 800))
     v, ratio = unseen.verdict(-500.0, -1000.0, -200.0)
-    assert v == "below behaviour" and ratio == pytest.approx(500 / 800)
+    assert v == "below behavior" and ratio == pytest.approx(500 / 800)
     assert unseen.verdict(float("nan"), 0.0, 1.0)[0] == "n/a"
 
 
@@ -47,7 +47,7 @@ def test_quick_mode(tmp_path, capsys):
         for key in RUN_FIELDS:
             assert key in run, key
         assert run["status"] == "ok" and run["env"] == "Pendulum-v1" and run["seed"] == 0
-        assert run["verdict"] in ("learns", "below behaviour")
+        assert run["verdict"] in ("learns", "below behavior")
         assert (run["verdict"] == "learns") == (run["final_mean_return"] >= run["dataset_episode_return_mean"])
         assert run["eval_history"] and run["eval_history"][-1]["step"] == 50
         assert "sb3_cbear train --algo cbear --env Pendulum-v1" in run["command"]

@@ -28,30 +28,30 @@ from sb3_cbear.common.callbacks import (
 
 def test_ood_rate_zero_for_dataset_actions_and_one_for_far_actions():
     rng = np.random.default_rng(0)
-    neighbours = rng.uniform(-0.5, 0.5, size=(64, 5, 2))
-    own = neighbours[:, 3, :]  # the policy reproduces one neighbourhood action exactly
-    assert ood_rate(own, neighbours, 0.1) == 0.0
-    far = np.full((64, 2), 0.95)  # >= 0.45 * sqrt(2) from every neighbour
-    assert ood_rate(far, neighbours, 0.1) == 1.0
-    assert ood_rate(th.as_tensor(far), th.as_tensor(neighbours), 0.1) == 1.0
+    neighbors = rng.uniform(-0.5, 0.5, size=(64, 5, 2))
+    own = neighbors[:, 3, :]  # the policy reproduces one neighborhood action exactly
+    assert ood_rate(own, neighbors, 0.1) == 0.0
+    far = np.full((64, 2), 0.95)  # >= 0.45 * sqrt(2) from every neighbor
+    assert ood_rate(far, neighbors, 0.1) == 1.0
+    assert ood_rate(th.as_tensor(far), th.as_tensor(neighbors), 0.1) == 1.0
 
 
-def test_ood_rate_threshold_and_nearest_neighbour():
-    neighbours = np.array([[[0.0], [0.5]], [[0.0], [0.5]], [[0.0], [0.5]]])  # (P=3, k=2, d=1)
+def test_ood_rate_threshold_and_nearest_neighbor():
+    neighbors = np.array([[[0.0], [0.5]], [[0.0], [0.5]], [[0.0], [0.5]]])  # (P=3, k=2, d=1)
     actions = np.array([[0.05], [0.30], [0.62]])
-    np.testing.assert_allclose(nearest_action_distance(actions, neighbours), [0.05, 0.2, 0.12])
-    assert ood_rate(actions, neighbours, 0.1) == pytest.approx(2 / 3)
-    assert ood_rate(actions, neighbours, 0.2) == pytest.approx(0.0)  # strictly greater than θ is OOD
-    with pytest.raises(ValueError, match="neighbour_actions"):
+    np.testing.assert_allclose(nearest_action_distance(actions, neighbors), [0.05, 0.2, 0.12])
+    assert ood_rate(actions, neighbors, 0.1) == pytest.approx(2 / 3)
+    assert ood_rate(actions, neighbors, 0.2) == pytest.approx(0.0)  # strictly greater than θ is OOD
+    with pytest.raises(ValueError, match="neighbor_actions"):
         ood_rate(actions, np.zeros((2, 2, 1)), 0.1)
 
 
 def test_ood_distance_zero_on_own_action_and_in_action_std_units():
     rng = np.random.default_rng(0)
-    neighbours = rng.uniform(-0.5, 0.5, size=(32, 10, 3))
+    neighbors = rng.uniform(-0.5, 0.5, size=(32, 10, 3))
     std = np.array([0.2, 0.5, 1.0])
-    assert ood_distance(neighbours[:, 0, :], neighbours, std) == 0.0  # the probe row's own dataset action
-    # One neighbour, offset 0.1 along dimension 1 (std 0.5): 0.2 standard deviations.
+    assert ood_distance(neighbors[:, 0, :], neighbors, std) == 0.0  # the probe row's own dataset action
+    # One neighbor, offset 0.1 along dimension 1 (std 0.5): 0.2 standard deviations.
     one = np.zeros((4, 1, 3))
     assert ood_distance(one[:, 0, :] + [0.0, 0.1, 0.0], one, std) == pytest.approx(0.2)
     assert ood_distance(one[:, 0, :] + [0.1, 0.0, 0.0], one, 0.5) == pytest.approx(0.2)  # scalar std
@@ -171,7 +171,7 @@ def _run_stub(callback, model, n_steps):
         callback.on_step()
 
 
-def test_ood_callback_neighbourhood_and_rates_on_stub():
+def test_ood_callback_neighborhood_and_rates_on_stub():
     model = _stub_model(_StubPolicy(_StubActor(_dataset_action)))
     cb = OODRateCallback(probe_size=50, eval_freq=5, n_neighbors=4, seed=1)
     _run_stub(cb, model, 10)
@@ -179,10 +179,10 @@ def test_ood_callback_neighbourhood_and_rates_on_stub():
     assert [h["step"] for h in cb.history] == [5, 10]
     assert model.policy.training is True and False in model.policy.modes  # eval mode, then restored
 
-    # The neighbourhood is exactly the 4 nearest z-scored states, the probe row itself included.
+    # The neighborhood is exactly the 4 nearest z-scored states, the probe row itself included.
     obs = model.replay_buffer.obs.numpy().astype(np.float64)
     z = (obs - obs.mean(0)) / obs.std(0)
-    for p, nbrs in zip(cb.probe_indices, cb.neighbour_indices, strict=True):
+    for p, nbrs in zip(cb.probe_indices, cb.neighbor_indices, strict=True):
         assert p in nbrs
         d = np.linalg.norm(z - z[p], axis=1)
         assert set(nbrs) == set(np.argsort(d)[:4])
@@ -230,7 +230,7 @@ def _lookup(table, obs):
 
 
 def _six_d_model(n=400, obs_dim=4, act_dim=6, seed=0):
-    """Tiny synthetic 6-D-action dataset: a smooth behaviour policy plus per-row behaviour noise."""
+    """Tiny synthetic 6-D-action dataset: a smooth behavior policy plus per-row behavior noise."""
     g = th.Generator().manual_seed(seed)
     obs = th.randn(n, obs_dim, generator=g)
     w = th.randn(obs_dim, act_dim, generator=g)
@@ -241,7 +241,7 @@ def _six_d_model(n=400, obs_dim=4, act_dim=6, seed=0):
 
 
 def test_ood_distance_separates_policies_the_saturated_rate_cannot():
-    """In 6-D the θ = 0.1 rate is 1.0 for a behaviour-cloning-like policy and for random / bound actions alike."""
+    """In 6-D the θ = 0.1 rate is 1.0 for a behavior-cloning-like policy and for random / bound actions alike."""
     data = _six_d_model().replay_buffer
     g = th.Generator().manual_seed(1)
     direction = th.randn(len(data.obs), 6, generator=g)

@@ -91,10 +91,10 @@ def test_collect_withholds_reversed_references(tmp_path, monkeypatch, capsys):
     from sb3_cbear.data import load_dataset
 
     # a short SAC run whose best checkpoint (-1400) is still worse than random play (-1200); no SAC is trained here
-    run = collect_module.BehaviourRun(model=_ZeroPolicy(), behaviour_step=10, behaviour_eval_return=-1500.0,
+    run = collect_module.BehaviorRun(model=_ZeroPolicy(), behavior_step=10, behavior_eval_return=-1500.0,
                                       expert_return=-1400.0, expert_step=20, checkpoints=[(10, -1500.0), (20, -1400.0)])
     monkeypatch.setattr(collect_module, "random_return", lambda *a, **k: -1200.0)
-    monkeypatch.setattr(collect_module, "train_sac_behaviour", lambda *a, **k: run)
+    monkeypatch.setattr(collect_module, "train_sac_behavior", lambda *a, **k: run)
     out = str(tmp_path / "reversed.hdf5")
     md = collect_module.collect("Pendulum-v1", policy="sac", steps=200, out=out, progress_bar=False, verbose=1)
     printed = capsys.readouterr().out
@@ -235,7 +235,7 @@ def test_collect_discrete_env_refused_before_training(tmp_path, monkeypatch, cap
     def must_not_train(*args, **kwargs):
         raise AssertionError("SAC training started on an env collect cannot record")
 
-    monkeypatch.setattr(collect_module, "train_sac_behaviour", must_not_train)
+    monkeypatch.setattr(collect_module, "train_sac_behavior", must_not_train)
     code, _, err = run_main(["collect", "--env", "CartPole-v1", "--steps", "5", "--sac-steps", "10",
                           "--out", tmp_path / "c.hdf5", "--no-progress-bar"], capsys)
     assert code == 2
@@ -246,7 +246,7 @@ def test_collect_discrete_env_refused_before_training(tmp_path, monkeypatch, cap
 def test_collect_unwritable_output_refused_before_training(tmp_path, monkeypatch, capsys):
     import sb3_cbear.collect as collect_module
 
-    monkeypatch.setattr(collect_module, "train_sac_behaviour",
+    monkeypatch.setattr(collect_module, "train_sac_behavior",
                         lambda *a, **k: (_ for _ in ()).throw(AssertionError("trained before checking --out")))
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")

@@ -160,7 +160,7 @@ def brute_force_neighbors(x: np.ndarray, epsilon: float) -> list[np.ndarray]:
 
 @pytest.fixture(scope="module")
 def clustered() -> np.ndarray:
-    """Small clusters (so neighbours exist), isolated points, and exact duplicates."""
+    """Small clusters (so neighbors exist), isolated points, and exact duplicates."""
     rng = np.random.default_rng(0)
     centres = rng.normal(size=(40, 4))
     x = centres[rng.integers(0, 40, size=400)] + rng.normal(scale=0.004, size=(400, 4))
@@ -208,7 +208,7 @@ def test_partners_within_epsilon_uniform_and_seeded(clustered: np.ndarray) -> No
     th.manual_seed(7)
     assert th.equal(partners, index.partners(indices))
     has = partners >= 0
-    assert th.equal(has, index.counts[indices] > 0)  # -1 exactly for rows without neighbours
+    assert th.equal(has, index.counts[indices] > 0)  # -1 exactly for rows without neighbors
     i, p = indices[has].numpy(), partners[has].numpy()
     assert np.all(i != p)
     distance = np.linalg.norm(clustered[i].astype(np.float64) - clustered[p], axis=1)

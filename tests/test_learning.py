@@ -1,7 +1,7 @@
 """It learns: on a tiny dataset where one side of the action range is always better, CBEAR's classifier learns the
 ordering and the policy moves to the better side; BEAR's MMD to the data falls during its warm-up.
 
-The data: 16 distinct states (so that ε-neighbours exist: identical states), 512 rows, 1-D actions uniform in
+The data: 16 distinct states (so that ε-neighbors exist: identical states), 512 rows, 1-D actions uniform in
 [-1, 1], terminal every step (so Q = r exactly), and reward r = a·side(s) with side(s) = ±1 by state: in every state
 the actions on one side are better, and which side depends on the state (so a constant classifier or policy
 cannot pass). Reward linear in a (not a step) so that every pair of distinct actions has a strict Q ordering.
@@ -74,7 +74,7 @@ def test_cbear_classifier_learns_the_ordering_and_the_policy_follows():
     probe_after = _probe_accuracy(model, dataset, side)
     toward_better_after = float((model.predict(dataset.observations, deterministic=True)[0][:, 0] * side).mean())
 
-    assert np.all(pair_rate == 1.0)  # every state has ε-neighbours here: the pairs are the paper's neighbour pairs
+    assert np.all(pair_rate == 1.0)  # every state has ε-neighbors here: the pairs are the paper's neighbor pairs
     assert probe_before < 0.8, probe_before  # an untrained classifier does not know the state-dependent ordering
     assert accuracy[-1] > 0.9, accuracy
     assert probe_after > 0.9, probe_after
@@ -91,7 +91,7 @@ def test_bear_mmd_falls_during_warmup():
         batch_size=64,
         learning_rate=3e-3,
         actor_learning_rate=1e-3,
-        warmup_steps=10**6,  # the whole run is warm-up: the actor minimises α·MMD only
+        warmup_steps=10**6,  # the whole run is warm-up: the actor minimizes α·MMD only
         seed=0,
         policy_kwargs=SMALL,
     )

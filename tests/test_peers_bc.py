@@ -81,7 +81,7 @@ def test_bc_make_algo_settings_in_peer_venv():
     assert st["encoder_factory"] == [256, 256] and st["optim_factory"] == "adam"
     assert st["observation_scaler"] == "standard" and st["action_scaler"] == "min_max"
     assert got["bounds"] == [[-2.0], [2.0]]
-    # the timed build (speed.py / calibration): the same networks and optimiser, no scalers
+    # the timed build (speed.py / calibration): the same networks and optimizer, no scalers
     ss = got["step_settings"]
     assert {k: ss[k] for k in ("policy_type", "learning_rate", "batch_size", "encoder_factory", "optim_factory")} == \
         {k: st[k] for k in ("policy_type", "learning_rate", "batch_size", "encoder_factory", "optim_factory")}

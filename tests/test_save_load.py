@@ -175,7 +175,7 @@ def test_dataset_not_in_zip(tmp_path):
     small = make_model(CBEAR, None, dataset=pendulum_dataset(2, 50))
     big = make_model(CBEAR, None, dataset=pendulum_dataset(40, 500))  # 20 000 rows, ~1.3 MB of float32
     for model in (small, big):
-        model.learn(1)  # builds the replay buffer and the neighbour index
+        model.learn(1)  # builds the replay buffer and the neighbor index
     small.save(tmp_path / "small.zip")
     big.save(tmp_path / "big.zip")
     small_size, big_size = (tmp_path / "small.zip").stat().st_size, (tmp_path / "big.zip").stat().st_size

@@ -1,4 +1,4 @@
-"""The pieces of one train step, checked against their formulas (paper Eq. 4-8, BEAR's MMD, SAC's tanh-Gaussian)."""
+"""The pieces of one train step, checked against their formulas (paper Eq. 4–8, BEAR's MMD, SAC's tanh-Gaussian)."""
 
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def test_classifier_alone_drives_the_actor():
 
 
 # ------------------------------------------------------------------------------------------------------------
-# classifier: antisymmetry and the soft labels of Eq. 5-6
+# classifier: antisymmetry and the soft labels of Eq. 5–6
 # ------------------------------------------------------------------------------------------------------------
 def test_classifier_is_antisymmetric():
     th.manual_seed(0)
@@ -219,11 +219,11 @@ def test_bear_mmd_compares_pre_tanh_samples():
     model = make_model(BEAR, None)
     obs = th.randn(8, 3)
     th.manual_seed(5)
-    behaviour = model.policy.vae.sample_pre_tanh(obs, model.n_mmd_samples)
+    behavior = model.policy.vae.sample_pre_tanh(obs, model.n_mmd_samples)
     policy_samples = th.randn(8, model.n_mmd_samples, 1) * 3
     th.manual_seed(5)
     got = model.mmd_constraint.distance(obs, policy_samples)
-    expected = mmd(policy_samples, behaviour, "laplacian", model.mmd_sigma)
+    expected = mmd(policy_samples, behavior, "laplacian", model.mmd_sigma)
     th.testing.assert_close(got, expected)
 
 
@@ -358,7 +358,7 @@ def test_set_training_mode_covers_every_module():
 def test_neighbor_pairing_without_any_partner_trains_on_policy_pairs():
     # ε so small that no state has a partner: CBEAR warns and builds the policy pairs directly (no partner valuation).
     model = make_model(CBEAR, None, pairing="neighbor", neighbor_epsilon=1e-12)
-    with pytest.warns(UserWarning, match="no state of the dataset has a neighbour"):
+    with pytest.warns(UserWarning, match="no state of the dataset has a neighbor"):
         model.ensure_replay_buffer()
     assert model.neighbor_index.coverage == 0
     indices = th.arange(0, 16)

@@ -24,14 +24,14 @@ with two changes that the comparison needs: hidden layers [256, 256] everywhere 
 tanh policies output [-1, 1]; identity on the other four datasets). IQL's cosine schedule spans this cell's steps,
 not the script's 500K, so that the schedule ends where training ends.
 
-BC (behaviour cloning; d3rlpy has no ``reproductions/offline/bc.py``): ``BCConfig``'s defaults -- deterministic
+BC (behavior cloning; d3rlpy has no ``reproductions/offline/bc.py``): ``BCConfig``'s defaults -- deterministic
 policy, MSE to the dataset action, Adam at learning rate 1e-3 -- except batch 256 (not its default 100) and hidden
 [256, 256] (as every peer here), with TD3+BC's StandardObservationScaler (``--bc-observation-scaler none`` for
 BCConfig's default, no scaler) and the same MinMaxActionScaler as every peer.
 
 ``--probe-obs`` (an ``.npy`` of raw observations): the deterministic actions at those states are added to every
 evaluation row, rescaled to [-1, 1] with the env's bounds, so that returns.py computes the OOD rate with the same
-probe and neighbourhoods as for our algorithms (``OODRateCallback``).
+probe and neighborhoods as for our algorithms (``OODRateCallback``).
 """
 
 from __future__ import annotations

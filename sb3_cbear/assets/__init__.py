@@ -2,7 +2,7 @@
 
 ``pendulum-medium.hdf5`` is a Pendulum-v1 dataset of medium quality (100K transitions, D4RL HDF5 layout,
 gzip) recorded by ``sb3-cbear collect`` from an SB3 SAC checkpoint with epsilon = 0.1 random actions. Its
-provenance (command line, seed, behaviour return, random and expert returns) is in the file's attributes:
+provenance (command line, seed, behavior return, random and expert returns) is in the file's attributes:
 ``sb3-cbear info $(python -c "from sb3_cbear.assets import default_dataset_path; print(default_dataset_path())")``.
 """
 

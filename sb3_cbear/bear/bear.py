@@ -29,7 +29,7 @@ BEAR_CHECKS: dict[str, Check] = {
 
 
 class BEAR(OfflineAlgorithm):
-    """BEAR with a VAE behaviour model, per-state MMD on pre-tanh actions and a Lagrange multiplier.
+    """BEAR with a VAE behavior model, per-state MMD on pre-tanh actions and a Lagrange multiplier.
 
     Per gradient step: critic update (target: ``n_target_samples`` = 10 actions at s′, 0.75·min + 0.25·max over the
     ensemble, max over samples), VAE update, actor update (during ``warmup_steps`` on α·MMD only, then
@@ -44,7 +44,7 @@ class BEAR(OfflineAlgorithm):
     :param mmd_threshold: ε of the constraint MMD ≤ ε (0.05)
     :param alpha_learning_rate: Adam learning rate of log α (1e-3; d3rlpy wrongly uses the actor's)
     :param initial_log_alpha: log α at the start (0: α = 1, as rlkit)
-    :param warmup_steps: gradient steps in which the actor minimises MMD only (rlkit and d3rlpy: 40K)
+    :param warmup_steps: gradient steps in which the actor minimizes MMD only (rlkit and d3rlpy: 40K)
     :param actor_learning_rate: the actor's Adam learning rate (1e-4, rlkit and d3rlpy; the critic's is
         ``learning_rate``, 3e-4)
     :param n_target_samples: actions sampled at s′ for the critic target, which takes the max over them (10, the
@@ -115,14 +115,14 @@ class BEAR(OfflineAlgorithm):
         obs = batch.observations
         # 1. Critic ensemble on BEAR's soft-clipped, max-over-samples target.
         critic_loss, q_mean, _ = self._update_critic(batch)
-        # 2. Behaviour model β̂ (VAE) on the dataset actions.
-        vae_loss = self.mmd_constraint.update_behaviour_model(obs, batch.actions)
+        # 2. Behavior model β̂ (VAE) on the dataset actions.
+        vae_loss = self.mmd_constraint.update_behavior_model(obs, batch.actions)
         # 3. Actor: N samples per state; the first one is scored by the critic, all N enter the MMD.
         actions, pre_tanh, _ = self.actor.sample(obs, self.n_mmd_samples)
         mmd_value = self.mmd_constraint.distance(obs, pre_tanh)  # (B,)
         alpha = self.mmd_constraint.alpha.detach()
         if self._n_updates < self.warmup_steps:
-            # Warm-up: match the behaviour's support first, ignoring Q (authors, rlkit, d3rlpy).
+            # Warm-up: match the behavior's support first, ignoring Q (authors, rlkit, d3rlpy).
             actor_loss = (alpha * mmd_value).mean()
         else:
             # Lagrangian −Q + α·(MMD − ε); the constant −α·ε has no gradient for the actor and is left out.

@@ -1,4 +1,4 @@
-"""BEAR's policy: actor, Q-ensemble (+ target) and the VAE behaviour model (Kumar et al. 2019)."""
+"""BEAR's policy: actor, Q-ensemble (+ target) and the VAE behavior model (Kumar et al. 2019)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from sb3_cbear.common.policies import OfflinePolicy
 
 
 class BEARPolicy(OfflinePolicy):
-    """:class:`OfflinePolicy` with the behaviour VAE (750-750, latent 2·|A|) and no classifier.
+    """:class:`OfflinePolicy` with the behavior VAE (750-750, latent 2·|A|) and no classifier.
 
     The deterministic (test-time) action is BEAR's own rule by default, ``test_action="argmax_q"``: sample
     ``n_test_samples`` = 10 actions from π and execute the one the critic ensemble rates highest (the authors'

@@ -5,7 +5,7 @@ Where each formula lives: Eq. 5–6 (soft labels) and the classifier loss in ``c
 Eq. 7 (the actor's loss) in ``CBEAR._actor_loss`` below, beside the default classifier-filtered cloning objective.
 
 Why the default departs from Eq. 7 (issue 13; numbers in README.md and benchmarks/results/CLAIMS.md): Eq. 7 has no term
-that keeps π inside the data's support. On MuJoCo no state has a neighbour within ε, so every pair is a policy pair,
+that keeps π inside the data's support. On MuJoCo no state has a neighbor within ε, so every pair is a policy pair,
 valued by the target critic at the policy's own (extrapolated) action; the classifier then learns a squashed copy of
 ∂Q/∂a and drives the policy away from the data (HalfCheetah: −346 where BC reaches 4614). ``actor_objective=
 "filtered_bc"`` keeps the classifier doing the work but only ever moves π towards dataset actions: it clones each
@@ -56,7 +56,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "classifier_temperature": real(0.0, low_open=True),  # Eq. 5 divides by it
     "label_smoothing": real(0.0, 1.0),  # Eq. 6 mixes with it
     "pairing": choice("knn", "neighbor", "policy"),
-    "neighbor_epsilon": real(0.0, allow_inf=True),  # inf: every state is a neighbour (what "knn" uses)
+    "neighbor_epsilon": real(0.0, allow_inf=True),  # inf: every state is a neighbor (what "knn" uses)
     "max_neighbors": integer(1),
     "classifier_max_grad_norm": real(0.0, low_open=True, optional=True),
     "pair_values": choice("td", "critic", "advantage"),
@@ -74,9 +74,9 @@ class CBEAR(OfflineAlgorithm):
     - ``"filtered_bc"`` (default; departs from the paper, see the module docstring): classifier-weighted cloning of
       the dataset actions, L_π = −E_D[w · log π(a_data|s)] − β·H[π] with w = min(exp(λ·ℓ), w_max), where
       ℓ = logit C(s, a_data, a₂) is the classifier's log-odds that the dataset action beats the pair's other action
-      (a₂ = a′ ~ π(·|s) for policy pairs, the neighbour's dataset action for neighbour pairs). By Eq. 5, ℓ estimates
+      (a₂ = a′ ~ π(·|s) for policy pairs, the neighbor's dataset action for neighbor pairs). By Eq. 5, ℓ estimates
       (Q(s, a_data) − Q(s, a₂))/τ, so w is AWAC / CRR's exp(A/τ) with the classifier standing in for the
-      advantage: λ = 0 is plain behaviour cloning, larger λ filters harder. ``filter_weight="binary"`` uses CRR's
+      advantage: λ = 0 is plain behavior cloning, larger λ filters harder. ``filter_weight="binary"`` uses CRR's
       w = 1[C > ½] instead.
     - ``"eq7"``: L_π = −λ·C(s, a_π, a_data) − β·H[π] (Eq. 7, Algorithm 1 UpdatePolicy) with two optional extra terms:
       −``q_weight``·Q(s, a_π) (``q_weight=1``: the objective J = E[Q + λ·C] of Appendix A.4, this package's default
@@ -89,7 +89,7 @@ class CBEAR(OfflineAlgorithm):
     :param dataset: path, Minari id, ``OfflineDataset`` or SB3 ``ReplayBuffer``
     :param actor_objective: "filtered_bc" (default, classifier-filtered cloning) or "eq7" (the paper's Eq. 7)
     :param quality_weight: λ: with "eq7" the weight of C in Eq. 7 (1.0, §5.1); with "filtered_bc" the inverse
-        temperature of the classifier's log-odds in the cloning weight (0 = plain behaviour cloning)
+        temperature of the classifier's log-odds in the cloning weight (0 = plain behavior cloning)
     :param entropy_weight: β of Eq. 7 (0.01, §5.1); H[π] is estimated by −log π(a|s) of the sampled action
     :param filter_weight: "filtered_bc" only: "exp" (w = min(exp(λ·ℓ), max_filter_weight), AWAC / CRR-exp) or
         "binary" (w = 1[ℓ > 0], CRR-binary)
@@ -99,7 +99,7 @@ class CBEAR(OfflineAlgorithm):
         long, fits each dataset action, the ε-random ones included, and its Hopper return falls from ≈ 3300 at 3.6K
         steps to ≈ 1300 at 18K (README "CBEAR's default objective"); the decay keeps it smooth
     :param clone_loss: "filtered_bc" only: "log_prob" (weighted log-likelihood of the dataset action, as AWAC / CRR)
-        or "mse" (the mean fitted by weighted squared error in action space, as a behaviour-cloning MLP; the
+        or "mse" (the mean fitted by weighted squared error in action space, as a behavior-cloning MLP; the
         log-likelihood then only fits σ)
     :param q_weight: "eq7" only: weight of the −Q(s, π(s)) term (0: Eq. 7 exactly; 1: Appendix A.4's J = E[Q + λ·C])
     :param q_normalization: "eq7" only: "none" (faithful: the paper does not scale Q) or "mean_abs" (divide the Q term
@@ -108,12 +108,12 @@ class CBEAR(OfflineAlgorithm):
     :param classifier_temperature: τ of Eq. 5 (0.5, §5.1)
     :param label_smoothing: α of Eq. 6 (0.1, §5.1)
     :param pairing: "knn" (default; departs from the paper: a partner transition among the ``max_neighbors`` nearest
-        states in z-scored space, whatever their distance, valued by Eq. 4 like a neighbour pair, so that every pair
+        states in z-scored space, whatever their distance, valued by Eq. 4 like a neighbor pair, so that every pair
         compares two dataset actions and no label queries Q′ at an action outside the data), "neighbor" (§4.2.3 and
         Algorithm 1: a partner within ε, the policy pair where none exists; on the MuJoCo sets no state has a partner
         within ε = 0.01, so this is policy pairing there) or "policy" (Appendix A.6: a′ ~ π(·|s))
     :param neighbor_epsilon: ε of §4.2.3 (0.01), for ``pairing="neighbor"``
-    :param max_neighbors: neighbours kept per state in the pair index (a partner is drawn uniformly among them): the
+    :param max_neighbors: neighbors kept per state in the pair index (a partner is drawn uniformly among them): the
         k of ``pairing="knn"`` (10)
     :param classifier_max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
     :param pair_values: values of a partner pair: "td" (Eq. 4, each transition's TD target at its own state),
@@ -191,7 +191,7 @@ class CBEAR(OfflineAlgorithm):
             self.critic_target,
             temperature=self.classifier_temperature,
             label_smoothing=self.label_smoothing,
-            # "knn" pairs are neighbour pairs (Eq. 4) whose radius is unbounded: the same pairing code.
+            # "knn" pairs are neighbor pairs (Eq. 4) whose radius is unbounded: the same pairing code.
             pairing="policy" if self.pairing == "policy" else "neighbor",
             gamma=self.gamma,
             max_grad_norm=self.classifier_max_grad_norm,
@@ -210,7 +210,7 @@ class CBEAR(OfflineAlgorithm):
             self.neighbor_index = NeighborIndex(normalized, epsilon, self.max_neighbors, device=self.device)
             if self.pairing == "neighbor" and self.neighbor_index.coverage == 0:
                 warnings.warn(
-                    f"CBEAR: no state of the dataset has a neighbour within neighbor_epsilon={self.neighbor_epsilon} "
+                    f"CBEAR: no state of the dataset has a neighbor within neighbor_epsilon={self.neighbor_epsilon} "
                     "(z-scored L2, §4.2.3), so pairing='neighbor' trains on policy pairs (Appendix A.6) only",
                     stacklevel=2,
                 )
@@ -242,7 +242,7 @@ class CBEAR(OfflineAlgorithm):
         return stats
 
     def _q_term(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """Q(s, π(s)) as the actor maximises it: ensemble minimum, optionally scaled by mean |Q|."""
+        """Q(s, π(s)) as the actor maximizes it: ensemble minimum, optionally scaled by mean |Q|."""
         q = self.critic(obs, actions).min(0).values
         if self.q_normalization == "mean_abs":
             q = q / q.detach().abs().mean().clamp(min=1e-6)
@@ -278,7 +278,7 @@ class CBEAR(OfflineAlgorithm):
         ``clone_loss="mse"``:       L_π = E_D[w · ‖tanh μ(s) − a_data‖²] − E_D[w · log π_{μ̄}(a_data|s)] − β·H[π]
 
         with H[π] ≈ −log π(a_π|s), a_π ~ π(·|s), and μ̄ the mean without gradient: under "mse" the mean is fitted as
-        a behaviour-cloning MLP fits it (mean squared error in action space, where the log-likelihood's atanh would
+        a behavior-cloning MLP fits it (mean squared error in action space, where the log-likelihood's atanh would
         weigh near-saturated actions most) and the log-likelihood only sets the spread σ. Either way the only term
         that moves the mean pulls it towards dataset actions, so π stays in the data's support (the "within the
         support" of the paper's §3.4); the classifier decides which dataset actions to pull towards.
@@ -293,7 +293,7 @@ class CBEAR(OfflineAlgorithm):
         else:
             data_log_prob = squashed_log_prob(mean, log_std, data_actions)
             clone = -(weights * data_log_prob).mean()
-        # One reparameterised sample of the same distribution (the same forward) for the entropy estimate.
+        # One reparameterized sample of the same distribution (the same forward) for the entropy estimate.
         _, _, log_prob = squashed_sample(mean, log_std, th.randn_like(mean))
         loss = clone + self.entropy_weight * log_prob.mean()
         stats = {}
@@ -332,7 +332,7 @@ class CBEAR(OfflineAlgorithm):
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         # 1. Q-learning update (Algorithm 1, UpdateQNetwork).
         critic_loss, q_mean, td_target = self._update_critic(batch)
-        # 2. Classifier on one pair per state, soft labels of Eq. 5-6 (Algorithm 1, TrainClassifier).
+        # 2. Classifier on one pair per state, soft labels of Eq. 5–6 (Algorithm 1, TrainClassifier).
         model_stats = self._update_constraint_models(batch, indices, td_target)
         # 3. Policy improvement (Algorithm 1, UpdatePolicy: Eq. 7, or the classifier-filtered cloning by default).
         actor_loss, actor_stats = self._actor_loss(batch)

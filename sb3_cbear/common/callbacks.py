@@ -76,10 +76,10 @@ def classifier_accuracy(probs: Any, q1: Any, q2: Any) -> float:
     return float(np.mean(np.sign(p[ordered] - 0.5) == np.sign(dq[ordered])))
 
 
-def _action_arrays(policy_actions: Any, neighbour_actions: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Policy actions as (P, act_dim) and neighbourhood actions as (P, k, act_dim), float64 (1-D actions allowed)."""
+def _action_arrays(policy_actions: Any, neighbor_actions: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Policy actions as (P, act_dim) and neighborhood actions as (P, k, act_dim), float64 (1-D actions allowed)."""
     a = _as_numpy(policy_actions).astype(np.float64)
-    nb = _as_numpy(neighbour_actions).astype(np.float64)
+    nb = _as_numpy(neighbor_actions).astype(np.float64)
     if a.ndim == 1:
         a = a[:, None]
     if nb.ndim == 2:  # (P, k) with act_dim == 1
@@ -87,55 +87,55 @@ def _action_arrays(policy_actions: Any, neighbour_actions: Any) -> tuple[np.ndar
     return a, nb
 
 
-def nearest_action_distance(policy_actions: Any, neighbour_actions: Any) -> np.ndarray:
-    """L2 distance from each policy action to the nearest of its state's neighbourhood actions.
+def nearest_action_distance(policy_actions: Any, neighbor_actions: Any) -> np.ndarray:
+    """L2 distance from each policy action to the nearest of its state's neighborhood actions.
 
     :param policy_actions: shape ``(P, act_dim)``.
-    :param neighbour_actions: shape ``(P, k, act_dim)``: the actions of the ``k`` neighbourhood rows
+    :param neighbor_actions: shape ``(P, k, act_dim)``: the actions of the ``k`` neighborhood rows
         of each of the ``P`` probe states.
     :return: shape ``(P,)``.
     """
-    a, nb = _action_arrays(policy_actions, neighbour_actions)
+    a, nb = _action_arrays(policy_actions, neighbor_actions)
     if nb.ndim != 3 or nb.shape[0] != a.shape[0] or nb.shape[2] != a.shape[1]:
         raise ValueError(
-            f"neighbour_actions must have shape (P, k, act_dim) = ({a.shape[0]}, k, {a.shape[1]}), got {nb.shape}"
+            f"neighbor_actions must have shape (P, k, act_dim) = ({a.shape[0]}, k, {a.shape[1]}), got {nb.shape}"
         )
     return np.linalg.norm(nb - a[:, None, :], axis=-1).min(axis=1)
 
 
-def ood_rate(policy_actions: Any, neighbour_actions: Any, threshold: float = 0.1) -> float:
+def ood_rate(policy_actions: Any, neighbor_actions: Any, threshold: float = 0.1) -> float:
     """Fraction of probe states whose policy action is out of distribution (paper Appendix B.3).
 
-    A state's action is OOD iff its L2 distance to the nearest action of the state's neighbourhood is
+    A state's action is OOD iff its L2 distance to the nearest action of the state's neighborhood is
     strictly greater than ``threshold`` (see :func:`nearest_action_distance` for the shapes).
     """
-    d = nearest_action_distance(policy_actions, neighbour_actions)
+    d = nearest_action_distance(policy_actions, neighbor_actions)
     if d.size == 0:
         return float("nan")
     return float(np.mean(d > threshold))
 
 
-def ood_distance(policy_actions: Any, neighbour_actions: Any, action_std: Any) -> float:
-    """Mean distance from the policy action to the nearest neighbourhood action, in dataset action stds.
+def ood_distance(policy_actions: Any, neighbor_actions: Any, action_std: Any) -> float:
+    """Mean distance from the policy action to the nearest neighborhood action, in dataset action stds.
 
     A continuous companion of :func:`ood_rate`. With θ = 0.1 in ``[-1, 1]`` units, the rate saturates in
     high-dimensional action spaces: on 6-D MuJoCo actions a policy that stays close to the data is
-    already more than 0.1 away from all ten neighbourhood actions, so the rate reads 0.88-1.00 for every
+    already more than 0.1 away from all ten neighborhood actions, so the rate reads 0.88-1.00 for every
     method, an untrained policy included, and cannot rank them. This measure keeps the same probe states
-    and neighbourhoods but reports *how far* the action is: every action dimension (policy and neighbour
+    and neighborhoods but reports *how far* the action is: every action dimension (policy and neighbor
     actions alike) is divided by that dimension's standard deviation over the dataset, then the L2
-    distance to the nearest neighbourhood action is taken (:func:`nearest_action_distance`) and averaged
-    over the probe states. A behaviour-cloning-like policy lands well below 1; uniform random actions or
+    distance to the nearest neighborhood action is taken (:func:`nearest_action_distance`) and averaged
+    over the probe states. A behavior-cloning-like policy lands well below 1; uniform random actions or
     actions at the bounds land at several standard deviations.
 
     :param policy_actions: shape ``(P, act_dim)``.
-    :param neighbour_actions: shape ``(P, k, act_dim)``, as for :func:`nearest_action_distance`.
+    :param neighbor_actions: shape ``(P, k, act_dim)``, as for :func:`nearest_action_distance`.
     :param action_std: per-dimension standard deviation of the dataset's actions (over all rows, in the
         same units as the actions), shape ``(act_dim,)`` (or a scalar for all dimensions); floored at
         1e-6 so that a constant action dimension does not divide by zero.
     :return: the mean scaled distance (``nan`` for an empty probe).
     """
-    a, nb = _action_arrays(policy_actions, neighbour_actions)
+    a, nb = _action_arrays(policy_actions, neighbor_actions)
     std = np.maximum(_as_numpy(action_std).astype(np.float64).reshape(-1), 1e-6)
     if std.size == 1:
         std = np.full(a.shape[1], std[0])
@@ -380,16 +380,16 @@ class OODRateCallback(_MonitorCallback):
     Probe states are ``probe_size`` dataset rows (drawn once at training start, without replacement
     when the dataset is large enough). The policy's action at a probe state is OOD iff its L2 distance,
     in the ``[-1, 1]``-scaled action units the networks use, to the nearest action of the state's
-    neighbourhood exceeds ``threshold`` (θ = 0.1 as in the paper).
+    neighborhood exceeds ``threshold`` (θ = 0.1 as in the paper).
 
-    Neighbourhood, exactly: the ``n_neighbors`` dataset rows whose z-scored states are nearest in L2 to
+    Neighborhood, exactly: the ``n_neighbors`` dataset rows whose z-scored states are nearest in L2 to
     the probe's z-scored state, the probe row itself included (so it always holds the probe's own
     dataset action). States are z-scored per dimension with the mean and (population) standard
     deviation of all dataset states as the replay buffer stores them; a dimension with standard
     deviation below 1e-6 is only centred. As the buffer already holds states z-scored with the
     policy's statistics (the default ``normalize_observations=True``), this is the policy's z-scoring.
-    The neighbours are found once at training start with ``scipy.spatial.cKDTree`` (exact k-nearest
-    neighbours; ties at equal distance broken by the tree); ``n_neighbors`` is capped at the dataset size.
+    The neighbors are found once at training start with ``scipy.spatial.cKDTree`` (exact k-nearest
+    neighbors; ties at equal distance broken by the tree); ``n_neighbors`` is capped at the dataset size.
 
     The rate is the fraction of probe states whose test-time action (``policy.test_time_action``: the tanh of the
     Gaussian mean, or with BEAR's default ``test_action="argmax_q"`` the best of its policy samples by Q, what
@@ -398,7 +398,7 @@ class OODRateCallback(_MonitorCallback):
     The rate saturates in high-dimensional action spaces (0.88-1.00 for every method on 6-D MuJoCo
     actions, even for an untrained policy), so each evaluation also measures :func:`ood_distance`: the
     mean over the same probe states of the distance from the same deterministic action to the nearest
-    action of the same neighbourhood, with every action dimension divided by the dataset's action
+    action of the same neighborhood, with every action dimension divided by the dataset's action
     standard deviation (``action_std``: per dimension, population std over all dataset rows in the
     scaled units, stored at training start, floored at 1e-6). :meth:`evaluate` returns the rate, as
     before; the distance of the latest evaluation is :attr:`last_distance` (and ``"ood_distance"`` in
@@ -407,7 +407,7 @@ class OODRateCallback(_MonitorCallback):
     :param probe_size: number of probe states.
     :param eval_freq: evaluate every ``eval_freq`` gradient steps.
     :param threshold: θ, in scaled action units.
-    :param n_neighbors: neighbourhood size k (k = 1: only the probe row's own action).
+    :param n_neighbors: neighborhood size k (k = 1: only the probe row's own action).
     :param seed: seed of the probe draw.
     """
 
@@ -435,8 +435,8 @@ class OODRateCallback(_MonitorCallback):
         self.n_neighbors = int(n_neighbors)
         self.probe_obs: th.Tensor | None = None
         self.probe_indices: np.ndarray | None = None
-        self.neighbour_indices: np.ndarray | None = None
-        self.neighbour_actions: np.ndarray | None = None
+        self.neighbor_indices: np.ndarray | None = None
+        self.neighbor_actions: np.ndarray | None = None
         self.action_std: np.ndarray | None = None
 
     @property
@@ -463,20 +463,20 @@ class OODRateCallback(_MonitorCallback):
         _, nbr = cKDTree(z).query(z[probe_idx], k=k)
         nbr = np.asarray(nbr, dtype=np.int64).reshape(len(probe_idx), k)
         self.probe_indices = probe_idx
-        self.neighbour_indices = nbr
-        self.neighbour_actions = actions[nbr]  # (P, k, act_dim)
+        self.neighbor_indices = nbr
+        self.neighbor_actions = actions[nbr]  # (P, k, act_dim)
         self.action_std = np.maximum(actions.astype(np.float64).std(axis=0), 1e-6)
         self.probe_obs = all_obs[th.as_tensor(probe_idx, device=all_obs.device)]
 
     def _compute_all(self) -> dict[str, float]:
-        assert self.probe_obs is not None and self.neighbour_actions is not None and self.action_std is not None
+        assert self.probe_obs is not None and self.neighbor_actions is not None and self.action_std is not None
         policy = self.model.policy
         obs = self.probe_obs
         actions = _batched(lambda s: policy.test_time_action(obs[s]), obs.shape[0], self.batch_size)
         actions_np = _as_numpy(actions).reshape(obs.shape[0], -1)
         return {
-            self.key: ood_rate(actions_np, self.neighbour_actions, self.threshold),
-            self.distance_key: ood_distance(actions_np, self.neighbour_actions, self.action_std),
+            self.key: ood_rate(actions_np, self.neighbor_actions, self.threshold),
+            self.distance_key: ood_distance(actions_np, self.neighbor_actions, self.action_std),
         }
 
 

@@ -1,6 +1,6 @@
 """The two policy constraints of the paper, as small objects the algorithms compose (§4.5).
 
-BEAR's is a distribution constraint (MMD to a VAE behaviour model, with a Lagrange multiplier); CBEAR's is a
+BEAR's is a distribution constraint (MMD to a VAE behavior model, with a Lagrange multiplier); CBEAR's is a
 quality constraint (a pairwise classifier trained on Q-value orderings). HybridBEAR uses both. Each object owns its
 model's training step and returns the term the actor adds to its loss, so no algorithm copies another's code.
 The networks and their optimizers live in the policy (so SB3's zip saves them); these objects only hold references.
@@ -13,7 +13,7 @@ from typing import Literal
 import torch as th
 from torch.nn import functional as F
 
-from sb3_cbear.common.networks import BehaviourVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
+from sb3_cbear.common.networks import BehaviorVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
 from sb3_cbear.common.utils import optimizer_step
 
 
@@ -29,7 +29,7 @@ def mmd(x: th.Tensor, y: th.Tensor, kernel: Literal["laplacian", "gaussian"], si
     Laplacian kernel exp(−‖x−y‖₁ / (2σ)); Gaussian exp(−‖x−y‖₂² / (2σ)) (σ, not σ², as the authors wrote it).
 
     :param x: (B, N, A) policy samples (pre-tanh)
-    :param y: (B, N, A) behaviour samples (pre-tanh)
+    :param y: (B, N, A) behavior samples (pre-tanh)
     :return: (B,) MMD per state
     """
 
@@ -44,10 +44,10 @@ def mmd(x: th.Tensor, y: th.Tensor, kernel: Literal["laplacian", "gaussian"], si
 class MMDConstraint:
     """BEAR's support constraint: MMD(π, β̂) ≤ ε enforced by dual gradient ascent on log α.
 
-    :param vae: the behaviour model β̂ (trained here each step)
+    :param vae: the behavior model β̂ (trained here each step)
     :param kernel: "laplacian" or "gaussian"
     :param sigma: kernel bandwidth σ (authors: laplacian 20; their advice for HalfCheetah: gaussian 20)
-    :param n_samples: N policy and N behaviour samples per state (authors 10)
+    :param n_samples: N policy and N behavior samples per state (authors 10)
     :param threshold: ε, the MMD target of the Lagrangian (0.05)
     :param log_alpha: the Lagrange multiplier's log, a leaf tensor (None: fixed weight, as HybridBEAR uses)
     :param alpha_optimizer: optimizer of log_alpha
@@ -57,7 +57,7 @@ class MMDConstraint:
 
     def __init__(
         self,
-        vae: BehaviourVAE,
+        vae: BehaviorVAE,
         kernel: Literal["laplacian", "gaussian"] = "laplacian",
         sigma: float = 20.0,
         n_samples: int = 10,
@@ -75,14 +75,14 @@ class MMDConstraint:
         self.max_grad_norm = max_grad_norm
         self._vae_params = list(vae.parameters())
 
-    def update_behaviour_model(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    def update_behavior_model(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """One VAE step on the batch's dataset actions. :return: the VAE loss (detached)."""
         loss = self.vae.loss(obs, actions)
         optimizer_step(self.vae.optimizer, loss, self._vae_params, self.max_grad_norm)
         return loss.detach()
 
     def distance(self, obs: th.Tensor, policy_pre_tanh: th.Tensor) -> th.Tensor:
-        """MMD per state between the policy's pre-tanh samples and fresh behaviour-model samples.
+        """MMD per state between the policy's pre-tanh samples and fresh behavior-model samples.
 
         The authors compare raw (pre-tanh) actions "to prevent gradient dying out due to saturation"; the VAE's
         decoder output is also pre-tanh (d3rlpy's 2023+ inverted squash flag compares tanh'd VAE samples with
@@ -92,8 +92,8 @@ class MMDConstraint:
         :return: (B,)
         """
         with th.no_grad():
-            behaviour_pre_tanh = self.vae.sample_pre_tanh(obs, self.n_samples)
-        return mmd(policy_pre_tanh, behaviour_pre_tanh, self.kernel, self.sigma)
+            behavior_pre_tanh = self.vae.sample_pre_tanh(obs, self.n_samples)
+        return mmd(policy_pre_tanh, behavior_pre_tanh, self.kernel, self.sigma)
 
     @property
     def alpha(self) -> th.Tensor:
@@ -103,7 +103,7 @@ class MMDConstraint:
     def update_multiplier(self, mmd_value: th.Tensor) -> th.Tensor:
         """Dual ascent: α grows while E[MMD] > ε and shrinks below it. :return: the dual loss (detached)."""
         assert self.log_alpha is not None and self.alpha_optimizer is not None
-        # Minimising −α·(MMD − ε) over log α is gradient ascent on the Lagrangian's dual (authors' algos.py).
+        # Minimizing −α·(MMD − ε) over log α is gradient ascent on the Lagrangian's dual (authors' algos.py).
         loss = -(self.log_alpha.exp() * (mmd_value.detach().mean() - self.threshold))
         self.alpha_optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -123,7 +123,7 @@ def soft_labels(q1: th.Tensor, q2: th.Tensor, temperature: float, label_smoothin
 
 
 class ClassifierConstraint:
-    """CBEAR's quality constraint: C_φ learns Q-orderings of action pairs, and the actor maximises C(s, a_π, a_data).
+    """CBEAR's quality constraint: C_φ learns Q-orderings of action pairs, and the actor maximizes C(s, a_π, a_data).
 
     Pairs (``pairing``), both ways the paper describes:
 
@@ -149,7 +149,7 @@ class ClassifierConstraint:
     :param pair_values: how partner pairs are valued: "td" (Eq. 4: each transition's r + γ·(1 − d)·Q′(s′, π(s′)), at
         its own state), "critic" (not in the paper: Q′(s, a_data) and Q′(s, a_partner), both at the batch state) or
         "advantage" (not in the paper: Eq. 4 minus each transition's own state value, A_k = Q_k − Q′(s_k, μ_π(s_k)), so
-        a pair of neighbouring states is ordered by how much better each action did than π there, not by which state
+        a pair of neighboring states is ordered by how much better each action did than π there, not by which state
         is worth more)
     """
 
@@ -185,7 +185,7 @@ class ClassifierConstraint:
         """One pair per batch state: (s, a1, a2, Q1, Q2).
 
         :param batch: ReplayBufferSamples (normalized observations, actions in [-1, 1])
-        :param partner: ReplayBufferSamples of each row's neighbour (``"neighbor"`` pairing); rows without one arbitrary
+        :param partner: ReplayBufferSamples of each row's neighbor (``"neighbor"`` pairing); rows without one arbitrary
         :param partner_index: (B,) partner indices, -1 where none
         :param td_target: r + γ(1 − d)·V′(s′) of the batch rows, already computed by the critic update: Eq. 4's Q1
         :param td_target_fn: the estimator that produced ``td_target``, applied to the partner for Eq. 4's Q2, so both
@@ -210,7 +210,7 @@ class ClassifierConstraint:
         # Eq. 4 for both transitions of the pair.
         a2, q1, q2 = partner.actions, td_target, td_target_fn(partner)
         if self.pair_values == "advantage":
-            # Each Eq. 4 value minus its own state's value V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)). Neighbouring states still
+            # Each Eq. 4 value minus its own state's value V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)). Neighboring states still
             # differ in worth by more than their actions do (on MuJoCo the TD-valued pair is mostly a state ranking);
             # the difference of advantages is the action-level signal the filter needs. Q′ is asked only at π's mean,
             # which the cloning actor keeps on the data.

@@ -2,7 +2,7 @@
 
 - ``QEnsemble``: ``n_critics`` Q-networks evaluated in one batched forward (no Python loop over critics).
 - ``TanhGaussianActor``: the tanh-squashed Gaussian policy; exposes pre-tanh samples for BEAR's MMD.
-- ``BehaviourVAE``: BEAR's conditional VAE behaviour model (Kumar et al. 2019, 750-750, latent 2·|A|).
+- ``BehaviorVAE``: BEAR's conditional VAE behavior model (Kumar et al. 2019, 750-750, latent 2·|A|).
 - ``PairwiseClassifier``: CBEAR's classifier C_φ(s, a1, a2) (paper Definition 1, §4.2), antisymmetric by
   construction.
 """
@@ -32,7 +32,7 @@ class EnsembleLinear(nn.Module):
     """``n_members`` independent linear layers applied as one ``baddbmm``.
 
     Weights are stored as (n_members, in, out) so every member's GEMM runs in one kernel call; each member is
-    initialised exactly as ``nn.Linear`` would be (Kaiming-uniform weights, uniform bias), so an ensemble of
+    initialized exactly as ``nn.Linear`` would be (Kaiming-uniform weights, uniform bias), so an ensemble of
     one matches a plain MLP's initial distribution.
     """
 
@@ -121,7 +121,7 @@ class TanhGaussianActor(nn.Module):
     def sample(
         self, obs: th.Tensor, n_samples: int | None = None, generator: th.Generator | None = None
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """Reparameterised samples.
+        """Reparameterized samples.
 
         :param obs: (B, obs_dim)
         :param n_samples: None for one sample per state, else N samples per state
@@ -169,8 +169,8 @@ def squashed_log_prob(mean: th.Tensor, log_std: th.Tensor, actions: th.Tensor, b
     return (gaussian_log_prob - log_det).sum(-1)
 
 
-class BehaviourVAE(nn.Module):
-    """BEAR's conditional VAE of the behaviour policy (authors' algos.py; ``docs/bear-reference.md``).
+class BehaviorVAE(nn.Module):
+    """BEAR's conditional VAE of the behavior policy (authors' algos.py; ``docs/bear-reference.md``).
 
     Encoder (s, a) -> 750 -> 750 -> (μ, log σ), log σ clamped to (-4, 15); decoder (s, z) -> 750 -> 750 -> a.
     Latent size 2·|A|. At sampling time z ~ N(0, 1) clamped to ±0.5, as the authors do, so samples stay near the
@@ -200,7 +200,7 @@ class BehaviourVAE(nn.Module):
         return F.mse_loss(reconstruction, actions) + 0.5 * kl
 
     def sample_pre_tanh(self, obs: th.Tensor, n_samples: int) -> th.Tensor:
-        """N decoded behaviour actions per state, before tanh (BEAR's MMD compares pre-tanh actions).
+        """N decoded behavior actions per state, before tanh (BEAR's MMD compares pre-tanh actions).
 
         :return: (B, N, action_dim)
         """

@@ -253,7 +253,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         return self.replay_buffer
 
     def _on_replay_buffer_ready(self) -> None:
-        """Hook for structures built once on the buffer (CBEAR's neighbour index)."""
+        """Hook for structures built once on the buffer (CBEAR's neighbor index)."""
 
     def _dataset_from_env(self) -> None:
         env = self.get_env()

@@ -18,7 +18,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import get_device
 
-from sb3_cbear.common.networks import BehaviourVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
+from sb3_cbear.common.networks import BehaviorVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
 from sb3_cbear.fileio import atomic_write_bytes
 
 SelfOfflinePolicy = TypeVar("SelfOfflinePolicy", bound="OfflinePolicy")
@@ -45,7 +45,7 @@ class OfflinePolicy(BasePolicy):
     :param n_critics: Q-ensemble size
     :param use_classifier: build CBEAR's pairwise classifier C_φ
     :param classifier_net_arch: its hidden widths ([256, 256, 128], §5.1)
-    :param use_vae: build BEAR's behaviour VAE
+    :param use_vae: build BEAR's behavior VAE
     :param vae_net_arch: its encoder and decoder widths ([750, 750], BEAR authors)
     :param vae_latent_dim: latent size (None: 2·action_dim, BEAR authors)
     :param test_action: "mean" (tanh of the Gaussian mean), "argmax_q" (BEAR's test-time rule: sample
@@ -128,7 +128,7 @@ class OfflinePolicy(BasePolicy):
             self.classifier = PairwiseClassifier(obs_dim, action_dim, classifier_net_arch)
             self.classifier.optimizer = self._make_optimizer(self.classifier, initial_lr)
         if use_vae:
-            self.vae = BehaviourVAE(obs_dim, action_dim, vae_net_arch, vae_latent_dim)
+            self.vae = BehaviorVAE(obs_dim, action_dim, vae_net_arch, vae_latent_dim)
             self.vae.optimizer = self._make_optimizer(self.vae, initial_lr)
 
     def _make_optimizer(self, module: th.nn.Module, lr: float, weight_decay: float = 0.0) -> th.optim.Optimizer:

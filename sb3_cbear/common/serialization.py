@@ -46,7 +46,7 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
    optimizers and activation modules may be referred to but never called, as calling them would build whatever the
    arguments ask), accepts no numpy object or structured dtype, and never sets attributes of a class or function.
    ``custom_objects={"key": value}`` supplies a value without reading the file's (and without these checks).
-   ``trust_pickle=True`` restores SB3's behaviour (every entry through ``cloudpickle.loads``): only for a file you
+   ``trust_pickle=True`` restores SB3's behavior (every entry through ``cloudpickle.loads``): only for a file you
    saved yourself or fully trust.
 4. **Which algorithm.** The policy class is read first: a zip of another sb3_cbear algorithm, or of
    Stable-Baselines3 itself, is a :class:`WrongAlgorithmError` saying which (``this is a BEAR model: use
@@ -791,7 +791,7 @@ def json_to_data_safe(
     :param json_string: the ``data`` entry
     :param source: the zip's path, for error messages
     :param custom_objects: entries to replace without reading them (and without checking them)
-    :param trust_pickle: unpickle every serialized entry with cloudpickle (SB3's behaviour)
+    :param trust_pickle: unpickle every serialized entry with cloudpickle (SB3's behavior)
     :param algorithm: the algorithm loading the file: its policy class is checked first, then every key and value
         against :func:`saved_attribute_types`; None reads any key (no algorithm to check against)
     :return: the attributes

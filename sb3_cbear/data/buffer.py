@@ -1,4 +1,4 @@
-"""Serving a dataset to SB3: a fixed replay buffer of exactly N transitions, and the ε-neighbour index.
+"""Serving a dataset to SB3: a fixed replay buffer of exactly N transitions, and the ε-neighbor index.
 
 ``OfflineReplayBuffer`` is an SB3 ``ReplayBuffer`` (so everything that expects one keeps working), filled
 by array assignment from an :class:`~sb3_cbear.data.OfflineDataset`, with a faster sampling path: the
@@ -220,11 +220,11 @@ class NeighborIndex:
     in chunks (bounded memory). The row itself is excluded; another row with an identical state is a
     valid partner. **Truncation:** when more than ``max_neighbors`` rows lie within ε, only the
     ``max_neighbors`` nearest are kept (ties in distance broken by the tree), so partners are drawn
-    uniformly among those, not among all ε-neighbours.
+    uniformly among those, not among all ε-neighbors.
 
     :param normalized_observations: ``(N, obs_dim)`` z-scored observations (the buffer's observations)
     :param epsilon: L2 radius (paper §4.2.3: 0.01)
-    :param max_neighbors: neighbours kept per row
+    :param max_neighbors: neighbors kept per row
     :param device: where the index tensors live
     :param chunk_size: rows queried at a time
     """
@@ -259,7 +259,7 @@ class NeighborIndex:
             stop = min(start + chunk_size, n)
             _, idx = tree.query(x[start:stop], k=k + 1, distance_upper_bound=self.epsilon, workers=-1)
             idx = idx.reshape(stop - start, k + 1)
-            # Missing neighbours come back as index n. Only the row itself is excluded, so an exact
+            # Missing neighbors come back as index n. Only the row itself is excluded, so an exact
             # duplicate elsewhere stays a partner (and self may be absent when k+1 duplicates tie).
             valid = (idx < n) & (idx != np.arange(start, stop)[:, None])
             order = np.argsort(~valid, axis=1, kind="stable")  # valid first, distance order kept
@@ -277,14 +277,14 @@ class NeighborIndex:
         return int(self.counts.shape[0])
 
     def partners(self, indices: th.Tensor) -> th.Tensor:
-        """One partner per index, uniform among its kept neighbours (torch's global RNG), or -1 if none.
+        """One partner per index, uniform among its kept neighbors (torch's global RNG), or -1 if none.
 
         :param indices: ``(B,)`` int64 row indices on the index's device
-        :return: ``(B,)`` int64 partner indices, -1 where a row has no neighbour within ε
+        :return: ``(B,)`` int64 partner indices, -1 where a row has no neighbor within ε
         """
         count = th.index_select(self.counts, 0, indices)
         # float64: u * count < count holds exactly for u < 1 (float32 could round up to count).
-        # Rows with no neighbour get pick 0 and read column 0, which is -1.
+        # Rows with no neighbor get pick 0 and read column 0, which is -1.
         pick = (th.rand(indices.shape, device=self.device, dtype=th.float64) * count).long()
         # One flat gather instead of 2-D advanced indexing (several times faster on CPU).
         return th.take(self.neighbors, indices * self.max_neighbors + pick)

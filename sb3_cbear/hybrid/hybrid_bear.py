@@ -23,7 +23,7 @@ HYBRID_CHECKS: dict[str, Check] = {
 
 
 class HybridBEAR(CBEAR):
-    """CBEAR whose actor also pays λ2·MMD to BEAR's behaviour VAE.
+    """CBEAR whose actor also pays λ2·MMD to BEAR's behavior VAE.
 
     Actor loss (§4.5): −Q(s, a_π) − λ1·C(s, a_π, a_data) + λ2·MMD(π(·|s), β̂(·|s)) − β·H[π], with λ1 = 0.8 and
     λ2 = 0.5 (§5.1). The paper gives λ2 as a fixed weight, so there is no Lagrange multiplier here. Critic target,
@@ -64,7 +64,7 @@ class HybridBEAR(CBEAR):
                 f"HybridBEAR: the actor loss is §4.5's; actor_objective must be 'eq7', got {kwargs['actor_objective']!r}"
             )
         kwargs.setdefault("q_weight", 1.0)
-        # The paper's pairs (§4.2.3, 16 kept neighbours): HybridBEAR is a baseline, kept as it was specified.
+        # The paper's pairs (§4.2.3, 16 kept neighbors): HybridBEAR is a baseline, kept as it was specified.
         kwargs.setdefault("pairing", "neighbor")
         kwargs.setdefault("max_neighbors", 16)
         super().__init__(policy, env, dataset, quality_weight=quality_weight, _init_setup_model=_init_setup_model, **kwargs)
@@ -79,9 +79,9 @@ class HybridBEAR(CBEAR):
         return [*super()._constraint_attributes(), "mmd_constraint"]
 
     def _update_constraint_models(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
-        """Both constraint models: CBEAR's classifier on its pairs (Eq. 4-6), BEAR's VAE on the dataset actions."""
+        """Both constraint models: CBEAR's classifier on its pairs (Eq. 4–6), BEAR's VAE on the dataset actions."""
         stats = super()._update_constraint_models(batch, indices, td_target)
-        stats["vae_loss"] = self.mmd_constraint.update_behaviour_model(batch.observations, batch.actions)
+        stats["vae_loss"] = self.mmd_constraint.update_behavior_model(batch.observations, batch.actions)
         return stats
 
     def _actor_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:

@@ -8,7 +8,7 @@ from sb3_cbear.common.policies import OfflinePolicy
 
 
 class HybridBEARPolicy(OfflinePolicy):
-    """:class:`OfflinePolicy` with both the pairwise classifier and the behaviour VAE."""
+    """:class:`OfflinePolicy` with both the pairwise classifier and the behavior VAE."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         kwargs.setdefault("use_classifier", True)

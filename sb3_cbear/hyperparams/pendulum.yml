@@ -21,7 +21,7 @@ cbear:
   quality_weight: 1.0
   entropy_weight: 0.01
   actor_objective: filtered_bc  # not the paper's Eq. 7: classifier-filtered cloning (issue 13; README "CBEAR's default objective")
-  pairing: knn  # not the paper's epsilon-neighbours (§4.2.3): dataset-action pairs of the k nearest states (issue 13)
+  pairing: knn  # not the paper's epsilon-neighbors (§4.2.3): dataset-action pairs of the k nearest states (issue 13)
   max_neighbors: 10  # k of pairing=knn
   actor_weight_decay: 1.0  # not in the paper: AdamW decay of the cloning actor, against its long-run decay (issue 13)
   classifier_max_grad_norm: 1.0
