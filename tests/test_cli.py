@@ -130,6 +130,17 @@ def test_packaged_hyperparams_match_constructors():
                 assert key in params, f"{env_id} {algo}: {key} is not a {classes[algo].__name__} argument"
 
 
+def test_packaged_hyperparams_hold_only_what_differs_from_the_defaults(tiny_dataset):
+    """Issue 12: a YAML value equal to the constructor's (resolved) default is a copy that can drift: none is kept."""
+    import gymnasium as gym
+
+    for env_id in ("Pendulum-v1", "MountainCarContinuous-v0", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5"):
+        for algo, klass in cli._algo_classes().items():
+            default = klass("MlpPolicy", gym.make("Pendulum-v1"), dataset=tiny_dataset, seed=0)
+            for key, value in load_hyperparams(env_id, algo).items():
+                assert getattr(default, key) != value, f"{env_id} {algo}: {key}={value!r} is the default"
+
+
 def test_packaged_pendulum_hyperparams_construct(tiny_dataset):
     import gymnasium as gym
 
