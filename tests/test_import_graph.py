@@ -17,12 +17,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Issue 12 debt, outside sb3_cbear/data (which must stay acyclic): save / load live in serialization.py, reached from
-# OfflineAlgorithm.save / load by function-level imports, while serialization.py imports OfflineAlgorithm inside
-# functions for its isinstance checks.
-ALLOWED_CYCLES: set[frozenset[str]] = {
-    frozenset({"sb3_cbear.common.offline_algorithm", "sb3_cbear.common.serialization"}),
-}
+# No cycle is allowed anywhere in sb3_cbear (the last one, offline_algorithm <-> serialization, went in issue 12).
+ALLOWED_CYCLES: set[frozenset[str]] = set()
 
 
 def _modules(root: Path, package: str) -> dict[str, tuple[Path, bool]]:

@@ -698,11 +698,11 @@ def saved_attribute_types(algorithm: type[OfflineAlgorithm]) -> Mapping[str, Exp
     :param algorithm: the algorithm class
     :return: attribute name → :class:`Expected`
     """
-    from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
-
     accepted = dict(_BASE_ATTRIBUTES)
     for klass in algorithm.__mro__:
-        if not _is_subclass(klass, OfflineAlgorithm):
+        # Up to OfflineAlgorithm: SB3's classes above it are _BASE_ATTRIBUTES' business. Told by module, not by
+        # issubclass, so that this module never imports offline_algorithm (which imports it: no cycle, issue 12).
+        if klass is object or str(klass.__module__).split(".")[0] == "stable_baselines3":
             break
         init = klass.__dict__.get("__init__")
         if init is None:
