@@ -1,7 +1,7 @@
 """Shared helpers of the benchmark scripts.
 
-- Provenance of a result (the one place for it): :func:`git_commit`, :func:`machine`, :func:`load_average`,
-  :func:`utc_now`.
+- Provenance of a result: :func:`git_commit`, :func:`machine`, :func:`load_average`, :func:`utc_now` (the one place
+  for it is ``sb3_cbear/provenance.py``, shared with the command line; these keep the benchmarks' return types).
 - Dataset paths: :func:`datasets_dir` / :func:`dataset_file` (``$SB3_CBEAR_DATASETS``, else ``shared/datasets``
   beside the checkout).
 - CSV reading, and the statistics of the aggregates: interquartile mean (IQM) with a seeded percentile-bootstrap
@@ -13,9 +13,8 @@ Timing (interleaved blocks, paired ratios) is ``timing.py``; the d3rlpy peer pro
 from __future__ import annotations
 
 import csv
-import datetime as _dt
+import importlib.util
 import os
-import platform
 import subprocess
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -27,43 +26,34 @@ RESULTS_DIR = os.path.join(REPO_ROOT, "benchmarks", "results")
 DATASETS_ENV = "SB3_CBEAR_DATASETS"  # directory of the shared <name>-medium.hdf5 files
 
 
+def _load_provenance() -> Any:
+    """The checkout's ``sb3_cbear/provenance.py``, loaded by path: the workers of ``returns.py`` put a snapshot of an
+    older ``sb3_cbear`` first on ``sys.path`` (see ``worker_env``), which may predate the module, and the provenance
+    is the checkout's anyway (standard library only: nothing else of the package is imported)."""
+    path = os.path.join(REPO_ROOT, "sb3_cbear", "provenance.py")
+    spec = importlib.util.spec_from_file_location("_sb3_cbear_provenance", path)
+    assert spec is not None and spec.loader is not None, path
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+provenance = _load_provenance()
+cpu_model = provenance.cpu_model
+load_average = provenance.load_average
+utc_now = provenance.utc_now
+
+
 def git_commit(repo: str = REPO_ROOT) -> tuple[str, bool]:
     """``(short HEAD commit, working tree dirty?)``; ``("unknown", False)`` outside git."""
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        status = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        return commit, bool(status)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown", False
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    commit = provenance.git_commit(repo, short=True)
+    dirty = provenance.git_dirty(repo) if commit is not None else None
+    return (commit, dirty) if commit is not None and dirty is not None else ("unknown", False)
 
 
 def machine() -> str:
     """One-line machine description: platform, CPU model, number of CPUs."""
-    return f"{platform.platform()} | {cpu_model()} | nproc={os.cpu_count()}"
-
-
-def utc_now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-
-
-def load_average() -> list[float]:
-    """The 1-, 5- and 15-minute load averages (the machine is shared: a result records how busy it was)."""
-    return [float(x) for x in os.getloadavg()]
+    return provenance.machine_summary()
 
 
 def _checkout_roots(repo: str = REPO_ROOT) -> list[str]:
