@@ -8,6 +8,7 @@ import sys
 
 import pytest
 
+import sb3_cbear
 from sb3_cbear import cli
 from sb3_cbear.hyperparams import ALGOS, available_envs, load_hyperparams, read_hyperparams_file
 
@@ -20,6 +21,11 @@ def run_cli(*args, timeout=240):
     env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     return subprocess.run([sys.executable, "-m", "sb3_cbear", *args], capture_output=True, text=True,
                           timeout=timeout, env=env, cwd=REPO)
+
+
+def _algo_classes():
+    """``--algo`` name -> class, as the CLI resolves them (``sb3_cbear.ALGORITHMS`` / ``algorithm_class``)."""
+    return {name: sb3_cbear.algorithm_class(name) for name in sb3_cbear.ALGORITHMS}
 
 
 def _subparsers():
@@ -119,7 +125,7 @@ def test_packaged_hyperparams_load():
 def test_packaged_hyperparams_match_constructors():
     import inspect
 
-    classes = cli._algo_classes()
+    classes = _algo_classes()
     for env_id in ("Pendulum-v1", "MountainCarContinuous-v0", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5"):
         for algo in ALGOS:
             params = set()
@@ -135,7 +141,7 @@ def test_packaged_hyperparams_hold_only_what_differs_from_the_defaults(tiny_data
     import gymnasium as gym
 
     for env_id in ("Pendulum-v1", "MountainCarContinuous-v0", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5"):
-        for algo, klass in cli._algo_classes().items():
+        for algo, klass in _algo_classes().items():
             default = klass("MlpPolicy", gym.make("Pendulum-v1"), dataset=tiny_dataset, seed=0)
             for key, value in load_hyperparams(env_id, algo).items():
                 assert getattr(default, key) != value, f"{env_id} {algo}: {key}={value!r} is the default"
@@ -144,7 +150,7 @@ def test_packaged_hyperparams_hold_only_what_differs_from_the_defaults(tiny_data
 def test_packaged_pendulum_hyperparams_construct(tiny_dataset):
     import gymnasium as gym
 
-    for algo, klass in cli._algo_classes().items():
+    for algo, klass in _algo_classes().items():
         model = klass("MlpPolicy", gym.make("Pendulum-v1"), dataset=tiny_dataset, seed=0,
                       **load_hyperparams("Pendulum-v1", algo))
         assert model.batch_size == 256

@@ -1,6 +1,6 @@
 """Issue 10, the command line: the error contract, env / dataset mismatches, reversed references, start-up time.
 
-The contract (``sb3_cbear/cli.py``'s docstring): a user error is one line on stderr and exit code 2, checked
+The contract (``sb3_cbear/cli/__init__.py``'s docstring): a user error is one line on stderr and exit code 2, checked
 before any run folder is made; an unexpected exception is an internal error, exit code 1 with a one-line hint;
 ``--debug`` prints the full traceback of either.
 """
@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import pytest
 
-from sb3_cbear import cli
+from sb3_cbear.cli.shared import _normalized
 from tests.cli_helpers import one_line, run_main
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -120,7 +120,7 @@ def test_info_and_scores_ignore_reversed_references_of_an_existing_file(tmp_path
     assert code == 0
     assert "normalized score of the data" not in text  # the summary would print 204-style numbers here
     assert "n/a" in text and "-900" in text
-    assert cli._normalized(-500.0, load_dataset(path), "Pendulum-v1") is None
+    assert _normalized(-500.0, load_dataset(path), "Pendulum-v1") is None
 
 
 # ---------------------------------------------------------------------------------- 3. the error contract

@@ -1,0 +1,66 @@
+"""``sb3-cbear collect``: record an offline dataset (the logic is :func:`sb3_cbear.collect.collect`)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Callable
+
+from sb3_cbear.cli.arguments import AUTO, DEFAULT_ENV, _nonneg_int, _positive_int, _probability, _seed
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from sb3_cbear.collect import collect  # checks env, policy and output before training (CollectError)
+    from sb3_cbear.hyperparams import env_key
+
+    out = args.out
+    if out == AUTO:
+        stem = env_key(args.env)
+        quality = {"sac": "medium", "random": "random"}.get(args.policy, "policy")
+        out = f"sb3cbear/{stem}-{quality}-v0" if args.format == "minari" else f"{stem}-{quality}.hdf5"
+    collect(
+        args.env,
+        policy=args.policy,
+        steps=args.steps,
+        epsilon=args.epsilon,
+        out=out,
+        format=args.format,
+        seed=args.seed,
+        sac_steps=args.sac_steps,
+        progress_bar=args.progress_bar,
+        eval_interval=None if args.eval_interval == 0 else args.eval_interval,
+        eval_episodes=args.eval_episodes,
+        medium_mix=args.medium_mix,
+    )
+    return 0
+
+
+def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
+    """Add the ``collect`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
+    p = add_command(
+        "collect",
+        help="record an offline dataset from a SAC, saved or random behavior policy",
+        description="Train SB3 SAC (or load a saved SAC model, or act at random), pick the 'medium' checkpoint "
+        "(evaluation return nearest 70%% of the way from random to the best checkpoint) and record transitions "
+        "with epsilon-random actions. Writes the D4RL HDF5 layout (gzip), or a local Minari dataset.",
+    )
+    p.add_argument("--env", default=DEFAULT_ENV, help="Gymnasium env id (continuous actions)")
+    p.add_argument("--policy", default="sac", help="sac (train SB3 SAC), random, or PATH.zip of a saved SB3 SAC model")
+    p.add_argument("--steps", type=_positive_int, default=100_000, help="transitions to record")
+    p.add_argument("--epsilon", type=_probability, default=0.1, help="probability of a uniform random action at each step")
+    p.add_argument("--out", default=AUTO,
+                   help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or sb3cbear/<env>-<quality>-v0")
+    p.add_argument("--format", choices=("d4rl", "minari"), default="d4rl", help="output format")
+    p.add_argument("--sac-steps", type=_positive_int, default=20_000,
+                   help="env steps of SAC behavior training (--policy sac)")
+    p.add_argument("--eval-interval", type=_nonneg_int, default=0,
+                   help="env steps between SAC checkpoints; 0 = sac_steps // 20")
+    p.add_argument("--eval-episodes", type=_positive_int, default=10, help="evaluation episodes per SAC checkpoint")
+    p.add_argument(
+        "--medium-mix",
+        action="store_true",
+        help="if no checkpoint lies within 60-80%% of random->best, record an episode mix of the checkpoints around 70%%",
+    )
+    p.add_argument("--seed", type=_seed, default=0, help="random seed")
+    p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false",
+                   help="hide the progress bars (shown by default)")
+    p.set_defaults(func=cmd_collect)

@@ -1,0 +1,130 @@
+"""``sb3-cbear enjoy``: run a saved model in its env, episode by episode, optionally recording videos (rl-zoo's enjoy.py)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+from typing import Any, Callable
+
+from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, CLIError, _check_device, _device, _first_line, _positive_int, _seed
+from sb3_cbear.cli.models import _check_model_file, _detect_algo, _load_model, _recorded_env
+
+
+def _enjoy_env(env_id: str, video_dir: str | None, max_episode_steps: int | None, prefix: str) -> Any:
+    """The env of ``enjoy``: rendering ``rgb_array`` frames into ``video_dir`` through RecordVideo when asked.
+
+    :raises CLIError: --record-video without moviepy, or an env that cannot render here (naming what to install or set)
+    """
+    import gymnasium as gym
+
+    from sb3_cbear.collect import _make_box_env
+
+    _make_box_env(env_id).close()  # an unknown id or discrete actions: the one-line CollectError
+    kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    if video_dir is None:
+        return gym.make(env_id, **kwargs)
+    if importlib.util.find_spec("moviepy") is None:
+        raise CLIError("--record-video needs moviepy, which is not installed (pip install 'sb3-cbear[video]')")
+    env = gym.make(env_id, render_mode="rgb_array", **kwargs)
+    try:
+        env.reset(seed=0)
+        frame = env.render()
+    except gym.error.DependencyNotInstalled as e:
+        env.close()
+        raise CLIError(f"--record-video: {env_id} cannot render: {_first_line(e)} (pip install 'sb3-cbear[video]')"
+                       ) from e
+    except Exception as e:  # MuJoCo without an OpenGL backend fails in several ways (FatalError, AttributeError)
+        env.close()
+        raise CLIError(f"--record-video: {env_id} cannot render offscreen here ({type(e).__name__}: {_first_line(e)}); "
+                       f"MuJoCo envs need MUJOCO_GL=egl or MUJOCO_GL=osmesa (now {os.environ.get('MUJOCO_GL')})") from e
+    if frame is None:
+        env.close()
+        raise CLIError(f"--record-video: {env_id} renders no rgb_array frames")
+    from gymnasium.wrappers import RecordVideo
+
+    return RecordVideo(env, video_folder=video_dir, name_prefix=prefix, episode_trigger=lambda _: True,
+                       disable_logger=True)
+
+
+def cmd_enjoy(args: argparse.Namespace) -> int:
+    _check_model_file(args.model)
+    if args.deterministic and args.stochastic:
+        raise CLIError("--deterministic and --stochastic exclude each other")
+    device = "cpu" if args.device == AUTO else args.device
+    _check_device(device)
+    env_id = args.env if args.env != AUTO else _recorded_env(args.model)
+    if args.record_video is not None:
+        if os.path.exists(args.record_video) and not os.path.isdir(args.record_video):
+            raise CLIError(f"--record-video {args.record_video}: not a folder")
+        if not os.environ.get("DISPLAY"):
+            if "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules:
+                os.environ["MUJOCO_GL"] = "egl"  # offscreen; read when mujoco is imported (by gym.make below)
+            # pygame (classic control) draws rgb_array frames on a plain Surface: no video device, and without this
+            # SDL prints "error: XDG_RUNTIME_DIR is invalid" on a headless machine
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame's greeting would go into enjoy's output
+    algo = args.algo if args.algo != AUTO else (_detect_algo(args.model) or "model")
+    prefix = f"{algo}-{env_id.replace('/', '-')}"
+    env = _enjoy_env(env_id, args.record_video, args.max_episode_steps, prefix)
+    try:
+        model, algo = _load_model(args.model, args.algo, None, device)
+        from sb3_cbear.common.evaluation import check_env_spaces
+
+        try:
+            check_env_spaces(model, env)
+        except ValueError as e:
+            raise CLIError(f"--env {env_id}: {_first_line(e)}") from e
+        deterministic = not args.stochastic
+        print(f"{type(model).__name__} ({args.model}) on {env_id}, {args.episodes} episode(s), "
+              f"{'deterministic' if deterministic else 'stochastic'} actions", flush=True)
+        returns = []
+        for episode in range(args.episodes):
+            obs, _ = env.reset(seed=args.seed if episode == 0 else None)
+            total, length, done = 0.0, 0, False
+            while not done:
+                action, _ = model.predict(obs, deterministic=deterministic)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                length += 1
+                done = terminated or truncated
+            returns.append(total)
+            print(f"episode {episode + 1}: return {total:.2f}, length {length}", flush=True)
+    finally:
+        env.close()  # RecordVideo writes the last episode's file here
+    import numpy as np
+
+    print(f"mean return over {len(returns)} episode(s): {np.mean(returns):.2f} ± {np.std(returns):.2f}")
+    if args.record_video is not None:
+        videos = sorted(f for f in os.listdir(args.record_video) if f.startswith(prefix) and f.endswith(".mp4"))
+        print(f"videos:  {args.record_video} ({', '.join(videos)})")
+    return 0
+
+
+def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
+    """Add the ``enjoy`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
+    p = add_command(
+        "enjoy",
+        help="run a saved model in its env, print each episode's return, optionally record videos",
+        description="Run a saved model in its env (the one recorded in the zip unless --env is given) for -n episodes "
+        "and print each episode's return and length (rl-zoo's enjoy.py). --record-video DIR writes one MP4 per "
+        "episode through gymnasium's RecordVideo (rgb_array rendering, no display needed; it needs moviepy, and "
+        "pygame for the classic-control envs: pip install 'sb3-cbear[video]'). MuJoCo envs render offscreen with "
+        "MUJOCO_GL=egl, set when MUJOCO_GL is unset and there is no display (set MUJOCO_GL=osmesa where EGL is missing).",
+    )
+    p.add_argument("model", help="saved model (.zip)")
+    p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env recorded in the zip by train, else "
+                   "the env of results.json next to the model")
+    p.add_argument("-n", "--n-episodes", dest="episodes", type=_positive_int, default=5, help="episodes to run")
+    p.add_argument("--record-video", default=None, metavar="DIR",
+                   help="write <DIR>/<algo>-<env>-episode-<k>.mp4 for every episode (default: no video)")
+    p.add_argument("--max-episode-steps", type=_positive_int, default=None,
+                   help="end each episode after K steps (default: the env's own time limit)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="the deterministic policy (what enjoy uses unless --stochastic; kept for rl-zoo's spelling)")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
+    p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the first episode's reset")
+    p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")
+    p.set_defaults(func=cmd_enjoy)

@@ -1,0 +1,81 @@
+"""``sb3-cbear export``: a saved model's deterministic actor as TorchScript or ONNX (the logic is
+:func:`sb3_cbear.export.export_actor`), checked against ``predict``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+from typing import Callable
+
+from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, CLIError
+from sb3_cbear.cli.models import _check_model_file, _load_model
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from sb3_cbear.export import ExportError, export_actor
+
+    _check_model_file(args.model)
+    if args.format == "onnx" and importlib.util.find_spec("onnx") is None:  # before loading anything
+        raise CLIError("--format onnx needs the onnx package, which is not installed (pip install onnx)")
+    model, _ = _load_model(args.model, args.algo, None, "cpu")
+    out = args.out
+    if out == AUTO:
+        out = os.path.join(os.path.dirname(os.path.abspath(args.model)), "actor.pt" if args.format == "torchscript"
+                           else "actor.onnx")
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):  # torch's writer would raise a RuntimeError, not an OSError
+        raise FileNotFoundError(f"--out {out}: folder {parent} does not exist")
+    try:
+        module = export_actor(model, out, format=args.format, mean_action=args.mean_action)
+    except ExportError as e:
+        raise CLIError(str(e)) from e
+    # check the file against predict on observations around the dataset's mean
+    policy = model.policy
+    rng = np.random.default_rng(0)
+    mean, std = policy.obs_mean.cpu().numpy(), policy.obs_std.cpu().numpy()
+    obs = (mean + std * rng.standard_normal((16, mean.shape[0]))).astype(np.float32)
+    exported = torch.jit.load(out) if args.format == "torchscript" else module  # onnx: the module it was made of
+    with torch.no_grad():
+        actions = exported(torch.as_tensor(obs)).numpy()
+    if policy.test_action == "mean":
+        reference = model.predict(obs, deterministic=True)[0]
+        compared = "model.predict(obs, deterministic=True)"
+    else:  # --mean-action on BEAR's argmax_q: compare with the actor's tanh(mean), rescaled
+        with torch.no_grad():
+            squashed = policy.actor.action(policy.normalize_observation(torch.as_tensor(obs)), deterministic=True)
+        reference = policy.unscale_action(squashed.numpy())
+        compared = "tanh(mean) of the actor (not BEAR's argmax_q predict)"
+    error = float(np.max(np.abs(actions - reference)))
+    if not error <= 1e-4:
+        raise RuntimeError(f"the exported actor differs from {compared} by {error:.3g}")
+    print(f"wrote {out} ({args.format}): raw observations float32 (batch, {mean.shape[0]}) -> actions "
+          f"(batch, {actions.shape[1]}) in the env's units; max |difference| from {compared} on 16 observations: "
+          f"{error:.2g}")
+    return 0
+
+
+def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
+    """Add the ``export`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
+    p = add_command(
+        "export",
+        help="export a saved model's deterministic actor (TorchScript or ONNX)",
+        description="Write the deterministic actor of a saved model as a standalone module: input a batch of raw "
+        "observations (float32, shape (batch, obs_dim)), output the actions in the env's units, with the "
+        "dataset's observation normalization and the rescaling to the action bounds baked in. For CBEAR and "
+        "HybridBEAR it equals model.predict(obs, deterministic=True). BEAR's deterministic action is its argmax-Q "
+        "rule (10 sampled actions ranked by the critics), which is not exported: BEAR models are refused unless "
+        "--mean-action exports tanh(mean) instead. Load a TorchScript file with torch.jit.load.",
+    )
+    p.add_argument("model", help="saved model (.zip)")
+    p.add_argument("--format", choices=("torchscript", "onnx"), default="torchscript",
+                   help="torchscript (torch.jit.script) or onnx (needs the onnx package)")
+    p.add_argument("--out", default=AUTO, help="output file; auto = actor.pt (actor.onnx) next to the model")
+    p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
+    p.add_argument("--mean-action", action="store_true",
+                   help="export tanh(mean) for a model whose deterministic action is BEAR's argmax-Q rule")
+    p.set_defaults(func=cmd_export)

@@ -1,0 +1,90 @@
+"""Run folders and signals of ``train``: the numbered run folder (rl-zoo's ``_1``, ``_2``), the logger routed into it,
+and SIGTERM stopping training as Ctrl-C does.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from typing import Any
+
+
+def _make_run_dir(path: str) -> str | None:
+    """``os.makedirs(path)``, returning the top-most folder it created (None when ``path`` existed), so that a
+    failed set-up removes exactly what it made and never a folder the user had.
+
+    :param path: the run folder
+    """
+    top, probe = None, os.path.abspath(path)
+    while not os.path.exists(probe):
+        top, probe = probe, os.path.dirname(probe)
+    os.makedirs(path, exist_ok=True)
+    return top
+
+
+# what a train run writes: a folder holding any of them holds an earlier run
+_RUN_OUTPUTS = re.compile(r"model\.zip|results\.json|progress\.csv|checkpoint_\d+\.zip")
+
+
+def _numbered_run_dir(path: str) -> str:
+    """The run folder: ``path`` unless it holds an earlier run (a file train writes, see ``_RUN_OUTPUTS``), else
+    the first free ``path_1``, ``path_2``, ... (rl-zoo's numbering), so that a run never overwrites an earlier one.
+    A folder with other files only (a launcher's own log, say) is used as it is.
+
+    :param path: the ``--out`` folder
+    """
+    if not os.path.exists(path) or (os.path.isdir(path) and not any(map(_RUN_OUTPUTS.fullmatch, os.listdir(path)))):
+        return path
+    base = os.path.normpath(path)
+    n = 1
+    while os.path.exists(f"{base}_{n}"):
+        n += 1
+    return f"{base}_{n}"
+
+
+def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False) -> tuple[str, str]:
+    """Make the run folder (numbered when ``out_dir`` is taken, see :func:`_numbered_run_dir`) and route the
+    model's logger to it: CSV (and stdout when ``verbose``) there, TensorBoard there or in
+    ``<tensorboard_log>/<run folder name>``. A failed set-up removes the folders it made.
+
+    :return: the run folder and the TensorBoard folder
+    """
+    from stable_baselines3.common import logger as sb3_logger
+
+    numbered = out_dir if overwrite else _numbered_run_dir(out_dir)
+    if numbered != out_dir:
+        print(f"{out_dir} exists: this run goes to {numbered}")
+        out_dir = numbered
+    created = _make_run_dir(out_dir)
+    tb_dir = out_dir
+    try:
+        formats = ["stdout", "csv", "tensorboard"] if verbose > 0 else ["csv", "tensorboard"]
+        if model.tensorboard_log:  # --tensorboard-log (or the file's tensorboard_log): one sub-folder per run
+            tb_dir = os.path.join(model.tensorboard_log, os.path.basename(os.path.normpath(out_dir)))
+            os.makedirs(tb_dir, exist_ok=True)
+            new_logger = sb3_logger.configure(out_dir, [f for f in formats if f != "tensorboard"])
+            new_logger.output_formats.append(sb3_logger.make_output_format("tensorboard", tb_dir))
+        else:
+            new_logger = sb3_logger.configure(out_dir, formats)
+        model.set_logger(new_logger)
+    except BaseException:
+        if created is not None:  # a failed set-up leaves nothing behind (a failed training run keeps its logs)
+            shutil.rmtree(created, ignore_errors=True)
+        raise
+    return out_dir, tb_dir
+
+
+def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _install_sigterm_handler() -> Any:
+    """Make SIGTERM stop training as Ctrl-C does (the model and the results are saved); returns the handler to
+    restore, or None where signals cannot be set (not the main thread, no SIGTERM)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGTERM"):
+        return None
+    return signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
