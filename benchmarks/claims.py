@@ -569,37 +569,44 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
             f"; the CI includes 0 against {', '.join(ci0)}" if ci0 else "; every CI excludes 0") + f" ({at:.0f} s)"
         add(claim, paper, "; ".join(parts), cell_cmds(keys) + " && python benchmarks/returns.py --aggregate", verdict)
 
-    sc_budget, sc_ds = SCREEN["budget"], SCREEN["datasets"]
-    present = sorted({k[2] for k in all_cells if k[0] in sc_ds and k[1] == "cbear" and abs(k[4] - sc_budget) < 1e-6})
-    screened = list(SCREEN["variants"]) + [v for v in present if v not in SCREEN["variants"]]
-    for variant in screened:
-        claim = f"issue 13 screen: CBEAR {variant} (halfcheetah, hopper; {sc_budget:.0f} s)"
-        paper = {"default": "— (filtered_bc, not the paper's)", "objective=eq7,q_weight=0": "Eq. 7 exactly",
-                 PAPER_FORM: "Appendix A.4's J = E[Q + λ·C] (the pre-issue-13 default)"}.get(
-            variant, "— (Appendix A.4's form with one setting changed)" if variant.startswith(PAPER_FORM + ",") else "—")
-        parts, keys, n_done = [], [], 0
-        for ds in sc_ds:
-            vals = seeds_at(all_cells, ds, "cbear", variant, sc_budget)
-            keys += [k for k in all_cells if k[:3] == (ds, "cbear", variant) and abs(k[4] - sc_budget) < 1e-6]
-            if not vals:
-                parts.append(f"{ds}: pending")
-                continue
-            n_done += 1
-            txt = f"{ds}: final normalized score {common.fmt(float(np.mean(list(vals.values()))))} (n={len(vals)})"
-            dflt = seeds_at(all_cells, ds, "cbear", "default", sc_budget)
-            if variant != "default" and dflt:
-                d, lo, hi = diff_ci(list(vals.values()), list(dflt.values()))
-                txt += f", this − default {common.fmt(d)} [{common.fmt(lo)}, {common.fmt(hi)}]"
-            parts.append(txt)
-        run = launch_cmd("cbear", variant, list(sc_ds), sc_budget, SCREEN["seeds"])
-        if n_done == len(sc_ds):
-            cmd, verdict = (cell_cmds(keys) + " && python benchmarks/returns.py --aggregate",
-                            "measured (a screen: seeds per dataset as shown, not a significance test)")
-        elif n_done:
-            cmd, verdict = cell_cmds(keys) + f" ; pending: {run}", "partly pending"
-        else:
-            cmd, verdict = f"pending: {run} && python benchmarks/returns.py --aggregate", "pending"
-        add(claim, paper, "; ".join(parts), cmd, verdict)
+    def _screen_rows(screened: list[str], sc_budget: float) -> None:
+        for variant in screened:
+            claim = f"issue 13 screen: CBEAR {variant} (halfcheetah, hopper; {sc_budget:.0f} s)"
+            paper = {"default": "— (filtered_bc, not the paper's)", "objective=eq7,q_weight=0": "Eq. 7 exactly",
+                     PAPER_FORM: "Appendix A.4's J = E[Q + λ·C] (the pre-issue-13 default)"}.get(
+                variant, "— (Appendix A.4's form with one setting changed)" if variant.startswith(PAPER_FORM + ",") else "—")
+            parts, keys, n_done = [], [], 0
+            for ds in sc_ds:
+                vals = seeds_at(all_cells, ds, "cbear", variant, sc_budget)
+                keys += [k for k in all_cells if k[:3] == (ds, "cbear", variant) and abs(k[4] - sc_budget) < 1e-6]
+                if not vals:
+                    parts.append(f"{ds}: pending")
+                    continue
+                n_done += 1
+                txt = f"{ds}: final normalized score {common.fmt(float(np.mean(list(vals.values()))))} (n={len(vals)})"
+                dflt = seeds_at(all_cells, ds, "cbear", "default", sc_budget)
+                if variant != "default" and dflt:
+                    d, lo, hi = diff_ci(list(vals.values()), list(dflt.values()))
+                    txt += f", this − default {common.fmt(d)} [{common.fmt(lo)}, {common.fmt(hi)}]"
+                parts.append(txt)
+            run = launch_cmd("cbear", variant, list(sc_ds), sc_budget, SCREEN["seeds"])
+            if n_done == len(sc_ds):
+                cmd, verdict = (cell_cmds(keys) + " && python benchmarks/returns.py --aggregate",
+                                "measured (a screen: seeds per dataset as shown, not a significance test)")
+            elif n_done:
+                cmd, verdict = cell_cmds(keys) + f" ; pending: {run}", "partly pending"
+            else:
+                cmd, verdict = f"pending: {run} && python benchmarks/returns.py --aggregate", "pending"
+            add(claim, paper, "; ".join(parts), cmd, verdict)
+
+
+    # The screen proper (SCREEN, 300 s), then every variant run at 1200 s on the screen's datasets (later screening at
+    # the issue's budget; the default's own 1200 s rows are the "issue 13: default CBEAR ≥ ..." rows above).
+    sc_ds = SCREEN["datasets"]
+    for sc_budget, listed in ((SCREEN["budget"], SCREEN["variants"]), (1200.0, ())):
+        present = sorted({k[2] for k in all_cells if k[0] in sc_ds and k[1] == "cbear" and abs(k[4] - sc_budget) < 1e-6})
+        screened = list(listed) + [v for v in present if v not in listed and (listed or v != "default")]
+        _screen_rows(screened, sc_budget)
 
     # ---- extra context --------------------------------------------------------------------------------------
     dl = load_json("data_layer.json")
