@@ -77,7 +77,8 @@ class CBEAR(OfflineAlgorithm):
       (a₂ = a′ ~ π(·|s) for policy pairs, the neighbor's dataset action for neighbor pairs). By Eq. 5, ℓ estimates
       (Q(s, a_data) − Q(s, a₂))/τ, so w is AWAC / CRR's exp(A/τ) with the classifier standing in for the
       advantage: λ = 0 is plain behavior cloning, larger λ filters harder. ``filter_weight="binary"`` uses CRR's
-      w = 1[C > ½] instead.
+      w = 1[C > ½] instead. ``q_weight > 0`` adds TD3+BC's −q_weight·Q(s, tanh μ(s)) (normalized by mean |Q| with
+      ``q_normalization="mean_abs"``).
     - ``"eq7"``: L_π = −λ·C(s, a_π, a_data) − β·H[π] (Eq. 7, Algorithm 1 UpdatePolicy) with two optional extra terms:
       −``q_weight``·Q(s, a_π) (``q_weight=1``: the objective J = E[Q + λ·C] of Appendix A.4, this package's default
       before issue 13) and ``bc_weight``·‖a_π − a_data‖² (TD3+BC's support term; with ``q_weight=2.5,
@@ -101,9 +102,13 @@ class CBEAR(OfflineAlgorithm):
     :param clone_loss: "filtered_bc" only: "log_prob" (weighted log-likelihood of the dataset action, as AWAC / CRR)
         or "mse" (the mean fitted by weighted squared error in action space, as a behavior-cloning MLP; the
         log-likelihood then only fits σ)
-    :param q_weight: "eq7" only: weight of the −Q(s, π(s)) term (0: Eq. 7 exactly; 1: Appendix A.4's J = E[Q + λ·C])
-    :param q_normalization: "eq7" only: "none" (faithful: the paper does not scale Q) or "mean_abs" (divide the Q term
-        by the batch's detached mean |Q|, as TD3+BC does, so that λ·C is not drowned out when returns are large)
+    :param q_weight: weight of a −Q term (0, the default: none). With "eq7" it is −Q(s, a_π) (0: Eq. 7 exactly; 1:
+        Appendix A.4's J = E[Q + λ·C]); with "filtered_bc" it is TD3+BC's improvement term −Q(s, tanh μ(s)) beside the
+        weighted cloning (not in the paper; use it with ``q_normalization="mean_abs"``). Screened in issue 13 at
+        1200 s (README "Limitations"): 10 and 30 did not beat the cloning alone
+    :param q_normalization: "none" (faithful: the paper does not scale Q) or "mean_abs" (divide the Q term by the
+        batch's detached mean |Q|, as TD3+BC does, so that λ·C or the clone term is not drowned out when returns are
+        large)
     :param bc_weight: "eq7" only: weight of TD3+BC's ‖a_π − a_data‖² support term (0: off, as in the paper)
     :param classifier_temperature: τ of Eq. 5 (0.5, §5.1)
     :param label_smoothing: α of Eq. 6 (0.1, §5.1)
@@ -274,8 +279,11 @@ class CBEAR(OfflineAlgorithm):
     def _filtered_bc_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Classifier-filtered cloning (default; not in the paper, see the class docstring):
 
-        ``clone_loss="log_prob"``:  L_π = −E_D[w · log π(a_data|s)] − β·H[π]
-        ``clone_loss="mse"``:       L_π = E_D[w · ‖tanh μ(s) − a_data‖²] − E_D[w · log π_{μ̄}(a_data|s)] − β·H[π]
+        ``clone_loss="log_prob"``:  L_π = −E_D[w · log π(a_data|s)] − β·H[π]  [− q_weight · Q̂(s, tanh μ(s))]
+        ``clone_loss="mse"``:       L_π = E_D[w · ‖tanh μ(s) − a_data‖²] − E_D[w · log π_{μ̄}(a_data|s)] − β·H[π]  [...]
+
+        Q̂ = min_j Q_j, divided by the batch's detached mean |Q| with ``q_normalization="mean_abs"`` (TD3+BC's
+        λ = α/mean|Q|); the bracketed term only when ``q_weight > 0`` (not the default).
 
         with H[π] ≈ −log π(a_π|s), a_π ~ π(·|s), and μ̄ the mean without gradient: under "mse" the mean is fitted as
         a behavior-cloning MLP fits it (mean squared error in action space, where the log-likelihood's atanh would
