@@ -182,3 +182,24 @@ def test_actor_weight_decay_survives_save_and_load(tmp_path):
     loaded = CBEAR.load(tmp_path / "m.zip")
     assert loaded.actor.optimizer.param_groups[0]["weight_decay"] == 0.25
     assert loaded.policy.actor_weight_decay == 0.25
+
+
+def test_filtered_bc_q_term_is_td3bc_normalized_q_at_the_mean_action():
+    """q_weight with filtered_bc subtracts q_weight · min_j Q_j(s, tanh μ(s)) / mean|Q| from the cloning loss (TD3+BC's
+    term, at the action the policy is evaluated with); q_weight = 0 (the default) leaves the cloning loss alone."""
+    model = make_model(CBEAR, pairing="policy", q_weight=3.0, q_normalization="mean_abs")
+    assert make_model(CBEAR, pairing="policy").q_weight == 0.0
+    model.learn(10)
+    batch = model.ensure_replay_buffer().sample(model.batch_size)
+    th.manual_seed(0)
+    with_q, stats = model._filtered_bc_loss(batch)
+    model.q_weight = 0.0
+    th.manual_seed(0)
+    without_q, _ = model._filtered_bc_loss(batch)
+    obs = batch.observations
+    with th.no_grad():
+        mean, _ = model.actor.mean_log_std(obs)
+        q = model.critic(obs, th.tanh(mean)).min(0).values
+        normalized = q / q.abs().mean()
+    th.testing.assert_close(with_q.detach(), without_q.detach() - 3.0 * normalized.mean(), rtol=1e-5, atol=1e-5)
+    th.testing.assert_close(stats["policy_q"], normalized.mean(), rtol=1e-5, atol=1e-5)
