@@ -185,21 +185,26 @@ def test_actor_weight_decay_survives_save_and_load(tmp_path):
 
 
 def test_filtered_bc_q_term_is_td3bc_normalized_q_at_the_mean_action():
-    """q_weight with filtered_bc subtracts q_weight · min_j Q_j(s, tanh μ(s)) / mean|Q| from the cloning loss (TD3+BC's
-    term, at the action the policy is evaluated with); q_weight = 0 (the default) leaves the cloning loss alone."""
+    """q_weight with filtered_bc adds −q_weight · min_j Q_j(s, tanh μ(s)) / mean|Q| (detached) to the cloning loss:
+    TD3+BC's term at the action the policy is evaluated with. Checked on the actor's gradient (the term's value is −1 ·
+    q_weight whenever every Q has one sign, so only the gradient tells); q_weight = 0 (the default) adds nothing."""
     model = make_model(CBEAR, pairing="policy", q_weight=3.0, q_normalization="mean_abs")
     assert make_model(CBEAR, pairing="policy").q_weight == 0.0
     model.learn(10)
+    with th.no_grad():  # means well away from 0, where tanh μ and μ differ: the test tells which the term uses
+        model.actor.head.bias[: model.actor.action_dim] += 1.5
     batch = model.ensure_replay_buffer().sample(model.batch_size)
-    th.manual_seed(0)
-    with_q, stats = model._filtered_bc_loss(batch)
-    model.q_weight = 0.0
-    th.manual_seed(0)
-    without_q, _ = model._filtered_bc_loss(batch)
+    weight = model.actor.head.weight
+
+    def actor_grad(q_weight: float) -> th.Tensor:
+        model.q_weight = q_weight
+        th.manual_seed(0)
+        loss, _ = model._filtered_bc_loss(batch)
+        return th.autograd.grad(loss, weight)[0]
+
     obs = batch.observations
-    with th.no_grad():
-        mean, _ = model.actor.mean_log_std(obs)
-        q = model.critic(obs, th.tanh(mean)).min(0).values
-        normalized = q / q.abs().mean()
-    th.testing.assert_close(with_q.detach(), without_q.detach() - 3.0 * normalized.mean(), rtol=1e-5, atol=1e-5)
-    th.testing.assert_close(stats["policy_q"], normalized.mean(), rtol=1e-5, atol=1e-5)
+    mean, _ = model.actor.mean_log_std(obs)
+    q = model.critic(obs, th.tanh(mean)).min(0).values
+    expected = th.autograd.grad(-3.0 * (q / q.detach().abs().mean()).mean(), weight)[0]
+    assert expected.abs().max() > 1e-4  # the term has a gradient to compare
+    th.testing.assert_close(actor_grad(3.0) - actor_grad(0.0), expected, rtol=1e-4, atol=1e-6)
