@@ -95,6 +95,8 @@ def _bench_modules():
 
 # rows of a cbear_default table after CBEAR's default and its other variants, in this order
 CBEAR_DEFAULT_OTHERS = ("d3rlpy-bc", "d3rlpy-td3bc", "bear", "hybrid", "d3rlpy-iql", "d3rlpy-cql")
+# a peer's former default shown after today's (BEAR's cells before its argmax-Q test action: returns.FORMER_BEAR_DEFAULTS)
+OTHERS_BEFORE_TODAY = {"bear": ("test_action=mean",)}
 CMD_AGGREGATE = "python benchmarks/returns.py --aggregate"
 
 
@@ -156,7 +158,9 @@ def cbear_default_block() -> str:
         for b in budgets:
             cbear = sorted((v for (d, a, v, bb) in groups if (d, a, bb) == (ds, "cbear", b) and v != "default"),
                            key=lambda v: (v != paper_form, v != returns.EQ7_EXACT, v))
-            order = [("cbear", "default")] + [("cbear", v) for v in cbear] + [(a, "default") for a in CBEAR_DEFAULT_OTHERS]
+            order = [("cbear", "default")] + [("cbear", v) for v in cbear] + [
+                pair for a in CBEAR_DEFAULT_OTHERS
+                for pair in ((a, "default"), *((a, v) for v in OTHERS_BEFORE_TODAY.get(a, ())))]
             dflt = per_seed(ds, "cbear", "default", b, groups[(ds, "cbear", "default", b)])
             lines = [f"**{ds}, {b:.0f} s** (calibrated budget per cell)", "",
                      "| algorithm | seeds | gradient steps | final score mean ± std | final return mean ± std "
@@ -179,7 +183,9 @@ def cbear_default_block() -> str:
                     d, lo, hi = claims.diff_ci(dflt, this)
                     diff = f"{_num(d)} [{_num(lo)}, {_num(hi)}]"
                 label = _cbear_label(variant, paper_form) if algo == "cbear" else (
-                    returns.PEER_SPEED_LABEL.get(algo) or {"bear": "BEAR", "hybrid": "HybridBEAR"}.get(algo, algo))
+                    returns.PEER_SPEED_LABEL.get(algo) or {"bear": "BEAR", "hybrid": "HybridBEAR"}.get(algo, algo)) + (
+                    "" if variant == "default" else " (tanh-mean test action, before BEAR's argmax-Q default)"
+                    if (algo, variant) == ("bear", "test_action=mean") else f" {variant}")
                 lines.append(
                     f"| {label} | {r['n_seeds']} | {_num(r['steps_mean'], 0)} | "
                     f"{_num(r['score_mean'])} ± {_num(r['score_std'])} | "
