@@ -33,8 +33,11 @@ setup(
         "optuna>=4",  # train --optimize (issue 11); brings SQLAlchemy, the default SQLite study storage included
     ],
     extras_require={
-        # moviepy and pygame: the tests of `enjoy --record-video` run with them (and skip without)
-        "tests": ["pytest>=7", "pytest-timeout", "moviepy>=1.0", "pygame>=2.1"],
+        # moviepy and pygame: the tests of `enjoy --record-video` run with them (and skip without); onnx and onnxscript:
+        # the ONNX export test
+        "tests": ["pytest>=7", "pytest-timeout", "moviepy>=1.0", "pygame>=2.1", "onnx>=1.16", "onnxscript>=0.2"],
+        # `sb3-cbear export --format onnx`: torch's exporter writes the file with onnxscript
+        "onnx": ["onnx>=1.16", "onnxscript>=0.2"],
         # `sb3-cbear enjoy --record-video`: gymnasium's RecordVideo writes MP4 with moviepy; the classic-control envs
         # (Pendulum, MountainCarContinuous) render rgb_array frames with pygame; MuJoCo envs render with mujoco itself
         "video": ["moviepy>=1.0", "pygame>=2.1"],

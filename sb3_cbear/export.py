@@ -17,8 +17,10 @@ what its ``predict`` executes.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import importlib.util
+import io
 from typing import Any
 
 import numpy as np
@@ -26,6 +28,7 @@ import torch as th
 from torch import nn
 
 FORMATS = ("torchscript", "onnx")
+ONNX_PACKAGES = ("onnx", "onnxscript")  # the file format, and what torch's exporter writes it with
 
 
 class ExportError(ValueError):
@@ -81,9 +84,22 @@ def export_actor(model: Any, path: str, format: str = "torchscript", mean_action
     if format == "torchscript":
         th.jit.script(module).save(path)
     else:
-        if importlib.util.find_spec("onnx") is None:
-            raise ExportError("--format onnx needs the onnx package (pip install onnx)")
+        missing = [name for name in ONNX_PACKAGES if importlib.util.find_spec(name) is None]
+        if missing:
+            raise ExportError(f"--format onnx needs the {' and '.join(missing)} package(s), not installed "
+                              "(pip install 'sb3-cbear[onnx]')")
         obs_dim = int(module.obs_mean.shape[0])
-        th.onnx.export(module, (th.zeros(1, obs_dim),), path, input_names=["obs"], output_names=["action"],
-                       dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}})
+        # torch's exporter reports its progress with print(): kept out of the caller's output
+        with contextlib.redirect_stdout(io.StringIO()):
+            th.onnx.export(module, (th.zeros(1, obs_dim),), path, input_names=["obs"], output_names=["action"],
+                           dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}})
     return module
+
+
+def run_onnx(path: str, obs: np.ndarray) -> np.ndarray:
+    """Actions of an exported ONNX actor for float32 observations (batch, obs_dim), by onnx's own reference evaluator
+    (no runtime package needed): how the CLI and the tests check the file itself, not the module it was made of."""
+    import onnx
+    from onnx.reference import ReferenceEvaluator
+
+    return ReferenceEvaluator(onnx.load(path)).run(None, {"obs": np.asarray(obs, dtype=np.float32)})[0]

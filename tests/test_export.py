@@ -99,12 +99,36 @@ def test_bear_argmax_q_refused_unless_mean_action(tmp_path, capsys):
     np.testing.assert_allclose(actions, 2.0 * squashed.numpy(), atol=1e-5)
 
 
-def test_onnx_without_the_package_isone_line(tmp_path, capsys):
-    if importlib.util.find_spec("onnx") is not None:
-        pytest.skip("onnx is installed here")
+@pytest.mark.parametrize("algo_name", ["CBEAR", "HybridBEAR"])
+def test_onnx_export_matches_predict(algo_name, tmp_path, capsys):
+    """The ONNX file itself (read back by onnx's reference evaluator, not the module it was made of) gives predict's
+    actions, with a batch size other than the one it was traced with; the exporter's progress lines stay quiet."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxscript")
+    import sb3_cbear
+    from sb3_cbear.export import run_onnx
+
+    algo_cls = getattr(sb3_cbear, algo_name)
+    path = _saved(algo_cls, tmp_path)
+    out = tmp_path / "actor.onnx"
+    code, stdout, err = run_main(["export", path, "--format", "onnx", "--out", out], capsys)
+    assert code == 0, err
+    assert str(out) in stdout and "[torch.onnx]" not in stdout
+    obs = _observations()
+    actions = run_onnx(str(out), obs)
+    expected = algo_cls.load(path).predict(obs, deterministic=True)[0]
+    assert actions.shape == expected.shape == (16, 1)
+    np.testing.assert_allclose(actions, expected, atol=1e-5)
+    assert np.abs(actions).max() > 0
+
+
+def test_onnx_without_the_package_isone_line(tmp_path, capsys, monkeypatch):
     from sb3_cbear import CBEAR
 
     path = _saved(CBEAR, tmp_path)
+    real_find_spec = importlib.util.find_spec
+    # onnx absent, as on an install without the [onnx] extra (whether or not this machine has it)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnx" else real_find_spec(name, *a))
     code, _, err = run_main(["export", path, "--format", "onnx", "--out", tmp_path / "a.onnx"], capsys)
     assert code == 2
     assert "onnx" in one_line(err) and "not installed" in err

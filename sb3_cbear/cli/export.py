@@ -17,11 +17,13 @@ def cmd_export(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from sb3_cbear.export import ExportError, export_actor
+    from sb3_cbear.export import ONNX_PACKAGES, ExportError, export_actor, run_onnx
 
     _check_model_file(args.model)
-    if args.format == "onnx" and importlib.util.find_spec("onnx") is None:  # before loading anything
-        raise CLIError("--format onnx needs the onnx package, which is not installed (pip install onnx)")
+    missing = [name for name in ONNX_PACKAGES if importlib.util.find_spec(name) is None]
+    if args.format == "onnx" and missing:  # before loading anything
+        raise CLIError(f"--format onnx needs the {' and '.join(missing)} package(s), which are not installed "
+                       "(pip install 'sb3-cbear[onnx]')")
     model, _ = _load_model(args.model, args.algo, None, "cpu")
     out = args.out
     if out == AUTO:
@@ -31,7 +33,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     if not os.path.isdir(parent):  # torch's writer would raise a RuntimeError, not an OSError
         raise FileNotFoundError(f"--out {out}: folder {parent} does not exist")
     try:
-        module = export_actor(model, out, format=args.format, mean_action=args.mean_action)
+        export_actor(model, out, format=args.format, mean_action=args.mean_action)
     except ExportError as e:
         raise CLIError(str(e)) from e
     # check the file against predict on observations around the dataset's mean
@@ -39,9 +41,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(0)
     mean, std = policy.obs_mean.cpu().numpy(), policy.obs_std.cpu().numpy()
     obs = (mean + std * rng.standard_normal((16, mean.shape[0]))).astype(np.float32)
-    exported = torch.jit.load(out) if args.format == "torchscript" else module  # onnx: the module it was made of
-    with torch.no_grad():
-        actions = exported(torch.as_tensor(obs)).numpy()
+    if args.format == "torchscript":
+        with torch.no_grad():
+            actions = torch.jit.load(out)(torch.as_tensor(obs)).numpy()
+    else:  # the file itself, read back by onnx's reference evaluator
+        actions = run_onnx(out, obs)
     if policy.test_action == "mean":
         reference = model.predict(obs, deterministic=True)[0]
         compared = "model.predict(obs, deterministic=True)"
