@@ -1,6 +1,6 @@
 """Rows 16, 17, 20 and 21 of reliability-tests.md, issue 3 §4: checkpoints load and continue, a resumed run equals a
-straight one (when ``load(..., restore_rng_state=True)`` restores the saved generator states: loading alone never
-changes them, issue 10), and a save killed half way leaves the previous file loadable.
+straight one (the model's own torch stream is saved and restored by every load, issue 14; ``restore_rng_state=True``
+also sets the process's generators, issue 10), and a save killed half way leaves the previous file loadable.
 
 Rows 16 and 17 (round trip: parameters, deterministic actions on the raw env with the normalization statistics
 inside ``policy.pth``, ``learn`` after load, the dataset kept out of the zip) are tested in ``tests/test_save_load.py``;
@@ -68,23 +68,31 @@ def test_resume_equals_straight_run(algo, tmp_path: Path) -> None:
     np.testing.assert_array_equal(resumed.predict(obs, deterministic=True)[0], straight.predict(obs, deterministic=True)[0])
 
 
-def test_without_the_rng_state_the_runs_differ(tmp_path: Path) -> None:
-    """The control for the test above: restoring the saved RNG state is what makes the resumed run identical (by
-    default, loading leaves the process's generators alone, here reseeded as in the test above)."""
+@pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
+def test_resume_equals_straight_run_with_another_model_trained_in_between(algo, tmp_path: Path) -> None:
+    """Issue 14: a model's randomness is its own (``OfflineAlgorithm._own_rng``, its torch stream saved in the zip).
+    learn(N), save, another model built and trained in the same process, load without restore_rng_state,
+    learn(N) == learn(2N); and training a model leaves the process's generator where it was."""
     env = gym.make("Pendulum-v1")
     data = pendulum_dataset()
-    straight = make_model(CBEAR, env, data)
+    straight = make_model(algo, env, data, **_extra(algo))
     straight.learn(2 * N)
-    first = make_model(CBEAR, env, data)
+
+    first = make_model(algo, env, data, **_extra(algo))
     first.learn(N)
     first.save(tmp_path / "half.zip")
-    th.manual_seed(12345)
-    np.random.seed(12345)
-    resumed = CBEAR.load(tmp_path / "half.zip", env=env, dataset=data)
+    other = make_model(algo, env, data, seed=7, **_extra(algo))
+    before = th.get_rng_state()
+    other.learn(N + 3)
+    assert th.equal(th.get_rng_state(), before)  # training drew from the other model's own stream only
+    resumed = algo.load(tmp_path / "half.zip", env=env, dataset=data)
     resumed.learn(N, reset_num_timesteps=False)
-    assert resumed.num_timesteps == straight.num_timesteps
-    assert optimizer_steps(resumed) == optimizer_steps(straight)
-    a, b = state_of(resumed), state_of(straight)
+    assert_same_state(state_of(resumed), state_of(straight))
+
+    # The control: restarting the stream (seed=... at load) gives another run, so the stream is what matched above.
+    reseeded = algo.load(tmp_path / "half.zip", env=env, dataset=data, seed=0)
+    reseeded.learn(N, reset_num_timesteps=False)
+    a, b = state_of(reseeded), state_of(straight)
     assert any(not th.equal(a[k], b[k]) for k in a if isinstance(a[k], th.Tensor))
 
 

@@ -7,11 +7,13 @@ readable top to bottom in its own file.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import pathlib
 import sys
 import time
 from collections import deque
+from collections.abc import Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -183,6 +185,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self._actor_params = list(self.actor.parameters())
         self._critic_params = list(self.critic.parameters())
         self._critic_target_params = list(self.critic_target.parameters())
+        # The model's own torch stream starts where a straight run's would: right after its networks were built.
+        self._torch_rng_state = th.get_rng_state()
+        self._owns_rng = False
         self.replay_buffer = None
         self._reset_stats()
         if not hasattr(self, "_logger"):
@@ -300,6 +305,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             "_stats_sum",
             "_stats_count",
             "_first_nonfinite_step",
+            "_torch_rng_state",  # saved in rng_state.json (serialization.save_model), not pickled
+            "_owns_rng",
             *self._constraint_attributes(),
         ]
 
@@ -369,22 +376,60 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         callback.on_training_start(locals(), globals())
-        while self.num_timesteps < total_timesteps:
-            self.train(gradient_steps=1, batch_size=self.batch_size)
-            self.num_timesteps += 1
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-            if log_interval and self.num_timesteps % log_interval == 0:
-                self._check_divergence()
-                self.dump_logs()
+        # One swap into the model's own generator for the whole loop (not one per step); see _own_rng.
+        with self._own_rng():
+            while self.num_timesteps < total_timesteps:
+                self.train(gradient_steps=1, batch_size=self.batch_size)
+                self.num_timesteps += 1
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    break
+                self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+                if log_interval and self.num_timesteps % log_interval == 0:
+                    self._check_divergence()
+                    self.dump_logs()
         self._check_divergence()
         callback.on_training_end()
         return self
 
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """SB3's seeding of the process-wide generators; the model's own torch stream restarts from the seeded state."""
+        super().set_random_seed(seed)
+        if seed is not None:
+            self._torch_rng_state = th.get_rng_state()
+
+    @contextlib.contextmanager
+    def _own_rng(self) -> Iterator[None]:
+        """Training draws (minibatch indices, policy noise, partner choice ...) from the model's own torch stream.
+
+        The process's CPU generator is swapped for the model's state on entry and back on exit, so that a model's
+        randomness is its own: ``learn → save → load → learn`` equals a straight run even when other models trained
+        in the process in between, and training a model leaves the process's generator where it was. (CUDA devices
+        keep drawing from the process's CUDA generator.)
+        """
+        if self._owns_rng:  # nested (train inside learn): already swapped
+            yield
+            return
+        outer = th.get_rng_state()
+        th.set_rng_state(self._torch_rng_state)
+        self._owns_rng = True
+        try:
+            yield
+        finally:
+            self._owns_rng = False
+            self._torch_rng_state = th.get_rng_state()
+            th.set_rng_state(outer)
+
+    def torch_rng_state(self) -> th.Tensor:
+        """The model's own torch stream as it stands (live while training, e.g. for a checkpoint saved by a callback)."""
+        return th.get_rng_state() if self._owns_rng else self._torch_rng_state
+
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """``gradient_steps`` updates on minibatches of the dataset (also usable without ``learn``)."""
+        with self._own_rng():
+            self._train(gradient_steps, batch_size)
+
+    def _train(self, gradient_steps: int, batch_size: int) -> None:
         buffer = self.ensure_replay_buffer()
         self.policy.set_training_mode(True)
         self._update_learning_rate(list(self.policy.optimizers().values()))

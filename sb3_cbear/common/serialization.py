@@ -65,8 +65,10 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
 7. **Random generators.** Loading never touches the process-wide generators (``random``, numpy's global, torch's):
    SB3's ``_setup_model`` reseeds them with the saved ``seed``, and building the networks draws from torch's; both
    are undone. Only what the caller asks changes them: ``seed=...`` (seeded as SB3 does), or
-   ``restore_rng_state=True``, which sets the states saved in ``rng_state.json`` so that ``learn(N)``, ``save``,
-   ``load``, ``learn(N, reset_num_timesteps=False)`` reproduces ``learn(2N)`` exactly on CPU.
+   ``restore_rng_state=True``, which sets the states saved in ``rng_state.json``. The model's own torch stream
+   (``OfflineAlgorithm._own_rng``: what training draws from; ``model_torch`` in ``rng_state.json``) is restored by
+   every load, so ``learn(N)``, ``save``, ``load``, ``learn(N, reset_num_timesteps=False)`` reproduces ``learn(2N)``
+   exactly on CPU, whatever else trained in the process in between (issue 14); ``seed=...`` restarts it.
 
 Saving (``OfflineAlgorithm.save`` → :func:`save_model`)
 -------------------------------------------------------
@@ -1169,7 +1171,10 @@ def save_model(
     buffer = io.BytesIO()
     BaseAlgorithm.save(model, buffer, exclude=exclude, include=include)
     with zipfile.ZipFile(buffer, mode="a") as archive:
-        archive.writestr(RNG_STATE_ENTRY, json.dumps(get_rng_state()))
+        state = get_rng_state()
+        # the model's own torch stream (OfflineAlgorithm._own_rng), restored by every load
+        state["model_torch"] = _b64(model.torch_rng_state().numpy().tobytes())
+        archive.writestr(RNG_STATE_ENTRY, json.dumps(state))
     blob = buffer.getvalue()
     if isinstance(path, (str, pathlib.Path)):
         atomic_write_bytes(_resolve_save_path(path), blob)
@@ -1316,6 +1321,7 @@ def load_model(
                 data["_last_obs"] = None
             data["n_envs"] = env.num_envs
         rng_state = archive.rng_state() if restore_rng_state else None
+        saved_rng = archive.rng_state() if RNG_STATE_ENTRY in archive.entries else {}
 
         try:
             model = cls(  # type: ignore[call-arg]
@@ -1342,8 +1348,30 @@ def load_model(
         except Exception as exc:  # noqa: BLE001 - a fuzzed but readable zip can fail anywhere in the rebuild
             raise CorruptModelFileError(
                 f"{source}: the saved data do not fit {cls.__name__} ({type(exc).__name__}: {exc})") from exc
-    if "seed" in kwargs:
-        model.set_random_seed(kwargs["seed"])
-    if rng_state is not None:
-        set_rng_state(rng_state, source)
+    _restore_generators(model, saved_rng, kwargs.get("seed"), rng_state, source)
     return model
+
+
+def _restore_generators(model: OfflineAlgorithm, saved: dict[str, Any], seed: int | None,
+                        process_state: dict[str, Any] | None, source: str) -> None:
+    """The model's own torch stream goes on where it was saved (zips from before it existed: the process's state then,
+    which was the model's when nothing else trained in between); ``seed`` restarts it (and seeds the process, as SB3
+    does) instead; ``process_state`` (restore_rng_state=True) sets the process's generators too."""
+    own = saved.get("model_torch", saved.get("torch"))
+    if own is not None:
+        model._torch_rng_state = _torch_state_from_b64(own, source)
+    if seed is not None:
+        model.set_random_seed(seed)
+    if process_state is not None:
+        set_rng_state(process_state, source)
+
+
+def _torch_state_from_b64(text: Any, source: str) -> th.Tensor:
+    """A torch CPU generator state saved by :func:`save_model`, checked by loading it into a scratch generator."""
+    try:
+        state = th.frombuffer(bytearray(base64.b64decode(text, validate=True)), dtype=th.uint8).clone()
+        th.Generator().set_state(state)
+    except Exception as exc:  # noqa: BLE001 - a corrupt entry can fail in many ways
+        raise CorruptModelFileError(
+            f"{source}: entry '{RNG_STATE_ENTRY}' holds no valid torch generator state ({exc})") from exc
+    return state
