@@ -82,12 +82,7 @@ def packaged_yaml(env_id: str) -> str | None:
 
 
 def torch_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("torch")
-    except Exception:
-        return "unknown"
+    return common.provenance.package_version("torch")
 
 
 def read_metadata(path: str) -> dict[str, Any]:

@@ -16,7 +16,6 @@ no normalized score is computed from a reversed pair. Every input is checked bef
 
 from __future__ import annotations
 
-import datetime as _dt
 import os
 import shlex
 import sys
@@ -26,6 +25,8 @@ from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
+
+from sb3_cbear import provenance
 
 MEDIUM_FRACTION = 0.7  # "medium" = nearest 70% of the way from random to best (paper §5.1: 60-80% of expert)
 MEDIUM_BAND = (0.6, 0.8)  # a checkpoint outside this band is not "medium": an episode mix is used instead
@@ -37,17 +38,6 @@ class CollectError(ValueError):
     Raised before any training or recording starts; the command line reports it as a user error (one line,
     exit code 2), whereas any other exception out of :func:`collect` is a bug.
     """
-
-
-def _package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("sb3-cbear")
-    except Exception:  # not installed (running from a checkout)
-        from sb3_cbear import __version__
-
-        return __version__
 
 
 def _command_line() -> str:
@@ -493,8 +483,8 @@ def collect(
         policy=str(policy),
         epsilon=float(epsilon),
         random_return=rand_ret,
-        sb3_cbear_version=_package_version(),
-        date=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        sb3_cbear_version=provenance.package_version(),
+        date=provenance.utc_now(),
     )
     act: Callable[[np.ndarray], np.ndarray] | None
     if policy == "random":

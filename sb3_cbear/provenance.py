@@ -87,6 +87,21 @@ def load_average() -> list[float]:
     return [float(x) for x in os.getloadavg()]
 
 
+def package_version(distribution: str = "sb3-cbear") -> str:
+    """The installed version of ``distribution`` (importlib.metadata: no import of the package itself); for this
+    package run from a checkout that is not installed, its ``__version__``; "unknown" for anything else missing."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(distribution)
+    except PackageNotFoundError:
+        if distribution == "sb3-cbear":
+            from sb3_cbear import __version__
+
+            return __version__
+        return "unknown"
+
+
 def utc_now() -> str:
     """The time now in UTC, ``2026-12-16T21:43:30Z``."""
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
