@@ -30,6 +30,8 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
+from sb3_cbear.hyperparams import read_yaml
+
 SEARCH_SPACES_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hyperparams", "search_spaces.yml")
 SAMPLERS = ("tpe", "random")
 PRUNERS = ("median", "none")
@@ -104,13 +106,7 @@ def load_search_space(algo: str, path: str | None = None) -> dict[str, dict[str,
     :raises TuningError: not YAML, not that layout, no entry for ``algo``, or an entry Optuna cannot sample
     """
     path = path or SEARCH_SPACES_PATH
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"--search-space: file not found: {path}")
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = yaml.safe_load(f)
-    except yaml.YAMLError as e:
-        raise TuningError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    data = read_yaml(path, f"--search-space: file not found: {path}", TuningError)
     if not isinstance(data, dict):
         raise TuningError(f"{path}: expected a mapping with keys cbear, bear, hybrid")
     space = data.get(algo)

@@ -41,19 +41,28 @@ def available_envs() -> list[str]:
     return sorted(f[:-4] for f in os.listdir(HYPERPARAMS_DIR) if f.endswith(".yml") and f not in NOT_ENV_FILES)
 
 
+def read_yaml(path: str, not_found: str, error: type[Exception] = ValueError) -> Any:
+    """The YAML document of ``path`` (None when empty): one reader for the hyperparameter and search-space files.
+
+    :param not_found: the FileNotFoundError's message when there is no such file
+    :param error: raised, naming the file and the parser's first line, when it is not YAML
+    """
+    if not os.path.isfile(path):
+        raise FileNotFoundError(not_found)
+    try:
+        with open(path, encoding="utf-8") as f:
+            return yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise error(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+
+
 def read_hyperparams_file(path: str) -> dict[str, Any]:
     """Read and check a hyperparameter YAML file.
 
     :raises FileNotFoundError: no such file.
     :raises ValueError: not YAML, not a mapping, or an unknown top-level key.
     """
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"hyperparameter file not found: {path}")
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = yaml.safe_load(f)
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    data = read_yaml(path, f"hyperparameter file not found: {path}")
     if data is None:
         data = {}
     if not isinstance(data, dict):
