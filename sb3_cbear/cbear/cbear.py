@@ -304,20 +304,18 @@ class CBEAR(OfflineAlgorithm):
         # One reparameterized sample of the same distribution (the same forward) for the entropy estimate.
         _, _, log_prob = squashed_sample(mean, log_std, th.randn_like(mean))
         loss = clone + self.entropy_weight * log_prob.mean()
-        stats = {}
+        stats = {
+            "filter_weight_mean": weights.mean(),
+            "filter_weight_max": weights.max(),
+            "bc_log_prob": data_log_prob.detach().mean(),
+            "entropy": -log_prob.detach().mean(),
+        }
         if self.q_weight != 0:
             # TD3+BC's improvement term at the action the policy is evaluated with, tanh μ(s): the clone above is the
             # support term that keeps it near the data, the classifier's weight chooses which data to stay near.
             q = self._q_term(obs, th.tanh(mean))
             loss = loss - self.q_weight * q.mean()
             stats["policy_q"] = q.detach().mean()
-        stats = {
-            **stats,
-            "filter_weight_mean": weights.mean(),
-            "filter_weight_max": weights.max(),
-            "bc_log_prob": data_log_prob.detach().mean(),
-            "entropy": -log_prob.detach().mean(),
-        }
         return loss, stats
 
     def _eq7_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
