@@ -75,6 +75,7 @@ DEFAULT_BUDGET = 150.0
 RESULTS_CSV = os.path.join(common.RESULTS_DIR, "returns.csv")
 CALIBRATION_JSON = os.path.join(common.RESULTS_DIR, "calibration.json")
 PEER_CALIBRATION_JSON = os.path.join(common.RESULTS_DIR, "calibration_peers.json")
+VARIANT_CALIBRATION_JSON = os.path.join(common.RESULTS_DIR, "calibration_variants.json")
 PEER_RUNNER = os.path.join("benchmarks", "peers", "d3rlpy_returns.py")  # relative to the repo / the snapshot
 
 COLUMNS = [
@@ -149,6 +150,7 @@ VARIANT_KEYS: dict[str, tuple[str, type]] = {
     "neighbor_epsilon": ("neighbor_epsilon", float),
     "max_neighbors": ("max_neighbors", int),
     "actor_wd": ("actor_weight_decay", float),
+    "policy_delay": ("policy_delay", int),
     "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
 }
 
@@ -339,6 +341,63 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
 
 _PEER_RUN_KEYS = ("date", "machine", "git_commit", "git_dirty", "command", "sb3_cbear", "torch_threads", "seconds_each",
                   "rounds", "load_average", "anchor", "anchor_date")
+
+
+def variant_key(algo: str, variant: str, dataset: str) -> str:
+    """The calibration entry of a variant cell: ``cbear[policy_delay=2]/halfcheetah``."""
+    return f"{algo}[{variant}]/{dataset}"
+
+
+def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: float, out: str, base_calibration: str,
+                       block_seconds: float = 0.3) -> dict[str, Any]:
+    """ms per step of CBEAR variants that cost more or less than the default (e.g. ``policy_delay=2``).
+
+    A variant cell trains for ``budget / ms`` steps like any other, with ``ms = paired ratio(variant / default) x
+    calibration.json's cbear/<dataset>``: the variant and the default are timed here in interleaved rounds
+    (:func:`interleaved_blocks`) and only their ratio is used, so the variant's budget is the same calibrated time
+    on the anchor every other cell used. Variants not timed here keep the default's ms/step (their cost is the
+    default's, or was taken to be). Entries are merged into ``out``; the others are kept.
+    """
+    import torch as th
+
+    th.set_num_threads(1)
+    with open(base_calibration, encoding="utf-8") as f:
+        base = json.load(f)
+    old: dict[str, Any] = {}
+    if os.path.isfile(out):
+        with open(out, encoding="utf-8") as f:
+            old = json.load(f)
+    entries = dict(old.get("entries", {}))
+    commit, dirty = common.git_commit()
+    for ds in datasets:
+        models = {}
+        for variant in ["default", *variants]:
+            model, *_ = build_model("cbear", ds, seed=0, variant=variant)
+            model.ensure_replay_buffer()
+            model.train(gradient_steps=10, batch_size=model.batch_size)  # warm-up, untimed
+            models[variant] = model
+        runners = {v: (lambda n, m=m: train_ms_per_step(m, n)) for v, m in models.items()}
+        blocks, n_rounds = interleaved_blocks(runners, seconds_each, block_seconds)
+        anchor = float(base["ms_per_step"][f"cbear/{ds}"])
+        for variant in variants:
+            ratio = paired_ratio(blocks[variant], blocks["default"])
+            entries[variant_key("cbear", variant, ds)] = {
+                "ratio_to_default": ratio, "ms_per_step": ratio * anchor, "anchor_ms_per_step": anchor,
+                "rounds": n_rounds, "date": common.utc_now(), "machine": common.machine(),
+                "load_average": common.load_average(), "git_commit": commit, "git_dirty": dirty,
+                "blocks_ms": {v: [round(x, 3) for x in blocks[v]] for v in ("default", variant)},
+            }
+            print(f"{ds} {variant}: {ratio:.3f} x default -> {ratio * anchor:.2f} ms/step", flush=True)
+    result = {
+        "note": "ms per step of CBEAR variants = paired ratio to the default (timed together, interleaved rounds, one "
+                "thread) x calibration.json's CBEAR ms/step; a variant without an entry uses the default's",
+        "command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]]),
+        "base_calibration": os.path.basename(base_calibration),
+        "entries": dict(sorted(entries.items())),
+    }
+    with open(out, "w", encoding="utf-8") as f:
+        json.dump(result, f, indent=2)
+    return result
 
 
 def merge_peer_calibration(old: dict[str, Any], new: dict[str, Any], anchor_ms: dict[str, float]) -> dict[str, Any]:
@@ -644,6 +703,9 @@ def launch(args: argparse.Namespace) -> None:
             subprocess.run(cmd, env=env, check=True)
         with open(peer_path, encoding="utf-8") as f:
             ms.update(json.load(f)["ms_per_step"])
+    if os.path.isfile(args.variant_calibration):
+        with open(args.variant_calibration, encoding="utf-8") as f:
+            ms.update({k: float(e["ms_per_step"]) for k, e in json.load(f)["entries"].items()})
     for k, v in sorted(ms.items()):
         print(f"  {k:32s} {v:8.2f} ms/step", flush=True)
     cells = [c for c in matrix(core=not (args.sweep_only or args.variants_only),
@@ -687,7 +749,8 @@ def launch(args: argparse.Namespace) -> None:
                 queue = []
                 break
             queue.pop(0)
-            key = f"{algo}/{ds}"
+            # a variant timed by --calibrate-variants trains for its own calibrated step count
+            key = variant_key(algo, variant, ds) if variant_key(algo, variant, ds) in ms else f"{algo}/{ds}"
             spec = {
                 "dataset": ds, "algo": algo, "variant": variant, "seed": seed, "budget_s": budget,
                 "ms_per_step": ms[key],
@@ -940,6 +1003,8 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--aggregate", action="store_true")
     mode.add_argument("--calibrate-peers", action="store_true", help="only the peers' calibration (see calibrate_peers)")
     mode.add_argument("--cell", help=argparse.SUPPRESS)
+    mode.add_argument("--calibrate-variants", action="store_true",
+                      help="time --variants against the default (see calibrate_variants) into --variant-calibration")
     p.add_argument("--budget-seconds", type=float, default=DEFAULT_BUDGET, help="calibrated training seconds per cell")
     p.add_argument("--calib-seconds", type=float, default=8.0, help="timing seconds per model (interleaved)")
     p.add_argument("--calibration", default=CALIBRATION_JSON)
@@ -949,6 +1014,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--algos", nargs="+", default=ALGOS, choices=[*ALGOS, *PEERS],
                    help="ours and, when the peer venv can be made, d3rlpy's: " + " ".join(PEERS))
     p.add_argument("--peer-calibration", default=PEER_CALIBRATION_JSON)
+    p.add_argument("--variant-calibration", default=VARIANT_CALIBRATION_JSON)
     p.add_argument("--variants", nargs="*", default=[],
                    help="extra CBEAR cells per dataset and core seed, e.g. q_normalization=mean_abs (with --core-only "
                         "and --algos cbear: only those, the default cells being done)")
@@ -977,6 +1043,9 @@ def main(argv: list[str] | None = None) -> int:
         if res is None:
             return 1
         print(json.dumps(res["ms_per_step"], indent=1))
+        return 0
+    if args.calibrate_variants:
+        calibrate_variants(args.datasets, args.variants, args.calib_seconds, args.variant_calibration, args.calibration)
         return 0
     if args.calibrate:
         res = calibrate(args.datasets, args.algos, args.calib_seconds, args.calibration)

@@ -368,3 +368,34 @@ def test_neighbor_pairing_without_any_partner_trains_on_policy_pairs():
     assert stats["neighbor_pair_rate"].item() == 0.0
     model.learn(20)
     assert model.num_timesteps == 20
+
+
+# ------------------------------------------------------------------------------------------------------------
+# policy_delay: TD3's delayed update of the classifier, the actor and the targets
+# ------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("algo", [CBEAR, HybridBEAR], ids=["CBEAR", "HybridBEAR"])
+def test_policy_delay_updates_actor_classifier_and_targets_every_kth_step(algo):
+    model = make_model(algo, seed=0, policy_delay=3)
+    model.ensure_replay_buffer()
+    groups = {"actor": model.actor, "classifier": model.policy.classifier, "target": model.critic_target,
+              "critic": model.critic}
+    moved = {name: [] for name in groups}
+    for _ in range(6):
+        before = {name: [p.detach().clone() for p in net.parameters()] for name, net in groups.items()}
+        model.train(gradient_steps=1, batch_size=16)
+        for name, net in groups.items():
+            moved[name].append(any(not th.equal(a, b) for a, b in zip(before[name], net.parameters(), strict=True)))
+    assert moved["critic"] == [True] * 6
+    for name in ("actor", "classifier", "target"):
+        assert moved[name] == [True, False, False, True, False, False], name
+
+
+def test_policy_delay_one_is_algorithm_1():
+    # policy_delay=1 (the default) is the step of Algorithm 1: the same as a model built without the argument.
+    a, b = make_model(CBEAR, seed=3), make_model(CBEAR, seed=3, policy_delay=1)
+    a.learn(6)
+    b.learn(6)
+    for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
+        assert th.equal(p, q)
+    with pytest.raises(ValueError, match="policy_delay"):
+        make_model(CBEAR, policy_delay=0)

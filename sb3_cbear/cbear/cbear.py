@@ -60,6 +60,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "max_neighbors": integer(1),
     "classifier_max_grad_norm": real(0.0, low_open=True, optional=True),
     "pair_values": choice("td", "critic", "advantage"),
+    "policy_delay": integer(1),
 }
 
 
@@ -124,6 +125,10 @@ class CBEAR(OfflineAlgorithm):
     :param pair_values: values of a partner pair: "td" (Eq. 4, each transition's TD target at its own state),
         "critic" (not the paper's: Q′(s, a_data) against Q′(s, a_partner) at the batch state) or "advantage" (not the
         paper's: Eq. 4 minus the state's own value Q′(s_k, μ_π(s_k)), so the pair is ordered by action, not by state)
+    :param policy_delay: the classifier, actor and target networks are updated once every ``policy_delay`` critic
+        updates (TD3's delayed policy update, Fujimoto et al. 2018 §5.2, which TD3+BC keeps at 2). 1 (default):
+        Algorithm 1, every network every step. 2 halves the cost of everything but the critic: a step then costs
+        ≈ 0.6× (README "CBEAR's default objective"), the HalfCheetah YAML's setting
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
     """
@@ -153,6 +158,7 @@ class CBEAR(OfflineAlgorithm):
         max_neighbors: int = 10,
         classifier_max_grad_norm: float | None = 1.0,
         pair_values: Literal["td", "critic", "advantage"] = "td",
+        policy_delay: int = 1,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -180,6 +186,8 @@ class CBEAR(OfflineAlgorithm):
         self.max_neighbors = max_neighbors
         self.classifier_max_grad_norm = classifier_max_grad_norm
         self.pair_values = pair_values
+        self.policy_delay = policy_delay
+        self._delayed_stats: dict[str, th.Tensor] = {}
         if actor_weight_decay is None:
             actor_weight_decay = 1.0 if actor_objective == "filtered_bc" else 0.0
         self.actor_weight_decay = actor_weight_decay
@@ -204,7 +212,7 @@ class CBEAR(OfflineAlgorithm):
         )
 
     def _constraint_attributes(self) -> list[str]:
-        return ["classifier_constraint", "neighbor_index", "_pair_partner_actions"]
+        return ["classifier_constraint", "neighbor_index", "_pair_partner_actions", "_delayed_stats"]
 
     def _on_replay_buffer_ready(self) -> None:
         if self.pairing in ("neighbor", "knn"):
@@ -338,6 +346,11 @@ class CBEAR(OfflineAlgorithm):
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         # 1. Q-learning update (Algorithm 1, UpdateQNetwork).
         critic_loss, q_mean, td_target = self._update_critic(batch)
+        stats = {"critic_loss": critic_loss, "q_mean": q_mean}
+        # With policy_delay > 1 (TD3's delayed update; not Algorithm 1) steps 2–4 run on every policy_delay-th step
+        # only; in between the last values of their statistics are logged again, so the logged set stays fixed.
+        if self._n_updates % self.policy_delay != 0:
+            return {**stats, **self._delayed_stats}
         # 2. Classifier on one pair per state, soft labels of Eq. 5–6 (Algorithm 1, TrainClassifier).
         model_stats = self._update_constraint_models(batch, indices, td_target)
         # 3. Policy improvement (Algorithm 1, UpdatePolicy: Eq. 7, or the classifier-filtered cloning by default).
@@ -345,10 +358,5 @@ class CBEAR(OfflineAlgorithm):
         self._update_actor(actor_loss)
         # 4. Target network (Algorithm 1, SoftUpdate).
         self._update_targets()
-        return {
-            "critic_loss": critic_loss,
-            "actor_loss": actor_loss.detach(),
-            "q_mean": q_mean,
-            **actor_stats,
-            **model_stats,
-        }
+        self._delayed_stats = {"actor_loss": actor_loss.detach(), **actor_stats, **model_stats}
+        return {**stats, **self._delayed_stats}
