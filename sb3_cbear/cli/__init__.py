@@ -20,7 +20,8 @@ The layout (rl-zoo's and d3rlpy's: a thin entry point, one module per command):
 - this module: :func:`main`, the parser assembly (:func:`build_parser`) and the error report;
 - :mod:`~sb3_cbear.cli.train` (with :mod:`~sb3_cbear.cli.optimize` for ``--optimize``), :mod:`~sb3_cbear.cli.collect`,
   :mod:`~sb3_cbear.cli.evaluate`, :mod:`~sb3_cbear.cli.enjoy`, :mod:`~sb3_cbear.cli.export`, :mod:`~sb3_cbear.cli.info`:
-  each command's options (``add_parser``) and its ``cmd_<name>``;
+  each command's ``cmd_<name>`` and its ``COMMAND`` (a :class:`~sb3_cbear.cli.arguments.Command`: name, help, options),
+  whose ``add_parser`` adds it;
 - :mod:`~sb3_cbear.cli.arguments`: the validators, :class:`~sb3_cbear.cli.arguments.CLIError` and the shared constants;
 - helpers: :mod:`~sb3_cbear.cli.shared` (env, dataset, score), :mod:`~sb3_cbear.cli.models` (saved models),
   :mod:`~sb3_cbear.cli.params` (hyperparameters), :mod:`~sb3_cbear.cli.runs` (run folders, signals),

@@ -1,5 +1,6 @@
 """The command line's shared pieces: the error every command raises for the user's mistakes (:class:`CLIError`, exit
-code 2), the parser and help formatter classes, the argparse ``type`` validators, and the constants the commands share.
+code 2), the parser and help formatter classes, the :class:`Command` each command module declares, the argparse
+``type`` validators, and the constants the commands share.
 
 Standard library only (and :mod:`sb3_cbear`'s light ``__init__``): ``--help`` must not import torch.
 """
@@ -7,6 +8,7 @@ Standard library only (and :mod:`sb3_cbear`'s light ``__init__``): ``--help`` mu
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import re
@@ -57,6 +59,35 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
         if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
             return help_str if "default" in help_str else help_str + " (default: off)"
         return help_str + " (default: %(default)s)"
+
+
+#: What :func:`sb3_cbear.cli.build_parser` hands each command's ``add_parser``: makes the command's sub-parser.
+AddCommand = Callable[..., argparse.ArgumentParser]
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """One ``sb3-cbear`` command as :func:`sb3_cbear.cli.build_parser` adds it.
+
+    :param name: the command's word (``sb3-cbear NAME``)
+    :param help: its line in the list of commands of ``sb3-cbear --help``
+    :param description: the prose atop its own ``--help``; the help formatter refills it, so its line breaks and
+        indentation do not show
+    :param add_arguments: adds the command's options to its sub-parser
+    :param run: carries the command out (``args.func``): the exit code
+    """
+
+    name: str
+    help: str
+    description: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+    def add_parser(self, add_command: AddCommand) -> None:
+        """Add the command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
+        parser = add_command(self.name, help=self.help, description=self.description)
+        self.add_arguments(parser)
+        parser.set_defaults(func=self.run)
 
 
 def _integer(low: int, high: int | None = None) -> Callable[[str], int]:

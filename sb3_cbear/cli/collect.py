@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import argparse
-from typing import Callable
 
-from sb3_cbear.cli.arguments import AUTO, DEFAULT_ENV, _nonneg_int, _positive_int, _probability, _seed
+from sb3_cbear.cli.arguments import AUTO, DEFAULT_ENV, Command, _nonneg_int, _positive_int, _probability, _seed
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -34,15 +33,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
-    """Add the ``collect`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
-    p = add_command(
-        "collect",
-        help="record an offline dataset from a SAC, saved or random behavior policy",
-        description="Train SB3 SAC (or load a saved SAC model, or act at random), pick the 'medium' checkpoint "
-        "(evaluation return nearest 70%% of the way from random to the best checkpoint) and record transitions "
-        "with epsilon-random actions. Writes the D4RL HDF5 layout (gzip), or a local Minari dataset.",
-    )
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``sb3-cbear collect``."""
     p.add_argument("--env", default=DEFAULT_ENV, help="Gymnasium env id (continuous actions)")
     p.add_argument("--policy", default="sac", help="sac (train SB3 SAC), random, or PATH.zip of a saved SB3 SAC model")
     p.add_argument("--steps", type=_positive_int, default=100_000, help="transitions to record")
@@ -63,4 +55,17 @@ def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
     p.add_argument("--seed", type=_seed, default=0, help="random seed")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false",
                    help="hide the progress bars (shown by default)")
-    p.set_defaults(func=cmd_collect)
+
+
+COMMAND = Command(
+    "collect",
+    help="record an offline dataset from a SAC, saved or random behavior policy",
+    description="""
+    Train SB3 SAC (or load a saved SAC model, or act at random), pick the 'medium' checkpoint (evaluation return
+    nearest 70%% of the way from random to the best checkpoint) and record transitions with epsilon-random actions.
+    Writes the D4RL HDF5 layout (gzip), or a local Minari dataset.
+    """,
+    add_arguments=_add_arguments,
+    run=cmd_collect,
+)
+add_parser = COMMAND.add_parser

@@ -6,9 +6,19 @@ import argparse
 import importlib.util
 import os
 import sys
-from typing import Any, Callable
+from typing import Any
 
-from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, CLIError, _check_device, _device, _first_line, _positive_int, _seed
+from sb3_cbear.cli.arguments import (
+    ALGO_NAMES,
+    AUTO,
+    CLIError,
+    Command,
+    _check_device,
+    _device,
+    _first_line,
+    _positive_int,
+    _seed,
+)
 from sb3_cbear.cli.models import _check_model_file, _detect_algo, _load_model, _recorded_env
 
 
@@ -102,17 +112,8 @@ def cmd_enjoy(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
-    """Add the ``enjoy`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
-    p = add_command(
-        "enjoy",
-        help="run a saved model in its env, print each episode's return, optionally record videos",
-        description="Run a saved model in its env (the one recorded in the zip unless --env is given) for -n episodes "
-        "and print each episode's return and length (rl-zoo's enjoy.py). --record-video DIR writes one MP4 per "
-        "episode through gymnasium's RecordVideo (rgb_array rendering, no display needed; it needs moviepy, and "
-        "pygame for the classic-control envs: pip install 'sb3-cbear[video]'). MuJoCo envs render offscreen with "
-        "MUJOCO_GL=egl, set when MUJOCO_GL is unset and there is no display (set MUJOCO_GL=osmesa where EGL is missing).",
-    )
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``sb3-cbear enjoy``."""
     p.add_argument("model", help="saved model (.zip)")
     p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env recorded in the zip by train, else "
                    "the env of results.json next to the model")
@@ -127,4 +128,19 @@ def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
     p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the first episode's reset")
     p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")
-    p.set_defaults(func=cmd_enjoy)
+
+
+COMMAND = Command(
+    "enjoy",
+    help="run a saved model in its env, print each episode's return, optionally record videos",
+    description="""
+    Run a saved model in its env (the one recorded in the zip unless --env is given) for -n episodes and print each
+    episode's return and length (rl-zoo's enjoy.py). --record-video DIR writes one MP4 per episode through gymnasium's
+    RecordVideo (rgb_array rendering, no display needed; it needs moviepy, and pygame for the classic-control envs: pip
+    install 'sb3-cbear[video]'). MuJoCo envs render offscreen with MUJOCO_GL=egl, set when MUJOCO_GL is unset and there
+    is no display (set MUJOCO_GL=osmesa where EGL is missing).
+    """,
+    add_arguments=_add_arguments,
+    run=cmd_enjoy,
+)
+add_parser = COMMAND.add_parser

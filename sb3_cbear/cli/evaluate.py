@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Callable
 
-from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, MISMATCH_HELP, _check_device, _device, _positive_int, _seed
+from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, MISMATCH_HELP, Command, _check_device, _device, _positive_int, _seed
 from sb3_cbear.cli.models import _check_model_file, _load_model, _recorded_env
 from sb3_cbear.cli.output import _print_table
 from sb3_cbear.cli.shared import _env_mismatch, _load_dataset, _make_env, _normalized
@@ -43,13 +42,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
-    """Add the ``evaluate`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
-    p = add_command(
-        "evaluate",
-        help="evaluate a saved model",
-        description="Load a saved model (the algorithm is detected from the zip unless --algo is given) and run it.",
-    )
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``sb3-cbear evaluate``."""
     p.add_argument("model", help="saved model (.zip)")
     p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env recorded in the zip by train, else "
                    "the env of results.json next to the model")
@@ -60,4 +54,13 @@ def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
     p.add_argument("--seed", type=_seed, default=0, help="seed of the evaluation env")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
     p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")
-    p.set_defaults(func=cmd_evaluate)
+
+
+COMMAND = Command(
+    "evaluate",
+    help="evaluate a saved model",
+    description="Load a saved model (the algorithm is detected from the zip unless --algo is given) and run it.",
+    add_arguments=_add_arguments,
+    run=cmd_evaluate,
+)
+add_parser = COMMAND.add_parser

@@ -7,9 +7,8 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import os
-from typing import Callable
 
-from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, CLIError
+from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, CLIError, Command
 from sb3_cbear.cli.models import _check_model_file, _load_model
 
 
@@ -63,18 +62,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
-    """Add the ``export`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
-    p = add_command(
-        "export",
-        help="export a saved model's deterministic actor (TorchScript or ONNX)",
-        description="Write the deterministic actor of a saved model as a standalone module: input a batch of raw "
-        "observations (float32, shape (batch, obs_dim)), output the actions in the env's units, with the "
-        "dataset's observation normalization and the rescaling to the action bounds baked in. For CBEAR and "
-        "HybridBEAR it equals model.predict(obs, deterministic=True). BEAR's deterministic action is its argmax-Q "
-        "rule (10 sampled actions ranked by the critics), which is not exported: BEAR models are refused unless "
-        "--mean-action exports tanh(mean) instead. Load a TorchScript file with torch.jit.load.",
-    )
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``sb3-cbear export``."""
     p.add_argument("model", help="saved model (.zip)")
     p.add_argument("--format", choices=("torchscript", "onnx"), default="torchscript",
                    help="torchscript (torch.jit.script) or onnx (needs the onnx package)")
@@ -82,4 +71,20 @@ def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
     p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
     p.add_argument("--mean-action", action="store_true",
                    help="export tanh(mean) for a model whose deterministic action is BEAR's argmax-Q rule")
-    p.set_defaults(func=cmd_export)
+
+
+COMMAND = Command(
+    "export",
+    help="export a saved model's deterministic actor (TorchScript or ONNX)",
+    description="""
+    Write the deterministic actor of a saved model as a standalone module: input a batch of raw observations (float32,
+    shape (batch, obs_dim)), output the actions in the env's units, with the dataset's observation normalization and
+    the rescaling to the action bounds baked in. For CBEAR and HybridBEAR it equals model.predict(obs,
+    deterministic=True). BEAR's deterministic action is its argmax-Q rule (10 sampled actions ranked by the critics),
+    which is not exported: BEAR models are refused unless --mean-action exports tanh(mean) instead. Load a TorchScript
+    file with torch.jit.load.
+    """,
+    add_arguments=_add_arguments,
+    run=cmd_export,
+)
+add_parser = COMMAND.add_parser

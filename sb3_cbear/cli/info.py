@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import copy
-from typing import Callable
 
+from sb3_cbear.cli.arguments import Command
 from sb3_cbear.cli.shared import _dataset_metadata, _load_dataset, _reference_problem
 
 
@@ -25,12 +25,16 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
-    """Add the ``info`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
-    p = add_command(
-        "info",
-        help="print a dataset's summary",
-        description="Load a dataset (HDF5, npz, Minari id, or 'embedded') and print its summary.",
-    )
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``sb3-cbear info``."""
     p.add_argument("dataset", help="dataset file, Minari id, or 'embedded'")
-    p.set_defaults(func=cmd_info)
+
+
+COMMAND = Command(
+    "info",
+    help="print a dataset's summary",
+    description="Load a dataset (HDF5, npz, Minari id, or 'embedded') and print its summary.",
+    add_arguments=_add_arguments,
+    run=cmd_info,
+)
+add_parser = COMMAND.add_parser

@@ -8,7 +8,7 @@ import os
 import re
 import sys
 import time
-from typing import Any, Callable
+from typing import Any
 
 from sb3_cbear import algorithm_class, provenance
 from sb3_cbear.cli.arguments import (
@@ -20,6 +20,7 @@ from sb3_cbear.cli.arguments import (
     PARAMS_FLAG,
     PROG,
     CLIError,
+    Command,
     _check_device,
     _device,
     _eval_freq,
@@ -301,16 +302,8 @@ def _save_run(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str,
     return model_path, csv_path, png_path, results_path
 
 
-def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
-    """Add the ``train`` command (``add_command`` makes its sub-parser, see :func:`sb3_cbear.cli.build_parser`)."""
-    p = add_command(
-        "train",
-        help="train an offline agent on a dataset and evaluate it",
-        description="Train CBEAR, BEAR or HybridBEAR on an offline dataset (gradient steps only, the env is "
-        "used for evaluation), with periodic evaluation, CSV + TensorBoard logs, the model zip, a "
-        "learning-curve PNG and a results JSON in --out. Ctrl-C (or SIGTERM) stops training, saves model.zip and "
-        "results.json and exits with code 130.",
-    )
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``sb3-cbear train``."""
     p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", action=_Given,
                    help="algorithm (with -i: the model's)")
     p.add_argument("--env", default=AUTO, help=f"Gymnasium env id; auto = the dataset's env_id attribute, else {DEFAULT_ENV} "
@@ -366,4 +359,17 @@ def add_parser(add_command: Callable[..., argparse.ArgumentParser]) -> None:
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false",
                    help="hide the progress bar (shown by default)")
     _add_tuning_arguments(p)
-    p.set_defaults(func=cmd_train)
+
+
+COMMAND = Command(
+    "train",
+    help="train an offline agent on a dataset and evaluate it",
+    description="""
+    Train CBEAR, BEAR or HybridBEAR on an offline dataset (gradient steps only, the env is used for evaluation), with
+    periodic evaluation, CSV + TensorBoard logs, the model zip, a learning-curve PNG and a results JSON in --out.
+    Ctrl-C (or SIGTERM) stops training, saves model.zip and results.json and exits with code 130.
+    """,
+    add_arguments=_add_arguments,
+    run=cmd_train,
+)
+add_parser = COMMAND.add_parser
