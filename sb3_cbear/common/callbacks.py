@@ -249,6 +249,12 @@ def _require_classifier(model: Any, who: str) -> Any:
     return classifier
 
 
+def _check_at_least(name: str, value: float, minimum: float) -> None:
+    """Refuse an argument below its minimum: ``ValueError("<name> must be >= <minimum>, got <value>")``."""
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+
+
 def _batched(fn: Any, n: int, batch_size: int) -> th.Tensor:
     return th.cat([fn(slice(start, min(start + batch_size, n))) for start in range(0, n, batch_size)])
 
@@ -304,13 +310,32 @@ class _MonitorCallback(BaseCallback):
             self.evaluate()
         return True
 
+    def _draw_rows(self, size: int) -> tuple[np.random.Generator, th.Tensor, th.Tensor]:
+        """``size`` dataset rows drawn with a generator seeded with ``seed`` (see :func:`_draw_indices`): the
+        generator, for what else the probe draws, then the rows' states and scaled dataset actions."""
+        buffer = _ensure_buffer(self.model)
+        rng = np.random.default_rng(self.seed)
+        idx = _draw_indices(rng, _buffer_size(self.model, buffer), size)
+        obs, actions = _gather(self.model, buffer, idx)
+        return rng, obs, actions
+
+
+class _ClassifierMonitorCallback(_MonitorCallback):
+    """A monitor of the pairwise classifier (CBEAR, HybridBEAR): refused at training start for a model without one."""
+
+    def _init_callback(self) -> None:
+        self._classifier()
+
+    def _classifier(self) -> Any:
+        return _require_classifier(self.model, type(self).__name__)
+
 
 # --------------------------------------------------------------------------------------------------
 # Callbacks
 # --------------------------------------------------------------------------------------------------
 
 
-class ClassifierAccuracyCallback(_MonitorCallback):
+class ClassifierAccuracyCallback(_ClassifierMonitorCallback):
     """Classifier accuracy on a fixed probe of action pairs, logged as ``monitor/classifier_accuracy``.
 
     The probe is drawn once at training start (after the replay buffer is built) and never changes:
@@ -335,24 +360,17 @@ class ClassifierAccuracyCallback(_MonitorCallback):
 
     def __init__(self, probe_size: int = 1024, eval_freq: int = 1000, seed: int = 0, verbose: int = 0):
         super().__init__(eval_freq=eval_freq, seed=seed, verbose=verbose)
-        if probe_size < 2:
-            raise ValueError(f"probe_size must be >= 2, got {probe_size}")
+        _check_at_least("probe_size", probe_size, 2)
         self.probe_size = int(probe_size)
         self.probe_obs: th.Tensor | None = None
         self.probe_a1: th.Tensor | None = None
         self.probe_a2: th.Tensor | None = None
 
-    def _init_callback(self) -> None:
-        _require_classifier(self.model, type(self).__name__)
-
     def _on_training_start(self) -> None:
         if self.probe_obs is not None:  # learn() called again: keep the same probe
             return
         model = self.model
-        buffer = _ensure_buffer(model)
-        rng = np.random.default_rng(self.seed)
-        idx = _draw_indices(rng, _buffer_size(model, buffer), self.probe_size)
-        obs, a1 = _gather(model, buffer, idx)
+        rng, obs, a1 = self._draw_rows(self.probe_size)
         n_random = self.probe_size // 2
         act_dim = a1.shape[1]
         random_actions = th.as_tensor(rng.uniform(-1.0, 1.0, size=(n_random, act_dim)), dtype=th.float32)
@@ -363,7 +381,7 @@ class ClassifierAccuracyCallback(_MonitorCallback):
 
     def _compute(self) -> float:
         assert self.probe_obs is not None and self.probe_a1 is not None and self.probe_a2 is not None
-        classifier = _require_classifier(self.model, type(self).__name__)
+        classifier = self._classifier()
         critic_target = self.model.policy.critic_target
         obs, a1, a2 = self.probe_obs, self.probe_a1, self.probe_a2
         n = obs.shape[0]
@@ -424,12 +442,9 @@ class OODRateCallback(_MonitorCallback):
         verbose: int = 0,
     ):
         super().__init__(eval_freq=eval_freq, seed=seed, verbose=verbose)
-        if probe_size < 1:
-            raise ValueError(f"probe_size must be >= 1, got {probe_size}")
-        if n_neighbors < 1:
-            raise ValueError(f"n_neighbors must be >= 1, got {n_neighbors}")
-        if threshold < 0:
-            raise ValueError(f"threshold must be >= 0, got {threshold}")
+        _check_at_least("probe_size", probe_size, 1)
+        _check_at_least("n_neighbors", n_neighbors, 1)
+        _check_at_least("threshold", threshold, 0)
         self.probe_size = int(probe_size)
         self.threshold = float(threshold)
         self.n_neighbors = int(n_neighbors)
@@ -480,7 +495,7 @@ class OODRateCallback(_MonitorCallback):
         }
 
 
-class TransitivityCallback(_MonitorCallback):
+class TransitivityCallback(_ClassifierMonitorCallback):
     """Preference transitivity of the classifier (paper Appendix B.1), logged as ``monitor/transitivity``.
 
     ``n_triplets`` dataset states are drawn once at training start (with replacement when the dataset
@@ -505,31 +520,23 @@ class TransitivityCallback(_MonitorCallback):
 
     def __init__(self, n_triplets: int = 10_000, eval_freq: int = 5000, seed: int = 0, verbose: int = 0):
         super().__init__(eval_freq=eval_freq, seed=seed, verbose=verbose)
-        if n_triplets < 1:
-            raise ValueError(f"n_triplets must be >= 1, got {n_triplets}")
+        _check_at_least("n_triplets", n_triplets, 1)
         self.n_triplets = int(n_triplets)
         self.obs: th.Tensor | None = None
         self.a1: th.Tensor | None = None
         self.a2: th.Tensor | None = None
 
-    def _init_callback(self) -> None:
-        _require_classifier(self.model, type(self).__name__)
-
     def _on_training_start(self) -> None:
         if self.obs is not None:
             return
-        model = self.model
-        buffer = _ensure_buffer(model)
-        rng = np.random.default_rng(self.seed)
-        idx = _draw_indices(rng, _buffer_size(model, buffer), self.n_triplets)
-        self.obs, self.a1 = _gather(model, buffer, idx)
+        rng, self.obs, self.a1 = self._draw_rows(self.n_triplets)
         self.a2 = th.as_tensor(
             rng.uniform(-1.0, 1.0, size=(self.n_triplets, self.a1.shape[1])), dtype=th.float32, device=self.a1.device
         )
 
     def _compute(self) -> float:
         assert self.obs is not None and self.a1 is not None and self.a2 is not None
-        classifier = _require_classifier(self.model, type(self).__name__)
+        classifier = self._classifier()
         actor = self.model.policy.actor
         obs, a1, a2 = self.obs, self.a1, self.a2
         n = obs.shape[0]
