@@ -15,6 +15,7 @@ from torch.nn import functional as F
 
 from sb3_cbear.common.networks import BehaviorVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
 from sb3_cbear.common.utils import optimizer_step
+from sb3_cbear.common.validation import check_one_of
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -67,8 +68,7 @@ class MMDConstraint:
         log_alpha_bounds: tuple[float, float] = (-5.0, 10.0),
         max_grad_norm: float | None = None,
     ) -> None:
-        if kernel not in ("laplacian", "gaussian"):
-            raise ValueError(f"mmd_kernel must be 'laplacian' or 'gaussian', got {kernel!r}")
+        check_one_of("mmd_kernel", kernel, ("laplacian", "gaussian"))
         self.vae, self.kernel, self.sigma = vae, kernel, sigma
         self.n_samples, self.threshold = n_samples, threshold
         self.log_alpha, self.alpha_optimizer, self.log_alpha_bounds = log_alpha, alpha_optimizer, log_alpha_bounds
@@ -165,10 +165,8 @@ class ClassifierConstraint:
         max_grad_norm: float | None = 1.0,
         pair_values: Literal["td", "critic", "advantage"] = "td",
     ) -> None:
-        if pair_values not in ("td", "critic", "advantage"):
-            raise ValueError(f"pair_values must be 'td', 'critic' or 'advantage', got {pair_values!r}")
-        if pairing not in ("policy", "neighbor"):
-            raise ValueError(f"pairing must be 'policy' or 'neighbor', got {pairing!r}")
+        check_one_of("pair_values", pair_values, ("td", "critic", "advantage"))
+        check_one_of("pairing", pairing, ("policy", "neighbor"))
         if temperature <= 0:
             raise ValueError(f"classifier_temperature must be > 0 (Eq. 5 divides by it), got {temperature}")
         if not 0.0 <= label_smoothing <= 1.0:

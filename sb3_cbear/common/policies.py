@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import get_device
 
 from sb3_cbear.common.networks import BehaviorVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
+from sb3_cbear.common.validation import check_one_of
 from sb3_cbear.fileio import atomic_write_bytes
 
 SelfOfflinePolicy = TypeVar("SelfOfflinePolicy", bound="OfflinePolicy")
@@ -82,8 +83,7 @@ class OfflinePolicy(BasePolicy):
             raise ValueError(f"Offline policies need a flat Box observation space, got {observation_space}")
         if not isinstance(action_space, spaces.Box):
             raise ValueError(f"Offline policies need a Box action space, got {action_space}")
-        if test_action not in ("mean", "argmax_q", "classifier"):
-            raise ValueError(f"test_action must be 'mean', 'argmax_q' or 'classifier', got {test_action!r}")
+        check_one_of("test_action", test_action, ("mean", "argmax_q", "classifier"))
         if test_action == "classifier" and not use_classifier:
             raise ValueError(
                 f"{type(self).__name__}: test_action='classifier' ranks actions with CBEAR's pairwise classifier, "

@@ -128,6 +128,15 @@ def device() -> Check:
     return Check(accepts, "'auto', 'cpu', 'cuda', 'cuda:N' or a torch.device", (str, th.device))
 
 
+def check_one_of(name: str, value: Any, options: tuple[str, ...]) -> None:
+    """Refuse a value that is not one of ``options``: ``ValueError("<name> must be 'a', 'b' or 'c', got <value!r>")``
+    (the check of a component's constructor, whose message names no owner; an algorithm's arguments use
+    :func:`choice`)."""
+    if value not in options:
+        listed = ", ".join(repr(o) for o in options[:-1]) + f" or {options[-1]!r}"
+        raise ValueError(f"{name} must be {listed}, got {value!r}")
+
+
 def check_arguments(owner: str, checks: Mapping[str, Check], values: Mapping[str, Any]) -> None:
     """Apply every check whose argument is in ``values`` (arguments without a check pass untouched)."""
     for name, check in checks.items():
