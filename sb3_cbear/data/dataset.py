@@ -89,27 +89,17 @@ class OfflineDataset:
         self.__dict__.update(built.__dict__)
 
     @classmethod
-    def _trusted(
-        cls,
-        observations: np.ndarray,
-        actions: np.ndarray,
-        rewards: np.ndarray,
-        next_observations: np.ndarray,
-        terminals: np.ndarray,
-        timeouts: np.ndarray,
-        metadata: dict[str, Any],
-        source: str,
-    ) -> OfflineDataset:
-        """Assemble a dataset from arrays already validated (no checks, no copies)."""
+    def _trusted(cls, columns: Columns) -> OfflineDataset:
+        """Assemble a dataset from columns already validated (:func:`validate_columns`: no checks, no copies)."""
         self = cls.__new__(cls)
-        self.observations = observations
-        self.actions = actions
-        self.rewards = rewards
-        self.next_observations = next_observations
-        self.terminals = terminals
-        self.timeouts = timeouts
-        self.metadata = metadata
-        self.source = source
+        self.observations = columns.observations
+        self.actions = columns.actions
+        self.rewards = columns.rewards
+        self.next_observations = columns.next_observations
+        self.terminals = columns.terminals
+        self.timeouts = columns.timeouts
+        self.metadata = columns.metadata
+        self.source = columns.source
         return self
 
     # ------------------------------------------------------------------ constructors
@@ -150,11 +140,7 @@ class OfflineDataset:
         columns = Columns(
             observations, actions, rewards, terminals, timeouts, next_observations, dict(metadata or {}), str(source)
         )
-        valid = validate_columns(columns, copy=copy, stacklevel=3)
-        dataset = cls._trusted(
-            valid.observations, valid.actions, valid.rewards, valid.next_observations, valid.terminals,
-            valid.timeouts, valid.metadata, valid.source,
-        )
+        dataset = cls._trusted(validate_columns(columns, copy=copy, stacklevel=3))
         if action_space is not None:
             dataset = dataset.check_actions(action_space, clip_actions, _stacklevel=3)
             low, high = box_bounds(action_space, "action")
@@ -351,20 +337,16 @@ class OfflineDataset:
             instead of raising :class:`ActionBoundsError`
         :return: ``self`` when everything is in bounds, else a dataset with clipped actions
         """
-        obs_shape = tuple(getattr(observation_space, "shape", None) or ())
-        if int(np.prod(obs_shape)) != self.observation_dim or len(obs_shape) != 1:
-            raise SpaceMismatchError(
-                f"{self.source}: key 'observations': the data has shape (N, {self.observation_dim}) "
-                f"(observation shape ({self.observation_dim},)), but the env's observation space has shape "
-                f"{obs_shape}; expected them to match"
-            )
-        act_shape = tuple(getattr(action_space, "shape", None) or ())
-        if int(np.prod(act_shape)) != self.action_dim or len(act_shape) != 1:
-            raise SpaceMismatchError(
-                f"{self.source}: key 'actions': the data has shape (N, {self.action_dim}) "
-                f"(action shape ({self.action_dim},)), but the env's action space has shape "
-                f"{act_shape}; expected them to match"
-            )
+        for key, kind, dim, space in (
+            ("observations", "observation", self.observation_dim, observation_space),
+            ("actions", "action", self.action_dim, action_space),
+        ):
+            shape = tuple(getattr(space, "shape", None) or ())
+            if int(np.prod(shape)) != dim or len(shape) != 1:
+                raise SpaceMismatchError(
+                    f"{self.source}: key '{key}': the data has shape (N, {dim}) ({kind} shape ({dim},)), but the env's "
+                    f"{kind} space has shape {shape}; expected them to match"
+                )
         return self.check_actions(action_space, clip_actions, _stacklevel=3)
 
     def check_actions(
@@ -387,10 +369,10 @@ class OfflineDataset:
             return self
         meta = dict(self.metadata)
         meta["actions_clipped"] = n_clipped
-        return self._trusted(
-            self.observations, actions, self.rewards, self.next_observations, self.terminals, self.timeouts,
-            meta, self.source,
-        )
+        return self._trusted(Columns(
+            self.observations, actions, self.rewards, self.terminals, self.timeouts, self.next_observations, meta,
+            self.source,
+        ))
 
     def infer_spaces(self) -> tuple[spaces.Box, spaces.Box]:
         """The env's spaces for this data.
