@@ -29,6 +29,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_cbear.common.policies import OfflinePolicy
+from sb3_cbear.common.serialization import keep_optimizer_settings, load_model, read_model_zip, save_model
 from sb3_cbear.common.utils import configure_cpu_allocator, optimizer_step, soft_update
 from sb3_cbear.common.validation import (
     LEARN_CHECKS,
@@ -554,50 +555,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         include: Any = None,
     ) -> None:
         """SB3's zip plus the RNG states (``rng_state.json``), written atomically (temp file, then ``os.replace``)."""
-        from sb3_cbear.common.serialization import save_model
-
         save_model(self, path, exclude=exclude, include=include)
 
-    @classmethod
-    def load(  # type: ignore[override]
-        cls: type[SelfOfflineAlgorithm],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        trust_pickle: bool = False,
-        restore_rng_state: bool = False,
-        **kwargs: Any,
-    ) -> SelfOfflineAlgorithm:
-        """Load a model zip without running code from it, with every entry, size, attribute and argument checked
-        (``common/serialization.py``): pickled ``data`` entries go through an allow-list unpickler (or are dropped
-        when unused) unless ``trust_pickle=True``. Loading leaves the process-wide random generators as they were.
-
-        :param path: the zip
-        :param env: the env to attach (its spaces must equal the saved ones)
-        :param device: "cpu", "cuda" or "auto"
-        :param custom_objects: ``data`` entries to supply instead of the file's (not read, not checked)
-        :param print_system_info: print the saved and current system info
-        :param force_reset: as in SB3 (no effect offline)
-        :param trust_pickle: unpickle every ``data`` entry with cloudpickle, as SB3 does: only for trusted files
-        :param restore_rng_state: also set the torch/numpy/random generators to the states saved in the zip, so that
-            a resumed ``learn(N, reset_num_timesteps=False)`` continues the saved run exactly
-        :param kwargs: attributes to set before the model is built, e.g. ``dataset=...`` to continue training or
-            ``learning_rate=...`` (every optimizer that follows it gets it); ``seed=...`` also seeds the generators
-        :raises TypeError: an argument that is not an attribute of the algorithm
-        :raises ValueError: an argument fixed when the model is built (``n_critics`` ...) that differs from the saved
-            model's; a file that cannot or must not be loaded: ``CorruptModelFileError``, ``UnsafeModelFileError``
-            (both ``ValueError``, naming the zip and the entry)
-        :return: the loaded model
-        """
-        from sb3_cbear.common.serialization import load_model
-
-        return load_model(  # type: ignore[return-value]
-            cls, path, env=env, device=device, custom_objects=custom_objects, print_system_info=print_system_info,
-            force_reset=force_reset, trust_pickle=trust_pickle, restore_rng_state=restore_rng_state, **kwargs,
-        )
+    # Forwarding would restate its signature: load_model is the method itself (signature and docstring).
+    load = classmethod(load_model)  # type: ignore[assignment]
 
     def set_parameters(
         self,
@@ -615,8 +576,6 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :param exact_match: every state dict of the model must be given
         :param device: where the tensors are loaded
         """
-        from sb3_cbear.common.serialization import keep_optimizer_settings, read_model_zip
-
         params = load_path_or_dict
         if not isinstance(params, dict):
             names = self._get_torch_save_params()[0]

@@ -102,7 +102,7 @@ import typing
 import warnings
 import zipfile
 from collections.abc import Callable, Collection, Iterator, Mapping
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
@@ -114,6 +114,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from stable_baselines3.common.type_aliases import GymEnv
 
     from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
+
+SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
 __all__ = [
     "ANY_JSON",
@@ -1262,7 +1264,7 @@ def _set_variables(model: OfflineAlgorithm, variables: Any, names: list[str], so
 
 
 def load_model(
-    cls: type[OfflineAlgorithm],
+    cls: type[SelfOfflineAlgorithm],
     path: str | pathlib.Path | io.BufferedIOBase,
     env: GymEnv | None = None,
     device: th.device | str = "auto",
@@ -1272,21 +1274,32 @@ def load_model(
     trust_pickle: bool = False,
     restore_rng_state: bool = False,
     **kwargs: Any,
-) -> OfflineAlgorithm:
-    """``BaseAlgorithm.load`` of SB3 2.9 (same steps, same checks) with the rules of this module (module docstring).
+) -> SelfOfflineAlgorithm:
+    """``OfflineAlgorithm.load`` (this function, as a classmethod): load a model zip without running code from it,
+    with every entry, size, attribute and argument checked by the rules of this module (module docstring): pickled
+    ``data`` entries go through an allow-list unpickler (or are dropped when unused) unless ``trust_pickle=True``.
+    The steps and checks are those of ``BaseAlgorithm.load`` of SB3 2.9. Loading leaves the process-wide random
+    generators as they were.
 
     :param cls: the algorithm loading the file
     :param path: the zip
     :param env: the env to attach (its spaces must equal the saved ones)
-    :param device: where the model goes
-    :param custom_objects: ``data`` entries to supply instead of the file's
+    :param device: where the model goes: "cpu", "cuda" or "auto"
+    :param custom_objects: ``data`` entries to supply instead of the file's (not read, not checked)
     :param print_system_info: print the saved and current system info
     :param force_reset: as in SB3 (no effect offline)
-    :param trust_pickle: unpickle every serialized ``data`` entry with cloudpickle, as SB3 does
-    :param restore_rng_state: set the process-wide generators to the states saved in the zip (an explicit choice:
+    :param trust_pickle: unpickle every ``data`` entry with cloudpickle, as SB3 does: only for trusted files
+    :param restore_rng_state: also set the torch/numpy/random generators to the states saved in the zip, so that
+        a resumed ``learn(N, reset_num_timesteps=False)`` continues the saved run exactly (an explicit choice:
         without it, loading never changes them)
-    :param kwargs: attributes to set on the model before it is built (e.g. ``dataset=...``, ``learning_rate=...``);
-        ``seed=...`` also seeds the process-wide generators, as SB3 does
+    :param kwargs: attributes to set before the model is built, e.g. ``dataset=...`` to continue training or
+        ``learning_rate=...`` (every optimizer that follows it gets it); ``seed=...`` also seeds the process-wide
+        generators, as SB3 does
+    :raises TypeError: an argument that is not an attribute of the algorithm
+    :raises ValueError: an argument fixed when the model is built (``n_critics`` ...) that differs from the saved
+        model's; a file that cannot or must not be loaded: ``CorruptModelFileError``, ``UnsafeModelFileError``
+        (both ``ValueError``, naming the zip and the entry)
+    :return: the loaded model
     """
     from stable_baselines3.common.base_class import _convert_space, check_for_correct_spaces, get_system_info
     from stable_baselines3.common.utils import get_device
