@@ -269,12 +269,14 @@ def record(
     env.action_space.seed(seed)
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
-    observations = np.zeros((steps, obs_dim), dtype=np.float32)
-    next_observations = np.zeros((steps, obs_dim), dtype=np.float32)
-    actions = np.zeros((steps, act_dim), dtype=np.float32)
-    rewards = np.zeros(steps, dtype=np.float32)
-    terminals = np.zeros(steps, dtype=bool)
-    timeouts = np.zeros(steps, dtype=bool)
+    recorded = {  # the D4RL keys, in their order
+        "observations": np.zeros((steps, obs_dim), dtype=np.float32),
+        "actions": np.zeros((steps, act_dim), dtype=np.float32),
+        "rewards": np.zeros(steps, dtype=np.float32),
+        "terminals": np.zeros(steps, dtype=bool),
+        "timeouts": np.zeros(steps, dtype=bool),
+        "next_observations": np.zeros((steps, obs_dim), dtype=np.float32),
+    }
     low, high = env.action_space.low, env.action_space.high
 
     bar = None
@@ -301,12 +303,11 @@ def record(
             action = np.asarray(current(obs), dtype=np.float32).reshape(env.action_space.shape)
         action = np.clip(action, low, high)
         next_obs, reward, term, trunc, _ = env.step(action)
-        observations[t] = np.asarray(obs, dtype=np.float32).ravel()
-        next_observations[t] = np.asarray(next_obs, dtype=np.float32).ravel()
-        actions[t] = np.asarray(action, dtype=np.float32).ravel()
-        rewards[t] = reward
-        terminals[t] = term
-        timeouts[t] = trunc and not term
+        for key, value in (("observations", obs), ("next_observations", next_obs), ("actions", action)):
+            recorded[key][t] = np.asarray(value, dtype=np.float32).ravel()
+        recorded["rewards"][t] = reward
+        recorded["terminals"][t] = term
+        recorded["timeouts"][t] = trunc and not term
         if term or trunc:
             episode += 1
             current = pick()
@@ -318,16 +319,9 @@ def record(
     if bar is not None:
         bar.close()
     env.close()
-    if not terminals[-1]:
-        timeouts[-1] = True  # the recording ends here: cut, bootstrap
-    return dict(
-        observations=observations,
-        actions=actions,
-        rewards=rewards,
-        terminals=terminals,
-        timeouts=timeouts,
-        next_observations=next_observations,
-    )
+    if not recorded["terminals"][-1]:
+        recorded["timeouts"][-1] = True  # the recording ends here: cut, bootstrap
+    return recorded
 
 
 def episode_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
