@@ -115,6 +115,8 @@ def summary_variant(s: dict[str, str]) -> str:
     ``snapshot_commits`` column says which they are.
     """
     variant = s.get("variant", "")
+    if variant == R.YAML_OFF:  # named by today's aggregation (returns.row_variant): in today's terms already
+        return variant
     formers = {R.FORMER_CBEAR_DEFAULTS.get(c) for c in s.get("snapshot_commits", "").split()}
     if s.get("algo") == "cbear" and len(formers) == 1 and None not in formers:
         return R.merge_variant(formers.pop(), variant)  # idempotent: a relabeled summary stays as it is

@@ -100,9 +100,16 @@ OTHERS_BEFORE_TODAY = {"bear": ("test_action=mean",)}
 CMD_AGGREGATE = "python benchmarks/returns.py --aggregate"
 
 
-def _cbear_label(variant: str, paper_form: str) -> str:
+def _cbear_label(variant: str, paper_form: str, dataset: str = "") -> str:
+    returns = _bench_modules()[0]
     if variant == "default":
+        if dataset in returns.PACKAGED_CBEAR_YAML:
+            return (f"**CBEAR default** (the packaged {dataset}.yml: filtered_bc with knn pairs and "
+                    f"{returns.PACKAGED_CBEAR_YAML[dataset]})")
         return "**CBEAR default** (filtered_bc, knn pairs, actor weight decay 1.0)"
+    if variant == returns.YAML_OFF:
+        return (f"CBEAR {variant} (the constructor's defaults without {dataset}.yml: filtered_bc, knn pairs, actor "
+                "weight decay 1.0; the default here before the YAML)")
     name = variant.replace("lambda", "λ")
     if variant == "actor_wd=0":
         return f"CBEAR {name} (issue 13's first default, before the actor's weight decay)"
@@ -132,6 +139,10 @@ def cbear_default_block() -> str:
         "neighborhood dataset action in action stds (— where a cell predates that column). Last column: mean final "
         "score of the default minus this row's, 95% percentile bootstrap CI (each group resampled on its own, 2000 "
         "resamples, seed 0; with 2–3 seeds a rough guide)."
+        + "".join(f" On {ds} the default is the packaged `{ds}.yml` (`{v}` over the constructor's defaults); its earlier "
+                  f"default cells, the constructor's defaults, are the `{returns.YAML_OFF}` rows, and a table of a budget "
+                  "the new default has not run at has no difference column."
+                  for ds, v in returns.PACKAGED_CBEAR_YAML.items())
     )
     groups: dict[tuple, dict[str, str]] = {}
     for r in summary:
@@ -154,14 +165,16 @@ def cbear_default_block() -> str:
     tables = []
     stale = False
     for ds in returns.DATASETS:
-        budgets = sorted(b for (d, a, v, b) in groups if (d, a, v) == (ds, "cbear", "default"))
+        # where the default changed with a packaged YAML, also the budgets its former default ("yaml=off") ran at
+        budgets = sorted({b for (d, a, v, b) in groups if (d, a) == (ds, "cbear") and v in ("default", returns.YAML_OFF)})
         for b in budgets:
             cbear = sorted((v for (d, a, v, bb) in groups if (d, a, bb) == (ds, "cbear", b) and v != "default"),
                            key=lambda v: (v != paper_form, v != returns.EQ7_EXACT, v))
             order = [("cbear", "default")] + [("cbear", v) for v in cbear] + [
                 pair for a in CBEAR_DEFAULT_OTHERS
                 for pair in ((a, "default"), *((a, v) for v in OTHERS_BEFORE_TODAY.get(a, ())))]
-            dflt = per_seed(ds, "cbear", "default", b, groups[(ds, "cbear", "default", b)])
+            has_default = (ds, "cbear", "default", b) in groups
+            dflt = per_seed(ds, "cbear", "default", b, groups[(ds, "cbear", "default", b)]) if has_default else []
             lines = [f"**{ds}, {b:.0f} s** (calibrated budget per cell)", "",
                      "| algorithm | seeds | gradient steps | final score mean ± std | final return mean ± std "
                      "| AUC (time-avg. return) "
@@ -182,7 +195,7 @@ def cbear_default_block() -> str:
                 else:
                     d, lo, hi = claims.diff_ci(dflt, this)
                     diff = f"{_num(d)} [{_num(lo)}, {_num(hi)}]"
-                label = _cbear_label(variant, paper_form) if algo == "cbear" else (
+                label = _cbear_label(variant, paper_form, ds) if algo == "cbear" else (
                     returns.PEER_SPEED_LABEL.get(algo) or {"bear": "BEAR", "hybrid": "HybridBEAR"}.get(algo, algo)) + (
                     "" if variant == "default" else " (tanh-mean test action, before BEAR's argmax-Q default)"
                     if (algo, variant) == ("bear", "test_action=mean") else f" {variant}")

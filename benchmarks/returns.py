@@ -125,11 +125,40 @@ FORMER_BEAR_DEFAULTS = {commit: "test_action=mean" for commit in PRE_ISSUE13_SNA
 FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
 
 
+# CBEAR's packaged per-env YAML where it is not empty, as a variant (tests/test_benchmarks_returns.py checks it against
+# sb3_cbear/hyperparams), and the snapshots that ran before it (when the YAML was empty). A CBEAR *variant* cell is the
+# constructor's defaults plus the variant, never the YAML (so a variant means the same on every dataset and in every
+# snapshot); the "default" cell is what a user gets: the constructor plus the packaged YAML. Hence, on such a dataset,
+# a variant cell whose settings are the YAML's is a "default" cell, and a "default" cell of an older snapshot ran the
+# constructor's defaults, "yaml=off" in today's terms.
+PACKAGED_CBEAR_YAML = {"halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2"}
+BEFORE_PACKAGED_YAML = {"halfcheetah": frozenset({
+    "0fa7f87", "15bde1f", "1d667df", "2ca0fe5", "2f8da2e", "3db1dec", "4b7e1d3", "4bf1b38", "86511a3", "8845240",
+    "8dbb4eb", "b08d285", "ed39634", "ed90367", "f51358d", "f8c22cd", "f18291d"})}
+YAML_OFF = "yaml=off"  # the constructor's defaults on a dataset whose packaged YAML sets CBEAR values
+
+
 def row_variant(row: dict[str, Any]) -> str:
-    """A row's variant in today's terms: cells of a former default are relabeled (the CSV is left as written)."""
+    """A row's variant in today's terms: cells of a former default are relabeled (the CSV is left as written), and
+    CBEAR cells are named after today's packaged YAML (``PACKAGED_CBEAR_YAML``)."""
     variant = str(row["variant"])
-    former = FORMER_DEFAULTS.get(str(row.get("algo")), {}).get(str(row.get("snapshot_commit", "")))
-    return variant if former is None else merge_variant(former, variant)
+    algo, commit, ds = str(row.get("algo")), str(row.get("snapshot_commit", "")), str(row.get("dataset"))
+    former = FORMER_DEFAULTS.get(algo, {}).get(commit)
+    variant = variant if former is None else merge_variant(former, variant)
+    if algo == "cbear" and ds in PACKAGED_CBEAR_YAML:
+        if variant == "default" and commit in BEFORE_PACKAGED_YAML[ds]:
+            return YAML_OFF
+        if variant not in ("default", YAML_OFF) and variant_kwargs(algo, variant) == variant_kwargs(
+                algo, PACKAGED_CBEAR_YAML[ds]):
+            return "default"
+    return variant
+
+
+def calibration_variant(algo: str, variant: str, dataset: str) -> str:
+    """The variant whose calibration entry a cell uses: the packaged YAML's settings for a "default" CBEAR cell."""
+    if algo == "cbear" and variant == "default" and dataset in PACKAGED_CBEAR_YAML:
+        return PACKAGED_CBEAR_YAML[dataset]
+    return variant
 
 
 def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
@@ -137,7 +166,7 @@ def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
 
 
 # variant "key=value[,key=value...]" of a cell -> constructor keywords and their types ("lambda" is λ, Table A3's name)
-VARIANT_KEYS: dict[str, tuple[str, type]] = {
+VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "lambda": ("quality_weight", float),
     "objective": ("actor_objective", str),
     "filter": ("filter_weight", str),
@@ -152,6 +181,10 @@ VARIANT_KEYS: dict[str, tuple[str, type]] = {
     "actor_wd": ("actor_weight_decay", float),
     "policy_delay": ("policy_delay", int),
     "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
+    "policy_delay": ("policy_delay", int),
+    "actor_clip": ("actor_max_grad_norm", lambda v: None if v == "none" else float(v)),  # "none": no clipping
+    "critic_clip": ("critic_max_grad_norm", lambda v: None if v == "none" else float(v)),
+    "yaml": ("", str),  # "yaml=off": no keyword; names the constructor's defaults (see PACKAGED_CBEAR_YAML)
 }
 
 POLICY_VARIANT_KEYS = {"test_action"}
@@ -168,6 +201,10 @@ def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
             raise ValueError(f"unknown variant {variant!r}: expected 'default' or KEY=VALUE[,KEY=VALUE...] with KEY in "
                              f"{sorted(VARIANT_KEYS)}")
         name, cast = VARIANT_KEYS[key]
+        if key == "yaml":
+            if value != "off":
+                raise ValueError(f"unknown variant {variant!r}: 'yaml' takes only 'off' (the constructor's defaults)")
+            continue
         if key in POLICY_VARIANT_KEYS:
             kwargs.setdefault("policy_kwargs", {})[name] = cast(value)
         else:
@@ -202,7 +239,9 @@ def build_model(algo: str, dataset: str, seed: int, variant: str = "default", st
 
     data = load_dataset(dataset_path(dataset))
     env_id = str(data.env_id)
-    kwargs = load_hyperparams(env_id, algo)
+    # A CBEAR variant is the constructor's defaults plus the variant; the default is the packaged YAML (see
+    # PACKAGED_CBEAR_YAML). The other algorithms have no variant cells, only their YAML.
+    kwargs = {} if algo == "cbear" and variant != "default" else load_hyperparams(env_id, algo)
     kwargs.update(variant_kwargs(algo, variant))
     if algo == "bear":
         kwargs["warmup_steps"] = int(round(0.2 * steps))
@@ -230,7 +269,8 @@ def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: s
     t_build = time.time()
     for ds in datasets:
         for algo in algos:
-            model, *_ = build_model(algo, ds, seed=0, steps=10_000)
+            # CBEAR's entry is the anchor of every other: the constructor's defaults, whatever the YAML adds
+            model, *_ = build_model(algo, ds, seed=0, variant=YAML_OFF if algo == "cbear" else "default", steps=10_000)
             model.ensure_replay_buffer()
             if algo == "bear":
                 model.warmup_steps = 0  # time the full (post-warm-up) step: the actor update includes Q
@@ -301,7 +341,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
     blocks_out: dict[str, list[float]] = {}
     rounds_done: dict[str, int] = {}
     for ds in datasets:
-        model, data, *_ = build_model("cbear", ds, seed=0, steps=10_000)
+        model, data, *_ = build_model("cbear", ds, seed=0, variant=YAML_OFF, steps=10_000)  # the anchor, as calibrate()
         model.ensure_replay_buffer()
         obs_dim, act_dim = int(data.observations.shape[1]), int(data.actions.shape[1])
         with PeerPool({p: PEER_SPEED_LABEL[p] for p in peers}, obs_dim, act_dim, model.batch_size) as pool:
@@ -350,13 +390,15 @@ def variant_key(algo: str, variant: str, dataset: str) -> str:
 
 def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: float, out: str, base_calibration: str,
                        block_seconds: float = 0.3) -> dict[str, Any]:
-    """ms per step of CBEAR variants that cost more or less than the default (e.g. ``policy_delay=2``).
+    """ms per step of CBEAR variants that cost more or less than the constructor's defaults (e.g. ``policy_delay=2``).
 
-    A variant cell trains for ``budget / ms`` steps like any other, with ``ms = paired ratio(variant / default) x
-    calibration.json's cbear/<dataset>``: the variant and the default are timed here in interleaved rounds
-    (:func:`interleaved_blocks`) and only their ratio is used, so the variant's budget is the same calibrated time
-    on the anchor every other cell used. Variants not timed here keep the default's ms/step (their cost is the
-    default's, or was taken to be). Entries are merged into ``out``; the others are kept.
+    A variant cell trains for ``budget / ms`` steps like any other, with ``ms = paired ratio(variant / anchor) x
+    calibration.json's cbear/<dataset>``, the anchor being the constructor's defaults (what :func:`calibrate` times
+    for CBEAR): the variant and the anchor are timed here in interleaved rounds (:func:`interleaved_blocks`) and only
+    their ratio is used, so the variant's budget is the same calibrated time on the anchor every other cell used. A
+    "default" cell on a dataset with a packaged CBEAR YAML uses the entry of the YAML's settings
+    (:func:`calibration_variant`). Variants not timed here keep the anchor's ms/step (their cost is the anchor's, or
+    was taken to be). Entries are merged into ``out``; the others are kept.
     """
     import torch as th
 
@@ -371,7 +413,7 @@ def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: f
     commit, dirty = common.git_commit()
     for ds in datasets:
         models = {}
-        for variant in ["default", *variants]:
+        for variant in [YAML_OFF, *variants]:  # the anchor: the constructor's defaults, as calibrate() timed them
             model, *_ = build_model("cbear", ds, seed=0, variant=variant)
             model.ensure_replay_buffer()
             model.train(gradient_steps=10, batch_size=model.batch_size)  # warm-up, untimed
@@ -380,12 +422,12 @@ def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: f
         blocks, n_rounds = interleaved_blocks(runners, seconds_each, block_seconds)
         anchor = float(base["ms_per_step"][f"cbear/{ds}"])
         for variant in variants:
-            ratio = paired_ratio(blocks[variant], blocks["default"])
+            ratio = paired_ratio(blocks[variant], blocks[YAML_OFF])
             entries[variant_key("cbear", variant, ds)] = {
                 "ratio_to_default": ratio, "ms_per_step": ratio * anchor, "anchor_ms_per_step": anchor,
                 "rounds": n_rounds, "date": common.utc_now(), "machine": common.machine(),
                 "load_average": common.load_average(), "git_commit": commit, "git_dirty": dirty,
-                "blocks_ms": {v: [round(x, 3) for x in blocks[v]] for v in ("default", variant)},
+                "blocks_ms": {v: [round(x, 3) for x in blocks[v]] for v in (YAML_OFF, variant)},
             }
             print(f"{ds} {variant}: {ratio:.3f} x default -> {ratio * anchor:.2f} ms/step", flush=True)
     result = {
@@ -750,7 +792,8 @@ def launch(args: argparse.Namespace) -> None:
                 break
             queue.pop(0)
             # a variant timed by --calibrate-variants trains for its own calibrated step count
-            key = variant_key(algo, variant, ds) if variant_key(algo, variant, ds) in ms else f"{algo}/{ds}"
+            timed = variant_key(algo, args.timed_as or calibration_variant(algo, variant, ds), ds)
+            key = timed if timed in ms else f"{algo}/{ds}"
             spec = {
                 "dataset": ds, "algo": algo, "variant": variant, "seed": seed, "budget_s": budget,
                 "ms_per_step": ms[key],
@@ -1015,6 +1058,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="ours and, when the peer venv can be made, d3rlpy's: " + " ".join(PEERS))
     p.add_argument("--peer-calibration", default=PEER_CALIBRATION_JSON)
     p.add_argument("--variant-calibration", default=VARIANT_CALIBRATION_JSON)
+    p.add_argument("--timed-as", default="",
+                   help="use this variant's --variant-calibration entry for every cell launched (for a variant whose "
+                        "step does the same work, e.g. another lambda)")
     p.add_argument("--variants", nargs="*", default=[],
                    help="extra CBEAR cells per dataset and core seed, e.g. q_normalization=mean_abs (with --core-only "
                         "and --algos cbear: only those, the default cells being done)")

@@ -213,3 +213,39 @@ def test_former_defaults_relabel_cells_in_todays_terms():
     assert returns.row_variant({**row, "snapshot_commit": "2318ade"}) == "default"
     assert returns.row_variant(dict(algo="cbear", variant="lambda=0.0", snapshot_commit="0fa7f87")) == "actor_wd=0,lambda=0.0"
     assert returns.row_variant(dict(algo="d3rlpy-bc", variant="default", snapshot_commit="86511a3")) == "default"
+
+
+def test_packaged_cbear_yaml_is_the_variant_the_benchmark_names():
+    """PACKAGED_CBEAR_YAML must say what sb3_cbear/hyperparams ships, and every other dataset's CBEAR YAML is empty."""
+    from sb3_cbear.hyperparams import load_hyperparams
+
+    env_ids = {"pendulum": "Pendulum-v1", "mountaincarcontinuous": "MountainCarContinuous-v0",
+               "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5", "walker2d": "Walker2d-v5"}
+    for ds, env_id in env_ids.items():
+        shipped = load_hyperparams(env_id, "cbear")
+        assert shipped == returns.variant_kwargs("cbear", returns.PACKAGED_CBEAR_YAML.get(ds, "default")), ds
+
+
+def test_cells_are_named_after_todays_packaged_yaml():
+    """On a dataset with a CBEAR YAML: a variant cell with the YAML's settings is a default cell, a default cell of a
+    snapshot before the YAML ran the constructor's defaults ("yaml=off"); other datasets and algorithms are untouched."""
+    yaml = returns.PACKAGED_CBEAR_YAML["halfcheetah"]
+    old = "15bde1f"  # a snapshot before the YAML, of the constructor default of today
+    assert old in returns.BEFORE_PACKAGED_YAML["halfcheetah"] and old not in returns.FORMER_CBEAR_DEFAULTS
+    cell = dict(algo="cbear", dataset="halfcheetah", snapshot_commit="abc1234")
+    assert returns.row_variant({**cell, "variant": yaml, "snapshot_commit": old}) == "default"
+    assert returns.row_variant({**cell, "variant": "default", "snapshot_commit": old}) == "yaml=off"
+    assert returns.row_variant({**cell, "variant": "default"}) == "default"  # a snapshot with the YAML
+    assert returns.row_variant({**cell, "variant": "lambda=0.0"}) == "lambda=0.0"  # variants are constructor-relative
+    # the same settings in another order or spelling are the same cell
+    reordered = ",".join(reversed(yaml.split(","))).replace("q_weight=2.5", "q_weight=2.50")
+    assert returns.row_variant({**cell, "variant": reordered}) == "default"
+    assert returns.row_variant({**cell, "dataset": "hopper", "variant": "default", "snapshot_commit": old}) == "default"
+    assert returns.row_variant({**cell, "algo": "d3rlpy-bc", "variant": "default", "snapshot_commit": old}) == "default"
+    assert returns.variant_kwargs("cbear", "yaml=off") == {}
+    with pytest.raises(ValueError, match="yaml"):
+        returns.variant_kwargs("cbear", "yaml=on")
+    # a default cell is timed as the YAML's settings; a variant as itself
+    assert returns.calibration_variant("cbear", "default", "halfcheetah") == yaml
+    assert returns.calibration_variant("cbear", "default", "hopper") == "default"
+    assert returns.calibration_variant("cbear", "lambda=0.0", "halfcheetah") == "lambda=0.0"

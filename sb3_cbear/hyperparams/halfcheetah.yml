@@ -8,7 +8,15 @@
 # Hybrid lambda1 0.8, lambda2 0.5. BEAR: Kumar et al.'s code, docs/bear-reference.md), except where the class
 # docstrings and README say the package departs from them (CBEAR's default objective, issue 13).
 
-cbear: {}
+# CBEAR on HalfCheetah: TD3+BC's improvement term beside the classifier-weighted cloning, with TD3's delayed update
+# (issue 13; README "CBEAR's default objective"). Hopper and Walker2d keep the constructor's cloning with weight decay,
+# which this form loses to there (1200 s, benchmarks/results/returns_summary.md).
+cbear:
+  clone_loss: mse            # fit the mean by squared error, as a behavior-cloning MLP (and TD3+BC) does
+  q_weight: 2.5              # TD3+BC's alpha: -2.5 * Q(s, tanh mu(s)) / mean|Q| beside the weighted cloning
+  q_normalization: mean_abs
+  actor_weight_decay: 0.0    # the decay that holds Hopper also holds back the Q term's improvement here
+  policy_delay: 2            # TD3's delayed update of classifier, actor and targets: 0.77x the step's cost
 
 bear:
   mmd_kernel: gaussian  # not laplacian: the BEAR authors' advice for HalfCheetah (aviralkumar2907/BEAR#8)
