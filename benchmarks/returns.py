@@ -181,7 +181,6 @@ VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "actor_wd": ("actor_weight_decay", float),
     "policy_delay": ("policy_delay", int),
     "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
-    "policy_delay": ("policy_delay", int),
     "actor_clip": ("actor_max_grad_norm", lambda v: None if v == "none" else float(v)),  # "none": no clipping
     "critic_clip": ("critic_max_grad_norm", lambda v: None if v == "none" else float(v)),
     "yaml": ("", str),  # "yaml=off": no keyword; names the constructor's defaults (see PACKAGED_CBEAR_YAML)
