@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from sb3_cbear import CBEAR, DivergenceError, OfflineDataset, evaluate_policy
+from sb3_cbear.data.validation import Columns
 from tests.algo_fixtures import ALGOS, make_model, pendulum_dataset
 from tests.fuzz_helpers import assert_same_state, state_of
 from tests.test_reliability_data import _Recorder
@@ -60,10 +61,10 @@ def test_two_seeded_runs_are_identical(algo) -> None:
 def _poisoned(value: float) -> OfflineDataset:
     """The tiny dataset with every reward replaced by ``value``, bypassing the validation at the door."""
     good = pendulum_dataset()
-    return OfflineDataset._trusted(
-        good.observations, good.actions, np.full_like(good.rewards, value), good.next_observations, good.terminals,
-        good.timeouts, dict(good.metadata), "poisoned",
-    )
+    return OfflineDataset._trusted(Columns(
+        good.observations, good.actions, np.full_like(good.rewards, value), good.terminals, good.timeouts,
+        good.next_observations, dict(good.metadata), "poisoned",
+    ))
 
 
 @pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
