@@ -62,7 +62,7 @@ COMMAND = Command(
     help="record an offline dataset from a SAC, saved or random behavior policy",
     description="""
     Train SB3 SAC (or load a saved SAC model, or act at random), pick the 'medium' checkpoint (evaluation return
-    nearest 70%% of the way from random to the best checkpoint) and record transitions with epsilon-random actions.
+    nearest 70% of the way from random to the best checkpoint) and record transitions with epsilon-random actions.
     Writes the D4RL HDF5 layout (gzip), or a local Minari dataset.
     """,
     add_arguments=_add_arguments,
