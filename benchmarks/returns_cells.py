@@ -1,0 +1,205 @@
+"""returns.py's cells (worker processes): train and evaluate one cell, append its rows to the CSV under a lock."""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402
+from returns_config import COLUMNS, N_SEGMENTS, N_TRIPLETS, OOD_PROBE, PEER_RUNNER, PEERS, dataset_path  # noqa: E402
+from returns_model import build_model  # noqa: E402
+from returns_variants import cell_key  # noqa: E402
+
+
+def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    import torch as th
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_cbear import evaluate_policy
+    from sb3_cbear.common.callbacks import ClassifierAccuracyCallback, OODRateCallback, TransitivityCallback
+    from sb3_cbear.common.evaluation import normalized_score
+
+    th.set_num_threads(1)
+    t_start = time.time()
+    ds, algo, variant, seed = spec["dataset"], spec["algo"], spec["variant"], int(spec["seed"])
+    steps = int(spec["steps"])
+    model, data, env_id, kwargs, writer = build_model(algo, ds, seed, variant, steps)
+    model.ensure_replay_buffer()
+    import gymnasium as gym
+
+    eval_env = DummyVecEnv([lambda: gym.make(env_id)])
+    eval_env.seed(seed + 1000)
+    n_episodes = int(spec["n_eval_episodes"])
+
+    ood = OODRateCallback(probe_size=OOD_PROBE, eval_freq=10**12, threshold=0.1, n_neighbors=10, seed=0)
+    monitors = [ood]
+    has_clf = getattr(model.policy, "classifier", None) is not None
+    acc = trans = None
+    if has_clf:
+        acc = ClassifierAccuracyCallback(probe_size=1024, eval_freq=10**12, seed=0)
+        trans = TransitivityCallback(n_triplets=N_TRIPLETS, eval_freq=10**12, seed=0)
+        monitors += [acc, trans]
+    for cb in monitors:
+        cb.init_callback(model)
+        cb.on_training_start({}, {})
+
+    seg = steps // N_SEGMENTS
+    rows = []
+    train_wall = 0.0
+    ms = float(spec["ms_per_step"])
+    for k in range(N_SEGMENTS + 1):
+        clf_train = float("nan")
+        if k > 0:
+            t0 = time.time()
+            model.learn(total_timesteps=seg, log_interval=seg, reset_num_timesteps=(k == 1))
+            train_wall += time.time() - t0
+            clf_train = float(writer.last.get("train/classifier_accuracy", float("nan")))
+        step = int(model.num_timesteps)
+        mean_r, std_r = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True, warn=False)
+        score = normalized_score(float(mean_r), env_id, data)
+        row = {
+            "eval_index": k,
+            "step": step,
+            "calib_time_s": step * ms / 1000.0,
+            "train_wall_s": train_wall,
+            "wall_s": time.time() - t_start,
+            "mean_return": float(mean_r),
+            "std_return": float(std_r),
+            "normalized_score": "" if score is None else float(score),
+            "clf_acc_train": clf_train if has_clf else "",
+            "clf_acc_probe": acc.evaluate() if acc is not None else "",
+            "ood_rate": ood.evaluate(),
+            "ood_distance": ood.last_distance,
+            "transitivity": trans.evaluate() if (trans is not None and k == N_SEGMENTS) else "",
+            "final": int(k == N_SEGMENTS),
+        }
+        rows.append(row)
+        print(f"[{ds}/{algo}/{variant}/{seed}] step {step}: return {mean_r:.1f} ood {row['ood_rate']:.3f}", flush=True)
+    return finish_cell(spec, env_id, rows, warmup_steps=kwargs.get("warmup_steps", ""),
+                       quality_weight=kwargs.get("quality_weight", ""), torch_threads=th.get_num_threads())
+
+
+def finish_cell(spec: dict[str, Any], env_id: str, rows: list[dict[str, Any]], **cell_fields: Any) -> list[dict[str, Any]]:
+    """Add the cell's own columns and its provenance to every evaluation row, append them to the CSV, return them."""
+    commit, dirty = common.git_commit()
+    fields = {
+        "dataset": spec["dataset"], "env_id": env_id, "algo": spec["algo"], "variant": spec["variant"],
+        "seed": int(spec["seed"]), "budget_s": spec["budget_s"], "ms_per_step": float(spec["ms_per_step"]),
+        "steps": int(spec["steps"]), "n_eval_episodes": spec["n_eval_episodes"],
+        "snapshot_commit": spec.get("snapshot_commit", ""), "git_commit": commit, "git_dirty": int(dirty),
+        "machine": common.machine(), "date": common.utc_now(), "command": spec.get("command", ""),
+        "run_id": spec.get("run_id", ""), **cell_fields,
+    }
+    out_rows = [{**fields, **r} for r in rows]
+    append_rows(spec["out_csv"], out_rows)
+    return out_rows
+
+
+def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """One d3rlpy peer cell: the peer venv trains and evaluates (peers/d3rlpy_returns.py); scores and OOD rates here.
+
+    The OOD probe is our own: an ``OODRateCallback`` set up on a (never trained) CBEAR model of the same dataset
+    gives the 512 probe rows and their k = 10 z-scored-state neighborhoods; the runner reports its deterministic
+    actions at those rows' raw states, in [-1, 1] units, and :func:`ood_rate` compares them with the same
+    neighborhood actions as for our algorithms.
+    """
+    import numpy as np
+
+    from peers.make_venv import peer_python
+    from sb3_cbear.common.callbacks import OODRateCallback, ood_distance, ood_rate
+    from sb3_cbear.common.evaluation import normalized_score
+
+    t_start = time.time()
+    ds, algo, variant, seed = spec["dataset"], spec["algo"], spec["variant"], int(spec["seed"])
+    steps, ms = int(spec["steps"]), float(spec["ms_per_step"])
+    probe_model, data, env_id, _, _ = build_model("cbear", ds, seed=0, steps=10)
+    probe_model.ensure_replay_buffer()
+    ood = OODRateCallback(probe_size=OOD_PROBE, eval_freq=10**12, threshold=0.1, n_neighbors=10, seed=0)
+    ood.init_callback(probe_model)
+    ood.on_training_start({}, {})
+    runner = os.path.join(spec.get("snapshot_dir") or common.REPO_ROOT, PEER_RUNNER)
+    with tempfile.TemporaryDirectory() as tmp:
+        probe_path = os.path.join(tmp, "probe_obs.npy")
+        np.save(probe_path, np.asarray(data.observations)[ood.probe_indices])
+        cmd = [str(peer_python()), runner, "--algo", PEERS[algo], "--dataset", dataset_path(ds), "--env-id", env_id,
+               "--seed", str(seed), "--steps", str(steps), "--segments", str(N_SEGMENTS),
+               "--n-eval-episodes", str(spec["n_eval_episodes"]), "--threads", "1", "--probe-obs", probe_path]
+        print("+ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+        setup_s = time.time() - t_start  # the runner's clocks start at its own launch
+        proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    if proc.returncode != 0:
+        raise RuntimeError(f"peer runner failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.strip().startswith("{")]
+    evals = [x for x in lines if "eval_index" in x]
+    info = next((x for x in lines if x.get("done")), {})
+    if len(evals) != N_SEGMENTS + 1 or not info:
+        raise RuntimeError(f"peer runner printed {len(evals)} evaluations (expected {N_SEGMENTS + 1}):\n{proc.stdout[-2000:]}")
+    rows = []
+    for e in evals:
+        score = normalized_score(float(e["mean_return"]), env_id, data)
+        probe_actions = np.asarray(e["probe_actions"], dtype=np.float32)
+        rate = ood_rate(probe_actions, ood.neighbor_actions, ood.threshold)
+        distance = ood_distance(probe_actions, ood.neighbor_actions, ood.action_std)
+        rows.append({
+            "eval_index": e["eval_index"], "step": e["step"], "calib_time_s": e["step"] * ms / 1000.0,
+            "train_wall_s": e["train_wall_s"], "wall_s": setup_s + e["wall_s"],
+            "mean_return": e["mean_return"], "std_return": e["std_return"],
+            "normalized_score": "" if score is None else float(score), "clf_acc_train": "", "clf_acc_probe": "",
+            "ood_rate": rate, "ood_distance": distance, "transitivity": "", "final": int(e["eval_index"] == N_SEGMENTS),
+        })
+        print(f"[{ds}/{algo}/{variant}/{seed}] step {e['step']}: return {e['mean_return']:.1f} ood {rate:.3f}", flush=True)
+    return finish_cell(spec, env_id, rows, torch_threads=info.get("torch_threads", ""))
+
+
+def _upgrade_header(path: str) -> None:
+    """Rewrite ``path`` with the current ``COLUMNS`` header if it was written with an older, shorter one.
+
+    Columns are only ever appended to ``COLUMNS``, so an older file's header is a prefix of it: its rows
+    are kept and get empty values in the new columns (which read back as nan). Without this, new rows
+    appended under an old header would put their extra fields under ``csv.DictReader``'s ``None`` key.
+    The caller holds the CSV's lock.
+    """
+    with open(path, newline="", encoding="utf-8") as f:
+        header = next(csv.reader(f), [])
+    if header == COLUMNS:
+        return
+    if header != COLUMNS[: len(header)]:
+        raise ValueError(f"{path}: header is not a prefix of returns.COLUMNS, refusing to append: {header}")
+    old_rows = common.read_csv(path)
+    tmp = path + ".upgrade"
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        for r in old_rows:
+            w.writerow({c: r.get(c) or "" for c in COLUMNS})
+    os.replace(tmp, path)
+
+
+def append_rows(path: str, rows: list[dict[str, Any]]) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        new = not os.path.isfile(path) or os.path.getsize(path) == 0
+        if not new:
+            _upgrade_header(path)
+        with open(path, "a", newline="", encoding="utf-8") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            for r in rows:
+                w.writerow({c: r.get(c, "") for c in COLUMNS})
+        fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def finished_keys(path: str) -> set[tuple]:
+    return {cell_key(r) for r in common.read_csv(path) if r.get("final") == "1"}
+

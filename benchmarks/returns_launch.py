@@ -1,0 +1,186 @@
+"""returns.py's batch (parent process): the cell matrix, the sb3_cbear snapshot, and the launcher of the cell and
+calibration subprocesses (``python benchmarks/returns.py --cell JSON`` / ``--calibrate...``)."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402
+from returns_aggregate import aggregate  # noqa: E402
+from returns_cells import finished_keys  # noqa: E402
+from returns_config import (  # noqa: E402
+    ALGOS,
+    CORE_SEEDS,
+    DATASETS,
+    MUJOCO,
+    N_SEGMENTS,
+    PEER_RUNNER,
+    PEERS,
+    SWEEP,
+    command_line,
+)
+from returns_variants import calibration_variant, variant_key, variant_kwargs  # noqa: E402
+
+# the command-line entry the cell and calibration subprocesses run
+RETURNS_SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "returns.py")
+
+
+def make_snapshot(rev: str = "HEAD") -> tuple[str, str]:
+    commit = subprocess.run(["git", "rev-parse", "--short", rev], cwd=common.REPO_ROOT, capture_output=True, text=True,
+                            check=True).stdout.strip()
+    snap = os.path.join(tempfile.gettempdir(), f"returns-snapshot-{commit}")
+    if not (os.path.isdir(os.path.join(snap, "sb3_cbear")) and os.path.isfile(os.path.join(snap, PEER_RUNNER))):
+        os.makedirs(snap, exist_ok=True)
+        archive = subprocess.run(["git", "archive", commit, "sb3_cbear", "benchmarks/peers"], cwd=common.REPO_ROOT,
+                                 capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", snap], input=archive.stdout, check=True)
+    return commit, snap
+
+
+def worker_env(snap: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = snap + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["OMP_NUM_THREADS"] = "1"
+    env["MKL_NUM_THREADS"] = "1"
+    env["MUJOCO_GL"] = env.get("MUJOCO_GL", "egl")
+    return env
+
+
+def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None,
+           variants: list[str] | None = None, seeds: list[int] | None = None) -> list[tuple[str, str, str, int]]:
+    """Cells (dataset, algo, variant, seed) in launch order: the core matrix, the λ sweep, then ``variants`` (extra
+    CBEAR variants, e.g. ``objective=eq7,q_weight=1``, on every dataset and seed). ``seeds``: the core and variant
+    seeds (default ``CORE_SEEDS``)."""
+    seeds = list(CORE_SEEDS if seeds is None else seeds)
+    cells = []
+    if core:
+        for seed in seeds:  # seeds outermost: every (dataset, algo) gets a first seed early
+            for ds in DATASETS:
+                for algo in (algos or ALGOS):
+                    cells.append((ds, algo, "default", seed))
+    if sweep:
+        for seed in SWEEP["seeds"]:
+            for ds in SWEEP["datasets"]:
+                for lam in SWEEP["lambdas"]:
+                    cells.append((ds, "cbear", f"lambda={lam}", seed))
+    for variant in variants or []:
+        variant_kwargs("cbear", variant)  # fail before anything runs
+        for seed in seeds:
+            for ds in DATASETS:
+                cells.append((ds, "cbear", variant, seed))
+    return cells
+
+
+def launch(args: argparse.Namespace) -> None:
+    commit, snap = make_snapshot(args.commit)
+    env = worker_env(snap)
+    print(f"{common.utc_now()} snapshot of sb3_cbear at {commit}: {snap}", flush=True)
+    cal_path = args.calibration
+    ours = [a for a in args.algos if a in ALGOS]
+    # peers are anchored to our CBEAR's calibrated ms/step, so CBEAR is calibrated whenever ours are
+    if not os.path.isfile(cal_path) or (ours and not args.no_calibrate):
+        cmd = [sys.executable, RETURNS_SCRIPT, "--calibrate", "--calib-seconds", str(args.calib_seconds),
+               "--calibration", cal_path, "--datasets", *args.datasets,
+               "--algos", *(ours if "cbear" in ours else ["cbear", *ours])]
+        print(f"{common.utc_now()} calibrating: {' '.join(cmd)}", flush=True)
+        subprocess.run(cmd, env=env, check=True)
+    with open(cal_path, encoding="utf-8") as f:
+        cal = json.load(f)
+    ms = dict(cal["ms_per_step"])
+    peers = [a for a in args.algos if a in PEERS]
+    if peers:
+        peer_path = args.peer_calibration
+        if not args.no_calibrate or not os.path.isfile(peer_path):
+            cmd = [sys.executable, RETURNS_SCRIPT, "--calibrate-peers", "--calib-seconds", str(args.calib_seconds),
+                   "--calibration", cal_path, "--peer-calibration", peer_path, "--datasets", *args.datasets,
+                   "--algos", *peers]
+            print(f"{common.utc_now()} calibrating peers: {' '.join(cmd)}", flush=True)
+            subprocess.run(cmd, env=env, check=True)
+        with open(peer_path, encoding="utf-8") as f:
+            ms.update(json.load(f)["ms_per_step"])
+    if os.path.isfile(args.variant_calibration):
+        with open(args.variant_calibration, encoding="utf-8") as f:
+            ms.update({k: float(e["ms_per_step"]) for k, e in json.load(f)["entries"].items()})
+    for k, v in sorted(ms.items()):
+        print(f"  {k:32s} {v:8.2f} ms/step", flush=True)
+    cells = [c for c in matrix(core=not (args.sweep_only or args.variants_only),
+                               sweep=not (args.core_only or args.variants_only) and "cbear" in args.algos,
+                               algos=[a for a in [*ALGOS, *PEERS] if a in args.algos], variants=args.variants,
+                               seeds=args.seeds)
+             if c[0] in args.datasets]
+    done = finished_keys(args.out_csv)
+    budget = float(args.budget_seconds)
+    todo = [c for c in cells if (c[0], c[1], c[2], c[3], round(budget, 3)) not in done]
+    print(f"{common.utc_now()} budget {budget:.0f} s calibrated training per cell; {len(cells)} cells, "
+          f"{len(cells) - len(todo)} already done, {len(todo)} to run, {args.workers} workers", flush=True)
+    deadline = None
+    if args.deadline:
+        hh, mm = (int(x) for x in args.deadline.split(":"))
+        now = dt.datetime.now(dt.timezone.utc)
+        deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
+        if deadline < now:
+            deadline += dt.timedelta(days=1)
+    est_cell = budget * args.slowdown + args.overhead_seconds
+    end = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=len(todo) * est_cell / args.workers)
+    print(f"  estimate: {len(todo)} x ({budget:.0f} s x slowdown {args.slowdown} + "
+          f"{args.overhead_seconds:.0f} s set-up/eval) / "
+          f"{args.workers} workers = {len(todo) * est_cell / args.workers / 60:.0f} min, ending ~{end:%H:%M} UTC"
+          + (f"; deadline {deadline:%H:%M} UTC" + (" (EXCEEDED: lower --budget-seconds)" if end > deadline else "")
+             if deadline else ""),
+          flush=True)
+    command = command_line()
+    run_id = f"{commit}-{int(time.time())}"
+    logdir = os.path.join(tempfile.gettempdir(), "returns-cells")
+    os.makedirs(logdir, exist_ok=True)
+    running: list[tuple[subprocess.Popen, tuple, float, Any]] = []
+    queue = list(todo)
+    durations: list[float] = []
+    while queue or running:
+        while queue and len(running) < args.workers:
+            ds, algo, variant, seed = queue[0]
+            est = (sorted(durations)[len(durations) // 2] if durations else est_cell)
+            if deadline and dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=est * 1.1) > deadline:
+                print(f"{common.utc_now()} deadline: not starting {len(queue)} cells: {queue}", flush=True)
+                queue = []
+                break
+            queue.pop(0)
+            # a variant timed by --calibrate-variants trains for its own calibrated step count
+            timed = variant_key(algo, args.timed_as or calibration_variant(algo, variant, ds), ds)
+            key = timed if timed in ms else f"{algo}/{ds}"
+            spec = {
+                "dataset": ds, "algo": algo, "variant": variant, "seed": seed, "budget_s": budget,
+                "ms_per_step": ms[key],
+                "steps": max(N_SEGMENTS, int(round(budget * 1000.0 / ms[key] / N_SEGMENTS)) * N_SEGMENTS),
+                "n_eval_episodes": args.mujoco_episodes if ds in MUJOCO else args.classic_episodes,
+                "snapshot_commit": commit, "snapshot_dir": snap, "command": command, "run_id": run_id, "out_csv": args.out_csv,
+            }
+            log = open(os.path.join(logdir, f"{ds}-{algo}-{variant}-{seed}.log"), "w")
+            p = subprocess.Popen([sys.executable, RETURNS_SCRIPT, "--cell", json.dumps(spec)],
+                                 env=env, stdout=log, stderr=subprocess.STDOUT, cwd=common.REPO_ROOT)
+            running.append((p, (ds, algo, variant, seed, spec["steps"]), time.time(), log))
+            print(f"{common.utc_now()} start {ds}/{algo}/{variant}/seed {seed}: {spec['steps']} steps", flush=True)
+        time.sleep(2)
+        still = []
+        for p, c, t0, log in running:
+            if p.poll() is None:
+                still.append((p, c, t0, log))
+                continue
+            log.close()
+            durations.append(time.time() - t0)
+            status = "done" if p.returncode == 0 else f"FAILED rc={p.returncode} (log {log.name})"
+            print(f"{common.utc_now()} {status} {c} in {time.time() - t0:.0f} s", flush=True)
+        running = still
+    if not args.no_aggregate:
+        # every budget in the CSV, not only this batch's: the summary file is shared by all batches
+        aggregate(args.out_csv, os.path.dirname(args.out_csv), None)
+    print(f"{common.utc_now()} batch finished", flush=True)
+
