@@ -4,7 +4,8 @@ The claim checked (issue 3 §6, reliability-tests row "long run"): after the fir
 neighbor index, optimizer state), resident memory does not grow by more than 5% — no leak per gradient step.
 
 RSS is read from ``/proc/self/statm`` (resident pages × page size) by a callback at every ``--sample-every`` steps.
-The result goes to ``benchmarks/results/long_run.json`` with the git commit, machine, date and command.
+The result goes to ``benchmarks/results/long_run.json`` with the git commit, machine, date and command
+(``common.py``'s provenance, as every benchmark's).
 
 Run (about 25 min on one core at ~28 ms/step)::
 
@@ -18,16 +19,16 @@ Exit status 1 when the growth exceeds ``--max-growth``.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import resource
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATASET = Path(os.environ.get("SB3_CBEAR_SHARED", ROOT.parent / "shared")) / "datasets" / "halfcheetah-medium.hdf5"
@@ -38,34 +39,6 @@ def rss_bytes() -> int:
     with open("/proc/self/statm") as handle:
         resident_pages = int(handle.read().split()[1])
     return resident_pages * os.sysconf("SC_PAGE_SIZE")
-
-
-def git_commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True, timeout=10
-        )
-        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def machine() -> dict:
-    info = {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count()}
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    info["cpu"] = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import torch
-
-    info["torch"] = torch.__version__
-    info["torch_threads"] = torch.get_num_threads()
-    return info
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     peak_after = max((s["rss_mb"] for s in samples[1:]), default=reference)
     growth = (peak_after - reference) / reference
     passed = growth <= args.max_growth
+    commit, dirty = common.git_commit()
     result = {
         "benchmark": "long_run",
         "claim": f"RSS growth after the first {args.sample_every} steps <= {args.max_growth:.0%}",
@@ -126,9 +100,12 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": wall,
         "ms_per_step": 1000 * wall / max(args.steps, 1),
         "dataset": str(args.dataset),
-        "git_commit": git_commit(),
-        "machine": machine(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "machine": common.machine(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "date": common.utc_now(),
         "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
