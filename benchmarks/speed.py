@@ -219,6 +219,85 @@ class OursRunner:
 # ------------------------------------------------------------------------------------------------------------------
 # one (shape, batch) cell, interleaved block by block
 # ------------------------------------------------------------------------------------------------------------------
+def _ours_fields(runner: OursRunner, batch_size: int, cfg: dict) -> dict:
+    """The columns of one of our models beside its timing: settings, neighbor pair rate, FLOP floor (``cfg["flops"]``)."""
+    fields = {"impl": "sb3-cbear", "settings": settings_of(runner.label),
+              "neighbor_pair_rate": neighbor_pair_rate(runner.model)}
+    if cfg["flops"]:
+        fields.update(floor_of(runner.model, batch_size, cfg["threads"], cfg.get("sgemm_repeats", 7)))
+    return fields
+
+
+def _peer_fields(worker, memory_steps: int, cfg: dict) -> dict:
+    """The columns of a peer worker beside its timing: impl, settings, RSS (its own process), FLOP floor."""
+    fields = {"impl": worker.info["impl"], "settings": json.dumps(worker.info["settings"], sort_keys=True),
+              "rss_base_mb": worker.info["base_rss_mb"], "rss_peak_mb": worker.ask(op="rss")["peak_rss_mb"],
+              "memory_steps": memory_steps}
+    fields["rss_delta_mb"] = fields["rss_peak_mb"] - fields["rss_base_mb"]
+    if cfg["flops"]:
+        f = worker.ask(op="flops", steps=2, repeats=cfg.get("sgemm_repeats", 7))
+        fields.update(flops_per_step=int(f["flops_per_step"]), sgemm_gflops=f["sgemm_gflops"], floor_ms=f["floor_ms"])
+    return fields
+
+
+def _time_runners(runners: dict, cfg: dict) -> tuple[dict, dict, dict]:
+    """Warm every runner up, size its block, then time them all in interleaved rounds: (warm, block_steps, blocks)."""
+    warm, block_steps = {}, {}
+    for label, runner in runners.items():
+        warm[label], ms = warm_up(runner.steps, cfg["warmup_seconds"])
+        block_steps[label] = steps_for(ms, cfg["block_seconds"], cfg.get("min_block_steps", 2))
+    blocks, _ = interleaved_blocks({label: runner.steps for label, runner in runners.items()}, block_steps=block_steps,
+                                   rounds=cfg["blocks"])
+    return warm, block_steps, blocks
+
+
+def _timing_rows(runners: dict, warm: dict, block_steps: dict, blocks: dict, batch_size: int, cfg: dict,
+                 log=print) -> list[dict]:
+    """One row per runner: its block quantiles and the columns of its kind (ours or a peer)."""
+    rows = []
+    for label, r in runners.items():
+        med, q25, q75 = quantiles(blocks[label])
+        row = {"algo": label, "blocks": len(blocks[label]), "block_steps": block_steps[label],
+               "warmup_steps": warm[label], "ms_median": med, "ms_q25": q25, "ms_q75": q75, "ms_iqr": q75 - q25,
+               "ms_blocks": blocks[label]}
+        if isinstance(r, OursRunner):
+            row.update(_ours_fields(r, batch_size, cfg))
+        else:
+            row.update(_peer_fields(r, warm[label] + sum([block_steps[label]] * len(blocks[label])), cfg))
+        rows.append(row)
+        log(f"    {label:18s} {med:9.2f} ms/step  IQR {q75 - q25:7.2f}  ({len(blocks[label])} x {block_steps[label]})")
+    return rows
+
+
+def _add_memory(rows: list[dict], obs_dim: int, act_dim: int, batch_size: int, cfg: dict, size: int) -> None:
+    """Our rows' memory columns, each from a fresh process, a few at a time (RSS does not depend on the load)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    ours = [row for row in rows if row["impl"] == "sb3-cbear"]
+    with ThreadPoolExecutor(max_workers=cfg.get("memory_parallel", 3)) as ex:
+        mems = list(ex.map(lambda row: run_memory(row["algo"], obs_dim, act_dim, batch_size, cfg["memory_steps"],
+                                                  cfg["threads"], size), ours))
+    for row, mem in zip(ours, mems, strict=True):
+        if mem:
+            row.update(mem)
+
+
+def _add_derived(row: dict, blocks: dict) -> None:
+    """A row's floor multiple, GFLOPs per step and, for ours, its paired ratios to BEAR and to its d3rlpy peer."""
+    if row.get("floor_ms"):
+        row["x_floor"] = row["ms_median"] / row["floor_ms"]
+    if row.get("flops_per_step") is not None:
+        row["gflops_per_step"] = row["flops_per_step"] / 1e9
+    if row["impl"] == "sb3-cbear":
+        for base, col in zip(BEAR_BASELINES, ("speedup_vs_bear10", "speedup_vs_bear4"), strict=True):
+            if base in blocks and row["algo"] != base:
+                row[col] = paired_ratio(blocks[base], blocks[row["algo"]])
+        peer = MATCHED_PEER.get(row["algo"])
+        if peer in blocks:
+            row["ratio_vs_d3rlpy"] = paired_ratio(blocks[row["algo"]], blocks[peer])
+            row["d3rlpy_peer"] = peer
+
+
 def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int, algos: list[str],
                  peers: list[str], cfg: dict, log=print) -> list[dict]:
     """Rows for every algorithm of one (shape, batch) cell.
@@ -238,66 +317,19 @@ def measure_cell(dataset_name: str, obs_dim: int, act_dim: int, batch_size: int,
     try:
         runners: dict = {label: OursRunner(label, dataset, batch_size) for label in algos}
         runners.update(pool.ready())
-        labels = list(runners)
-        warm, block_steps = {}, {}
-        for label in labels:
-            warm[label], ms = warm_up(runners[label].steps, cfg["warmup_seconds"])
-            block_steps[label] = steps_for(ms, cfg["block_seconds"], cfg.get("min_block_steps", 2))
-        blocks, _ = interleaved_blocks({label: runners[label].steps for label in labels}, block_steps=block_steps,
-                                       rounds=cfg["blocks"])
-        rows = []
-        for label in labels:
-            r = runners[label]
-            med, q25, q75 = quantiles(blocks[label])
-            row = {"algo": label, "blocks": len(blocks[label]), "block_steps": block_steps[label],
-                   "warmup_steps": warm[label], "ms_median": med, "ms_q25": q25, "ms_q75": q75, "ms_iqr": q75 - q25,
-                   "ms_blocks": blocks[label]}
-            if isinstance(r, OursRunner):
-                row.update(impl="sb3-cbear", settings=settings_of(label), neighbor_pair_rate=neighbor_pair_rate(r.model))
-                if cfg["flops"]:
-                    row.update(floor_of(r.model, batch_size, cfg["threads"], cfg.get("sgemm_repeats", 7)))
-            else:
-                row.update(impl=r.info["impl"], settings=json.dumps(r.info["settings"], sort_keys=True),
-                           rss_base_mb=r.info["base_rss_mb"], rss_peak_mb=r.ask(op="rss")["peak_rss_mb"],
-                           memory_steps=warm[label] + sum([block_steps[label]] * len(blocks[label])))
-                row["rss_delta_mb"] = row["rss_peak_mb"] - row["rss_base_mb"]
-                if cfg["flops"]:
-                    f = r.ask(op="flops", steps=2, repeats=cfg.get("sgemm_repeats", 7))
-                    row.update(flops_per_step=int(f["flops_per_step"]), sgemm_gflops=f["sgemm_gflops"],
-                               floor_ms=f["floor_ms"])
-            rows.append(row)
-            log(f"    {label:18s} {med:9.2f} ms/step  IQR {q75 - q25:7.2f}  ({len(blocks[label])} x {block_steps[label]})")
+        warm, block_steps, blocks = _time_runners(runners, cfg)
+        rows = _timing_rows(runners, warm, block_steps, blocks, batch_size, cfg, log)
     finally:
         pool.close()
         runners = None
         gc.collect()
     if cfg["memory"]:  # after the timing: a few fresh processes at a time (RSS does not depend on the load)
-        from concurrent.futures import ThreadPoolExecutor
-
-        ours = [row for row in rows if row["impl"] == "sb3-cbear"]
-        with ThreadPoolExecutor(max_workers=cfg.get("memory_parallel", 3)) as ex:
-            mems = list(ex.map(lambda row: run_memory(row["algo"], obs_dim, act_dim, batch_size, cfg["memory_steps"],
-                                                      cfg["threads"], size), ours))
-        for row, mem in zip(ours, mems, strict=True):
-            if mem:
-                row.update(mem)
+        _add_memory(rows, obs_dim, act_dim, batch_size, cfg, size)
     for row in rows:
         row.update(dataset=dataset_name, obs_dim=obs_dim, act_dim=act_dim, batch_size=batch_size, loadavg_1m=load)
-        if row.get("floor_ms"):
-            row["x_floor"] = row["ms_median"] / row["floor_ms"]
-        if row.get("flops_per_step") is not None:
-            row["gflops_per_step"] = row["flops_per_step"] / 1e9
-        if row["impl"] == "sb3-cbear":
-            for base, col in zip(BEAR_BASELINES, ("speedup_vs_bear10", "speedup_vs_bear4"), strict=True):
-                if base in blocks and row["algo"] != base:
-                    row[col] = paired_ratio(blocks[base], blocks[row["algo"]])
-            peer = MATCHED_PEER.get(row["algo"])
-            if peer in blocks:
-                row["ratio_vs_d3rlpy"] = paired_ratio(blocks[row["algo"]], blocks[peer])
-                row["d3rlpy_peer"] = peer
+        _add_derived(row, blocks)
         row["_blocks_of_cell"] = blocks  # for the paired ratio matrix (not written)
     return rows
-
 
 
 def add_slopes(rows: list[dict]) -> dict[str, float]:

@@ -251,7 +251,7 @@ def choose_medium(
 
 def record(
     env_id: str,
-    act: Callable[[np.ndarray], np.ndarray] | None | list[tuple[float, Callable[[np.ndarray], np.ndarray]]],
+    act: _Behavior,
     steps: int,
     epsilon: float = 0.1,
     seed: int = 0,
@@ -420,6 +420,112 @@ def _save_d4rl(arrays: dict[str, np.ndarray], out: str, metadata: dict) -> str:
     return out
 
 
+_Policy = Callable[[np.ndarray], np.ndarray]
+# what :func:`record` acts with: None (uniform random), one policy, or an episode mix [(probability, policy), ...]
+_Behavior = _Policy | None | list[tuple[float, _Policy]]
+
+
+def _default_out(env_id: str, policy: str, format: str) -> str:
+    """The output of :func:`collect` when none is given: ``<env>-<policy>.hdf5``, or a Minari id."""
+    name = env_id.split("-")[0].lower()
+    if format == "minari":
+        return f"sb3cbear/{name}-medium-v0"
+    return f"{name}-{policy if policy in ('sac', 'random') else 'policy'}.hdf5"
+
+
+def _sampler(model: Any) -> _Policy:
+    """``model``'s stochastic action (the behavior samples its policy, as a data-collecting agent does)."""
+
+    def act_fn(obs: np.ndarray) -> np.ndarray:
+        a, _ = model.predict(obs, deterministic=False)  # stochastic sampling of the behavior
+        return a
+
+    return act_fn
+
+
+def _sac_behavior(run: BehaviorRun, metadata: dict[str, Any], sac_steps: int, eval_episodes: int,
+                  verbose: int) -> _Behavior:
+    """The behavior of a trained SAC run (its medium checkpoint, or the episode mix), its metadata added."""
+    if run.mix_probability is not None:
+        metadata.update(
+            behavior="episode mix",
+            mix_probability=run.mix_probability,
+            mix_high_step=run.behavior_step,
+            mix_high_eval_return=run.behavior_eval_return,
+            mix_low_step=run.low_step,
+            mix_low_eval_return=run.low_eval_return,
+        )
+    metadata.update(
+        sac_steps=int(sac_steps),
+        checkpoint_eval_episodes=int(eval_episodes),
+        behavior_step=run.behavior_step,
+        behavior_eval_return=run.behavior_eval_return
+        if run.mix_probability is None
+        else run.mix_probability * run.behavior_eval_return + (1 - run.mix_probability) * run.low_eval_return,
+        expert_return=run.expert_return,
+        expert_step=run.expert_step,
+        checkpoint_steps=np.array([s for s, _ in run.checkpoints], dtype=np.int64),
+        checkpoint_returns=np.array([r for _, r in run.checkpoints], dtype=np.float64),
+    )
+    if run.mix_probability is None:
+        if verbose:
+            print(
+                f"Behavior: checkpoint at step {run.behavior_step} (eval return "
+                f"{run.behavior_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
+            )
+        return _sampler(run.model)
+    if verbose:
+        print(
+            f"Behavior: no checkpoint within {MEDIUM_BAND[0]:.0%}-{MEDIUM_BAND[1]:.0%} of random->best; "
+            "episode mix of "
+            f"step {run.behavior_step} (eval {run.behavior_eval_return:.1f}, p={run.mix_probability:.2f}) and step "
+            f"{run.low_step} (eval {run.low_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
+        )
+    return [(run.mix_probability, _sampler(run.model)), (1.0 - run.mix_probability, _sampler(run.low_model))]
+
+
+def _saved_behavior(policy: str, env_id: str, eval_episodes: int, seed: int, metadata: dict[str, Any]) -> _Policy:
+    """The behavior of a saved SB3 SAC ``.zip``; its evaluated return stands for both behavior and expert."""
+    from stable_baselines3 import SAC
+
+    try:
+        model = SAC.load(policy, device="cpu")
+    except Exception as e:  # a zip of another kind, a corrupt file, another algorithm's model
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CollectError(f"cannot load {policy} as an SB3 SAC model: {first}") from None
+    metadata["behavior_eval_return"] = _eval_return(model, env_id, eval_episodes, seed + 10_000)
+    # the saved policy is the only reference we have: its return stands for "expert"
+    metadata["expert_return"] = metadata["behavior_eval_return"]
+    return _sampler(model)
+
+
+def _add_dataset_returns(metadata: dict[str, Any], rets: np.ndarray, rand_ret: float, warn_band: bool) -> None:
+    """The recorded episodes' mean return and count, and the behavior's normalized return where there is a reference;
+    ``warn_band``: warn when a SAC checkpoint behavior lies outside the medium band."""
+    metadata["dataset_episode_return_mean"] = float(np.mean(rets))
+    metadata["dataset_episodes"] = int(len(rets))
+    exp = metadata.get("expert_return")
+    if exp is not None and np.isfinite(exp) and exp != rand_ret:
+        frac = (metadata["behavior_eval_return"] - rand_ret) / (exp - rand_ret)
+        metadata["normalized_behavior_return"] = frac
+        if warn_band and not MEDIUM_BAND[0] <= frac <= MEDIUM_BAND[1] and "mix_probability" not in metadata:
+            print(
+                f"Warning: no checkpoint between 60% and 80% of the way from random to best (chosen: {100 * frac:.0f}%); "
+                "denser checkpoints (--eval-interval) may find one, or --medium-mix records an episode mix"
+            )
+
+
+def _save(arrays: dict[str, np.ndarray], env_id: str, out: str, format: str, metadata: dict[str, Any]) -> str:
+    """Write the dataset (HDF5 file or Minari dataset); returns where it went (a Minari id for ``format="minari"``)."""
+    if format == "minari":
+        dataset_id = _minari_id(out)
+        _save_minari(arrays, env_id, dataset_id, metadata)
+        return dataset_id
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    _save_d4rl(arrays, out, metadata)
+    return out
+
+
 def collect(
     env_id: str,
     policy: str = "sac",
@@ -458,10 +564,7 @@ def collect(
     if format not in ("d4rl", "minari"):
         raise CollectError(f"format must be 'd4rl' or 'minari', got {format!r}")
     if out is None:
-        name = env_id.split("-")[0].lower()
-        out = f"{name}-{policy if policy in ('sac', 'random') else 'policy'}.hdf5"
-        if format == "minari":
-            out = f"sb3cbear/{name}-medium-v0"
+        out = _default_out(env_id, policy, format)
     # every input is checked before SAC trains, so a bad one costs seconds, not the training run
     _make_box_env(env_id).close()
     _check_output(out, format)
@@ -480,107 +583,32 @@ def collect(
         sb3_cbear_version=provenance.package_version(),
         date=provenance.utc_now(),
     )
-    act: Callable[[np.ndarray], np.ndarray] | None
+    act: _Behavior
     if policy == "random":
         act = None
         metadata["behavior_eval_return"] = rand_ret  # no expert reference: expert_return is left out
+    elif policy == "sac":
+        if verbose:
+            print(f"Training SAC on {env_id} for {sac_steps} env steps (random return {rand_ret:.1f})")
+        run = train_sac_behavior(
+            env_id,
+            sac_steps,
+            seed=seed,
+            rand_return=rand_ret,
+            progress_bar=progress_bar,
+            eval_interval=eval_interval,
+            eval_episodes=eval_episodes,
+            medium_mix=medium_mix,
+        )
+        act = _sac_behavior(run, metadata, sac_steps, eval_episodes, verbose)
     else:
-        if policy == "sac":
-            if verbose:
-                print(f"Training SAC on {env_id} for {sac_steps} env steps (random return {rand_ret:.1f})")
-            run = train_sac_behavior(
-                env_id,
-                sac_steps,
-                seed=seed,
-                rand_return=rand_ret,
-                progress_bar=progress_bar,
-                eval_interval=eval_interval,
-                eval_episodes=eval_episodes,
-                medium_mix=medium_mix,
-            )
-            model = run.model
-            mix_models = None
-            if run.mix_probability is not None:
-                mix_models = [(run.mix_probability, run.model), (1.0 - run.mix_probability, run.low_model)]
-                metadata.update(
-                    behavior="episode mix",
-                    mix_probability=run.mix_probability,
-                    mix_high_step=run.behavior_step,
-                    mix_high_eval_return=run.behavior_eval_return,
-                    mix_low_step=run.low_step,
-                    mix_low_eval_return=run.low_eval_return,
-                )
-            metadata.update(
-                sac_steps=int(sac_steps),
-                checkpoint_eval_episodes=int(eval_episodes),
-                behavior_step=run.behavior_step,
-                behavior_eval_return=run.behavior_eval_return
-                if run.mix_probability is None
-                else run.mix_probability * run.behavior_eval_return + (1 - run.mix_probability) * run.low_eval_return,
-                expert_return=run.expert_return,
-                expert_step=run.expert_step,
-                checkpoint_steps=np.array([s for s, _ in run.checkpoints], dtype=np.int64),
-                checkpoint_returns=np.array([r for _, r in run.checkpoints], dtype=np.float64),
-            )
-            if verbose and mix_models is None:
-                print(
-                    f"Behavior: checkpoint at step {run.behavior_step} (eval return "
-                    f"{run.behavior_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
-                )
-            elif verbose:
-                print(
-                    f"Behavior: no checkpoint within {MEDIUM_BAND[0]:.0%}-{MEDIUM_BAND[1]:.0%} of random->best; "
-                    "episode mix of "
-                    f"step {run.behavior_step} (eval {run.behavior_eval_return:.1f}, p={run.mix_probability:.2f}) and step "
-                    f"{run.low_step} (eval {run.low_eval_return:.1f}); best {run.expert_return:.1f} at step {run.expert_step}"
-                )
-        else:
-            mix_models = None
-            from stable_baselines3 import SAC
-
-            try:
-                model = SAC.load(policy, device="cpu")
-            except Exception as e:  # a zip of another kind, a corrupt file, another algorithm's model
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                raise CollectError(f"cannot load {policy} as an SB3 SAC model: {first}") from None
-            metadata["behavior_eval_return"] = _eval_return(model, env_id, eval_episodes, seed + 10_000)
-            # the saved policy is the only reference we have: its return stands for "expert"
-            metadata["expert_return"] = metadata["behavior_eval_return"]
-
-        def sampler(m: Any) -> Callable[[np.ndarray], np.ndarray]:
-            def act_fn(obs: np.ndarray) -> np.ndarray:
-                a, _ = m.predict(obs, deterministic=False)  # stochastic sampling of the behavior
-                return a
-
-            return act_fn
-
-        act = sampler(model)
-        if policy == "sac" and mix_models is not None:
-            act = [(p, sampler(m)) for p, m in mix_models]  # type: ignore[assignment]
+        act = _saved_behavior(policy, env_id, eval_episodes, seed, metadata)
 
     _withhold_reversed_references(metadata, verbose)
     arrays = record(env_id, act, steps, epsilon=epsilon, seed=seed, progress_bar=progress_bar)
     rets = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
-    metadata["dataset_episode_return_mean"] = float(np.mean(rets))
-    metadata["dataset_episodes"] = int(len(rets))
-    exp = metadata.get("expert_return")
-    if exp is not None and np.isfinite(exp) and exp != rand_ret:
-        frac = (metadata["behavior_eval_return"] - rand_ret) / (exp - rand_ret)
-        metadata["normalized_behavior_return"] = frac
-        if policy == "sac" and not MEDIUM_BAND[0] <= frac <= MEDIUM_BAND[1] and verbose and "mix_probability" not in metadata:
-            print(
-                f"Warning: no checkpoint between 60% and 80% of the way from random to best (chosen: {100 * frac:.0f}%); "
-                "denser checkpoints (--eval-interval) may find one, or --medium-mix records an episode mix"
-            )
-
-    if format == "minari":
-        dataset_id = _minari_id(out)
-        _save_minari(arrays, env_id, dataset_id, metadata)
-        out = dataset_id
-    else:
-        d = os.path.dirname(os.path.abspath(out))
-        os.makedirs(d, exist_ok=True)
-        _save_d4rl(arrays, out, metadata)
+    _add_dataset_returns(metadata, rets, rand_ret, warn_band=policy == "sac" and bool(verbose))
+    out = _save(arrays, env_id, out, format, metadata)
     if verbose:
         print(
             f"Wrote {out}: {steps} transitions, {len(rets)} episodes, mean episode return "
