@@ -25,6 +25,13 @@ finished cell appends its rows (one per evaluation, the last with ``final=1``) t
 ``benchmarks/results/returns.csv`` under a file lock; a cell whose key (dataset, algo, variant, seed,
 budget) already has a final row is skipped, so a batch can be relaunched.
 
+Code: this file is the command line (the launcher starts ``python benchmarks/returns.py --cell JSON`` and
+``--calibrate...`` subprocesses of it) and re-exports the names of its parts beside it: ``returns_config`` (matrix,
+result files, CSV columns), ``returns_variants`` (variant keys and the relabeling of older cells: ``FORMER_*``,
+``PACKAGED_CBEAR_YAML``, ``BEFORE_PACKAGED_YAML``, ``YAML_OFF``), ``returns_model`` (model building),
+``returns_calibration``, ``returns_cells`` (one cell, the CSV), ``returns_launch`` (matrix, snapshot, batch) and
+``returns_aggregate`` (summary and plots).
+
 Commands::
 
     python benchmarks/returns.py --quick                 # 2 tiny cells, ~1 min, writes /tmp/returns_quick/
