@@ -579,15 +579,17 @@ def build_rows(budget: float | None = None) -> tuple[list[dict[str, str]], list[
                 variant, "— (Appendix A.4's form with one setting changed)" if variant.startswith(PAPER_FORM + ",") else "—")
             parts, keys, n_done = [], [], 0
             for ds in sc_ds:
-                vals = seeds_at(all_cells, ds, "cbear", variant, sc_budget)
-                keys += [k for k in all_cells if k[:3] == (ds, "cbear", variant) and abs(k[4] - sc_budget) < 1e-6]
+                # "yaml=off" (the constructor's defaults) is the default itself where no packaged YAML sets CBEAR values
+                v_ds = "default" if variant == R.YAML_OFF and ds not in R.PACKAGED_CBEAR_YAML else variant
+                vals = seeds_at(all_cells, ds, "cbear", v_ds, sc_budget)
+                keys += [k for k in all_cells if k[:3] == (ds, "cbear", v_ds) and abs(k[4] - sc_budget) < 1e-6]
                 if not vals:
                     parts.append(f"{ds}: pending")
                     continue
                 n_done += 1
                 txt = f"{ds}: final normalized score {common.fmt(float(np.mean(list(vals.values()))))} (n={len(vals)})"
                 dflt = seeds_at(all_cells, ds, "cbear", "default", sc_budget)
-                if variant != "default" and dflt:
+                if v_ds != "default" and dflt:
                     d, lo, hi = diff_ci(list(vals.values()), list(dflt.values()))
                     txt += f", this − default {common.fmt(d)} [{common.fmt(lo)}, {common.fmt(hi)}]"
                 parts.append(txt)

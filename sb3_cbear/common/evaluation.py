@@ -192,17 +192,10 @@ def evaluate_policy(
         # SB3 warns that episode returns may be altered by wrappers unless a Monitor records them; a bare
         # gym.make(...) env (as in the quickstart) gets one here, so the returns are the unwrapped episode sums.
         env = Monitor(env)
-    result = sb3_evaluate_policy(
-        model,
-        env,
-        n_eval_episodes=n_eval_episodes,
-        deterministic=deterministic,
-        render=render,
-        callback=callback,
-        reward_threshold=reward_threshold,
-        return_episode_rewards=return_episode_rewards,
-        warn=warn,
-    )
+    # SB3's own evaluate_policy, every argument forwarded as given
+    result = sb3_evaluate_policy(model, env, n_eval_episodes=n_eval_episodes, deterministic=deterministic, render=render,
+                                 callback=callback, reward_threshold=reward_threshold,
+                                 return_episode_rewards=return_episode_rewards, warn=warn)
     if not return_normalized:
         return result
     first, second = result
