@@ -48,7 +48,8 @@ FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
 # snapshot); the "default" cell is what a user gets: the constructor plus the packaged YAML. Hence, on such a dataset,
 # a variant cell whose settings are the YAML's is a "default" cell, and a "default" cell of an older snapshot ran the
 # constructor's defaults, "yaml=off" in today's terms.
-PACKAGED_CBEAR_YAML = {"halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2"}
+PACKAGED_CBEAR_YAML = {
+    "halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2,actor_clip=none"}
 BEFORE_PACKAGED_YAML = {"halfcheetah": frozenset({
     "0fa7f87", "15bde1f", "1d667df", "2ca0fe5", "2f8da2e", "3db1dec", "4b7e1d3", "4bf1b38", "86511a3", "8845240",
     "8dbb4eb", "b08d285", "ed39634", "ed90367", "f51358d", "f8c22cd", "f18291d"})}

@@ -17,6 +17,7 @@ cbear:
   q_normalization: mean_abs
   actor_weight_decay: 0.0    # the decay that holds Hopper also holds back the Q term's improvement here
   policy_delay: 2            # TD3's delayed update of classifier, actor and targets: 0.77x the step's cost
+  actor_max_grad_norm: null  # no clipping of the actor's gradient (TD3+BC has none; §5.1's 0.5 changed nothing measurable)
 
 bear:
   mmd_kernel: gaussian  # not laplacian: the BEAR authors' advice for HalfCheetah (aviralkumar2907/BEAR#8)
