@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=42)
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--evaluations", type=int, default=5)
-    parser.add_argument("--data-dir", default=os.path.join(common.REPO_ROOT, "..", "shared", "datasets"))
+    parser.add_argument("--data-dir", default=common.datasets_dir())  # $SB3_CBEAR_DATASETS or shared/datasets
     parser.add_argument("--out-dir", default=os.path.join(common.RESULTS_DIR, "clone_decay"))
     args = parser.parse_args(argv)
     options = parse_options(args.option)

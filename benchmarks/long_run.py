@@ -31,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATASET = Path(os.environ.get("SB3_CBEAR_SHARED", ROOT.parent / "shared")) / "datasets" / "halfcheetah-medium.hdf5"
+DEFAULT_DATASET = Path(common.dataset_file("halfcheetah"))  # $SB3_CBEAR_DATASETS or shared/datasets beside the checkout
 
 
 def rss_bytes() -> int:
