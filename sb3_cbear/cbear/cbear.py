@@ -130,8 +130,8 @@ class CBEAR(OfflineAlgorithm):
         paper's: Eq. 4 minus the state's own value Q′(s_k, μ_π(s_k)), so the pair is ordered by action, not by state)
     :param policy_delay: the classifier, actor and target networks are updated once every ``policy_delay`` critic
         updates (TD3's delayed policy update, Fujimoto et al. 2018 §5.2, which TD3+BC keeps at 2). 1 (default):
-        Algorithm 1, every network every step. 2 halves the cost of everything but the critic: a step then costs
-        ≈ 0.6× (README "CBEAR's default objective"), the HalfCheetah YAML's setting
+        Algorithm 1, every network every step. 2 halves the cost of everything but the critic: the default's step
+        then costs ≈ 0.68× (``benchmarks/results/calibration_variants.json``); the HalfCheetah YAML's setting
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
     """
