@@ -72,12 +72,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=42)
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--evaluations", type=int, default=5)
-    parser.add_argument("--data-dir", default=common.datasets_dir())  # $SB3_CBEAR_DATASETS or shared/datasets
+    parser.add_argument("--data-dir", default=None, help="default: $SB3_CBEAR_DATASETS or shared/datasets beside the checkout")
     parser.add_argument("--out-dir", default=os.path.join(common.RESULTS_DIR, "clone_decay"))
     args = parser.parse_args(argv)
     options = parse_options(args.option)
     th.set_num_threads(1)
-    with h5py.File(os.path.join(args.data_dir, f"{args.dataset}-medium.hdf5"), "r") as f:
+    data_dir = args.data_dir or common.datasets_dir()  # looked up only when needed: a fresh clone has no shared/
+    with h5py.File(os.path.join(data_dir, f"{args.dataset}-medium.hdf5"), "r") as f:
         observations = f["observations"][:].astype(np.float32)
         actions = th.as_tensor(f["actions"][:].astype(np.float32))
     mean, std = observations.mean(0), observations.std(0) + 1e-3

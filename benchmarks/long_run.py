@@ -31,7 +31,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATASET = Path(common.dataset_file("halfcheetah"))  # $SB3_CBEAR_DATASETS or shared/datasets beside the checkout
+
+
+def default_dataset() -> Path | None:
+    """halfcheetah-medium.hdf5 in $SB3_CBEAR_DATASETS or shared/datasets beside the checkout; None if there is none."""
+    try:
+        path = Path(common.dataset_file("halfcheetah"))
+    except FileNotFoundError:  # a fresh clone has no shared/
+        return None
+    return path if path.is_file() else None
 
 
 def rss_bytes() -> int:
@@ -45,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=50_000)
     parser.add_argument("--sample-every", type=int, default=5_000)
-    parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
+    parser.add_argument("--dataset", type=Path, default=None,
+                        help="default: halfcheetah-medium.hdf5 in $SB3_CBEAR_DATASETS or shared/datasets beside the checkout")
     parser.add_argument("--env-id", default=None, help="attach this env (default: spaces from the dataset)")
     parser.add_argument("--max-growth", type=float, default=0.05, help="allowed RSS growth after the first sample")
     parser.add_argument("--threads", type=int, default=1)
@@ -73,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
             return True
 
     rss_start = rss_bytes()
+    if args.dataset is None:  # looked up only when needed: a fresh clone has no shared/ (and the tests pass --dataset)
+        args.dataset = default_dataset() or Path(common.dataset_file("halfcheetah"))  # the latter says what is missing
     model = CBEAR("MlpPolicy", args.env_id, dataset=str(args.dataset), seed=args.seed, device="cpu")
     rss_after_setup = rss_bytes()
     t0 = time.time()

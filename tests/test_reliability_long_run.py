@@ -76,7 +76,7 @@ def test_long_run_script_fails_on_a_leak(tmp_path: Path, monkeypatch: pytest.Mon
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not long_run.DEFAULT_DATASET.is_file(), reason="../shared/datasets/halfcheetah-medium.hdf5 missing")
+@pytest.mark.skipif(long_run.default_dataset() is None, reason="../shared/datasets/halfcheetah-medium.hdf5 missing")
 def test_long_run_memory_flat(tmp_path: Path) -> None:
     out = tmp_path / "long_run.json"
     proc = subprocess.run(
