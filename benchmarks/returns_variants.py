@@ -83,6 +83,11 @@ def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
     return (str(row["dataset"]), str(row["algo"]), row_variant(row), int(row["seed"]), round(float(row["budget_s"]), 3))
 
 
+def _float_or_none(value: str) -> float | None:
+    """A variant value that may switch a setting off: "none" -> None, else a float."""
+    return None if value == "none" else float(value)
+
+
 # variant "key=value[,key=value...]" of a cell -> constructor keywords and their types ("lambda" is λ, Table A3's name)
 VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "lambda": ("quality_weight", float),
@@ -99,8 +104,8 @@ VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "actor_wd": ("actor_weight_decay", float),
     "policy_delay": ("policy_delay", int),
     "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
-    "actor_clip": ("actor_max_grad_norm", lambda v: None if v == "none" else float(v)),  # "none": no clipping
-    "critic_clip": ("critic_max_grad_norm", lambda v: None if v == "none" else float(v)),
+    "actor_clip": ("actor_max_grad_norm", _float_or_none),  # "none": no clipping
+    "critic_clip": ("critic_max_grad_norm", _float_or_none),
     "yaml": ("", str),  # "yaml=off": no keyword; names the constructor's defaults (see PACKAGED_CBEAR_YAML)
 }
 
