@@ -88,6 +88,13 @@ def _float_or_none(value: str) -> float | None:
     return None if value == "none" else float(value)
 
 
+def _on_off(value: str) -> bool:
+    """A switch: "on" -> True, "off" -> False (anything else is an error, not a silent False)."""
+    if value not in ("on", "off"):
+        raise ValueError(f"expected 'on' or 'off', got {value!r}")
+    return value == "on"
+
+
 # variant "key=value[,key=value...]" of a cell -> constructor keywords and their types ("lambda" is λ, Table A3's name)
 VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "lambda": ("quality_weight", float),
@@ -97,12 +104,14 @@ VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "pair_values": ("pair_values", str),
     "q_weight": ("q_weight", float),
     "q_normalization": ("q_normalization", str),
+    "q_critic": ("q_term_critic", str),
     "bc_weight": ("bc_weight", float),
     "pairing": ("pairing", str),
     "neighbor_epsilon": ("neighbor_epsilon", float),
     "max_neighbors": ("max_neighbors", int),
     "actor_wd": ("actor_weight_decay", float),
     "policy_delay": ("policy_delay", int),
+    "pairs_in_batch": ("partners_in_batch", _on_off),  # "on": the minibatch's second half is the first's partners
     "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
     "actor_clip": ("actor_max_grad_norm", _float_or_none),  # "none": no clipping
     "critic_clip": ("critic_max_grad_norm", _float_or_none),

@@ -399,3 +399,97 @@ def test_policy_delay_one_is_algorithm_1():
         assert th.equal(p, q)
     with pytest.raises(ValueError, match="policy_delay"):
         make_model(CBEAR, policy_delay=0)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# partners_in_batch: the minibatch's second half is the first half's "knn" partners
+# ------------------------------------------------------------------------------------------------------------
+def test_partners_in_batch_trains_the_classifier_on_row_pairs_valued_by_the_critics_targets():
+    import copy
+
+    model = make_model(CBEAR, None, partners_in_batch=True)
+    model.ensure_replay_buffer()
+    seen: dict = {}
+    train_step, update_models = model._train_step, model._update_constraint_models
+    update = model.classifier_constraint.update
+
+    def record_step(batch, indices):
+        seen["batch"], seen["indices"] = batch, indices
+        seen["classifier"] = copy.deepcopy(model.policy.classifier)  # C before this step's update
+        return train_step(batch, indices)
+
+    def record_models(batch, indices, td_target):
+        seen["td_target"] = td_target
+        return update_models(batch, indices, td_target)
+
+    def record_update(*pair):
+        seen["pair"] = pair
+        return update(*pair)
+
+    model._train_step, model._update_constraint_models = record_step, record_models
+    model.classifier_constraint.update = record_update
+    model.train(gradient_steps=1, batch_size=32)
+    batch, indices, td_target = seen["batch"], seen["indices"], seen["td_target"]
+    assert indices.shape == (32,) and batch.actions.shape[0] == 32
+    # Rows 16..31 are the kNN partners of rows 0..15.
+    neighbors = model.neighbor_index.neighbors
+    for anchor, partner in zip(indices[:16].tolist(), indices[16:].tolist(), strict=True):
+        assert partner in neighbors[anchor].tolist()
+    obs, a1, a2, q1, q2 = seen["pair"]
+    assert th.equal(obs, batch.observations[:16]) and th.equal(a1, batch.actions[:16])
+    assert th.equal(a2, batch.actions[16:])
+    # Eq. 4's values of both sides are the critic's own TD targets (no second valuation of the partners).
+    assert th.equal(q1, td_target[:16]) and th.equal(q2, td_target[16:])
+    # The cloning weights are the update's own (pre-step) logits: ℓ for a row, −ℓ for its partner.
+    with th.no_grad():
+        expected = seen["classifier"].logits(obs, a1, a2)
+    th.testing.assert_close(model._pair_logits[:16], expected, atol=1e-5, rtol=1e-5)
+    assert th.equal(model._pair_logits[16:], -model._pair_logits[:16])
+    weights = model._filter_weights(batch.observations, batch.actions, None)
+    th.testing.assert_close(weights, th.exp(model.quality_weight * model._pair_logits).clamp(max=model.max_filter_weight))
+
+
+def test_partners_in_batch_changes_the_step_and_survives_save_load(tmp_path):
+    a, b = make_model(CBEAR, seed=5), make_model(CBEAR, seed=5, partners_in_batch=True)
+    a.learn(4)
+    b.learn(4)
+    assert any(not th.equal(p, q) for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True))
+    b.save(tmp_path / "pib")
+    loaded = CBEAR.load(tmp_path / "pib")
+    assert loaded.partners_in_batch is True
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(pairing="neighbor"), "pairing='knn'"),
+    (dict(pair_values="critic"), "pair_values='td'"),
+    (dict(batch_size=31), "even batch_size"),
+])
+def test_partners_in_batch_rejects_what_it_cannot_pair(bad, match):
+    with pytest.raises(ValueError, match=match):
+        make_model(CBEAR, partners_in_batch=True, **bad)
+
+
+def test_q_ensemble_member_is_that_critic_of_the_batched_forward():
+    critic = QEnsemble(5, 2, n_critics=3, hidden=[16, 16])
+    obs, actions = th.randn(7, 5), th.randn(7, 2)
+    for index in range(3):
+        th.testing.assert_close(critic.member(index, obs, actions), critic(obs, actions)[index])
+
+
+@pytest.mark.parametrize("objective", ["filtered_bc", "eq7"])
+def test_q_term_critic_first_maximizes_q1_alone(objective):
+    # TD3 / TD3+BC's actor reads Q1 only: with q_term_critic="first" the actor's Q term is critic 0's value, and the
+    # other critic's weights get no gradient from it; "min" (default) reads the ensemble minimum.
+    extra = dict(clone_loss="mse") if objective == "filtered_bc" else {}
+    model = make_model(CBEAR, seed=1, actor_objective=objective, q_weight=1.0, q_term_critic="first", **extra)
+    obs, actions = th.randn(9, 3), th.rand(9, 1) * 2 - 1
+    with th.no_grad():
+        q1 = model.critic(obs, actions)[0]
+    th.testing.assert_close(model._q_term(obs, actions), q1)
+    actions.requires_grad_(True)
+    model._q_term(obs, actions).sum().backward()
+    grads = [p.grad for p in model.critic.parameters()]
+    assert all(g is not None and g[1].abs().sum() == 0 and g[0].abs().sum() > 0 for g in grads)
+    model.q_term_critic = "min"
+    with th.no_grad():
+        th.testing.assert_close(model._q_term(obs, actions), model.critic(obs, actions).min(0).values)

@@ -41,7 +41,7 @@ from sb3_cbear.cbear.policies import CBEARPolicy
 from sb3_cbear.common.constraints import ClassifierConstraint
 from sb3_cbear.common.networks import squashed_log_prob, squashed_sample
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
-from sb3_cbear.common.validation import OFFLINE_CHECKS, Check, check_arguments, choice, integer, real
+from sb3_cbear.common.validation import OFFLINE_CHECKS, Check, check_arguments, choice, flag, integer, real
 from sb3_cbear.data import NeighborIndex
 
 # CBEAR's own arguments (the shared ones are checked by OfflineAlgorithm); see sb3_cbear.common.validation.
@@ -55,6 +55,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "clone_loss": choice("log_prob", "mse"),
     "q_weight": real(0.0),
     "q_normalization": choice("none", "mean_abs"),
+    "q_term_critic": choice("min", "first"),
     "bc_weight": real(0.0),
     "classifier_temperature": real(0.0, low_open=True),  # Eq. 5 divides by it
     "label_smoothing": real(0.0, 1.0),  # Eq. 6 mixes with it
@@ -64,6 +65,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "classifier_max_grad_norm": real(0.0, low_open=True, optional=True),
     "pair_values": choice("td", "critic", "advantage"),
     "policy_delay": integer(1),
+    "partners_in_batch": flag(),
 }
 
 
@@ -113,6 +115,9 @@ class CBEAR(OfflineAlgorithm):
     :param q_normalization: "none" (faithful: the paper does not scale Q) or "mean_abs" (divide the Q term by the
         batch's detached mean |Q|, as TD3+BC does, so that λ·C or the clone term is not drowned out when returns are
         large)
+    :param q_term_critic: which value the ``q_weight`` term maximizes: "min" (default: the ensemble's minimum, as the
+        critic's own target and SAC / BEAR's actors use it) or "first" (the first critic alone, as TD3 and TD3+BC's
+        actor does, Fujimoto et al. 2018; half the term's forward and backward)
     :param bc_weight: "eq7" only: weight of TD3+BC's ‖a_π − a_data‖² support term (0: off, as in the paper)
     :param classifier_temperature: τ of Eq. 5 (0.5, §5.1)
     :param label_smoothing: α of Eq. 6 (0.1, §5.1)
@@ -132,6 +137,15 @@ class CBEAR(OfflineAlgorithm):
         updates (TD3's delayed policy update, Fujimoto et al. 2018 §5.2, which TD3+BC keeps at 2). 1 (default):
         Algorithm 1, every network every step. 2 halves the cost of everything but the critic: the default's step
         then costs ≈ 0.68× (``benchmarks/results/calibration_variants.json``); the HalfCheetah YAML's setting
+    :param partners_in_batch: False (default): the minibatch is ``batch_size`` uniform rows and each row's "knn" partner
+        is fetched and valued apart (Eq. 4: one more actor and target-critic forward of B rows), the classifier
+        compares B pairs, and the cloning weights are a second classifier forward after its step. True (not in the
+        paper): the minibatch is B/2 uniform rows followed by their "knn" partners, so the critic's TD targets of the
+        second half are the partners' Eq. 4 values (no extra forward), the classifier compares B/2 pairs, and the
+        cloning weights are that step's own logits: ℓ for a row, −ℓ for its partner (C is antisymmetric; both are
+        judged at the first row's state, the neighbor-state approximation Eq. 4 already makes). It cuts the step's
+        FLOPs (``benchmarks/results/calibration_variants.json``) at the price of a critic minibatch whose halves are
+        neighbors. Needs ``pairing="knn"``, ``pair_values="td"`` and an even ``batch_size``
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
     """
@@ -153,6 +167,7 @@ class CBEAR(OfflineAlgorithm):
         clone_loss: Literal["log_prob", "mse"] = "log_prob",
         q_weight: float = 0.0,
         q_normalization: Literal["none", "mean_abs"] = "none",
+        q_term_critic: Literal["min", "first"] = "min",
         bc_weight: float = 0.0,
         classifier_temperature: float = 0.5,
         label_smoothing: float = 0.1,
@@ -162,6 +177,7 @@ class CBEAR(OfflineAlgorithm):
         classifier_max_grad_norm: float | None = 1.0,
         pair_values: Literal["td", "critic", "advantage"] = "td",
         policy_delay: int = 1,
+        partners_in_batch: bool = False,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -181,6 +197,7 @@ class CBEAR(OfflineAlgorithm):
         self.clone_loss = clone_loss
         self.q_weight = q_weight
         self.q_normalization = q_normalization
+        self.q_term_critic = q_term_critic
         self.bc_weight = bc_weight
         self.classifier_temperature = classifier_temperature
         self.label_smoothing = label_smoothing
@@ -190,6 +207,11 @@ class CBEAR(OfflineAlgorithm):
         self.classifier_max_grad_norm = classifier_max_grad_norm
         self.pair_values = pair_values
         self.policy_delay = policy_delay
+        self.partners_in_batch = partners_in_batch
+        if partners_in_batch:
+            _check_partners_in_batch(type(self).__name__, pairing, pair_values, kwargs.get("batch_size", 256))
+        self._batch_partner_index: th.Tensor | None = None
+        self._pair_logits: th.Tensor | None = None
         self._delayed_stats: dict[str, th.Tensor] = {}
         if actor_weight_decay is None:
             actor_weight_decay = 1.0 if actor_objective == "filtered_bc" else 0.0
@@ -215,7 +237,8 @@ class CBEAR(OfflineAlgorithm):
         )
 
     def _constraint_attributes(self) -> list[str]:
-        return ["classifier_constraint", "neighbor_index", "_pair_partner_actions", "_delayed_stats"]
+        return ["classifier_constraint", "neighbor_index", "_pair_partner_actions", "_delayed_stats",
+                "_batch_partner_index", "_pair_logits"]
 
     def _on_replay_buffer_ready(self) -> None:
         if self.pairing in ("neighbor", "knn"):
@@ -231,6 +254,35 @@ class CBEAR(OfflineAlgorithm):
                     stacklevel=2,
                 )
 
+    def _minibatch_indices(self, buffer, batch_size: int) -> th.Tensor:
+        """``partners_in_batch``: B/2 uniform rows, then each one's "knn" partner (the pairs are rows i and i + B/2)."""
+        if not self.partners_in_batch:
+            return super()._minibatch_indices(buffer, batch_size)
+        if batch_size % 2:
+            raise ValueError(f"{type(self).__name__}: partners_in_batch=True needs an even batch_size, got {batch_size}")
+        assert self.neighbor_index is not None
+        anchors = buffer.sample_indices(batch_size // 2)
+        partners = self.neighbor_index.partners(anchors)
+        self._batch_partner_index = partners
+        # A row without any other row (a dataset of one transition) pairs with itself: C(s, a, a) = ½ by construction.
+        return th.cat([anchors, th.where(partners >= 0, partners, anchors)])
+
+    def _update_classifier_in_batch(self, batch, td_target: th.Tensor) -> dict[str, th.Tensor]:
+        """GenerateActionPairs + TrainClassifier when the partners are the minibatch's second half.
+
+        Pair i is (s_i, a_i, a_{i+B/2}) with Eq. 4's values Q1 = y_i, Q2 = y_{i+B/2}, the critic's own TD targets.
+        """
+        half = batch.actions.shape[0] // 2
+        obs = batch.observations[:half]
+        first, second = batch.actions[:half], batch.actions[half:]
+        loss, accuracy = self.classifier_constraint.update(obs, first, second, td_target[:half], td_target[half:])
+        logits = self.classifier_constraint.last_logits
+        # Antisymmetry: logit C(s, a₂, a₁) = −logit C(s, a₁, a₂), so the partner half's verdicts need no forward.
+        self._pair_logits = th.cat([logits, -logits])
+        assert self._batch_partner_index is not None
+        return {"classifier_loss": loss, "classifier_accuracy": accuracy,
+                "neighbor_pair_rate": (self._batch_partner_index >= 0).float().mean()}
+
     def _update_classifier(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
         """GenerateActionPairs + TrainClassifier of Algorithm 1. :return: loss, accuracy (and partner rate).
 
@@ -239,6 +291,8 @@ class CBEAR(OfflineAlgorithm):
 
         :param td_target: the critic's target r + γ(1 − d)·Q′(s′, π(s′)) of the batch rows: Eq. 4's Q1, not recomputed
         """
+        if self.partners_in_batch:
+            return self._update_classifier_in_batch(batch, td_target)
         partner = partner_index = None
         if self.neighbor_index is not None and self.neighbor_index.coverage > 0:
             assert self.replay_buffer is not None
@@ -258,8 +312,11 @@ class CBEAR(OfflineAlgorithm):
         return stats
 
     def _q_term(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """Q(s, π(s)) as the actor maximizes it: ensemble minimum, optionally scaled by mean |Q|."""
-        q = self.critic(obs, actions).min(0).values
+        """Q(s, π(s)) as the actor maximizes it: ensemble minimum (or Q1), optionally scaled by mean |Q|."""
+        if self.q_term_critic == "first":
+            q = self.critic.member(0, obs, actions)
+        else:
+            q = self.critic(obs, actions).min(0).values
         if self.q_normalization == "mean_abs":
             q = q / q.detach().abs().mean().clamp(min=1e-6)
         return q
@@ -282,7 +339,11 @@ class CBEAR(OfflineAlgorithm):
         the classifier is a critic of the cloning, not a path for it.
         """
         with th.no_grad():
-            logits = self.policy.classifier.logits(obs, data_actions, other_actions)
+            if self.partners_in_batch:  # this step's classifier logits, before its update (see partners_in_batch)
+                assert self._pair_logits is not None
+                logits = self._pair_logits
+            else:
+                logits = self.policy.classifier.logits(obs, data_actions, other_actions)
             if self.filter_weight == "binary":
                 return (logits > 0).float()
             return th.exp(self.quality_weight * logits).clamp(max=self.max_filter_weight)
@@ -363,3 +424,14 @@ class CBEAR(OfflineAlgorithm):
         self._update_targets()
         self._delayed_stats = {"actor_loss": actor_loss.detach(), **actor_stats, **model_stats}
         return {**stats, **self._delayed_stats}
+
+
+def _check_partners_in_batch(name: str, pairing: str, pair_values: str, batch_size: Any) -> None:
+    """``partners_in_batch=True`` builds "knn" pairs valued by the critic's TD targets, two rows at a time."""
+    if pairing != "knn" or pair_values != "td":
+        raise ValueError(f"{name}: partners_in_batch=True needs pairing='knn' and pair_values='td' (the partners are "
+                         f"the minibatch's second half, valued by Eq. 4), got pairing={pairing!r}, "
+                         f"pair_values={pair_values!r}")
+    if isinstance(batch_size, int) and batch_size % 2:
+        raise ValueError(f"{name}: partners_in_batch=True needs an even batch_size (B/2 rows + their partners), "
+                         f"got batch_size={batch_size}")

@@ -176,6 +176,7 @@ class ClassifierConstraint:
         self.pairing, self.gamma, self.max_grad_norm = pairing, gamma, max_grad_norm
         self.pair_values = pair_values
         self._classifier_params = list(classifier.parameters())
+        self.last_logits: th.Tensor | None = None
 
     @th.no_grad()
     def make_pairs(self, batch, partner=None, partner_index: th.Tensor | None = None, td_target=None, td_target_fn=None,
@@ -233,13 +234,15 @@ class ClassifierConstraint:
     def update(self, obs, a1, a2, q1, q2) -> tuple[th.Tensor, th.Tensor]:
         """One classifier step on soft labels (Eq. 5–6) with binary cross-entropy (the L_C of §4.2.2).
 
-        :return: (loss, accuracy), detached; accuracy = how often C's ordering matches the Q ordering.
+        :return: (loss, accuracy), detached; accuracy = how often C's ordering matches the Q ordering. The step's
+            logits (before the step, detached) are kept in ``last_logits`` for a caller that reuses the verdicts.
         """
         target = soft_labels(q1, q2, self.temperature, self.label_smoothing)
         logits = self.classifier.logits(obs, a1, a2)
         loss = F.binary_cross_entropy_with_logits(logits, target)  # L_C, §4.2.2
         optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm)
-        accuracy = ((logits > 0) == (q1 > q2)).float().mean()
+        self.last_logits = logits.detach()
+        accuracy = ((self.last_logits > 0) == (q1 > q2)).float().mean()
         return loss.detach(), accuracy
 
     def score(self, obs: th.Tensor, policy_actions: th.Tensor, data_actions: th.Tensor) -> th.Tensor:

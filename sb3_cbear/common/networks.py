@@ -82,6 +82,18 @@ class QEnsemble(nn.Module):
                 x = F.relu(x, inplace=True)  # safe: baddbmm's backward needs its inputs, not its output
         return x.squeeze(-1)
 
+    def member(self, index: int, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q-values of one critic of the ensemble only (TD3's actor reads Q1 alone), at 1/n_critics of the cost.
+
+        :return: shape (B,)
+        """
+        x = th.cat([obs, actions], dim=-1)
+        for i, layer in enumerate(self.layers):
+            x = th.addmm(layer.bias[index], x, layer.weight[index])
+            if i < len(self.layers) - 1:
+                x = F.relu(x, inplace=True)
+        return x.squeeze(-1)
+
 
 class TanhGaussianActor(nn.Module):
     """π_ψ(a|s): a Gaussian squashed by tanh into [-1, 1] (SB3's action convention).

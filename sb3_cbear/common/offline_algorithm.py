@@ -435,10 +435,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate(list(self.policy.optimizers().values()))
         for _ in range(gradient_steps):
-            indices = buffer.sample_indices(batch_size)
+            indices = self._minibatch_indices(buffer, batch_size)
             stats = self._train_step(buffer.get_samples(indices), indices)
             self._n_updates += 1
             self._accumulate(stats)
+
+    def _minibatch_indices(self, buffer, batch_size: int) -> th.Tensor:
+        """The dataset rows of one gradient step: ``batch_size`` uniform draws (CBEAR's ``partners_in_batch`` differs)."""
+        return buffer.sample_indices(batch_size)
 
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         """One gradient step of every network. :return: scalar tensors to log (no host sync here)."""
