@@ -24,6 +24,7 @@ _EXPORTS: dict[str, str] = {
     "evaluate_policy": "sb3_cbear.common.evaluation",
     "load_dataset": "sb3_cbear.data",
     "normalized_score": "sb3_cbear.common.evaluation",
+    "train_seeds": "sb3_cbear.common.seeds",
 }
 
 #: algorithm name (the hyperparameter files' keys, the command line's ``--algo``) -> the public class it names
@@ -39,6 +40,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see the real names
     from sb3_cbear.common.evaluation import normalized_score as normalized_score
     from sb3_cbear.common.offline_algorithm import DivergenceError as DivergenceError
     from sb3_cbear.common.offline_algorithm import OfflineAlgorithm as OfflineAlgorithm
+    from sb3_cbear.common.seeds import train_seeds as train_seeds
     from sb3_cbear.data import DatasetError as DatasetError
     from sb3_cbear.data import OfflineDataset as OfflineDataset
     from sb3_cbear.data import load_dataset as load_dataset

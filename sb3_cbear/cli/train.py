@@ -1,8 +1,10 @@
-"""``sb3-cbear train``: one training run (or, with ``--optimize``, a tuning study; see :mod:`sb3_cbear.cli.optimize`)."""
+"""``sb3-cbear train``: one training run, one per seed with ``--seeds`` (one after another, each the single-seed
+run), or, with ``--optimize``, a tuning study (see :mod:`sb3_cbear.cli.optimize`)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -37,7 +39,7 @@ from sb3_cbear.cli.optimize import _add_tuning_arguments, _cmd_optimize
 from sb3_cbear.cli.output import _print_table, _to_jsonable
 from sb3_cbear.cli.params import _build_model, _check_hyperparam_keys, _parse_params
 from sb3_cbear.cli.plotting import plot_learning_curve
-from sb3_cbear.cli.runs import _install_sigterm_handler, _open_run_folder
+from sb3_cbear.cli.runs import _RUN_OUTPUTS, _install_sigterm_handler, _open_run_folder
 from sb3_cbear.cli.shared import _dataset_metadata, _env_mismatch, _load_dataset, _make_env, _resolve_dataset
 
 # Default gradient-step budget of `train`: measured to finish in a few minutes on 2 CPU cores
@@ -108,10 +110,33 @@ def _check_tuning_flags(args: argparse.Namespace) -> None:
             raise CLIError(f"{flag} is not used with --optimize (the trials keep no models or logs)")
 
 
-def cmd_train(args: argparse.Namespace) -> int:
+@dataclasses.dataclass
+class _Prepared:
+    """What ``train`` settles before any run: the algorithm, the dataset (loaded once), the env and the
+    hyperparameters (see :func:`_prepare`)."""
+
+    algo_cls: type
+    dataset_label: str
+    dataset: Any
+    md: dict[str, Any]
+    env_id: str
+    score_dataset: Any  # None when --allow-env-mismatch: the dataset's references are another task's
+    hp_file: str | None
+    hp_source: str | None
+    file_hyperparams: dict[str, Any]
+    hyperparams: dict[str, Any]
+    overrides: dict[str, Any]
+    eval_freq: int
+    resumed_from: str | None
+
+
+def _prepare(args: argparse.Namespace) -> _Prepared:
+    """Check the command line and load what every run of it shares (nothing is written yet).
+
+    :raises CLIError: a refused option, hyperparameter file or key
+    """
     from sb3_cbear.hyperparams import hyperparams_path, load_hyperparams
 
-    _check_tuning_flags(args)
     resumed_from = _resume_settings(args) if args.trained_agent is not None else None
     if args.device != AUTO:
         _check_device(args.device)
@@ -127,7 +152,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     if env_id == AUTO:
         env_id = str(md.get("env_id") or DEFAULT_ENV)
     mismatch = _env_mismatch(env_id, dataset, args.dataset, args.allow_env_mismatch)
-    score_dataset = None if mismatch else dataset  # its references are another task's
     hp_file = None if args.hyperparams == AUTO else args.hyperparams
     if resumed_from is not None:  # the hyperparameters are the saved model's (-params may change some)
         hyperparams, hp_source = {}, None
@@ -140,13 +164,38 @@ def cmd_train(args: argparse.Namespace) -> int:
     _check_hyperparam_keys(args.algo, algo_cls, hyperparams, hp_source)
     overrides = _parse_params(args.params)
     _check_hyperparam_keys(args.algo, algo_cls, overrides, PARAMS_FLAG)
-    file_hyperparams = hyperparams
-    hyperparams = {**hyperparams, **overrides}
     eval_freq = args.eval_freq if args.eval_freq != AUTO else max(1, args.steps // 10)
-    if args.optimize:
-        return _cmd_optimize(args, algo_cls, env_id, dataset, file_hyperparams, hp_source, overrides, eval_freq)
-    out_dir = args.out if args.out != AUTO else os.path.join("runs", f"{args.algo}-{env_id}-{args.seed}")
+    return _Prepared(
+        algo_cls=algo_cls, dataset_label=dataset_label, dataset=dataset, md=md, env_id=env_id,
+        score_dataset=None if mismatch else dataset, hp_file=hp_file, hp_source=hp_source,
+        file_hyperparams=hyperparams, hyperparams={**hyperparams, **overrides}, overrides=overrides,
+        eval_freq=eval_freq, resumed_from=resumed_from,
+    )
 
+
+def cmd_train(args: argparse.Namespace) -> int:
+    _check_seeds_flags(args)
+    _check_tuning_flags(args)
+    prep = _prepare(args)
+    if args.optimize:
+        return _cmd_optimize(args, prep.algo_cls, prep.env_id, prep.dataset, prep.file_hyperparams, prep.hp_source,
+                             prep.overrides, prep.eval_freq)
+    if args.seeds is not None:
+        return _train_seeds(args, prep)
+    out_dir = args.out if args.out != AUTO else os.path.join("runs", f"{args.algo}-{prep.env_id}-{args.seed}")
+    return _train_one(args, prep, out_dir)[0]
+
+
+def _train_one(args: argparse.Namespace, prep: _Prepared, out_dir: str) -> tuple[int, str]:
+    """One training run with ``args.seed`` into ``out_dir`` (numbered when it holds an earlier run): build (or load)
+    the model, train, evaluate, write the model zip, the logs, the plot and ``results.json``, print the table.
+
+    :return: the exit code (0, or 130 when interrupted) and the path of ``results.json``
+    """
+    algo_cls, env_id, dataset, hyperparams, overrides = (prep.algo_cls, prep.env_id, prep.dataset, prep.hyperparams,
+                                                          prep.overrides)
+    dataset_label, md, hp_file, eval_freq, resumed_from = (prep.dataset_label, prep.md, prep.hp_file, prep.eval_freq,
+                                                           prep.resumed_from)
     env = _make_env(env_id, seed=args.seed)
     eval_env = _make_env(env_id, seed=args.seed + 1000)
     kwargs = dict(hyperparams)
@@ -156,8 +205,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.tensorboard_log is not None:
         kwargs["tensorboard_log"] = args.tensorboard_log
     if resumed_from is None:
-        model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, file_hyperparams, hp_source,
-                             overrides)
+        model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, prep.file_hyperparams,
+                             prep.hp_source, overrides)
     else:
         model = _load_to_continue(resumed_from, algo_cls, env, dataset, kwargs, overrides)
     # recorded in the zip (and the checkpoints): `evaluate MODEL.zip` and `train -i MODEL.zip` need no --env, --dataset
@@ -169,7 +218,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     history: list[dict] = []
     eval_cb = _make_eval_callback(
-        eval_env, score_dataset, env_id, eval_freq, args.eval_episodes, history, args.log_interval
+        eval_env, prep.score_dataset, env_id, eval_freq, args.eval_episodes, history, args.log_interval
     )
     callbacks = [eval_cb]
     ood_cb = _make_ood_callback(eval_freq) if eval_freq > 0 else None
@@ -203,7 +252,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if interrupted:
         print(f"{PROG} train: interrupted after {model.num_timesteps} of {args.steps} gradient steps; "
               f"saved {model_path} and {results_path}", file=sys.stderr)
-        return 130
+        return 130, results_path
     _print_table(
         f"{algo_cls.__name__} on {env_id}",
         [
@@ -219,7 +268,167 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"logs:    {csv_path} (TensorBoard: tensorboard --logdir {tb_dir})")
     print(f"plot:    {png_path}")
     print(f"results: {results_path}")
-    return 0
+    return 0, results_path
+
+
+def _check_seeds_flags(args: argparse.Namespace) -> None:
+    """Refuse what ``--seeds`` cannot go with: ``--seed``, ``-i`` and ``--optimize``; and a seed given twice."""
+    if args.seeds is None:
+        return
+    if "seed" in args.given:
+        raise CLIError("--seed and --seeds are exclusive: --seeds K1 K2 ... trains one run per seed "
+                       "(give the one seed as --seeds K, or drop --seeds)")
+    if args.trained_agent is not None:
+        raise CLIError("--seeds is not used with -i/--trained-agent (a saved model continues with its own seed): "
+                       "drop --seeds")
+    if args.optimize:
+        raise CLIError("--seeds is not used with --optimize (every trial trains with --seed): drop --seeds")
+    repeated = next((k for i, k in enumerate(args.seeds) if k in args.seeds[:i]), None)
+    if repeated is not None:
+        raise CLIError(f"--seeds: seed {repeated} is given twice; expected distinct seeds")
+
+
+# what a `train --seeds` run writes at the top of its folder: a folder holding any of them holds an earlier run
+_SEEDS_OUTPUTS = re.compile(r"seeds\.json|seed-\d+(_\d+)?")
+
+
+def _seeds_out_dir(path: str, overwrite: bool) -> str:
+    """The folder of a ``--seeds`` run: ``path``, unless it holds an earlier run (``seeds.json``, ``seed-<k>/`` or a
+    single run's files) and ``--overwrite`` is not given: then the first free ``path_1``, ``path_2``, ..."""
+    def taken(folder: str) -> bool:
+        if not os.path.exists(folder):
+            return False
+        if not os.path.isdir(folder):
+            return True
+        return any(_SEEDS_OUTPUTS.fullmatch(name) or _RUN_OUTPUTS.fullmatch(name) for name in os.listdir(folder))
+
+    if overwrite or not taken(path):
+        return path
+    base = os.path.normpath(path)
+    n = 1
+    while os.path.exists(f"{base}_{n}"):
+        n += 1
+    print(f"{path} exists: this run goes to {base}_{n}")
+    return f"{base}_{n}"
+
+
+def _mean_std(values: list[float | None]) -> dict[str, Any]:
+    """Mean and sample standard deviation (ddof 1; None for one value) of the values that are not None."""
+    import numpy as np
+
+    known = [float(v) for v in values if v is not None]
+    return {
+        "n": len(known),
+        "mean": float(np.mean(known)) if known else None,
+        "std": float(np.std(known, ddof=1)) if len(known) > 1 else None,
+    }
+
+
+def _train_seeds(args: argparse.Namespace, prep: _Prepared) -> int:
+    """``train --seeds K1 K2 ...``: the single-seed run (:func:`_train_one`) once per seed, one after another, into
+    ``<out>/seed-<k>/``; then one summary table and ``<out>/seeds.json`` (each seed's results and their mean / std).
+    An interrupted seed ends the command (exit code 130) after the summary of the seeds run so far.
+
+    :return: the exit code
+    """
+    base = args.out if args.out != AUTO else os.path.join("runs", f"{args.algo}-{prep.env_id}-seeds")
+    base = _seeds_out_dir(base, args.overwrite)
+    runs: list[dict[str, Any]] = []
+    code, error = 0, None
+    print(f"Training {len(args.seeds)} seeds one after another ({', '.join(map(str, args.seeds))}) into {base}",
+          flush=True)
+    try:
+        for seed in args.seeds:
+            seed_args = argparse.Namespace(**vars(args))
+            seed_args.seed = seed
+            code, results_path = _train_one(seed_args, prep, os.path.join(base, f"seed-{seed}"))
+            with open(results_path, encoding="utf-8") as f:
+                results = json.load(f)
+            runs.append({
+                "seed": seed,
+                "folder": os.path.dirname(results_path),
+                "steps_done": results.get("steps_done"),
+                "interrupted": results.get("interrupted"),
+                "final_mean_return": results.get("final_mean_return"),
+                "final_std_return": results.get("final_std_return"),
+                "normalized_score": results.get("normalized_score"),
+                "train_time_s": results.get("train_time_s"),
+            })
+            if code != 0:
+                break
+    except BaseException as e:  # a failed seed: the seeds done so far are still summarized, then the error goes on
+        error = f"{type(e).__name__}: {_first_line(e)}"
+        raise
+    finally:
+        if runs:
+            _write_seeds_summary(args, prep, base, runs, complete=code == 0 and error is None
+                                 and len(runs) == len(args.seeds), error=error)
+    return code
+
+
+def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, runs: list[dict[str, Any]],
+                         complete: bool, error: str | None) -> None:
+    """Write ``<base>/seeds.json`` and print the summary table of a ``--seeds`` run."""
+    summary = {
+        "algo": args.algo,
+        "algo_class": prep.algo_cls.__name__,
+        "env": prep.env_id,
+        "dataset": prep.dataset_label if args.dataset == EMBEDDED else args.dataset,
+        "steps": args.steps,
+        "eval_episodes": args.eval_episodes,
+        "seeds": list(args.seeds),
+        "seeds_done": [run["seed"] for run in runs],
+        "complete": complete,
+        "error": error,
+        "trained": "one after another",
+        "runs": runs,
+        # over the seeds' final evaluations (sample std, ddof 1)
+        "final_mean_return": _mean_std([run["final_mean_return"] for run in runs]),
+        "normalized_score": _mean_std([run["normalized_score"] for run in runs]),
+        "git_commit": provenance.git_commit(),
+        "machine": provenance.machine(),
+        "command": provenance.command_line(PROG),
+        "date": provenance.local_now(),
+    }
+    path = os.path.join(base, "seeds.json")
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(_to_jsonable(summary), f, indent=2)
+
+    def pm(mean: float | None, std: float | None) -> str:
+        if mean is None:
+            return "n/a"
+        return f"{mean:.1f}" if std is None else f"{mean:.1f} ± {std:.1f}"
+
+    rows = [(str(run["seed"]), pm(run["final_mean_return"], run["final_std_return"]),
+             "n/a" if run["normalized_score"] is None else f"{run['normalized_score']:.1f}",
+             os.path.relpath(run["folder"], base))
+            for run in runs]
+    ret, score = summary["final_mean_return"], summary["normalized_score"]
+    rows.append((f"{ret['n']} seeds", pm(ret["mean"], ret["std"]), pm(score["mean"], score["std"]), "seeds.json"))
+    done = "" if complete else f" ({len(runs)} of {len(args.seeds)} seeds done)"
+    _print_seeds_table(f"{prep.algo_cls.__name__} on {prep.env_id}: {len(runs)} seeds{done}",
+                       ("seed", f"return ({args.eval_episodes} episodes)", "normalized score", f"folder (in {base})"),
+                       rows)
+    print(f"seeds:   {path}")
+
+
+def _print_seeds_table(title: str, header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
+    """A table with a column per item of ``header`` (rich when installed, plain text otherwise)."""
+    try:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=title, show_header=True, header_style="bold")
+        for name in header:
+            table.add_column(name, overflow="fold")  # a path is shown whole, folded, not cut with an ellipsis
+        for row in rows:
+            table.add_row(*row)
+        Console().print(table)
+    except ImportError:
+        widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
+        print(title)
+        for row in (header, *rows):
+            print("  " + "  ".join(f"{v:<{w}}" for v, w in zip(row, widths, strict=True)))
 
 
 def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, dataset_label: str, eval_freq: int,
@@ -321,9 +530,15 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    "counted on from its saved step count")
     p.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS,
                    help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed")
+    p.add_argument("--seed", type=_seed, default=0, action=_Given, help="random seed")
+    p.add_argument("--seeds", type=_seed, nargs="+", default=None, metavar="SEED",
+                   help="train one run per SEED, one after another, each as --seed SEED would, into <out>/seed-<SEED>/ "
+                   "(its model zip, results, logs and plot), then print a summary table and write <out>/seeds.json "
+                   "(each seed's final evaluation, their mean and std); auto --out = runs/<algo>-<env>-seeds; "
+                   "not with --seed, -i or --optimize")
     p.add_argument("--out", default=AUTO,
-                   help="run folder; auto = runs/<algo>-<env>-<seed>. A folder holding an earlier run (model.zip, "
+                   help="run folder; auto = runs/<algo>-<env>-<seed> (with --seeds: runs/<algo>-<env>-seeds). "
+                   "A folder holding an earlier run (model.zip, "
                    "results.json, progress.csv or checkpoints) is kept: the run goes to <out>_1, <out>_2, ... "
                    "(the first free one)")
     p.add_argument("--overwrite", action="store_true",
