@@ -493,3 +493,27 @@ def test_q_term_critic_first_maximizes_q1_alone(objective):
     model.q_term_critic = "min"
     with th.no_grad():
         th.testing.assert_close(model._q_term(obs, actions), model.critic(obs, actions).min(0).values)
+
+
+def test_smoothed_target_action_is_td3_target_policy_smoothing():
+    # target_action="smoothed": a′ = clip(tanh μ(s′) + clip(ε, ±c), ±1), ε ~ N(0, σ_t²) (TD3's), in the TD target.
+    model = make_model(CBEAR, None, target_action="smoothed", target_noise=0.3, target_noise_clip=0.4)
+    next_obs = th.randn(64, 3)
+    th.manual_seed(3)
+    actions = model._target_action(next_obs)
+    th.manual_seed(3)
+    with th.no_grad():
+        mean = th.tanh(model.actor.mean_log_std(next_obs)[0])
+        noise = (th.randn_like(mean) * 0.3).clamp(-0.4, 0.4)
+    th.testing.assert_close(actions, (mean + noise).clamp(-1, 1))
+    assert (actions - mean).abs().max() <= 0.4 + 1e-6 and (actions - mean).abs().max() > 0.1
+    batch = model.ensure_replay_buffer().get_samples(th.arange(8))
+    th.manual_seed(5)
+    target = model._td_target(batch)
+    th.manual_seed(5)
+    with th.no_grad():
+        q = model.critic_target(batch.next_observations, model._target_action(batch.next_observations)).min(0).values
+    expected = batch.rewards.squeeze(-1) + model.gamma * (1 - batch.dones.squeeze(-1)) * q
+    th.testing.assert_close(target, expected)
+    with pytest.raises(ValueError, match="n_target_samples"):
+        make_model(CBEAR, target_action="smoothed", n_target_samples=4)

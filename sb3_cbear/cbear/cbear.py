@@ -66,6 +66,9 @@ CBEAR_CHECKS: dict[str, Check] = {
     "pair_values": choice("td", "critic", "advantage"),
     "policy_delay": integer(1),
     "partners_in_batch": flag(),
+    "target_action": choice("sample", "smoothed"),
+    "target_noise": real(0.0),
+    "target_noise_clip": real(0.0),
 }
 
 
@@ -144,8 +147,16 @@ class CBEAR(OfflineAlgorithm):
         second half are the partners' Eq. 4 values (no extra forward), the classifier compares B/2 pairs, and the
         cloning weights are that step's own logits: ℓ for a row, −ℓ for its partner (C is antisymmetric; both are
         judged at the first row's state, the neighbor-state approximation Eq. 4 already makes). It cuts the step's
-        FLOPs (``benchmarks/results/calibration_variants.json``) at the price of a critic minibatch whose halves are
-        neighbors. Needs ``pairing="knn"``, ``pair_values="td"`` and an even ``batch_size``
+        FLOPs: with the HalfCheetah YAML's settings the step costs 0.60× the constructor defaults' against 0.74×
+        without it, timed together (``benchmarks/results/calibration_variants.json``), at the price of a critic
+        minibatch whose halves are neighbors. Needs ``pairing="knn"``, ``pair_values="td"`` and an even ``batch_size``
+    :param target_action: the action a′ at s′ of the critic's TD target (and so of Eq. 4's values): "sample" (default:
+        a′ ~ π(·|s′), the stochastic policy as trained, as SAC and BEAR do) or "smoothed" (not in the paper: TD3's
+        target policy smoothing, a′ = clip(tanh μ(s′) + clip(ε, ±c), ±1), ε ~ N(0, σ_t²), as TD3+BC uses it, on the
+        online actor: the cloned σ of a "filtered_bc" actor is the data's spread, ε-random actions included, which a
+        sampled target would value)
+    :param target_noise: σ_t of "smoothed" (0.2, TD3's, in the [-1, 1] action space)
+    :param target_noise_clip: c of "smoothed" (0.5, TD3's)
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
     """
@@ -178,6 +189,9 @@ class CBEAR(OfflineAlgorithm):
         pair_values: Literal["td", "critic", "advantage"] = "td",
         policy_delay: int = 1,
         partners_in_batch: bool = False,
+        target_action: Literal["sample", "smoothed"] = "sample",
+        target_noise: float = 0.2,
+        target_noise_clip: float = 0.5,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -208,6 +222,10 @@ class CBEAR(OfflineAlgorithm):
         self.pair_values = pair_values
         self.policy_delay = policy_delay
         self.partners_in_batch = partners_in_batch
+        self.target_action, self.target_noise, self.target_noise_clip = target_action, target_noise, target_noise_clip
+        if target_action == "smoothed" and kwargs.get("n_target_samples", 1) != 1:
+            raise ValueError(f"{type(self).__name__}: target_action='smoothed' is one action per s′; got "
+                             f"n_target_samples={kwargs['n_target_samples']!r} (pass 1, or target_action='sample')")
         if partners_in_batch:
             _check_partners_in_batch(type(self).__name__, pairing, pair_values, kwargs.get("batch_size", 256))
         self._batch_partner_index: th.Tensor | None = None
@@ -266,6 +284,14 @@ class CBEAR(OfflineAlgorithm):
         self._batch_partner_index = partners
         # A row without any other row (a dataset of one transition) pairs with itself: C(s, a, a) = ½ by construction.
         return th.cat([anchors, th.where(partners >= 0, partners, anchors)])
+
+    def _target_action(self, next_obs: th.Tensor) -> th.Tensor:
+        """a′ of the TD target: a sample of π, or TD3's smoothed mean clip(tanh μ(s′) + clip(ε, ±c), ±1)."""
+        if self.target_action == "sample":
+            return super()._target_action(next_obs)
+        mean = th.tanh(self.actor.mean_log_std(next_obs)[0])
+        noise = (th.randn_like(mean) * self.target_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
+        return (mean + noise).clamp(-1.0, 1.0)
 
     def _update_classifier_in_batch(self, batch, td_target: th.Tensor) -> dict[str, th.Tensor]:
         """GenerateActionPairs + TrainClassifier when the partners are the minibatch's second half.

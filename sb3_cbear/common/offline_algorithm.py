@@ -473,7 +473,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         next_obs = batch.next_observations
         n = self.n_target_samples
         if n == 1:
-            q = self.critic_target(next_obs, self.actor.action(next_obs, deterministic=False))  # (C, B)
+            q = self.critic_target(next_obs, self._target_action(next_obs))  # (C, B)
         else:
             next_actions, _, _ = self.actor.sample(next_obs, n)  # (B, n, A)
             q = self.critic_target(next_obs.repeat_interleave(n, 0), next_actions.flatten(0, 1))  # (C, B·n)
@@ -482,6 +482,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         )
         next_value = mixed.view(-1, n).max(1).values
         return batch.rewards.squeeze(-1) + self.gamma * (1.0 - batch.dones.squeeze(-1)) * next_value
+
+    def _target_action(self, next_obs: th.Tensor) -> th.Tensor:
+        """The one action a′ at s′ of a single-sample target: a′ ~ π(·|s′) (CBEAR's ``target_action`` differs)."""
+        return self.actor.action(next_obs, deterministic=False)
 
     def _update_critic(self, batch) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """One step of the Q-ensemble on the TD target.
