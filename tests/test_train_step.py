@@ -517,3 +517,33 @@ def test_smoothed_target_action_is_td3_target_policy_smoothing():
     th.testing.assert_close(target, expected)
     with pytest.raises(ValueError, match="n_target_samples"):
         make_model(CBEAR, target_action="smoothed", n_target_samples=4)
+
+
+def test_target_actor_is_a_polyak_copy_used_by_the_td_target(tmp_path):
+    # target_actor=True: a′ of the TD target comes from policy.actor_target, which starts as the actor's copy and
+    # follows it by τ on the delayed steps only (as the critic's target does); saved and loaded with the policy.
+    model = make_model(CBEAR, seed=2, target_actor=True, target_action="smoothed", policy_delay=2, tau=0.5)
+    actor, target = model.actor, model.policy.actor_target
+    assert all(th.equal(p, q) for p, q in zip(actor.parameters(), target.parameters(), strict=True))
+    assert not any(p.requires_grad for p in target.parameters())
+    model.ensure_replay_buffer()
+    model.train(gradient_steps=1, batch_size=16)  # step 0: delayed update, target moves half-way
+    moved = [p.detach().clone() for p in target.parameters()]
+    assert not all(th.equal(p, q) for p, q in zip(actor.parameters(), moved, strict=True))
+    model.train(gradient_steps=1, batch_size=16)  # step 1: critic only, the target stays
+    assert all(th.equal(p, q) for p, q in zip(moved, target.parameters(), strict=True))
+    # The TD target reads the target actor: change it and the target action changes.
+    next_obs = th.randn(5, 3)
+    th.manual_seed(0)
+    before = model._target_action(next_obs)
+    with th.no_grad():
+        for p in target.parameters():
+            p.add_(1.0)
+    th.manual_seed(0)
+    assert not th.allclose(before, model._target_action(next_obs))
+    model.save(tmp_path / "ta")
+    loaded = CBEAR.load(tmp_path / "ta")
+    assert all(th.equal(p, q) for p, q in zip(target.parameters(), loaded.policy.actor_target.parameters(), strict=True))
+    assert loaded._actor_target_params[0] is next(loaded.policy.actor_target.parameters())
+    # Without the option there is no copy (the default's zip is unchanged).
+    assert not hasattr(make_model(CBEAR).policy, "actor_target")

@@ -41,6 +41,7 @@ from sb3_cbear.cbear.policies import CBEARPolicy
 from sb3_cbear.common.constraints import ClassifierConstraint
 from sb3_cbear.common.networks import squashed_log_prob, squashed_sample
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
+from sb3_cbear.common.utils import soft_update
 from sb3_cbear.common.validation import OFFLINE_CHECKS, Check, check_arguments, choice, flag, integer, real
 from sb3_cbear.data import NeighborIndex
 
@@ -69,6 +70,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "target_action": choice("sample", "smoothed"),
     "target_noise": real(0.0),
     "target_noise_clip": real(0.0),
+    "target_actor": flag(),
 }
 
 
@@ -157,6 +159,9 @@ class CBEAR(OfflineAlgorithm):
         sampled target would value)
     :param target_noise: σ_t of "smoothed" (0.2, TD3's, in the [-1, 1] action space)
     :param target_noise_clip: c of "smoothed" (0.5, TD3's)
+    :param target_actor: False (default): a′ comes from the online actor, as in Algorithm 1. True (not in the paper):
+        from a Polyak-averaged copy of the actor (``policy.actor_target``, updated with the critic's target at the
+        same τ, on the delayed steps), as TD3 and TD3+BC do
     :param kwargs: the shared arguments of :class:`OfflineAlgorithm` (learning_rate 3e-4, batch_size 256, tau 0.005,
         gamma 0.99, n_critics 2, critic_max_grad_norm 1.0, actor_max_grad_norm 0.5: the values of §5.1)
     """
@@ -192,6 +197,7 @@ class CBEAR(OfflineAlgorithm):
         target_action: Literal["sample", "smoothed"] = "sample",
         target_noise: float = 0.2,
         target_noise_clip: float = 0.5,
+        target_actor: bool = False,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -223,6 +229,7 @@ class CBEAR(OfflineAlgorithm):
         self.policy_delay = policy_delay
         self.partners_in_batch = partners_in_batch
         self.target_action, self.target_noise, self.target_noise_clip = target_action, target_noise, target_noise_clip
+        self.target_actor = target_actor
         if target_action == "smoothed" and kwargs.get("n_target_samples", 1) != 1:
             raise ValueError(f"{type(self).__name__}: target_action='smoothed' is one action per s′; got "
                              f"n_target_samples={kwargs['n_target_samples']!r} (pass 1, or target_action='sample')")
@@ -240,7 +247,14 @@ class CBEAR(OfflineAlgorithm):
         self._pair_partner_actions: th.Tensor | None = None
         super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)
 
+    def _policy_arguments(self) -> dict[str, Any]:
+        arguments = super()._policy_arguments()
+        if self.target_actor:
+            arguments["use_actor_target"] = True
+        return arguments
+
     def _setup_constraints(self) -> None:
+        self._actor_target_params = list(self.policy.actor_target.parameters()) if self.target_actor else []
         self.classifier_constraint = ClassifierConstraint(
             self.policy.classifier,
             self.actor,
@@ -255,7 +269,7 @@ class CBEAR(OfflineAlgorithm):
         )
 
     def _constraint_attributes(self) -> list[str]:
-        return ["classifier_constraint", "neighbor_index", "_pair_partner_actions", "_delayed_stats",
+        return ["classifier_constraint", "neighbor_index", "_actor_target_params", "_pair_partner_actions", "_delayed_stats",
                 "_batch_partner_index", "_pair_logits"]
 
     def _on_replay_buffer_ready(self) -> None:
@@ -287,11 +301,17 @@ class CBEAR(OfflineAlgorithm):
 
     def _target_action(self, next_obs: th.Tensor) -> th.Tensor:
         """a′ of the TD target: a sample of π, or TD3's smoothed mean clip(tanh μ(s′) + clip(ε, ±c), ±1)."""
+        actor = self.policy.actor_target if self.target_actor else self.actor
         if self.target_action == "sample":
-            return super()._target_action(next_obs)
-        mean = th.tanh(self.actor.mean_log_std(next_obs)[0])
+            return actor.action(next_obs, deterministic=False)
+        mean = th.tanh(actor.mean_log_std(next_obs)[0])
         noise = (th.randn_like(mean) * self.target_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
         return (mean + noise).clamp(-1.0, 1.0)
+
+    def _update_targets(self) -> None:
+        super()._update_targets()
+        if self.target_actor:
+            soft_update(self._actor_target_params, self._actor_params, self.tau)
 
     def _update_classifier_in_batch(self, batch, td_target: th.Tensor) -> dict[str, th.Tensor]:
         """GenerateActionPairs + TrainClassifier when the partners are the minibatch's second half.

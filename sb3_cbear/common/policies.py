@@ -8,6 +8,7 @@ env observations exactly as training did.
 
 from __future__ import annotations
 
+import copy
 import io
 from typing import Any, Literal, TypeVar
 
@@ -46,6 +47,8 @@ class OfflinePolicy(BasePolicy):
     :param n_critics: Q-ensemble size
     :param use_classifier: build CBEAR's pairwise classifier C_φ
     :param classifier_net_arch: its hidden widths ([256, 256, 128], §5.1)
+    :param use_actor_target: keep a Polyak-averaged copy of the actor (``actor_target``, no optimizer) for the TD
+        target, as TD3 does (CBEAR's ``target_actor``)
     :param use_vae: build BEAR's behavior VAE
     :param vae_net_arch: its encoder and decoder widths ([750, 750], BEAR authors)
     :param vae_latent_dim: latent size (None: 2·action_dim, BEAR authors)
@@ -70,6 +73,7 @@ class OfflinePolicy(BasePolicy):
         n_critics: int = 2,
         use_classifier: bool = False,
         classifier_net_arch: list[int] | None = None,
+        use_actor_target: bool = False,
         use_vae: bool = False,
         vae_net_arch: list[int] | None = None,
         vae_latent_dim: int | None = None,
@@ -109,6 +113,7 @@ class OfflinePolicy(BasePolicy):
         self.actor_weight_decay = actor_weight_decay
         self.n_critics = n_critics
         self.use_classifier, self.classifier_net_arch = use_classifier, classifier_net_arch
+        self.use_actor_target = use_actor_target
         self.use_vae, self.vae_net_arch, self.vae_latent_dim = use_vae, vae_net_arch, vae_latent_dim
         self.test_action, self.n_test_samples = test_action, n_test_samples
 
@@ -118,6 +123,10 @@ class OfflinePolicy(BasePolicy):
 
         initial_lr = lr_schedule(1.0)
         self.actor = TanhGaussianActor(obs_dim, action_dim, pi_arch)
+        if use_actor_target:
+            # A copy, not a fresh network: no random draw, so the streams of the other networks are unchanged.
+            self.actor_target = copy.deepcopy(self.actor)
+            self.actor_target.requires_grad_(False)
         self.actor.optimizer = self._make_optimizer(self.actor, actor_learning_rate or initial_lr, actor_weight_decay)
         self.critic = QEnsemble(obs_dim, action_dim, n_critics, qf_arch)
         self.critic_target = QEnsemble(obs_dim, action_dim, n_critics, qf_arch)
@@ -177,6 +186,7 @@ class OfflinePolicy(BasePolicy):
             n_critics=self.n_critics,
             use_classifier=self.use_classifier,
             classifier_net_arch=self.classifier_net_arch,
+            use_actor_target=self.use_actor_target,
             use_vae=self.use_vae,
             vae_net_arch=self.vae_net_arch,
             vae_latent_dim=self.vae_latent_dim,
