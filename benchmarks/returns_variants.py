@@ -49,11 +49,23 @@ FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
 # a variant cell whose settings are the YAML's is a "default" cell, and a "default" cell of an older snapshot ran the
 # constructor's defaults, "yaml=off" in today's terms.
 PACKAGED_CBEAR_YAML = {
-    "halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2,actor_clip=none"}
+    "halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2,actor_clip=none,"
+                   "pairs_in_batch=on,q_critic=first"}
 BEFORE_PACKAGED_YAML = {"halfcheetah": frozenset({
     "0fa7f87", "15bde1f", "1d667df", "2ca0fe5", "2f8da2e", "3db1dec", "4b7e1d3", "4bf1b38", "86511a3", "8845240",
     "8dbb4eb", "b08d285", "ed39634", "ed90367", "f51358d", "f8c22cd", "f18291d"})}
 YAML_OFF = "yaml=off"  # the constructor's defaults on a dataset whose packaged YAML sets CBEAR values
+
+# Earlier packaged YAMLs and the snapshots that shipped each: a "default" cell of such a snapshot ran that YAML, a
+# variant in today's terms. (No default cell ran on them: their cells were launched as explicit variant strings.)
+_FIRST_HALFCHEETAH_YAML = "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2"
+_SECOND_HALFCHEETAH_YAML = _FIRST_HALFCHEETAH_YAML + ",actor_clip=none"
+FORMER_PACKAGED_YAML = {"halfcheetah": {
+    **dict.fromkeys(("64b959a", "2d2bcf2", "0de4ee8", "998d9a6", "07c4485", "dd1cdc4", "6a39fee", "c6e273a",
+                     "1db7d34", "17a969c", "a827a3d", "d865341"), _FIRST_HALFCHEETAH_YAML),
+    **dict.fromkeys(("1ea0cf2", "b6218b7", "846dcbc", "4d836c8", "d77d96a", "d9f3622", "2db3b8b", "f39a2ac",
+                     "eff3709", "a236b96", "586b19a", "b58f5ee", "982aaca", "eed4290", "7d95b7c", "fda9d1e"),
+                    _SECOND_HALFCHEETAH_YAML)}}
 
 
 def row_variant(row: dict[str, Any]) -> str:
@@ -66,6 +78,8 @@ def row_variant(row: dict[str, Any]) -> str:
     if algo == "cbear" and ds in PACKAGED_CBEAR_YAML:
         if variant == "default" and commit in BEFORE_PACKAGED_YAML[ds]:
             return YAML_OFF
+        if variant == "default" and commit in FORMER_PACKAGED_YAML.get(ds, {}):
+            variant = FORMER_PACKAGED_YAML[ds][commit]
         if variant not in ("default", YAML_OFF) and variant_kwargs(algo, variant) == variant_kwargs(
                 algo, PACKAGED_CBEAR_YAML[ds]):
             return "default"
@@ -98,6 +112,7 @@ def _on_off(value: str) -> bool:
 # variant "key=value[,key=value...]" of a cell -> constructor keywords and their types ("lambda" is λ, Table A3's name)
 VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "lambda": ("quality_weight", float),
+    "beta": ("entropy_weight", float),  # β of Eq. 7
     "objective": ("actor_objective", str),
     "filter": ("filter_weight", str),
     "clone": ("clone_loss", str),

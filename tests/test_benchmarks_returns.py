@@ -243,6 +243,10 @@ def test_cells_are_named_after_todays_packaged_yaml():
     assert returns.row_variant({**cell, "dataset": "hopper", "variant": "default", "snapshot_commit": old}) == "default"
     assert returns.row_variant({**cell, "algo": "d3rlpy-bc", "variant": "default", "snapshot_commit": old}) == "default"
     assert returns.variant_kwargs("cbear", "yaml=off") == {}
+    # a default cell of a snapshot that shipped an earlier YAML ran that YAML: a variant today
+    former = returns.FORMER_PACKAGED_YAML["halfcheetah"]["586b19a"]
+    assert former != yaml and returns.row_variant({**cell, "variant": "default", "snapshot_commit": "586b19a"}) == former
+    assert returns.row_variant({**cell, "variant": former}) == former
     with pytest.raises(ValueError, match="yaml"):
         returns.variant_kwargs("cbear", "yaml=on")
     # a default cell is timed as the YAML's settings; a variant as itself
