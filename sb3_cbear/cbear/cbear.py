@@ -21,10 +21,10 @@ it beats them on Hopper and is level with BC on Walker2d. On HalfCheetah these d
 (≈ 4250); the packaged ``hyperparams/halfcheetah.yml`` therefore adds TD3+BC's Q term to the weighted cloning
 (``clone_loss="mse", q_weight=2.5, q_normalization="mean_abs", actor_weight_decay=0, policy_delay=2,
 actor_max_grad_norm=None, partners_in_batch=True, q_term_critic="first"``), which ends at ≈ 4875 (4 seeds), above BC
-and BEAR (≈ 3590) and below TD3+BC (≈ 5200; README "Limitations"). On Hopper that form falls to BC's level. Appendix A.4's form, the package's default before issue 13,
-ends at −346 on HalfCheetah. The actor's weight decay (``actor_weight_decay``) is what holds the Hopper return at that
-budget (≈ 1350 without it). The paper's form,
-one option away: ``CBEAR(..., actor_objective="eq7", pairing="neighbor", max_neighbors=16)`` (add ``q_weight=1`` for
+and BEAR (≈ 3590) and below TD3+BC (≈ 5200; README "Limitations"). On Hopper that form falls to BC's level.
+Appendix A.4's form, the package's default before issue 13, ends at −346 on HalfCheetah. The actor's weight decay
+(``actor_weight_decay``) is what holds the Hopper return at that budget (≈ 1350 without it). The paper's form, one
+option away: ``CBEAR(..., actor_objective="eq7", pairing="neighbor", max_neighbors=16)`` (add ``q_weight=1`` for
 Appendix A.4's objective).
 """
 
