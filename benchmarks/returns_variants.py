@@ -129,6 +129,7 @@ VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "pairs_in_batch": ("partners_in_batch", _on_off),  # "on": the minibatch's second half is the first's partners
     "target": ("target_action", str),  # "smoothed": TD3's target policy smoothing
     "target_actor": ("target_actor", _on_off),  # "on": a Polyak-averaged actor for the TD target
+    "fit_sigma": ("fit_log_std", _on_off),  # "off": no likelihood fit of σ beside the mean's squared error
     "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
     "actor_clip": ("actor_max_grad_norm", _float_or_none),  # "none": no clipping
     "critic_clip": ("critic_max_grad_norm", _float_or_none),

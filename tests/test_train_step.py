@@ -547,3 +547,20 @@ def test_target_actor_is_a_polyak_copy_used_by_the_td_target(tmp_path):
     assert loaded._actor_target_params[0] is next(loaded.policy.actor_target.parameters())
     # Without the option there is no copy (the default's zip is unchanged).
     assert not hasattr(make_model(CBEAR).policy, "actor_target")
+
+
+def test_fit_log_std_off_leaves_sigma_out_of_the_mse_clone():
+    # clone_loss="mse", fit_log_std=False, entropy_weight=0: the loss is the weighted squared error alone, so the
+    # log-std half of the head gets no gradient; with the default fit it does.
+    grads = {}
+    for fit in (True, False):
+        model = make_model(CBEAR, seed=4, clone_loss="mse", entropy_weight=0.0, fit_log_std=fit)
+        batch = model.ensure_replay_buffer().get_samples(th.arange(16))
+        model.classifier_constraint.update(*model.classifier_constraint.make_pairs(batch))
+        model._pair_partner_actions = batch.actions.flip(0)
+        loss, _ = model._filtered_bc_loss(batch)
+        model.actor.zero_grad()
+        loss.backward()
+        head = model.actor.head.weight.grad
+        grads[fit] = head[model.actor.action_dim:].abs().sum().item()
+    assert grads[True] > 0 and grads[False] == 0

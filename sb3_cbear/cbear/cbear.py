@@ -71,6 +71,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "target_noise": real(0.0),
     "target_noise_clip": real(0.0),
     "target_actor": flag(),
+    "fit_log_std": flag(),
 }
 
 
@@ -113,6 +114,9 @@ class CBEAR(OfflineAlgorithm):
     :param clone_loss: "filtered_bc" only: "log_prob" (weighted log-likelihood of the dataset action, as AWAC / CRR)
         or "mse" (the mean fitted by weighted squared error in action space, as a behavior-cloning MLP; the
         log-likelihood then only fits σ)
+    :param fit_log_std: ``clone_loss="mse"`` only: True (default) fits σ by the dataset actions' likelihood beside the
+        mean's squared error; False leaves σ to the entropy term alone (with ``entropy_weight=0`` and
+        ``target_action="smoothed"`` σ is then unused: TD3+BC's deterministic actor, not the paper's)
     :param q_weight: weight of a −Q term (0, the default: none). With "eq7" it is −Q(s, a_π) (0: Eq. 7 exactly; 1:
         Appendix A.4's J = E[Q + λ·C]); with "filtered_bc" it is TD3+BC's improvement term −Q(s, tanh μ(s)) beside the
         weighted cloning (not in the paper; use it with ``q_normalization="mean_abs"``). Screened in issue 13 at
@@ -198,6 +202,7 @@ class CBEAR(OfflineAlgorithm):
         target_noise: float = 0.2,
         target_noise_clip: float = 0.5,
         target_actor: bool = False,
+        fit_log_std: bool = True,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -230,6 +235,7 @@ class CBEAR(OfflineAlgorithm):
         self.partners_in_batch = partners_in_batch
         self.target_action, self.target_noise, self.target_noise_clip = target_action, target_noise, target_noise_clip
         self.target_actor = target_actor
+        self.fit_log_std = fit_log_std
         if target_action == "smoothed" and kwargs.get("n_target_samples", 1) != 1:
             raise ValueError(f"{type(self).__name__}: target_action='smoothed' is one action per s′; got "
                              f"n_target_samples={kwargs['n_target_samples']!r} (pass 1, or target_action='sample')")
@@ -415,7 +421,8 @@ class CBEAR(OfflineAlgorithm):
         if self.clone_loss == "mse":
             squared_error = (th.tanh(mean) - data_actions).pow(2).mean(-1)
             data_log_prob = squashed_log_prob(mean.detach(), log_std, data_actions)
-            clone = (weights * (squared_error - data_log_prob)).mean()
+            # The σ fit trains the trunk the mean shares; fit_log_std=False drops it (TD3+BC's actor has no σ).
+            clone = (weights * (squared_error - data_log_prob if self.fit_log_std else squared_error)).mean()
         else:
             data_log_prob = squashed_log_prob(mean, log_std, data_actions)
             clone = -(weights * data_log_prob).mean()
