@@ -118,3 +118,8 @@ def command_line(prog: str) -> str:
     :param prog: the program's name (``sys.argv[0]`` is ``__main__.py`` under ``python -m``)
     """
     return " ".join([prog] + sys.argv[1:])
+
+
+def run_record(prog: str) -> dict[str, Any]:
+    """What a run's result file records of where it came from: commit, machine, command and date."""
+    return {"git_commit": git_commit(), "machine": machine(), "command": command_line(prog), "date": local_now()}

@@ -385,14 +385,10 @@ def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, r
         # over the seeds' final evaluations (sample std, ddof 1)
         "final_mean_return": _mean_std([run["final_mean_return"] for run in runs]),
         "normalized_score": _mean_std([run["normalized_score"] for run in runs]),
-        "git_commit": provenance.git_commit(),
-        "machine": provenance.machine(),
-        "command": provenance.command_line(PROG),
-        "date": provenance.local_now(),
+        **provenance.run_record(PROG),
     }
     path = os.path.join(base, "seeds.json")
-    with open(path, "w", encoding="utf-8") as f:
-        json.dump(_to_jsonable(summary), f, indent=2)
+    _write_json(path, summary)
 
     def pm(mean: float | None, std: float | None) -> str:
         if mean is None:
@@ -500,15 +496,17 @@ def _save_run(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str,
         "tensorboard_log": tb_dir,
         "train_time_s": train_time,
         "wall_time_s": wall,
-        "git_commit": provenance.git_commit(),
-        "machine": provenance.machine(),
-        "command": provenance.command_line(PROG),
-        "date": provenance.local_now(),
+        **provenance.run_record(PROG),
     }
     results_path = os.path.join(out_dir, "results.json")
-    with open(results_path, "w", encoding="utf-8") as f:
-        json.dump(_to_jsonable(results), f, indent=2)
+    _write_json(results_path, results)
     return model_path, csv_path, png_path, results_path
+
+
+def _write_json(path: str, record: dict[str, Any]) -> None:
+    """A run's results (``results.json``, ``seeds.json``) as indented JSON."""
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(_to_jsonable(record), f, indent=2)
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
