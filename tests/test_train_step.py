@@ -564,3 +564,9 @@ def test_fit_log_std_off_leaves_sigma_out_of_the_mse_clone():
         head = model.actor.head.weight.grad
         grads[fit] = head[model.actor.action_dim:].abs().sum().item()
     assert grads[True] > 0 and grads[False] == 0
+
+
+@pytest.mark.parametrize("other", [dict(clone_loss="log_prob"), dict(actor_objective="eq7")])
+def test_fit_log_std_off_is_refused_where_it_would_be_ignored(other):
+    with pytest.raises(ValueError, match="fit_log_std=False"):
+        make_model(CBEAR, fit_log_std=False, **other)

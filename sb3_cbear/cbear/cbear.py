@@ -214,6 +214,12 @@ class CBEAR(OfflineAlgorithm):
                 f"{type(self).__name__}: bc_weight={bc_weight!r} is a term of actor_objective='eq7'; "
                 "actor_objective='filtered_bc' clones the data already (pass actor_objective='eq7' to use it)"
             )
+        if not fit_log_std and (actor_objective != "filtered_bc" or clone_loss != "mse"):
+            raise ValueError(
+                f"{type(self).__name__}: fit_log_std=False is a setting of actor_objective='filtered_bc' with "
+                f"clone_loss='mse' (the other losses fit σ through the likelihood itself), got "
+                f"actor_objective={actor_objective!r}, clone_loss={clone_loss!r}"
+            )
         self.actor_objective = actor_objective
         self.quality_weight = quality_weight
         self.entropy_weight = entropy_weight
