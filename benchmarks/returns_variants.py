@@ -115,6 +115,7 @@ VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "beta": ("entropy_weight", float),  # β of Eq. 7
     "objective": ("actor_objective", str),
     "filter": ("filter_weight", str),
+    "filter_norm": ("filter_normalization", str),  # "batch_mean": cloning weights divided by their batch mean
     "clone": ("clone_loss", str),
     "pair_values": ("pair_values", str),
     "q_weight": ("q_weight", float),

@@ -570,3 +570,21 @@ def test_fit_log_std_off_leaves_sigma_out_of_the_mse_clone():
 def test_fit_log_std_off_is_refused_where_it_would_be_ignored(other):
     with pytest.raises(ValueError, match="fit_log_std=False"):
         make_model(CBEAR, fit_log_std=False, **other)
+
+
+def test_filter_normalization_batch_mean_keeps_the_ratios_at_mean_one():
+    model = make_model(CBEAR, seed=3, filter_normalization="batch_mean")
+    model.learn(2)
+    assert model.filter_normalization == "batch_mean"
+    batch = model.ensure_replay_buffer().get_samples(th.arange(32))
+    others = th.flip(batch.actions, [0])
+    weights = model._filter_weights(batch.observations, batch.actions, others)
+    model.filter_normalization = "none"
+    raw = model._filter_weights(batch.observations, batch.actions, others)
+    th.testing.assert_close(weights.mean(), th.tensor(1.0))
+    th.testing.assert_close(weights, raw / raw.mean())
+    assert not th.allclose(raw, th.ones_like(raw))  # the check means something: the raw weights are not all 1
+    with pytest.raises(ValueError, match="filter_normalization='batch_mean'.*filtered_bc"):
+        make_model(CBEAR, actor_objective="eq7", filter_normalization="batch_mean")
+    with pytest.raises(ValueError, match="filter_normalization"):
+        make_model(CBEAR, filter_normalization="softmax")

@@ -52,6 +52,7 @@ CBEAR_CHECKS: dict[str, Check] = {
     "entropy_weight": real(0.0),
     "filter_weight": choice("exp", "binary"),
     "max_filter_weight": real(0.0, low_open=True),
+    "filter_normalization": choice("none", "batch_mean"),
     "actor_weight_decay": real(0.0, optional=True),
     "clone_loss": choice("log_prob", "mse"),
     "q_weight": real(0.0),
@@ -107,6 +108,11 @@ class CBEAR(OfflineAlgorithm):
     :param filter_weight: "filtered_bc" only: "exp" (w = min(exp(λ·ℓ), max_filter_weight), AWAC / CRR-exp) or
         "binary" (w = 1[ℓ > 0], CRR-binary)
     :param max_filter_weight: cap of the "exp" weight (20, CRR's)
+    :param filter_normalization: "filtered_bc" only: "none" (default) or "batch_mean" (not in the paper: divide the
+        weights by their batch mean, as the softmax-over-batch forms of AWR / CRR do, so that the classifier only
+        reallocates the cloning among the batch's dataset actions and the clone term's total strength beside the
+        ``q_weight`` term stays TD3+BC's: saturated logits, ±2.94 at α = 0.1, give weights of 0.05 or 18.9, so without
+        it the mean weight, and the clone term's strength, can be far from λ = 0's)
     :param actor_weight_decay: decoupled (AdamW) weight decay of the actor's optimizer. None (default): 1.0 with
         "filtered_bc", 0 with "eq7" (the paper has none). Not in the paper: without it the cloning actor, trained
         long, fits each dataset action, the ε-random ones included, and its Hopper return falls from ≈ 3300 at 3.6K
@@ -183,6 +189,7 @@ class CBEAR(OfflineAlgorithm):
         entropy_weight: float = 0.01,
         filter_weight: Literal["exp", "binary"] = "exp",
         max_filter_weight: float = 20.0,
+        filter_normalization: Literal["none", "batch_mean"] = "none",
         actor_weight_decay: float | None = None,
         clone_loss: Literal["log_prob", "mse"] = "log_prob",
         q_weight: float = 0.0,
@@ -214,6 +221,9 @@ class CBEAR(OfflineAlgorithm):
                 f"{type(self).__name__}: bc_weight={bc_weight!r} is a term of actor_objective='eq7'; "
                 "actor_objective='filtered_bc' clones the data already (pass actor_objective='eq7' to use it)"
             )
+        if filter_normalization != "none" and actor_objective != "filtered_bc":
+            raise ValueError(f"{type(self).__name__}: filter_normalization={filter_normalization!r} scales the cloning "
+                             f"weights of actor_objective='filtered_bc', got actor_objective={actor_objective!r}")
         if not fit_log_std and (actor_objective != "filtered_bc" or clone_loss != "mse"):
             raise ValueError(
                 f"{type(self).__name__}: fit_log_std=False is a setting of actor_objective='filtered_bc' with "
@@ -225,6 +235,7 @@ class CBEAR(OfflineAlgorithm):
         self.entropy_weight = entropy_weight
         self.filter_weight = filter_weight
         self.max_filter_weight = max_filter_weight
+        self.filter_normalization = filter_normalization
         self.clone_loss = clone_loss
         self.q_weight = q_weight
         self.q_normalization = q_normalization
@@ -403,8 +414,13 @@ class CBEAR(OfflineAlgorithm):
             else:
                 logits = self.policy.classifier.logits(obs, data_actions, other_actions)
             if self.filter_weight == "binary":
-                return (logits > 0).float()
-            return th.exp(self.quality_weight * logits).clamp(max=self.max_filter_weight)
+                weights = (logits > 0).float()
+            else:
+                weights = th.exp(self.quality_weight * logits).clamp(max=self.max_filter_weight)
+            if self.filter_normalization == "batch_mean":
+                # Mean 1 over the batch: the clone term keeps the strength it has with λ = 0 (TD3+BC's balance).
+                weights = weights / weights.mean().clamp(min=1e-6)
+            return weights
 
     def _filtered_bc_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Classifier-filtered cloning (default; not in the paper, see the class docstring):
