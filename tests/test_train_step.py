@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -461,7 +462,7 @@ def test_partners_in_batch_changes_the_step_and_survives_save_load(tmp_path):
 
 @pytest.mark.parametrize("bad, match", [
     (dict(pairing="neighbor"), "pairing='knn'"),
-    (dict(pair_values="critic"), "pair_values='td'"),
+    (dict(pair_values="advantage"), "pair_values='td' or 'critic'"),
     (dict(batch_size=31), "even batch_size"),
 ])
 def test_partners_in_batch_rejects_what_it_cannot_pair(bad, match):
@@ -588,3 +589,33 @@ def test_filter_normalization_batch_mean_keeps_the_ratios_at_mean_one():
         make_model(CBEAR, actor_objective="eq7", filter_normalization="batch_mean")
     with pytest.raises(ValueError, match="filter_normalization"):
         make_model(CBEAR, filter_normalization="softmax")
+
+
+def test_partners_in_batch_critic_values_both_actions_at_the_first_rows_state():
+    model = make_model(CBEAR, seed=4, partners_in_batch=True, pair_values="critic")
+    seen = {}
+    update = model.classifier_constraint.update
+
+    def record_update(*pair):
+        seen["pair"] = pair
+        seen["critic_target"] = [p.clone() for p in model.critic_target.parameters()]
+        return update(*pair)
+
+    model.classifier_constraint.update = record_update
+    original_step = model._train_step
+
+    def record_step(batch, indices):
+        seen["batch"] = batch
+        return original_step(batch, indices)
+
+    model._train_step = record_step
+    model.train(gradient_steps=1, batch_size=32)
+    obs, a1, a2, q1, q2 = seen["pair"]
+    batch = seen["batch"]
+    assert th.equal(obs, batch.observations[:16]) and th.equal(a2, batch.actions[16:])
+    target = copy.deepcopy(model.critic_target)
+    with th.no_grad():
+        for p, saved in zip(target.parameters(), seen["critic_target"], strict=True):
+            p.copy_(saved)
+        th.testing.assert_close(q1, target(obs, a1).min(0).values)
+        th.testing.assert_close(q2, target(obs, a2).min(0).values)  # the partner's action at the first row's state

@@ -161,7 +161,9 @@ class CBEAR(OfflineAlgorithm):
         judged at the first row's state, the neighbor-state approximation Eq. 4 already makes). It cuts the step's
         FLOPs: with the HalfCheetah YAML's settings the step costs 0.60× the constructor defaults' against 0.74×
         without it, timed together (``benchmarks/results/calibration_variants.json``), at the price of a critic
-        minibatch whose halves are neighbors. Needs ``pairing="knn"``, ``pair_values="td"`` and an even ``batch_size``
+        minibatch whose halves are neighbors. Needs ``pairing="knn"``, ``pair_values="td"`` (or ``"critic"``:
+        both actions valued by Q′ at the first row's state, one more target-critic forward of B rows) and an even
+        ``batch_size``
     :param target_action: the action a′ at s′ of the critic's TD target (and so of Eq. 4's values): "sample" (default:
         a′ ~ π(·|s′), the stochastic policy as trained, as SAC and BEAR do) or "smoothed" (not in the paper: TD3's
         target policy smoothing, a′ = clip(tanh μ(s′) + clip(ε, ±c), ±1), ε ~ N(0, σ_t²), as TD3+BC uses it, on the
@@ -339,12 +341,21 @@ class CBEAR(OfflineAlgorithm):
     def _update_classifier_in_batch(self, batch, td_target: th.Tensor) -> dict[str, th.Tensor]:
         """GenerateActionPairs + TrainClassifier when the partners are the minibatch's second half.
 
-        Pair i is (s_i, a_i, a_{i+B/2}) with Eq. 4's values Q1 = y_i, Q2 = y_{i+B/2}, the critic's own TD targets.
+        Pair i is (s_i, a_i, a_{i+B/2}) with Eq. 4's values Q1 = y_i, Q2 = y_{i+B/2}, the critic's own TD targets
+        (``pair_values="td"``), or Q1 = Q′(s_i, a_i), Q2 = Q′(s_i, a_{i+B/2}) (``pair_values="critic"``).
         """
         half = batch.actions.shape[0] // 2
         obs = batch.observations[:half]
         first, second = batch.actions[:half], batch.actions[half:]
-        loss, accuracy = self.classifier_constraint.update(obs, first, second, td_target[:half], td_target[half:])
+        if self.pair_values == "critic":
+            # Both dataset actions valued at the first row's state by Q′ (one target-critic forward of B rows): the
+            # pair then differs by action only, where the TD targets of two neighboring states mostly rank the states.
+            with th.no_grad():
+                values = self.critic_target(th.cat([obs, obs]), batch.actions).min(0).values
+            q1, q2 = values.chunk(2)
+        else:
+            q1, q2 = td_target[:half], td_target[half:]
+        loss, accuracy = self.classifier_constraint.update(obs, first, second, q1, q2)
         logits = self.classifier_constraint.last_logits
         # Antisymmetry: logit C(s, a₂, a₁) = −logit C(s, a₁, a₂), so the partner half's verdicts need no forward.
         self._pair_logits = th.cat([logits, -logits])
@@ -503,10 +514,10 @@ class CBEAR(OfflineAlgorithm):
 
 def _check_partners_in_batch(name: str, pairing: str, pair_values: str, batch_size: Any) -> None:
     """``partners_in_batch=True`` builds "knn" pairs valued by the critic's TD targets, two rows at a time."""
-    if pairing != "knn" or pair_values != "td":
-        raise ValueError(f"{name}: partners_in_batch=True needs pairing='knn' and pair_values='td' (the partners are "
-                         f"the minibatch's second half, valued by Eq. 4), got pairing={pairing!r}, "
-                         f"pair_values={pair_values!r}")
+    if pairing != "knn" or pair_values not in ("td", "critic"):
+        raise ValueError(f"{name}: partners_in_batch=True needs pairing='knn' and pair_values='td' or 'critic' (the "
+                         f"partners are the minibatch's second half, valued by Eq. 4 or by Q′ at the first row's "
+                         f"state), got pairing={pairing!r}, pair_values={pair_values!r}")
     if isinstance(batch_size, int) and batch_size % 2:
         raise ValueError(f"{name}: partners_in_batch=True needs an even batch_size (B/2 rows + their partners), "
                          f"got batch_size={batch_size}")
