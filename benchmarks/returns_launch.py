@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import hashlib
 import json
 import os
 import subprocess
@@ -163,7 +164,7 @@ def launch(args: argparse.Namespace) -> None:
                 "n_eval_episodes": args.mujoco_episodes if ds in MUJOCO else args.classic_episodes,
                 "snapshot_commit": commit, "snapshot_dir": snap, "command": command, "run_id": run_id, "out_csv": args.out_csv,
             }
-            log = open(os.path.join(logdir, f"{ds}-{algo}-{variant}-{seed}.log"), "w")
+            log = open(os.path.join(logdir, cell_log_name(ds, algo, variant, seed)), "w")
             p = subprocess.Popen([sys.executable, RETURNS_SCRIPT, "--cell", json.dumps(spec)],
                                  env=env, stdout=log, stderr=subprocess.STDOUT, cwd=common.REPO_ROOT)
             running.append((p, (ds, algo, variant, seed, spec["steps"]), time.time(), log))
@@ -184,3 +185,10 @@ def launch(args: argparse.Namespace) -> None:
         aggregate(args.out_csv, os.path.dirname(args.out_csv), None)
     print(f"{common.utc_now()} batch finished", flush=True)
 
+
+def cell_log_name(ds: str, algo: str, variant: str, seed: int) -> str:
+    """``ds-algo-variant-seed.log``; a variant too long for one file name (255 bytes) keeps its first 150 characters
+    and a hash of the whole, so two long variants never share a log."""
+    if len(variant) > 150:
+        variant = f"{variant[:150]}~{hashlib.sha1(variant.encode()).hexdigest()[:10]}"
+    return f"{ds}-{algo}-{variant}-{seed}.log"

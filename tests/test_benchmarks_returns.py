@@ -253,3 +253,13 @@ def test_cells_are_named_after_todays_packaged_yaml():
     assert returns.calibration_variant("cbear", "default", "halfcheetah") == yaml
     assert returns.calibration_variant("cbear", "default", "hopper") == "default"
     assert returns.calibration_variant("cbear", "lambda=0.0", "halfcheetah") == "lambda=0.0"
+
+
+def test_cell_log_names_fit_a_file_name_and_stay_distinct():
+    launch = _load("returns_launch")
+    short = launch.cell_log_name("halfcheetah", "cbear", "lambda=0.0", 42)
+    assert short == "halfcheetah-cbear-lambda=0.0-42.log"
+    long_a = ",".join(f"key{i}=value{i}" for i in range(30))
+    long_b = long_a + ",one=more"
+    names = {launch.cell_log_name("halfcheetah", "cbear", v, 42) for v in (long_a, long_b)}
+    assert len(names) == 2 and all(len(n.encode()) <= 255 for n in names)
