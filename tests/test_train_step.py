@@ -462,7 +462,6 @@ def test_partners_in_batch_changes_the_step_and_survives_save_load(tmp_path):
 
 @pytest.mark.parametrize("bad, match", [
     (dict(pairing="neighbor"), "pairing='knn'"),
-    (dict(pair_values="advantage"), "pair_values='td' or 'critic'"),
     (dict(batch_size=31), "even batch_size"),
 ])
 def test_partners_in_batch_rejects_what_it_cannot_pair(bad, match):
@@ -619,3 +618,29 @@ def test_partners_in_batch_critic_values_both_actions_at_the_first_rows_state():
             p.copy_(saved)
         th.testing.assert_close(q1, target(obs, a1).min(0).values)
         th.testing.assert_close(q2, target(obs, a2).min(0).values)  # the partner's action at the first row's state
+
+
+def test_partners_in_batch_advantage_subtracts_each_rows_own_state_value():
+    model = make_model(CBEAR, seed=6, partners_in_batch=True, pair_values="advantage")
+    seen = {}
+    update, update_critic = model.classifier_constraint.update, model._update_critic
+
+    def record_critic(batch):
+        loss, q_mean, td_target = update_critic(batch)
+        seen["batch"], seen["td_target"] = batch, td_target
+        return loss, q_mean, td_target
+
+    def record_update(*pair):
+        seen["pair"] = pair
+        seen["nets"] = copy.deepcopy(model.critic_target), copy.deepcopy(model.actor)
+        return update(*pair)
+
+    model._update_critic, model.classifier_constraint.update = record_critic, record_update
+    model.train(gradient_steps=1, batch_size=32)
+    _, _, _, q1, q2 = seen["pair"]
+    target, actor = seen["nets"]
+    obs = seen["batch"].observations
+    with th.no_grad():
+        advantage = seen["td_target"] - target(obs, actor.action(obs, deterministic=True)).min(0).values
+    th.testing.assert_close(q1, advantage[:16])
+    th.testing.assert_close(q2, advantage[16:])

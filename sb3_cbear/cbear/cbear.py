@@ -161,9 +161,10 @@ class CBEAR(OfflineAlgorithm):
         judged at the first row's state, the neighbor-state approximation Eq. 4 already makes). It cuts the step's
         FLOPs: with the HalfCheetah YAML's settings the step costs 0.60× the constructor defaults' against 0.74×
         without it, timed together (``benchmarks/results/calibration_variants.json``), at the price of a critic
-        minibatch whose halves are neighbors. Needs ``pairing="knn"``, ``pair_values="td"`` (or ``"critic"``:
-        both actions valued by Q′ at the first row's state, one more target-critic forward of B rows) and an even
-        ``batch_size``
+        minibatch whose halves are neighbors. Needs ``pairing="knn"`` and an even ``batch_size``; with
+        ``pair_values="critic"`` both actions are valued by Q′ at the first row's state (one more target-critic forward
+        of B rows), with ``"advantage"`` each TD target less its state's value (one more actor and target-critic
+        forward of B rows)
     :param target_action: the action a′ at s′ of the critic's TD target (and so of Eq. 4's values): "sample" (default:
         a′ ~ π(·|s′), the stochastic policy as trained, as SAC and BEAR do) or "smoothed" (not in the paper: TD3's
         target policy smoothing, a′ = clip(tanh μ(s′) + clip(ε, ±c), ±1), ε ~ N(0, σ_t²), as TD3+BC uses it, on the
@@ -259,7 +260,7 @@ class CBEAR(OfflineAlgorithm):
             raise ValueError(f"{type(self).__name__}: target_action='smoothed' is one action per s′; got "
                              f"n_target_samples={kwargs['n_target_samples']!r} (pass 1, or target_action='sample')")
         if partners_in_batch:
-            _check_partners_in_batch(type(self).__name__, pairing, pair_values, kwargs.get("batch_size", 256))
+            _check_partners_in_batch(type(self).__name__, pairing, kwargs.get("batch_size", 256))
         self._batch_partner_index: th.Tensor | None = None
         self._pair_logits: th.Tensor | None = None
         self._delayed_stats: dict[str, th.Tensor] = {}
@@ -342,7 +343,8 @@ class CBEAR(OfflineAlgorithm):
         """GenerateActionPairs + TrainClassifier when the partners are the minibatch's second half.
 
         Pair i is (s_i, a_i, a_{i+B/2}) with Eq. 4's values Q1 = y_i, Q2 = y_{i+B/2}, the critic's own TD targets
-        (``pair_values="td"``), or Q1 = Q′(s_i, a_i), Q2 = Q′(s_i, a_{i+B/2}) (``pair_values="critic"``).
+        (``pair_values="td"``), Q1 = Q′(s_i, a_i), Q2 = Q′(s_i, a_{i+B/2}) (``pair_values="critic"``), or each TD
+        target minus its own state's value Q′(s_k, μ_π(s_k)) (``pair_values="advantage"``).
         """
         half = batch.actions.shape[0] // 2
         obs = batch.observations[:half]
@@ -353,6 +355,13 @@ class CBEAR(OfflineAlgorithm):
             with th.no_grad():
                 values = self.critic_target(th.cat([obs, obs]), batch.actions).min(0).values
             q1, q2 = values.chunk(2)
+        elif self.pair_values == "advantage":
+            # Each TD target minus its own state's value V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)) (one actor and one
+            # target-critic forward of B rows): the pair is ordered by how much better each action did than π there.
+            with th.no_grad():
+                all_obs = batch.observations
+                state_values = self.critic_target(all_obs, self.actor.action(all_obs, deterministic=True)).min(0).values
+            q1, q2 = (td_target - state_values).chunk(2)
         else:
             q1, q2 = td_target[:half], td_target[half:]
         loss, accuracy = self.classifier_constraint.update(obs, first, second, q1, q2)
@@ -512,12 +521,11 @@ class CBEAR(OfflineAlgorithm):
         return {**stats, **self._delayed_stats}
 
 
-def _check_partners_in_batch(name: str, pairing: str, pair_values: str, batch_size: Any) -> None:
-    """``partners_in_batch=True`` builds "knn" pairs valued by the critic's TD targets, two rows at a time."""
-    if pairing != "knn" or pair_values not in ("td", "critic"):
-        raise ValueError(f"{name}: partners_in_batch=True needs pairing='knn' and pair_values='td' or 'critic' (the "
-                         f"partners are the minibatch's second half, valued by Eq. 4 or by Q′ at the first row's "
-                         f"state), got pairing={pairing!r}, pair_values={pair_values!r}")
+def _check_partners_in_batch(name: str, pairing: str, batch_size: Any) -> None:
+    """``partners_in_batch=True`` builds "knn" pairs, two rows at a time."""
+    if pairing != "knn":
+        raise ValueError(f"{name}: partners_in_batch=True needs pairing='knn' (the partners are the minibatch's second "
+                         f"half, its rows' k nearest states), got pairing={pairing!r}")
     if isinstance(batch_size, int) and batch_size % 2:
         raise ValueError(f"{name}: partners_in_batch=True needs an even batch_size (B/2 rows + their partners), "
                          f"got batch_size={batch_size}")
