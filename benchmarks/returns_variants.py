@@ -50,7 +50,8 @@ FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
 # constructor's defaults, "yaml=off" in today's terms.
 PACKAGED_CBEAR_YAML = {
     "halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2,actor_clip=none,"
-                   "pairs_in_batch=on,q_critic=first"}
+                   "pairs_in_batch=on,q_critic=first,target=smoothed,target_actor=on,fit_sigma=off,beta=0,"
+                   "critic_clip=none,filter_norm=batch_mean"}
 BEFORE_PACKAGED_YAML = {"halfcheetah": frozenset({
     "0fa7f87", "15bde1f", "1d667df", "2ca0fe5", "2f8da2e", "3db1dec", "4b7e1d3", "4bf1b38", "86511a3", "8845240",
     "8dbb4eb", "b08d285", "ed39634", "ed90367", "f51358d", "f8c22cd", "f18291d"})}
@@ -60,12 +61,16 @@ YAML_OFF = "yaml=off"  # the constructor's defaults on a dataset whose packaged 
 # variant in today's terms. (No default cell ran on them: their cells were launched as explicit variant strings.)
 _FIRST_HALFCHEETAH_YAML = "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2"
 _SECOND_HALFCHEETAH_YAML = _FIRST_HALFCHEETAH_YAML + ",actor_clip=none"
+_THIRD_HALFCHEETAH_YAML = _SECOND_HALFCHEETAH_YAML + ",pairs_in_batch=on,q_critic=first"
 FORMER_PACKAGED_YAML = {"halfcheetah": {
     **dict.fromkeys(("64b959a", "2d2bcf2", "0de4ee8", "998d9a6", "07c4485", "dd1cdc4", "6a39fee", "c6e273a",
                      "1db7d34", "17a969c", "a827a3d", "d865341"), _FIRST_HALFCHEETAH_YAML),
     **dict.fromkeys(("1ea0cf2", "b6218b7", "846dcbc", "4d836c8", "d77d96a", "d9f3622", "2db3b8b", "f39a2ac",
                      "eff3709", "a236b96", "586b19a", "b58f5ee", "982aaca", "eed4290", "7d95b7c", "fda9d1e"),
-                    _SECOND_HALFCHEETAH_YAML)}}
+                    _SECOND_HALFCHEETAH_YAML),
+    **dict.fromkeys(("9b7836a", "ed0e664", "373c239", "6243f0e", "2e58020", "ffe4803", "0c1e277", "4e49047",
+                     "bc785d9", "7f422e7", "11c170d", "bff3faa", "337d239", "ddf83b6", "0df2f70", "e802cf6",
+                     "2c85044"), _THIRD_HALFCHEETAH_YAML)}}
 
 
 def row_variant(row: dict[str, Any]) -> str:

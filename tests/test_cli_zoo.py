@@ -179,7 +179,7 @@ def test_interrupt_saves_model_and_results(signame, pendulum_file, tmp_path):
             if line.startswith("Training"):
                 break
         assert line.startswith("Training"), line
-        time.sleep(1.0)  # into the gradient steps
+        time.sleep(3.0)  # into the gradient steps (1 s was not enough beside two benchmark cells on 2 cores)
         proc.send_signal(getattr(signal, signame))
         stdout, stderr = proc.communicate(timeout=120)
     finally:
