@@ -114,7 +114,8 @@ class CBEAR(OfflineAlgorithm):
         weights by their batch mean, as the softmax-over-batch forms of AWR / CRR do, so that the classifier only
         reallocates the cloning among the batch's dataset actions and the clone term's total strength beside the
         ``q_weight`` term stays TD3+BC's: saturated logits, ±2.94 at α = 0.1, give weights of 0.05 or 18.9, so without
-        it the mean weight, and the clone term's strength, can be far from λ = 0's)
+        it the mean weight, and the clone term's strength, can be far from λ = 0's; on HalfCheetah, in the packaged
+        YAML's form, the mean |logit| at 5K steps is ≈ 0.4, so there it changes the weights' mean little)
     :param actor_weight_decay: decoupled (AdamW) weight decay of the actor's optimizer. None (default): 1.0 with
         "filtered_bc", 0 with "eq7" (the paper has none). Not in the paper: without it the cloning actor, trained
         long, fits each dataset action, the ε-random ones included, and its Hopper return falls from ≈ 3300 at 3.6K
