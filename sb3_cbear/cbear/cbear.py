@@ -356,15 +356,12 @@ class CBEAR(OfflineAlgorithm):
             # Both dataset actions valued at the first row's state by Q′ (one target-critic forward of B rows): the
             # pair then differs by action only, where the TD targets of two neighboring states mostly rank the states.
             with th.no_grad():
-                values = self.critic_target(th.cat([obs, obs]), batch.actions).min(0).values
-            q1, q2 = values.chunk(2)
+                q1, q2 = self.classifier_constraint.values_at(obs, first, second)
         elif self.pair_values == "advantage":
             # Each TD target minus its own state's value V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)) (one actor and one
             # target-critic forward of B rows): the pair is ordered by how much better each action did than π there.
             with th.no_grad():
-                all_obs = batch.observations
-                state_values = self.critic_target(all_obs, self.actor.action(all_obs, deterministic=True)).min(0).values
-            q1, q2 = (td_target - state_values).chunk(2)
+                q1, q2 = (td_target - self.classifier_constraint.state_values(batch.observations)).chunk(2)
         else:
             q1, q2 = td_target[:half], td_target[half:]
         loss, accuracy = self.classifier_constraint.update(obs, first, second, q1, q2)

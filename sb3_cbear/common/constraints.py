@@ -204,7 +204,7 @@ class ClassifierConstraint:
             if not every_row_has_partner:  # only the policy's action is needed: both are valued together below
                 a_policy = self.actor.action(obs, deterministic=False)
                 a2 = th.where((partner_index >= 0).unsqueeze(-1), a2, a_policy)
-            q1, q2 = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a2])).min(0).values.chunk(2)
+            q1, q2 = self.values_at(obs, data_actions, a2)
             return obs, data_actions, a2, q1, q2
         # Eq. 4 for both transitions of the pair.
         a2, q1, q2 = partner.actions, td_target, td_target_fn(partner)
@@ -213,9 +213,7 @@ class ClassifierConstraint:
             # differ in worth by more than their actions do (on MuJoCo the TD-valued pair is mostly a state ranking);
             # the difference of advantages is the action-level signal the filter needs. Q′ is asked only at π's mean,
             # which the cloning actor keeps on the data.
-            both_obs = th.cat([obs, partner.observations])
-            values = self.critic_target(both_obs, self.actor.action(both_obs, deterministic=True)).min(0).values
-            value1, value2 = values.chunk(2)
+            value1, value2 = self.state_values(th.cat([obs, partner.observations])).chunk(2)
             q1, q2 = q1 - value1, q2 - value2
         if not every_row_has_partner:
             # The policy pair (Appendix A.6) where no partner exists.
@@ -228,8 +226,17 @@ class ClassifierConstraint:
     def _policy_pair(self, obs: th.Tensor, data_actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """Appendix A.6: a′ ~ π(·|s), Q1 = Q′(s, a_data), Q2 = Q′(s, a′) (one target-critic forward of 2B rows)."""
         a_policy = self.actor.action(obs, deterministic=False)
-        q_data, q_policy = self.critic_target(th.cat([obs, obs]), th.cat([data_actions, a_policy])).min(0).values.chunk(2)
+        q_data, q_policy = self.values_at(obs, data_actions, a_policy)
         return a_policy, q_data, q_policy
+
+    def values_at(self, obs: th.Tensor, a1: th.Tensor, a2: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """min_j Q′_j(s, a1) and min_j Q′_j(s, a2), both at the same states, in one target-critic forward of 2B rows."""
+        q1, q2 = self.critic_target(th.cat([obs, obs]), th.cat([a1, a2])).min(0).values.chunk(2)
+        return q1, q2
+
+    def state_values(self, obs: th.Tensor) -> th.Tensor:
+        """V′(s) = min_j Q′_j(s, μ_π(s)), the states' own values of the "advantage" pair values. :return: (B,)"""
+        return self.critic_target(obs, self.actor.action(obs, deterministic=True)).min(0).values
 
     def update(self, obs, a1, a2, q1, q2) -> tuple[th.Tensor, th.Tensor]:
         """One classifier step on soft labels (Eq. 5–6) with binary cross-entropy (the L_C of §4.2.2).
