@@ -6,6 +6,8 @@ Each generated block sits between ``<!-- BEGIN GENERATED: name -->`` and ``<!-- 
 - ``cbear_default``: CBEAR's default objective (issue 13) against its other variants and the other algorithms, per
   dataset and budget, from ``returns_summary.csv`` and the per-seed final scores of ``returns.csv``
 - ``speed``: from ``benchmarks/results/speed.csv`` (``python benchmarks/speed.py``), HalfCheetah shapes, batch 256
+- ``members``: from ``benchmarks/results/speed_members.csv`` (``python benchmarks/speed.py --members``): K seeds
+  trained together as one member-batched run (issue 14)
 - ``cli``: ``sb3-cbear train --help`` as argparse prints it
 
     python benchmarks/readme_tables.py           # rewrite README.md in place
@@ -246,6 +248,33 @@ def speed_block() -> str:
     return "\n".join(lines)
 
 
+def members_block() -> str:
+    rows = _rows("speed_members.csv")
+    if not rows:
+        return "No members sweep committed yet: run `python benchmarks/speed.py --members`."
+    newest = max(r["date"] for r in rows)
+    rows = [r for r in rows if r["date"] == newest]
+    head = rows[0]
+    lines = [
+        f"Generated from `benchmarks/results/speed_members.csv`: `{head['command']}` at commit `{head['commit']}`"
+        f"{' (dirty tree)' if head.get('dirty') == 'True' else ''}, {head['date']}, {head['machine']}, "
+        f"torch {head['torch_version']} with {head['torch_threads']} thread(s), 1-minute load average at the start of "
+        f"each algorithm's cell {', '.join(sorted({_num(r.get('loadavg_1m'), 1) for r in rows}))}. HalfCheetah shapes "
+        "(17, 6), batch 256 per member, every K of one algorithm timed in the same interleaved rounds. K = 1 is the "
+        "ordinary single model; K > 1 trains K seeds as the members of one run (`sb3_cbear.train_seeds`). × K = 1: "
+        "the median over rounds of (K-member step ÷ single-model step); per seed: that ÷ K. × floor: the step's "
+        "time ÷ its FLOPs at this core's sgemm rate for the step's own GEMM shapes.",
+        "",
+        "| algorithm | K | ms / step | ms per seed | × K = 1 | per seed ÷ single | × floor | GFLOP / step |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['algo']} | {r['members']} | {_num(r['ms_median'])} | {_num(r['ms_per_member'])} | "
+                     f"{_num(r['x_k1'], 2)} | {_num(r['x_k1_per_member'], 2)} | {_num(r.get('x_floor'), 2)} | "
+                     f"{_num(r.get('gflops_per_step'), 2)} |")
+    return "\n".join(lines)
+
+
 def cli_block() -> str:
     sys.path.insert(0, REPO)
     from sb3_cbear.cli import build_parser
@@ -261,7 +290,8 @@ def cli_block() -> str:
     return "```text\n" + out.getvalue().rstrip() + "\n```"
 
 
-BLOCKS = {"cbear_default": cbear_default_block, "returns": returns_block, "speed": speed_block, "cli": cli_block}
+BLOCKS = {"cbear_default": cbear_default_block, "returns": returns_block, "speed": speed_block,
+          "members": members_block, "cli": cli_block}
 
 
 def render(text: str) -> str:

@@ -21,71 +21,106 @@ from returns_variants import cell_key  # noqa: E402
 
 
 def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """Train and evaluate one cell: one seed (``spec["seed"]``), or several trained together (``spec["seeds"]``:
+    the member-batched engine, ``sb3_cbear.common.stacking``; each seed is evaluated and written as its own cell)."""
     import torch as th
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    from sb3_cbear import evaluate_policy
-    from sb3_cbear.common.callbacks import ClassifierAccuracyCallback, OODRateCallback, TransitivityCallback
-    from sb3_cbear.common.evaluation import normalized_score
 
     th.set_num_threads(1)
     t_start = time.time()
-    ds, algo, variant, seed = spec["dataset"], spec["algo"], spec["variant"], int(spec["seed"])
+    seeds = [int(s) for s in spec.get("seeds", [spec["seed"]])]
     steps = int(spec["steps"])
-    model, data, env_id, kwargs, writer = build_model(algo, ds, seed, variant, steps)
-    model.ensure_replay_buffer()
-    import gymnasium as gym
-
-    eval_env = DummyVecEnv([lambda: gym.make(env_id)])
-    eval_env.seed(seed + 1000)
-    n_episodes = int(spec["n_eval_episodes"])
-
-    ood = OODRateCallback(probe_size=OOD_PROBE, eval_freq=10**12, threshold=0.1, n_neighbors=10, seed=0)
-    monitors = [ood]
-    has_clf = getattr(model.policy, "classifier", None) is not None
-    acc = trans = None
-    if has_clf:
-        acc = ClassifierAccuracyCallback(probe_size=1024, eval_freq=10**12, seed=0)
-        trans = TransitivityCallback(n_triplets=N_TRIPLETS, eval_freq=10**12, seed=0)
-        monitors += [acc, trans]
-    for cb in monitors:
-        cb.init_callback(model)
-        cb.on_training_start({}, {})
-
+    members = [_Member(spec, seed, steps) for seed in seeds]
     seg = steps // N_SEGMENTS
-    rows = []
     train_wall = 0.0
-    ms = float(spec["ms_per_step"])
     for k in range(N_SEGMENTS + 1):
         clf_train = float("nan")
         if k > 0:
             t0 = time.time()
-            model.learn(total_timesteps=seg, log_interval=seg, reset_num_timesteps=(k == 1))
+            _learn_together([m.model for m in members], seg, reset=(k == 1))
             train_wall += time.time() - t0
-            clf_train = float(writer.last.get("train/classifier_accuracy", float("nan")))
-        step = int(model.num_timesteps)
-        mean_r, std_r = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True, warn=False)
-        score = normalized_score(float(mean_r), env_id, data)
+            # the logged training accuracy is the first model's logger's: with several seeds, their mean
+            clf_train = float(members[0].writer.last.get("train/classifier_accuracy", float("nan")))
+        for member in members:
+            member.evaluate(k, clf_train, train_wall, t_start)
+    return [row for m in members for row in m.finish()]
+
+
+def _learn_together(models: list, steps: int, reset: bool) -> None:
+    """``steps`` more gradient steps of every model: alone, or stacked (then written back, to be evaluated)."""
+    if len(models) == 1:
+        models[0].learn(total_timesteps=steps, log_interval=steps, reset_num_timesteps=reset)
+        return
+    from sb3_cbear.common.stacking import stacked_models
+
+    with stacked_models(models) as lead:
+        lead.learn(total_timesteps=steps, log_interval=steps, reset_num_timesteps=reset)
+
+
+class _Member:
+    """One seed of a cell: its model, evaluation env, monitors and rows."""
+
+    def __init__(self, spec: dict[str, Any], seed: int, steps: int) -> None:
+        import gymnasium as gym
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
+        from sb3_cbear.common.callbacks import ClassifierAccuracyCallback, OODRateCallback, TransitivityCallback
+
+        self.spec, self.seed = {**spec, "seed": seed}, seed
+        # the seeds this one trained with (one member-batched run), or "" for a cell trained alone
+        group = self.spec.pop("seeds", None)
+        self.together = " ".join(str(s) for s in group) if group and len(group) > 1 else ""
+        self.label = f"{spec['dataset']}/{spec['algo']}/{spec['variant']}/{seed}"
+        self.model, self.data, self.env_id, self.kwargs, self.writer = build_model(
+            spec["algo"], spec["dataset"], seed, spec["variant"], steps)
+        self.model.ensure_replay_buffer()
+        self.eval_env = DummyVecEnv([lambda: gym.make(self.env_id)])
+        self.eval_env.seed(seed + 1000)
+        self.ood = OODRateCallback(probe_size=OOD_PROBE, eval_freq=10**12, threshold=0.1, n_neighbors=10, seed=0)
+        monitors = [self.ood]
+        self.has_clf = getattr(self.model.policy, "classifier", None) is not None
+        self.acc = self.trans = None
+        if self.has_clf:
+            self.acc = ClassifierAccuracyCallback(probe_size=1024, eval_freq=10**12, seed=0)
+            self.trans = TransitivityCallback(n_triplets=N_TRIPLETS, eval_freq=10**12, seed=0)
+            monitors += [self.acc, self.trans]
+        for cb in monitors:
+            cb.init_callback(self.model)
+            cb.on_training_start({}, {})
+        self.rows: list[dict[str, Any]] = []
+
+    def evaluate(self, k: int, clf_train: float, train_wall: float, t_start: float) -> None:
+        from sb3_cbear import evaluate_policy
+        from sb3_cbear.common.evaluation import normalized_score
+
+        step = int(self.model.num_timesteps)
+        mean_r, std_r = evaluate_policy(self.model, self.eval_env, n_eval_episodes=int(self.spec["n_eval_episodes"]),
+                                        deterministic=True, warn=False)
+        score = normalized_score(float(mean_r), self.env_id, self.data)
         row = {
             "eval_index": k,
             "step": step,
-            "calib_time_s": step * ms / 1000.0,
+            "calib_time_s": step * float(self.spec["ms_per_step"]) / 1000.0,
             "train_wall_s": train_wall,
             "wall_s": time.time() - t_start,
             "mean_return": float(mean_r),
             "std_return": float(std_r),
             "normalized_score": "" if score is None else float(score),
-            "clf_acc_train": clf_train if has_clf else "",
-            "clf_acc_probe": acc.evaluate() if acc is not None else "",
-            "ood_rate": ood.evaluate(),
-            "ood_distance": ood.last_distance,
-            "transitivity": trans.evaluate() if (trans is not None and k == N_SEGMENTS) else "",
+            "clf_acc_train": clf_train if self.has_clf else "",
+            "clf_acc_probe": self.acc.evaluate() if self.acc is not None else "",
+            "ood_rate": self.ood.evaluate(),
+            "ood_distance": self.ood.last_distance,
+            "transitivity": self.trans.evaluate() if (self.trans is not None and k == N_SEGMENTS) else "",
             "final": int(k == N_SEGMENTS),
         }
-        rows.append(row)
-        print(f"[{ds}/{algo}/{variant}/{seed}] step {step}: return {mean_r:.1f} ood {row['ood_rate']:.3f}", flush=True)
-    return finish_cell(spec, env_id, rows, warmup_steps=kwargs.get("warmup_steps", ""),
-                       quality_weight=kwargs.get("quality_weight", ""), torch_threads=th.get_num_threads())
+        self.rows.append(row)
+        print(f"[{self.label}] step {step}: return {mean_r:.1f} ood {row['ood_rate']:.3f}", flush=True)
+
+    def finish(self) -> list[dict[str, Any]]:
+        import torch as th
+
+        return finish_cell(self.spec, self.env_id, self.rows, warmup_steps=self.kwargs.get("warmup_steps", ""),
+                           quality_weight=self.kwargs.get("quality_weight", ""), torch_threads=th.get_num_threads(),
+                           seeds_together=self.together)
 
 
 def finish_cell(spec: dict[str, Any], env_id: str, rows: list[dict[str, Any]], **cell_fields: Any) -> list[dict[str, Any]]:

@@ -123,6 +123,9 @@ def launch(args: argparse.Namespace) -> None:
     todo = [c for c in cells if (c[0], c[1], c[2], c[3], round(budget, 3)) not in done]
     print(f"{common.utc_now()} budget {budget:.0f} s calibrated training per cell; {len(cells)} cells, "
           f"{len(cells) - len(todo)} already done, {len(todo)} to run, {args.workers} workers", flush=True)
+    if args.together:
+        todo = group_seeds(todo)
+        print(f"  --together: our cells' seeds train together: {len(todo)} runs", flush=True)
     deadline = None
     if args.deadline:
         hh, mm = (int(x) for x in args.deadline.split(":"))
@@ -131,10 +134,17 @@ def launch(args: argparse.Namespace) -> None:
         if deadline < now:
             deadline += dt.timedelta(days=1)
     est_cell = budget * args.slowdown + args.overhead_seconds
-    end = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=len(todo) * est_cell / args.workers)
+
+    def estimate(cell: tuple) -> float:
+        # K seeds trained together: about 0.75 K cells' training (speed.py --members), K evaluations
+        k = len(cell[3]) if isinstance(cell[3], tuple) else 1
+        return est_cell if k == 1 else 0.75 * k * budget * args.slowdown + k * args.overhead_seconds
+
+    total_est = sum(estimate(c) for c in todo)
+    end = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=total_est / args.workers)
     print(f"  estimate: {len(todo)} x ({budget:.0f} s x slowdown {args.slowdown} + "
           f"{args.overhead_seconds:.0f} s set-up/eval) / "
-          f"{args.workers} workers = {len(todo) * est_cell / args.workers / 60:.0f} min, ending ~{end:%H:%M} UTC"
+          f"{args.workers} workers = {total_est / args.workers / 60:.0f} min, ending ~{end:%H:%M} UTC"
           + (f"; deadline {deadline:%H:%M} UTC" + (" (EXCEEDED: lower --budget-seconds)" if end > deadline else "")
              if deadline else ""),
           flush=True)
@@ -148,7 +158,8 @@ def launch(args: argparse.Namespace) -> None:
     while queue or running:
         while queue and len(running) < args.workers:
             ds, algo, variant, seed = queue[0]
-            est = (sorted(durations)[len(durations) // 2] if durations else est_cell)
+            seeds = list(seed) if isinstance(seed, tuple) else [seed]
+            est = (sorted(durations)[len(durations) // 2] if durations else estimate(queue[0]))
             if deadline and dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=est * 1.1) > deadline:
                 print(f"{common.utc_now()} deadline: not starting {len(queue)} cells: {queue}", flush=True)
                 queue = []
@@ -158,17 +169,18 @@ def launch(args: argparse.Namespace) -> None:
             timed = variant_key(algo, args.timed_as or calibration_variant(algo, variant, ds), ds)
             key = timed if timed in ms else f"{algo}/{ds}"
             spec = {
-                "dataset": ds, "algo": algo, "variant": variant, "seed": seed, "budget_s": budget,
+                "dataset": ds, "algo": algo, "variant": variant, "seed": seeds[0], "seeds": seeds, "budget_s": budget,
                 "ms_per_step": ms[key],
                 "steps": max(N_SEGMENTS, int(round(budget * 1000.0 / ms[key] / N_SEGMENTS)) * N_SEGMENTS),
                 "n_eval_episodes": args.mujoco_episodes if ds in MUJOCO else args.classic_episodes,
                 "snapshot_commit": commit, "snapshot_dir": snap, "command": command, "run_id": run_id, "out_csv": args.out_csv,
             }
-            log = open(os.path.join(logdir, cell_log_name(ds, algo, variant, seed)), "w")
+            log = open(os.path.join(logdir, cell_log_name(ds, algo, variant, "+".join(map(str, seeds)))), "w")
             p = subprocess.Popen([sys.executable, RETURNS_SCRIPT, "--cell", json.dumps(spec)],
                                  env=env, stdout=log, stderr=subprocess.STDOUT, cwd=common.REPO_ROOT)
             running.append((p, (ds, algo, variant, seed, spec["steps"]), time.time(), log))
-            print(f"{common.utc_now()} start {ds}/{algo}/{variant}/seed {seed}: {spec['steps']} steps", flush=True)
+            print(f"{common.utc_now()} start {ds}/{algo}/{variant}/seed {'+'.join(map(str, seeds))}: {spec['steps']} "
+                  f"steps{' each, trained together' if len(seeds) > 1 else ''}", flush=True)
         time.sleep(2)
         still = []
         for p, c, t0, log in running:
@@ -186,7 +198,24 @@ def launch(args: argparse.Namespace) -> None:
     print(f"{common.utc_now()} batch finished", flush=True)
 
 
-def cell_log_name(ds: str, algo: str, variant: str, seed: int) -> str:
+def group_seeds(cells: list[tuple]) -> list[tuple]:
+    """``--together``: the cells of one (dataset, algorithm, variant) of ours become one cell whose seeds train as the
+    members of one member-batched run (``seed`` is then the tuple of the seeds); peers' cells stay one per seed."""
+    grouped: dict[tuple, list[int]] = {}
+    out: list[tuple] = []
+    for ds, algo, variant, seed in cells:
+        if algo not in ALGOS:
+            out.append((ds, algo, variant, seed))
+            continue
+        key = (ds, algo, variant)
+        if key not in grouped:
+            grouped[key] = []
+            out.append(key)
+        grouped[key].append(seed)
+    return [(*c, tuple(grouped[c])) if len(c) == 3 else c for c in out]
+
+
+def cell_log_name(ds: str, algo: str, variant: str, seed: int | str) -> str:
     """``ds-algo-variant-seed.log``; a variant too long for one file name (255 bytes) keeps its first 150 characters
     and a hash of the whole, so two long variants never share a log."""
     if len(variant) > 150:

@@ -5,6 +5,7 @@ Run::
     python benchmarks/speed.py --quick     # < 5 min: HalfCheetah shapes, batch 256 (+ peers, memory), ours also at 64 / 1024
     python benchmarks/speed.py             # full: batch sweep 64..4096 (HalfCheetah shapes) + the five datasets' shapes at 256
     python benchmarks/speed.py --mmd-sweep # BEAR at N = 2..40 MMD samples per state (HalfCheetah, batch 256): what grows
+    python benchmarks/speed.py --members   # seeds in parallel: K = 1, 2, 5, 10 stacked members per step (issue 14)
 
 Writes ``benchmarks/results/speed.csv`` (one row per algorithm x shape x batch, with commit, dirty flag, machine,
 date, torch threads, command line and ``mode``), ``speed.png`` (ms/step against batch, log-log) and ``speed.md``
@@ -35,6 +36,11 @@ What is measured
   imports and the dataset (base) and after building the model and N train steps (peak); both are reported, and
   peak - base.
 * **Slope**: ``np.polyfit(log batch, log ms, 1)`` per algorithm over the batch sweep (HalfCheetah shapes).
+* **Members** (``--members``, ``speed_members.csv`` / ``speed_members.md``): K seeds of one configuration trained as
+  the K members of one member-batched run (``sb3_cbear.common.stacking``; HalfCheetah shapes, batch 256 per member).
+  Per algorithm, one runner per K (K = 1 is the ordinary single model; K > 1 the stacked engine), timed in the same
+  interleaved rounds; "× K = 1" is the paired ratio of a K-member step to the single model's step, "per seed" that
+  divided by K, "× floor" the step's time over its own FLOP floor (the stacked step's FLOPs, its own GEMM shapes).
 * **MMD samples** (``--mmd-sweep``, ``speed_mmd.csv``): BEAR's per-state cost in N, the number of MMD samples: the
   kernel is O(B·N²·A) elementwise work (which FlopCounterMode does not count: it counts GEMMs) and the VAE decoder and
   actor draw B·N samples (GEMMs, linear in N). The log-log slope of ms/step against N says which dominates.
@@ -92,7 +98,9 @@ OURS: dict[str, tuple[str, dict]] = {
 VAE_ALGOS = {"BEAR", "HybridBEAR"}
 BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
 MATCHED_PEER = {"BEAR(m=4)": "d3rlpy BEAR(m=4)"}  # like-for-like pairs for the "ours / d3rlpy" column
-MMD_SWEEP = [2, 4, 10, 20, 40]  # BEAR's MMD samples per state in --mmd-sweep (authors: 10; d3rlpy: 4)
+MMD_SWEEP = [2, 4, 10, 20, 40]
+MEMBER_COUNTS = [1, 2, 5, 10]  # --members: K stacked seeds per step (issue 14's sweep)
+MEMBER_ALGOS = ["CBEAR(default)", "BEAR(m=10)", "HybridBEAR"]  # BEAR's MMD samples per state in --mmd-sweep (authors: 10; d3rlpy: 4)
 
 CSV_COLUMNS = [
     "mode", "date", "commit", "dirty", "machine", "torch_version", "torch_threads", "command",
@@ -511,6 +519,76 @@ def run_mmd_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: int =
     return rows
 
 
+class MembersRunner:
+    """K models of one configuration (seeds 0..K-1) as one runner: K = 1 the ordinary model, K > 1 stacked
+    (``stacked_models`` is entered here and left by :meth:`close`)."""
+
+    def __init__(self, label: str, dataset, batch_size: int, count: int):
+        from sb3_cbear.common.stacking import stacked_models
+
+        self.batch_size = batch_size
+        self.models = [build_ours(label, dataset, batch_size, seed=seed) for seed in range(count)]
+        self._context = stacked_models(self.models) if count > 1 else None
+        self.model = self._context.__enter__() if self._context is not None else self.models[0]
+
+    def steps(self, n: int) -> float:
+        return train_ms_per_step(self.model, n, self.batch_size)
+
+    def close(self) -> None:
+        if self._context is not None:
+            self._context.__exit__(None, None, None)
+            self._context = None
+
+
+def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: int = SHAPE_BATCH) -> list[dict]:
+    """Every algorithm of ``a.algos`` (default: CBEAR, BEAR, HybridBEAR) at K = ``a.member_counts`` stacked members,
+    the K runners of one algorithm interleaved in one cell; writes ``speed_members.csv`` and ``speed_members.md``."""
+    obs_dim, act_dim = DATASETS[dataset]
+    data = make_dataset(obs_dim, act_dim)
+    cfg = {"blocks": a.blocks, "block_seconds": a.block_seconds, "warmup_seconds": a.warmup_seconds,
+           "threads": a.threads}
+    rows: list[dict] = []
+    for label in a.algos:
+        load = common.load_average()[0]
+        runners = {count: MembersRunner(label, data, batch_size, count) for count in a.member_counts}
+        try:
+            warm, block_steps, blocks = _time_runners(runners, cfg)
+            for count, runner in runners.items():
+                med, q25, q75 = quantiles(blocks[count])
+                row = {"dataset": dataset, "obs_dim": obs_dim, "act_dim": act_dim, "batch_size": batch_size,
+                       "algo": label, "impl": "sb3-cbear", "settings": settings_of(label), "members": count,
+                       "blocks": len(blocks[count]), "block_steps": block_steps[count], "warmup_steps": warm[count],
+                       "ms_median": med, "ms_q25": q25, "ms_q75": q75, "ms_iqr": q75 - q25,
+                       "ms_blocks": blocks[count], "loadavg_1m": load,
+                       "ms_per_member": med / count, "x_k1": paired_ratio(blocks[count], blocks[1])}
+                row["x_k1_per_member"] = row["x_k1"] / count
+                if not a.no_flops:
+                    row.update(floor_of(runner.model, batch_size, a.threads, 7))
+                    row["x_floor"] = med / row["floor_ms"]
+                    row["gflops_per_step"] = row["flops_per_step"] / 1e9
+                rows.append(row)
+                print(f"  {label:16s} K={count:3d}: {med:8.1f} ms/step, {med / count:7.1f} ms per member, "
+                      f"x K=1 {row['x_k1']:.2f}" + (f", x floor {row['x_floor']:.2f}" if "x_floor" in row else ""),
+                      flush=True)
+        finally:
+            for runner in runners.values():
+                runner.close()
+            runners = None
+            gc.collect()
+    path = a.out / "speed_members.csv"
+    a.out.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, meta, path, [*CSV_COLUMNS, "members", "ms_per_member", "x_k1", "x_k1_per_member"])
+    header = ["algo", "K", "ms/step", "ms per seed", "x K=1", "per-seed cost vs K=1", "x floor", "GFLOP/step", "load"]
+    body = [[r["algo"], str(r["members"]), _fmt(r["ms_median"], 1), _fmt(r["ms_per_member"], 1), _fmt(r["x_k1"]),
+             _fmt(r["x_k1_per_member"]), _fmt(r.get("x_floor")), _fmt(r.get("gflops_per_step")),
+             _fmt(r["loadavg_1m"], 1)] for r in rows]
+    table = render_markdown([("Seeds in parallel: K stacked members per gradient step (HalfCheetah shapes, batch 256 "
+                              "per member, one thread)", header, body)], meta)
+    (a.out / "speed_members.md").write_text(table)
+    print(f"wrote {path} and speed_members.md")
+    return rows
+
+
 def plan(a) -> list[tuple[str, int, bool, bool]]:
     """Cells (dataset, batch, with_peers, with_memory) of a run."""
     cells: list[tuple[str, int, bool, bool]] = []  # peers: quick at batch 256 only; full at every cell
@@ -531,13 +609,17 @@ def parse_args(argv=None):
     ap.add_argument("--quick", action="store_true", help="< 5 min: HalfCheetah, batches 64/256/1024, peers at 256")
     ap.add_argument("--datasets", type=lambda s: s.split(","), default=None, help="comma list of " + ",".join(DATASETS))
     ap.add_argument("--batches", type=lambda s: [int(v) for v in s.split(",")], default=None)
-    ap.add_argument("--algos", type=lambda s: s.split(","), default=list(OURS))
+    ap.add_argument("--algos", type=lambda s: s.split(","), default=None)
     ap.add_argument("--blocks", type=int, default=None, help="timed blocks per algorithm (>= 5; quick 5, full 7)")
     ap.add_argument("--block-seconds", type=float, default=None, help="target block length (quick 0.3, full 1.0)")
     ap.add_argument("--warmup-seconds", type=float, default=None, help="untimed warm-up (quick 0.5, full 2.0)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--mmd-sweep", action="store_true", help="only BEAR at N = " + ",".join(map(str, MMD_SWEEP))
                     + " MMD samples (HalfCheetah, batch 256) -> speed_mmd.csv")
+    ap.add_argument("--members", action="store_true", help="only the seeds-in-parallel sweep: K = "
+                    + ",".join(map(str, MEMBER_COUNTS)) + " stacked members (HalfCheetah, batch 256) -> speed_members.*")
+    ap.add_argument("--member-counts", type=lambda s: [int(v) for v in s.split(",")], default=MEMBER_COUNTS,
+                    help="K values of --members (comma list; 1 is always timed, as the baseline)")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--no-flops", action="store_true")
@@ -552,6 +634,10 @@ def parse_args(argv=None):
     a.block_seconds = a.block_seconds or (0.3 if a.quick else 1.0)
     a.warmup_seconds = a.warmup_seconds if a.warmup_seconds is not None else (0.5 if a.quick else 2.0)
     a.memory_steps = a.memory_steps or (10 if a.quick else 20)
+    if a.algos is None:
+        a.algos = list(MEMBER_ALGOS) if a.members else list(OURS)
+    if a.members and 1 not in a.member_counts:
+        a.member_counts = [1, *a.member_counts]
     unknown = [x for x in a.algos if x not in OURS]
     if unknown:
         ap.error(f"unknown algos {unknown}; choose from {list(OURS)}")
@@ -581,6 +667,10 @@ def main(argv=None) -> int:
     if a.mmd_sweep:
         meta["mode"] = "mmd-sweep"
         run_mmd_sweep(a, meta)
+        return 0
+    if a.members:
+        meta["mode"] = "members"
+        run_members_sweep(a, meta)
         return 0
     peers = []
     if not a.no_peers:

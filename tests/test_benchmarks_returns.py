@@ -263,3 +263,40 @@ def test_cell_log_names_fit_a_file_name_and_stay_distinct():
     long_b = long_a + ",one=more"
     names = {launch.cell_log_name("halfcheetah", "cbear", v, 42) for v in (long_a, long_b)}
     assert len(names) == 2 and all(len(n.encode()) <= 255 for n in names)
+
+
+def test_together_groups_our_seeds_and_leaves_peers_alone():
+    import returns_launch
+
+    cells = [("hopper", "cbear", "default", 42), ("hopper", "d3rlpy-bc", "default", 42),
+             ("hopper", "cbear", "default", 123), ("walker2d", "cbear", "default", 42),
+             ("hopper", "d3rlpy-bc", "default", 123), ("hopper", "bear", "default", 7)]
+    assert returns_launch.group_seeds(cells) == [
+        ("hopper", "cbear", "default", (42, 123)), ("hopper", "d3rlpy-bc", "default", 42),
+        ("walker2d", "cbear", "default", (42,)), ("hopper", "d3rlpy-bc", "default", 123),
+        ("hopper", "bear", "default", (7,))]
+
+
+def test_a_cell_of_seeds_trained_together_writes_each_seed_as_its_cell(tmp_path, monkeypatch):
+    """A real two-seed CBEAR cell (tiny data): one row set per seed, each marked with the seeds it trained with, and
+    each seed's final policy that of the seed trained alone (the member-batched engine's promise, test_members.py)."""
+    import returns_cells
+    import returns_model
+
+    from tests.algo_fixtures import pendulum_dataset
+
+    data_path = str(tmp_path / "tiny.hdf5")
+    pendulum_dataset().save(data_path)
+    monkeypatch.setattr(returns_model, "dataset_path", lambda ds: data_path)
+    spec = {"dataset": "pendulum", "algo": "cbear", "variant": "default", "seed": 1, "seeds": [1, 2], "budget_s": 1.0,
+            "ms_per_step": 10.0, "steps": returns.N_SEGMENTS * 2, "n_eval_episodes": 1,
+            "out_csv": str(tmp_path / "r.csv")}
+    rows = returns_cells.run_cell(spec)
+    assert sorted({(r["seed"], r["seeds_together"]) for r in rows}) == [(1, "1 2"), (2, "1 2")]
+    assert returns.finished_keys(spec["out_csv"]) == {("pendulum", "cbear", "default", s, 1.0) for s in (1, 2)}
+    alone = returns_cells.run_cell({**spec, "seeds": [2], "seed": 2, "out_csv": str(tmp_path / "alone.csv")})
+    together = [r for r in rows if r["seed"] == 2]
+    assert [r["step"] for r in together] == [r["step"] for r in alone]
+    assert alone[0]["seeds_together"] == ""
+    # the same policy at every evaluation (Pendulum returns are continuous in the weights: float32 rounding only)
+    np.testing.assert_allclose([r["mean_return"] for r in together], [r["mean_return"] for r in alone], rtol=1e-3)

@@ -1,8 +1,9 @@
-"""Issue 14 (first part): ``sb3_cbear.train_seeds`` and ``sb3-cbear train --seeds``.
+"""Issue 14: ``sb3_cbear.train_seeds`` and ``sb3-cbear train --seeds``.
 
-Today the seeds are trained one after another; what these tests pin down is what the member-batched engine must keep:
-member k of ``train_seeds`` is, tensor for tensor, the separate run ``algo_class(..., seed=k).learn(n)``, whatever
-else trained in the process, and every member is an ordinary model (save, load, learn on).
+``train_seeds`` trains the seeds together (the member-batched engine, ``common/stacking.py``; its own tests are in
+``test_members.py``): member k is the separate run ``algo_class(..., seed=k).learn(n)`` within float32 rounding, with
+exactly its random stream, whatever else trained in the process; with ``together=False`` it is that run bit for bit.
+Every member is an ordinary model (save, load, learn on). ``train --seeds`` still runs the seeds one after another.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import contextlib
 import io
 import json
 import os
+import zipfile
 
 import numpy as np
 import pytest
@@ -21,6 +23,7 @@ from sb3_cbear import BEAR, CBEAR, HybridBEAR, OfflineDataset, train_seeds
 from sb3_cbear.common import seeds as seeds_module
 from tests.algo_fixtures import ALGO_IDS, ALGOS, pendulum_dataset, small_kwargs
 from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
+from tests.member_checks import assert_member_close
 
 STEPS = 6
 
@@ -65,10 +68,49 @@ def _assert_same(a, b) -> None:
     assert a.num_timesteps == b.num_timesteps and a._n_updates == b._n_updates
 
 
+def _assert_close(a, b) -> None:
+    """Equal within float32 rounding (``member_checks.assert_member_close``); the random streams exactly."""
+    assert_member_close(a, b)
+
+
+def _assert_same_format(path_a, path_b) -> None:
+    """Two model zips with the same entries, and in every tensor entry the same names, dtypes and shapes."""
+    with zipfile.ZipFile(path_a) as za, zipfile.ZipFile(path_b) as zb:
+        assert sorted(za.namelist()) == sorted(zb.namelist())
+        for name in za.namelist():
+            if name.endswith(".pth"):
+                ta = th.load(io.BytesIO(za.read(name)), weights_only=True)
+                tb = th.load(io.BytesIO(zb.read(name)), weights_only=True)
+                assert _layout(ta) == _layout(tb), name
+
+
+def _layout(value: object) -> object:
+    if isinstance(value, dict):
+        return {k: _layout(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_layout(v) for v in value]
+    if isinstance(value, th.Tensor):
+        return (str(value.dtype), tuple(value.shape))
+    return type(value).__name__
+
+
 @pytest.mark.parametrize("algo", ALGOS, ids=ALGO_IDS)
 def test_member_equals_its_single_seed_run(algo):
     dataset = pendulum_dataset()
     members = train_seeds(algo, [3, 0, 11], STEPS, dataset=dataset, **_kwargs(algo))
+    assert [m.seed for m in members] == [3, 0, 11]
+    assert all(type(m) is algo and m.num_timesteps == STEPS for m in members)
+    for seed, member in zip([3, 0, 11], members, strict=True):
+        single = algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(algo)).learn(STEPS)
+        _assert_close(member, single)
+    # the seeds do give different runs (else the comparison above proves nothing)
+    assert not th.equal(next(members[0].actor.parameters()), next(members[1].actor.parameters()))
+
+
+@pytest.mark.parametrize("algo", ALGOS, ids=ALGO_IDS)
+def test_one_after_another_is_the_single_seed_run_exactly(algo):
+    dataset = pendulum_dataset()
+    members = train_seeds(algo, [3, 0, 11], STEPS, together=False, dataset=dataset, **_kwargs(algo))
     assert [m.seed for m in members] == [3, 0, 11]
     assert all(type(m) is algo and m.num_timesteps == STEPS for m in members)
     for seed, member in zip([3, 0, 11], members, strict=True):
@@ -80,7 +122,7 @@ def test_member_equals_its_single_seed_run(algo):
 
 def test_another_model_trained_in_between_changes_nothing():
     dataset = pendulum_dataset()
-    member = train_seeds(CBEAR, [5], STEPS, dataset=dataset, **_kwargs(CBEAR))[0]
+    member = train_seeds(CBEAR, [5], STEPS, together=False, dataset=dataset, **_kwargs(CBEAR))[0]
     single = CBEAR("MlpPolicy", dataset=dataset, seed=5, **_kwargs(CBEAR))
     # built, then another model (another seed, another algorithm) trains, then the first one trains in two parts
     # with yet another model trained between them
@@ -102,6 +144,10 @@ def test_every_member_saves_loads_and_learns_on(algo, tmp_path):
         member.save(path)
         loaded = algo.load(path, dataset=dataset, device="cpu")
         _assert_same(loaded, member)
+        # the zip of a member is a single-seed zip: the same entries, the same tensor names and shapes
+        single_path = tmp_path / f"single-{k}.zip"
+        algo("MlpPolicy", dataset=dataset, seed=k, **_kwargs(algo)).learn(STEPS).save(single_path)
+        _assert_same_format(path, single_path)
         np.testing.assert_array_equal(loaded.predict(observations, deterministic=True)[0],
                                       member.predict(observations, deterministic=True)[0])
         loaded.learn(2, reset_num_timesteps=False)
@@ -119,7 +165,8 @@ def test_a_dataset_path_is_loaded_once_and_shared_unchanged(tmp_path, monkeypatc
     assert calls == [path]
     shared = members[0].dataset
     assert isinstance(shared, OfflineDataset) and members[1].dataset is shared
-    # what each model builds from the dataset is its own
+    # what each model builds from the dataset is its own (a member that trained stacked builds it when it learns alone)
+    members[1].ensure_replay_buffer()
     assert members[0].replay_buffer is not members[1].replay_buffer
     assert members[0].neighbor_index is not None and members[0].neighbor_index is not members[1].neighbor_index
     # no model changed the shared dataset: it is what a fresh load of the file gives
@@ -127,7 +174,7 @@ def test_a_dataset_path_is_loaded_once_and_shared_unchanged(tmp_path, monkeypatc
     for key, array in fresh.arrays().items():
         np.testing.assert_array_equal(shared.arrays()[key], array, err_msg=key)
     # and member k is the separate run that loads the path itself
-    _assert_same(members[1], CBEAR("MlpPolicy", dataset=path, seed=1, **_kwargs(CBEAR)).learn(STEPS))
+    _assert_close(members[1], CBEAR("MlpPolicy", dataset=path, seed=1, **_kwargs(CBEAR)).learn(STEPS))
 
 
 def test_shared_dataset_unchanged_by_training():
@@ -145,7 +192,7 @@ def test_shared_dataset_unchanged_by_training():
 def test_exported_lazily():
     assert "train_seeds" in sb3_cbear.__all__ and "train_seeds" in dir(sb3_cbear)
     assert sb3_cbear.train_seeds is seeds_module.train_seeds
-    assert "one after another" in (train_seeds.__doc__ or "")
+    assert "member-batched run" in (train_seeds.__doc__ or "")
 
 
 @pytest.mark.parametrize(

@@ -92,8 +92,9 @@ class BEAR(OfflineAlgorithm):
                          actor_max_grad_norm=actor_max_grad_norm, _init_setup_model=_init_setup_model, **kwargs)
 
     def _setup_constraints(self) -> None:
-        self.log_alpha = th.full((1,), float(self.initial_log_alpha), device=self.device, requires_grad=True)
-        self.alpha_optimizer = th.optim.Adam([self.log_alpha], lr=self.alpha_learning_rate)
+        if getattr(self, "log_alpha", None) is None:  # kept when the networks are rebound (members, common/stacking.py)
+            self.log_alpha = th.full((1,), float(self.initial_log_alpha), device=self.device, requires_grad=True)
+            self.alpha_optimizer = th.optim.Adam([self.log_alpha], lr=self.alpha_learning_rate)
         self.mmd_constraint = MMDConstraint(
             self.policy.vae,
             kernel=self.mmd_kernel,
@@ -102,7 +103,11 @@ class BEAR(OfflineAlgorithm):
             threshold=self.mmd_threshold,
             log_alpha=self.log_alpha,
             alpha_optimizer=self.alpha_optimizer,
+            members=self._members,
         )
+
+    def _member_tensors(self) -> dict[str, str | None]:
+        return {"log_alpha": "alpha_optimizer"}
 
     def _constraint_attributes(self) -> list[str]:
         return ["mmd_constraint"]
@@ -120,7 +125,8 @@ class BEAR(OfflineAlgorithm):
         # 3. Actor: N samples per state; the first one is scored by the critic, all N enter the MMD.
         actions, pre_tanh, _ = self.actor.sample(obs, self.n_mmd_samples)
         mmd_value = self.mmd_constraint.distance(obs, pre_tanh)  # (B,)
-        alpha = self.mmd_constraint.alpha.detach()
+        alpha = self.mmd_constraint.alpha_per_row(obs.shape[0])  # each row's own run's α (K stacked members)
+        alpha_before_step = self.mmd_constraint.alpha.detach().mean()
         if self._n_updates < self.warmup_steps:
             # Warm-up: match the behavior's support first, ignoring Q (authors, rlkit, d3rlpy).
             actor_loss = (alpha * mmd_value).mean()
@@ -139,6 +145,6 @@ class BEAR(OfflineAlgorithm):
             "q_mean": q_mean,
             "vae_loss": vae_loss,
             "mmd": mmd_value.detach().mean(),
-            "alpha": alpha.squeeze(0),
+            "alpha": alpha_before_step,
             "alpha_loss": alpha_loss.squeeze(0) if alpha_loss.dim() else alpha_loss,
         }

@@ -295,6 +295,7 @@ class CBEAR(OfflineAlgorithm):
             gamma=self.gamma,
             max_grad_norm=self.classifier_max_grad_norm,
             pair_values=self.pair_values,
+            members=self._members,
         )
 
     def _constraint_attributes(self) -> list[str]:
@@ -322,11 +323,11 @@ class CBEAR(OfflineAlgorithm):
         if batch_size % 2:
             raise ValueError(f"{type(self).__name__}: partners_in_batch=True needs an even batch_size, got {batch_size}")
         assert self.neighbor_index is not None
-        anchors = buffer.sample_indices(batch_size // 2)
-        partners = self.neighbor_index.partners(anchors)
+        anchors = buffer.sample_indices(batch_size // 2, self._members)
+        partners = self.neighbor_index.partners(anchors, self._members)
         self._batch_partner_index = partners
         # A row without any other row (a dataset of one transition) pairs with itself: C(s, a, a) = ½ by construction.
-        return th.cat([anchors, th.where(partners >= 0, partners, anchors)])
+        return self._members.rows_cat([anchors, th.where(partners >= 0, partners, anchors)])
 
     def _target_action(self, next_obs: th.Tensor) -> th.Tensor:
         """a′ of the TD target: a sample of π, or TD3's smoothed mean clip(tanh μ(s′) + clip(ε, ±c), ±1)."""
@@ -334,7 +335,7 @@ class CBEAR(OfflineAlgorithm):
         if self.target_action == "sample":
             return actor.action(next_obs, deterministic=False)
         mean = th.tanh(actor.mean_log_std(next_obs)[0])
-        noise = (th.randn_like(mean) * self.target_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
+        noise = (self._members.randn_like(mean) * self.target_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
         return (mean + noise).clamp(-1.0, 1.0)
 
     def _update_targets(self) -> None:
@@ -349,9 +350,9 @@ class CBEAR(OfflineAlgorithm):
         (``pair_values="td"``), Q1 = Q′(s_i, a_i), Q2 = Q′(s_i, a_{i+B/2}) (``pair_values="critic"``), or each TD
         target minus its own state's value Q′(s_k, μ_π(s_k)) (``pair_values="advantage"``).
         """
-        half = batch.actions.shape[0] // 2
-        obs = batch.observations[:half]
-        first, second = batch.actions[:half], batch.actions[half:]
+        rows = self._members  # K stacked members: each member's block is its anchors, then their partners
+        obs = rows.rows_chunk(batch.observations, 2)[0]
+        first, second = rows.rows_chunk(batch.actions, 2)
         if self.pair_values == "critic":
             # Both dataset actions valued at the first row's state by Q′ (one target-critic forward of B rows): the
             # pair then differs by action only, where the TD targets of two neighboring states mostly rank the states.
@@ -361,13 +362,13 @@ class CBEAR(OfflineAlgorithm):
             # Each TD target minus its own state's value V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)) (one actor and one
             # target-critic forward of B rows): the pair is ordered by how much better each action did than π there.
             with th.no_grad():
-                q1, q2 = (td_target - self.classifier_constraint.state_values(batch.observations)).chunk(2)
+                q1, q2 = rows.rows_chunk(td_target - self.classifier_constraint.state_values(batch.observations), 2)
         else:
-            q1, q2 = td_target[:half], td_target[half:]
+            q1, q2 = rows.rows_chunk(td_target, 2)
         loss, accuracy = self.classifier_constraint.update(obs, first, second, q1, q2)
         logits = self.classifier_constraint.last_logits
         # Antisymmetry: logit C(s, a₂, a₁) = −logit C(s, a₁, a₂), so the partner half's verdicts need no forward.
-        self._pair_logits = th.cat([logits, -logits])
+        self._pair_logits = rows.rows_cat([logits, -logits])
         assert self._batch_partner_index is not None
         return {"classifier_loss": loss, "classifier_accuracy": accuracy,
                 "neighbor_pair_rate": (self._batch_partner_index >= 0).float().mean()}
@@ -385,7 +386,7 @@ class CBEAR(OfflineAlgorithm):
         partner = partner_index = None
         if self.neighbor_index is not None and self.neighbor_index.coverage > 0:
             assert self.replay_buffer is not None
-            partner_index = self.neighbor_index.partners(indices)
+            partner_index = self.neighbor_index.partners(indices, self._members)
             partner = self.replay_buffer.get_samples(partner_index.clamp(min=0))
         # Without any partner in the dataset (the MuJoCo sets at ε = 0.01) every row would take the policy pair:
         # make_pairs then builds it directly instead of valuing partners that are all thrown away.
@@ -407,7 +408,7 @@ class CBEAR(OfflineAlgorithm):
         else:
             q = self.critic(obs, actions).min(0).values
         if self.q_normalization == "mean_abs":
-            q = q / q.detach().abs().mean().clamp(min=1e-6)
+            q = q / self._members.batch_mean(q.detach().abs()).clamp(min=1e-6)
         return q
 
     def _update_constraint_models(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
@@ -439,7 +440,7 @@ class CBEAR(OfflineAlgorithm):
                 weights = th.exp(self.quality_weight * logits).clamp(max=self.max_filter_weight)
             if self.filter_normalization == "batch_mean":
                 # Mean 1 over the batch: the clone term keeps the strength it has with λ = 0 (TD3+BC's balance).
-                weights = weights / weights.mean().clamp(min=1e-6)
+                weights = weights / self._members.batch_mean(weights).clamp(min=1e-6)
             return weights
 
     def _filtered_bc_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
@@ -469,7 +470,7 @@ class CBEAR(OfflineAlgorithm):
             data_log_prob = squashed_log_prob(mean, log_std, data_actions)
             clone = -(weights * data_log_prob).mean()
         # One reparameterized sample of the same distribution (the same forward) for the entropy estimate.
-        _, _, log_prob = squashed_sample(mean, log_std, th.randn_like(mean))
+        _, _, log_prob = squashed_sample(mean, log_std, self._members.randn_like(mean))
         loss = clone + self.entropy_weight * log_prob.mean()
         stats = {
             "filter_weight_mean": weights.mean(),

@@ -13,6 +13,7 @@ from typing import Literal
 import torch as th
 from torch.nn import functional as F
 
+from sb3_cbear.common.members import SINGLE, Members
 from sb3_cbear.common.networks import BehaviorVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
 from sb3_cbear.common.utils import optimizer_step
 from sb3_cbear.common.validation import check_one_of
@@ -54,6 +55,7 @@ class MMDConstraint:
     :param alpha_optimizer: optimizer of log_alpha
     :param log_alpha_bounds: clamp of log α after each dual step ((-5, 10), authors)
     :param max_grad_norm: gradient clipping of the VAE (None: off, as the authors train it)
+    :param members: the runs the batch rows belong to (``common/members.py``); K stacked members have K multipliers
     """
 
     def __init__(
@@ -67,18 +69,20 @@ class MMDConstraint:
         alpha_optimizer: th.optim.Optimizer | None = None,
         log_alpha_bounds: tuple[float, float] = (-5.0, 10.0),
         max_grad_norm: float | None = None,
+        members: Members = SINGLE,
     ) -> None:
         check_one_of("mmd_kernel", kernel, ("laplacian", "gaussian"))
         self.vae, self.kernel, self.sigma = vae, kernel, sigma
         self.n_samples, self.threshold = n_samples, threshold
         self.log_alpha, self.alpha_optimizer, self.log_alpha_bounds = log_alpha, alpha_optimizer, log_alpha_bounds
         self.max_grad_norm = max_grad_norm
+        self.members = members
         self._vae_params = list(vae.parameters())
 
     def update_behavior_model(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """One VAE step on the batch's dataset actions. :return: the VAE loss (detached)."""
         loss = self.vae.loss(obs, actions)
-        optimizer_step(self.vae.optimizer, loss, self._vae_params, self.max_grad_norm)
+        optimizer_step(self.vae.optimizer, loss, self._vae_params, self.max_grad_norm, self.members)
         return loss.detach()
 
     def distance(self, obs: th.Tensor, policy_pre_tanh: th.Tensor) -> th.Tensor:
@@ -97,14 +101,22 @@ class MMDConstraint:
 
     @property
     def alpha(self) -> th.Tensor:
+        """α, (1,) for one model; (K,) for K stacked members."""
         assert self.log_alpha is not None
         return self.log_alpha.exp()
+
+    def alpha_per_row(self, rows: int) -> th.Tensor:
+        """α of each batch row's own run, without gradient (one model: α itself, broadcast)."""
+        return self.members.per_row(self.alpha.detach(), rows)
 
     def update_multiplier(self, mmd_value: th.Tensor) -> th.Tensor:
         """Dual ascent: α grows while E[MMD] > ε and shrinks below it. :return: the dual loss (detached)."""
         assert self.log_alpha is not None and self.alpha_optimizer is not None
         # Minimizing −α·(MMD − ε) over log α is gradient ascent on the Lagrangian's dual (authors' algos.py).
-        loss = -(self.log_alpha.exp() * (mmd_value.detach().mean() - self.threshold))
+        # K stacked members: the sum of the K members' losses, each with its own α and its own rows' mean MMD.
+        loss = -(self.log_alpha.exp() * (self.members.member_means(mmd_value.detach()) - self.threshold))
+        if self.members.stacked:
+            loss = loss.sum()
         self.alpha_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.alpha_optimizer.step()
@@ -146,6 +158,7 @@ class ClassifierConstraint:
     :param pairing: "policy" or "neighbor"
     :param gamma: discount of Eq. 4
     :param max_grad_norm: gradient clipping of the classifier (1.0, §5.1)
+    :param members: the runs the batch rows belong to (``common/members.py``)
     :param pair_values: how partner pairs are valued: "td" (Eq. 4: each transition's r + γ·(1 − d)·Q′(s′, π(s′)), at
         its own state), "critic" (not in the paper: Q′(s, a_data) and Q′(s, a_partner), both at the batch state) or
         "advantage" (not in the paper: Eq. 4 minus each transition's own state value, A_k = Q_k − Q′(s_k, μ_π(s_k)), so
@@ -164,6 +177,7 @@ class ClassifierConstraint:
         gamma: float = 0.99,
         max_grad_norm: float | None = 1.0,
         pair_values: Literal["td", "critic", "advantage"] = "td",
+        members: Members = SINGLE,
     ) -> None:
         check_one_of("pair_values", pair_values, ("td", "critic", "advantage"))
         check_one_of("pairing", pairing, ("policy", "neighbor"))
@@ -175,6 +189,7 @@ class ClassifierConstraint:
         self.temperature, self.label_smoothing = temperature, label_smoothing
         self.pairing, self.gamma, self.max_grad_norm = pairing, gamma, max_grad_norm
         self.pair_values = pair_values
+        self.members = members
         self._classifier_params = list(classifier.parameters())
         self.last_logits: th.Tensor | None = None
 
@@ -213,7 +228,7 @@ class ClassifierConstraint:
             # differ in worth by more than their actions do (on MuJoCo the TD-valued pair is mostly a state ranking);
             # the difference of advantages is the action-level signal the filter needs. Q′ is asked only at π's mean,
             # which the cloning actor keeps on the data.
-            value1, value2 = self.state_values(th.cat([obs, partner.observations])).chunk(2)
+            value1, value2 = self.members.rows_chunk(self.state_values(self.members.rows_cat([obs, partner.observations])), 2)
             q1, q2 = q1 - value1, q2 - value2
         if not every_row_has_partner:
             # The policy pair (Appendix A.6) where no partner exists.
@@ -231,7 +246,8 @@ class ClassifierConstraint:
 
     def values_at(self, obs: th.Tensor, a1: th.Tensor, a2: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """min_j Q′_j(s, a1) and min_j Q′_j(s, a2), both at the same states, in one target-critic forward of 2B rows."""
-        q1, q2 = self.critic_target(th.cat([obs, obs]), th.cat([a1, a2])).min(0).values.chunk(2)
+        rows = self.members
+        q1, q2 = rows.rows_chunk(self.critic_target(rows.rows_cat([obs, obs]), rows.rows_cat([a1, a2])).min(0).values, 2)
         return q1, q2
 
     def state_values(self, obs: th.Tensor) -> th.Tensor:
@@ -247,7 +263,7 @@ class ClassifierConstraint:
         target = soft_labels(q1, q2, self.temperature, self.label_smoothing)
         logits = self.classifier.logits(obs, a1, a2)
         loss = F.binary_cross_entropy_with_logits(logits, target)  # L_C, §4.2.2
-        optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm)
+        optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm, self.members)
         self.last_logits = logits.detach()
         accuracy = ((self.last_logits > 0) == (q1 > q2)).float().mean()
         return loss.detach(), accuracy

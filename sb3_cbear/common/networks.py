@@ -5,6 +5,10 @@
 - ``BehaviorVAE``: BEAR's conditional VAE behavior model (Kumar et al. 2019, 750-750, latent 2·|A|).
 - ``PairwiseClassifier``: CBEAR's classifier C_φ(s, a1, a2) (paper Definition 1, §4.2), antisymmetric by
   construction.
+
+Each network has a ``members`` attribute (``common/members.py``): ``SINGLE`` for a model's own networks; the stacked
+copies that train K seeds together (``common/stacking.py``) share one :class:`Members`, which their random draws and
+row layout follow.
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ import math
 import torch as th
 from torch import nn
 from torch.nn import functional as F
+
+from sb3_cbear.common.members import SINGLE, Members
 
 
 def mlp(in_dim: int, hidden: list[int], out_dim: int, activation: type[nn.ReLU] = nn.ReLU) -> nn.Sequential:
@@ -66,6 +72,8 @@ class QEnsemble(nn.Module):
     :param hidden: hidden widths ([256, 256] in the paper, §5.1)
     """
 
+    members: Members = SINGLE
+
     def __init__(self, obs_dim: int, action_dim: int, n_critics: int = 2, hidden: list[int] | None = None) -> None:
         super().__init__()
         hidden = [256, 256] if hidden is None else hidden
@@ -76,11 +84,19 @@ class QEnsemble(nn.Module):
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """:return: Q-values of shape (n_critics, B)."""
         x = th.cat([obs, actions], dim=-1)
+        k = self.members.count
+        if k > 1:
+            # K stacked members, K·C layers: member k's rows go to its own C critics.
+            rows = x.shape[0] // k
+            x = x.view(k, 1, rows, -1).expand(k, self.n_critics, rows, x.shape[-1]).reshape(k * self.n_critics, rows, -1)
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1:
                 x = F.relu(x, inplace=True)  # safe: baddbmm's backward needs its inputs, not its output
-        return x.squeeze(-1)
+        x = x.squeeze(-1)
+        if k > 1:  # (K·C, N) -> (C, K·N): critic j's values of every member's rows, member blocks in order
+            x = x.view(k, self.n_critics, -1).transpose(0, 1).reshape(self.n_critics, -1)
+        return x
 
     def member(self, index: int, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """Q-values of one critic of the ensemble only (TD3's actor reads Q1 alone), at 1/n_critics of the cost.
@@ -88,6 +104,16 @@ class QEnsemble(nn.Module):
         :return: shape (B,)
         """
         x = th.cat([obs, actions], dim=-1)
+        k = self.members.count
+        if k > 1:  # critic ``index`` of each of the K stacked members, on its own rows
+            x = x.view(k, -1, x.shape[-1])
+            for i, layer in enumerate(self.layers):
+                weight = layer.weight.view(k, self.n_critics, *layer.weight.shape[1:])[:, index]
+                bias = layer.bias.view(k, self.n_critics, *layer.bias.shape[1:])[:, index]
+                x = th.baddbmm(bias, x, weight)
+                if i < len(self.layers) - 1:
+                    x = F.relu(x, inplace=True)
+            return x.reshape(-1)
         for i, layer in enumerate(self.layers):
             x = th.addmm(layer.bias[index], x, layer.weight[index])
             if i < len(self.layers) - 1:
@@ -103,6 +129,8 @@ class TanhGaussianActor(nn.Module):
     :param hidden: hidden widths ([256, 256], paper §5.1)
     :param log_std_bounds: clamp of the log standard deviation (SAC's (-20, 2); BEAR's authors use the same)
     """
+
+    members: Members = SINGLE
 
     def __init__(
         self,
@@ -128,7 +156,7 @@ class TanhGaussianActor(nn.Module):
         mean, log_std = self._mean_log_std(obs)
         if deterministic:
             return th.tanh(mean)
-        return th.tanh(mean + log_std.exp() * th.randn_like(mean))
+        return th.tanh(mean + log_std.exp() * self.members.randn_like(mean))
 
     def sample(
         self, obs: th.Tensor, n_samples: int | None = None, generator: th.Generator | None = None
@@ -143,13 +171,15 @@ class TanhGaussianActor(nn.Module):
         mean, log_std = self._mean_log_std(obs)
         if n_samples is not None:
             mean, log_std = mean.unsqueeze(1), log_std.unsqueeze(1)
-            noise = th.randn(
-                obs.shape[0], n_samples, self.action_dim, device=obs.device, dtype=obs.dtype, generator=generator
-            )
+            shape = (obs.shape[0], n_samples, self.action_dim)
+            if generator is not None:
+                noise = th.randn(shape, device=obs.device, dtype=obs.dtype, generator=generator)
+            else:
+                noise = self.members.randn(shape, device=obs.device, dtype=obs.dtype)
         elif generator is not None:
             noise = th.randn(mean.shape, device=obs.device, dtype=obs.dtype, generator=generator)
         else:
-            noise = th.randn_like(mean)
+            noise = self.members.randn_like(mean)
         return squashed_sample(mean, log_std, noise)
 
     def mean_log_std(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -194,6 +224,8 @@ class BehaviorVAE(nn.Module):
     :param latent_dim: latent size (default 2·action_dim)
     """
 
+    members: Members = SINGLE
+
     def __init__(self, obs_dim: int, action_dim: int, hidden: list[int] | None = None, latent_dim: int | None = None) -> None:
         super().__init__()
         hidden = [750, 750] if hidden is None else hidden
@@ -206,7 +238,7 @@ class BehaviorVAE(nn.Module):
         mean, log_std = self.encoder(th.cat([obs, actions], -1)).chunk(2, -1)
         log_std = log_std.clamp(-4.0, 15.0)
         std = log_std.exp()
-        z = mean + std * th.randn_like(std)
+        z = mean + std * self.members.randn_like(std)
         reconstruction = th.tanh(self.decoder(th.cat([obs, z], -1)))
         kl = -0.5 * (1.0 + 2.0 * log_std - mean.pow(2) - std.pow(2)).mean()
         return F.mse_loss(reconstruction, actions) + 0.5 * kl
@@ -217,7 +249,7 @@ class BehaviorVAE(nn.Module):
         :return: (B, N, action_dim)
         """
         batch = obs.shape[0]
-        z = th.randn(batch * n_samples, self.latent_dim, device=obs.device, dtype=obs.dtype).clamp(-0.5, 0.5)
+        z = self.members.randn((batch * n_samples, self.latent_dim), device=obs.device, dtype=obs.dtype).clamp(-0.5, 0.5)
         repeated = obs.repeat_interleave(n_samples, dim=0)
         return self.decoder(th.cat([repeated, z], -1)).view(batch, n_samples, -1)
 
@@ -237,6 +269,8 @@ class PairwiseClassifier(nn.Module):
     :param hidden: widths of f ([256, 256, 128], paper §5.1)
     """
 
+    members: Members = SINGLE
+
     def __init__(self, obs_dim: int, action_dim: int, hidden: list[int] | None = None) -> None:
         super().__init__()
         hidden = [256, 256, 128] if hidden is None else hidden
@@ -244,8 +278,8 @@ class PairwiseClassifier(nn.Module):
 
     def logits(self, obs: th.Tensor, a1: th.Tensor, a2: th.Tensor) -> th.Tensor:
         """f(s, a1, a2) − f(s, a2, a1), both orderings in one forward of 2B rows. :return: (B,)"""
-        both = th.cat([th.cat([obs, a1, a2], -1), th.cat([obs, a2, a1], -1)], 0)
-        forward, backward = self.score(both).squeeze(-1).chunk(2)
+        both = self.members.rows_cat([th.cat([obs, a1, a2], -1), th.cat([obs, a2, a1], -1)])
+        forward, backward = self.members.rows_chunk(self.score(both).squeeze(-1), 2)
         return forward - backward
 
     def prob(self, obs: th.Tensor, a1: th.Tensor, a2: th.Tensor) -> th.Tensor:

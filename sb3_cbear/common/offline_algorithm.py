@@ -28,6 +28,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import configure_logger
 
+from sb3_cbear.common.members import SINGLE, Members
 from sb3_cbear.common.policies import OfflinePolicy
 from sb3_cbear.common.serialization import keep_optimizer_settings, load_model, read_model_zip, save_model
 from sb3_cbear.common.utils import configure_cpu_allocator, optimizer_step, soft_update
@@ -182,10 +183,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space, self.action_space, self.lr_schedule, **self._policy_arguments()
         ).to(self.device)
-        self.actor, self.critic, self.critic_target = self.policy.actor, self.policy.critic, self.policy.critic_target
-        self._actor_params = list(self.actor.parameters())
-        self._critic_params = list(self.critic.parameters())
-        self._critic_target_params = list(self.critic_target.parameters())
+        self._members = SINGLE
+        self._point_at_networks()
         # The model's own torch stream starts where a straight run's would: right after its networks were built.
         self._torch_rng_state = th.get_rng_state()
         self._owns_rng = False
@@ -197,6 +196,30 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if self.dataset is not None:
             self.load_dataset(self.dataset)
         self._setup_constraints()
+
+    def _point_at_networks(self) -> None:
+        """The algorithm's short names and cached parameter lists of the policy's networks."""
+        self.actor, self.critic, self.critic_target = self.policy.actor, self.policy.critic, self.policy.critic_target
+        self._actor_params = list(self.actor.parameters())
+        self._critic_params = list(self.critic.parameters())
+        self._critic_target_params = list(self.critic_target.parameters())
+
+    def _bind_networks(self, members: Members) -> None:
+        """Train on the policy's networks as they now are: one model's own (``SINGLE``), or K members stacked into
+        this model's policy by ``common/stacking.py``; the constraint objects are rebuilt on them."""
+        self._members = members
+        self._point_at_networks()
+        self._setup_constraints()
+
+    def _stacked_network_names(self) -> list[str]:
+        """The policy's networks (attribute names) that K members each have their own of."""
+        names = ["actor", "critic", "critic_target"]
+        return names + [name for name in ("actor_target", "classifier", "vae") if hasattr(self.policy, name)]
+
+    def _member_tensors(self) -> dict[str, str | None]:
+        """Leaf tensors outside the policy that each member has its own of (BEAR's log α), by attribute name, with the
+        attribute name of the optimizer that trains each (or None)."""
+        return {}
 
     def _policy_arguments(self) -> dict[str, Any]:
         """The policy's keyword arguments: the user's plus what the algorithm fixes (its extra networks)."""
@@ -308,6 +331,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             "_first_nonfinite_step",
             "_torch_rng_state",  # saved in rng_state.json (serialization.save_model), not pickled
             "_owns_rng",
+            "_members",
             *self._constraint_attributes(),
         ]
 
@@ -441,8 +465,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._accumulate(stats)
 
     def _minibatch_indices(self, buffer, batch_size: int) -> th.Tensor:
-        """The dataset rows of one gradient step: ``batch_size`` uniform draws (CBEAR's ``partners_in_batch`` differs)."""
-        return buffer.sample_indices(batch_size)
+        """The dataset rows of one gradient step: ``batch_size`` uniform draws (CBEAR's ``partners_in_batch`` differs);
+        K stacked members draw ``batch_size`` each."""
+        return buffer.sample_indices(batch_size, self._members)
 
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         """One gradient step of every network. :return: scalar tensors to log (no host sync here)."""
@@ -496,11 +521,11 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         q = self.critic(batch.observations, batch.actions)  # (C, B)
         # Sum of each critic's MSE: every member gets its own, unscaled, TD gradient.
         loss = (q - target).pow(2).mean(1).sum()
-        optimizer_step(self.critic.optimizer, loss, self._critic_params, self.critic_max_grad_norm)
+        optimizer_step(self.critic.optimizer, loss, self._critic_params, self.critic_max_grad_norm, self._members)
         return loss.detach(), q.detach().mean(), target
 
     def _update_actor(self, loss: th.Tensor) -> None:
-        optimizer_step(self.actor.optimizer, loss, self._actor_params, self.actor_max_grad_norm)
+        optimizer_step(self.actor.optimizer, loss, self._actor_params, self.actor_max_grad_norm, self._members)
 
     def _update_targets(self) -> None:
         soft_update(self._critic_target_params, self._critic_params, self.tau)

@@ -1,7 +1,7 @@
 """Several seeds of one configuration: :func:`train_seeds` returns one trained model per seed.
 
-Today the seeds are trained one after another, each exactly as a separate ``algo_class(..., seed=k).learn(n)`` run
-(issue 14's member-batched engine will later train them together, with the same results).
+The seeds train together, as the K members of one member-batched run (``common/stacking.py``): one train step per
+gradient step for all K, each member the separate ``algo_class(..., seed=k).learn(n)`` run within float32 rounding.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
+from sb3_cbear.common.stacking import train_together
 from sb3_cbear.data import OfflineDataset, load_dataset
 
 # numpy's seed range (what ``sb3-cbear train --seed`` accepts): SB3's set_random_seed fails on a larger seed
@@ -54,17 +55,19 @@ def _check_total_timesteps(total_timesteps: Any) -> int:
     return int(value)
 
 
-def train_seeds(algo_class: type[OfflineAlgorithm], seeds: Sequence[int], total_timesteps: int,
-                **model_kwargs: Any) -> list[OfflineAlgorithm]:
+def train_seeds(algo_class: type[OfflineAlgorithm], seeds: Sequence[int], total_timesteps: int, *,
+                together: bool = True, **model_kwargs: Any) -> list[OfflineAlgorithm]:
     """Train one model per seed of the same configuration and return them in the order of ``seeds``.
 
-    Model ``k`` is built as ``algo_class(policy, seed=seeds[k], **model_kwargs)`` and trained with
-    ``learn(total_timesteps)``. **Today the seeds are trained one after another** (one model built and trained, then
-    the next), not together: issue 14's member-batched engine will later train them in one vectorized run with the
-    same results. Each model's randomness is its own (its weights come from its seed, its minibatches and policy
-    noise from its own generator), so each returned model equals a separate ``algo_class(..., seed=k).learn(n)``
-    run parameter for parameter, whatever else trained in the process, and is an ordinary model: ``save``,
-    ``load``, ``predict`` and ``learn`` work on it alone.
+    Model ``k`` is built as ``algo_class(policy, seed=seeds[k], **model_kwargs)``. With ``together=True`` (default)
+    the K models then train as the members of one member-batched run (:func:`sb3_cbear.common.stacking.
+    train_together`): every network holds the K members' weights stacked, so one step's batched GEMMs serve all K
+    and the per-operation overhead is paid once. Member k draws its minibatches and noise from model k's own
+    generator, with the shapes and in the order the single run does, its losses, batch statistics and gradient
+    clipping are its own: each returned model equals the separate ``algo_class(..., seed=k).learn(n)`` run within
+    float32 rounding (the random streams exactly), and is an ordinary model: ``save``, ``load``, ``predict`` and
+    ``learn`` work on it alone. Logged training values are the members' means. ``together=False`` trains one model
+    after another, each exactly (bit for bit) the separate run.
 
     A dataset given as a path, a Minari id or an SB3 ``ReplayBuffer`` is loaded once (:func:`sb3_cbear.load_dataset`)
     and the one :class:`~sb3_cbear.OfflineDataset` is given to every model, which is safe: each model builds its own
@@ -76,6 +79,7 @@ def train_seeds(algo_class: type[OfflineAlgorithm], seeds: Sequence[int], total_
         :class:`~sb3_cbear.HybridBEAR` (any :class:`~sb3_cbear.OfflineAlgorithm` subclass)
     :param seeds: a non-empty sequence of distinct integers in ``[0, 2**32 - 1]`` (numpy's seed range)
     :param total_timesteps: gradient steps per seed, an integer >= 1
+    :param together: train the seeds as one member-batched run (False: one after another)
     :param model_kwargs: the constructor's other keyword arguments, the same for every seed (``policy``, default
         ``"MlpPolicy"``; ``env``, ``dataset``, hyperparameters, ``device`` ...); not ``seed``
     :return: the trained models, ``models[i]`` trained with ``seeds[i]``
@@ -100,6 +104,10 @@ def train_seeds(algo_class: type[OfflineAlgorithm], seeds: Sequence[int], total_
     dataset = kwargs.get("dataset")
     if dataset is not None and not isinstance(dataset, OfflineDataset):
         kwargs["dataset"] = load_dataset(dataset)  # once for every seed (the constructor would load it per model)
+    if together:
+        # Each constructor seeds the process and builds its networks, as the separate run's would; member k's stream
+        # is then model k's own (on CUDA, its seed's: see common/stacking.py).
+        return train_together([algo_class(policy, seed=seed, **kwargs) for seed in seed_list], steps)
     models: list[OfflineAlgorithm] = []
     for seed in seed_list:
         # Built and trained back to back: on CUDA a model draws from the process's CUDA generator, which its

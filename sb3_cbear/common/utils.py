@@ -8,6 +8,8 @@ import sys
 
 import torch as th
 
+from sb3_cbear.common.members import SINGLE, Members
+
 _ALLOCATOR_CONFIGURED = False
 
 
@@ -37,18 +39,25 @@ def configure_cpu_allocator() -> bool:
 
 
 def optimizer_step(
-    optimizer: th.optim.Optimizer, loss: th.Tensor, params: list[th.nn.Parameter], max_grad_norm: float | None = None
+    optimizer: th.optim.Optimizer,
+    loss: th.Tensor,
+    params: list[th.nn.Parameter],
+    max_grad_norm: float | None = None,
+    members: Members = SINGLE,
 ) -> None:
     """Zero, backpropagate into ``params`` only, clip, step.
 
     ``backward(inputs=params)`` is why this exists: the actor's loss flows through the critic and the classifier,
     and restricting autograd to the actor's parameters skips their weight gradients entirely (less work than
     computing and then discarding them), and leaves their ``.grad`` untouched.
+
+    With K stacked ``members`` the loss is a mean over all K·N rows: K times it is the sum of the members' own means,
+    whose gradient on member k's weights is member k's own; clipping is per member (``common/members.py``).
     """
     optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
+    (loss * members.count if members.stacked else loss).backward(inputs=params)
     if max_grad_norm is not None:
-        th.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+        members.clip_grad_norm_(params, max_grad_norm)
     optimizer.step()
 
 

@@ -21,6 +21,7 @@ from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_cbear.common.members import SINGLE, Members
 from sb3_cbear.data.dataset import OfflineDataset
 from sb3_cbear.data.errors import DatasetError, ShapeError
 from sb3_cbear.data.validation import box_bounds
@@ -139,13 +140,13 @@ class OfflineReplayBuffer(ReplayBuffer):
             return super().sample(batch_size, env=env)
         return self.get_samples(th.randint(self.buffer_size, (batch_size,), device=self.device))
 
-    def sample_indices(self, batch_size: int) -> th.Tensor:
-        """Uniform transition indices drawn with torch's global RNG.
+    def sample_indices(self, batch_size: int, members: Members = SINGLE) -> th.Tensor:
+        """Uniform transition indices drawn with torch's global RNG (K stacked ``members``: each from its own).
 
-        :param batch_size: number of indices
-        :return: ``(batch_size,)`` int64 tensor on the buffer's device
+        :param batch_size: number of indices (per member)
+        :return: ``(batch_size,)`` int64 tensor on the buffer's device (``(K·batch_size,)``, member blocks in order)
         """
-        return th.randint(self.buffer_size, (batch_size,), device=self.device)
+        return members.randint(self.buffer_size, batch_size, device=self.device)
 
     def get_samples(self, indices: th.Tensor) -> ReplayBufferSamples:
         """The transitions at ``indices`` (e.g. from :meth:`sample_indices` or a :class:`NeighborIndex`).
@@ -276,7 +277,7 @@ class NeighborIndex:
     def __len__(self) -> int:
         return int(self.counts.shape[0])
 
-    def partners(self, indices: th.Tensor) -> th.Tensor:
+    def partners(self, indices: th.Tensor, members: Members = SINGLE) -> th.Tensor:
         """One partner per index, uniform among its kept neighbors (torch's global RNG), or -1 if none.
 
         :param indices: ``(B,)`` int64 row indices on the index's device
@@ -285,6 +286,6 @@ class NeighborIndex:
         count = th.index_select(self.counts, 0, indices)
         # float64: u * count < count holds exactly for u < 1 (float32 could round up to count).
         # Rows with no neighbor get pick 0 and read column 0, which is -1.
-        pick = (th.rand(indices.shape, device=self.device, dtype=th.float64) * count).long()
+        pick = (members.rand(indices.shape, device=self.device, dtype=th.float64) * count).long()
         # One flat gather instead of 2-D advanced indexing (several times faster on CPU).
         return th.take(self.neighbors, indices * self.max_neighbors + pick)

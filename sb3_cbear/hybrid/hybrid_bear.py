@@ -72,7 +72,8 @@ class HybridBEAR(CBEAR):
     def _setup_constraints(self) -> None:
         super()._setup_constraints()
         self.mmd_constraint = MMDConstraint(
-            self.policy.vae, kernel=self.mmd_kernel, sigma=self.mmd_sigma, n_samples=self.n_mmd_samples
+            self.policy.vae, kernel=self.mmd_kernel, sigma=self.mmd_sigma, n_samples=self.n_mmd_samples,
+            members=self._members,
         )
 
     def _constraint_attributes(self) -> list[str]:

@@ -1,0 +1,167 @@
+"""Issue 14: the member-batched engine (``common/members.py``, ``common/stacking.py``).
+
+K models of one configuration train as one run whose networks hold the K members' weights stacked. What is checked:
+member k equals the separate single-seed run within float32 rounding and with exactly its random stream, for every
+algorithm and for the options whose arithmetic is per batch (cloning-weight and Q normalization, in-batch partners,
+delayed and smoothed updates, ε / k-NN pairs, sampled targets); the process's generator is not touched; afterwards
+every member is an ordinary model that trains on alone, or is stacked again, as if it had always trained alone.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+
+from sb3_cbear import BEAR, CBEAR, HybridBEAR
+from sb3_cbear.common.members import SINGLE, Members
+from sb3_cbear.common.stacking import stacked_models, train_together
+from tests.algo_fixtures import pendulum_dataset, small_kwargs
+from tests.member_checks import assert_member_close
+
+STEPS = 5
+SEEDS = [3, 0, 11]
+
+# The halfcheetah.yml form (TD3+BC with the classifier's batch-normalized weights)
+HALFCHEETAH_FORM = dict(clone_loss="mse", q_weight=2.5, q_normalization="mean_abs", actor_weight_decay=0.0, policy_delay=2,
+                        actor_max_grad_norm=None, critic_max_grad_norm=None, partners_in_batch=True,
+                        q_term_critic="first", target_action="smoothed", target_actor=True, fit_log_std=False,
+                        entropy_weight=0.0, filter_normalization="batch_mean")
+CONFIGS = {
+    "cbear-default": (CBEAR, {}),
+    "cbear-halfcheetah-yaml": (CBEAR, HALFCHEETAH_FORM),
+    "cbear-eq7-neighbor": (CBEAR, dict(actor_objective="eq7", pairing="neighbor", neighbor_epsilon=0.5, max_neighbors=4,
+                                       q_weight=1.0)),
+    "cbear-advantage": (CBEAR, dict(pair_values="advantage")),
+    "cbear-critic-policy-pairs": (CBEAR, dict(pair_values="critic", pairing="policy", filter_weight="binary")),
+    "cbear-in-batch-critic": (CBEAR, dict(partners_in_batch=True, pair_values="critic")),
+    "cbear-sampled-target": (CBEAR, dict(n_target_samples=3, target_min_weight=0.75, q_weight=1.0,
+                                         q_normalization="mean_abs")),
+    # warm-up ends within the run: both of BEAR's actor losses, and a fast dual step so that log α moves
+    "bear": (BEAR, dict(warmup_steps=2, alpha_learning_rate=0.05, critic_max_grad_norm=0.5, actor_max_grad_norm=0.5)),
+    "hybrid": (HybridBEAR, {}),
+}
+
+
+def _kwargs(extra: dict) -> dict:
+    kwargs = small_kwargs(**extra)
+    kwargs.pop("seed")
+    return kwargs
+
+
+def _models(algo, extra: dict, seeds=SEEDS, dataset=None):
+    dataset = pendulum_dataset() if dataset is None else dataset
+    return [algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(extra)) for seed in seeds], dataset
+
+
+@pytest.mark.filterwarnings("ignore:CBEAR. no state of the dataset")
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_each_member_is_its_single_seed_run(config):
+    algo, extra = CONFIGS[config]
+    models, dataset = _models(algo, extra)
+    outer = th.get_rng_state()
+    train_together(models, STEPS)
+    assert th.equal(th.get_rng_state(), outer), "stacked training drew from the process's generator"
+    for seed, member in zip(SEEDS, models, strict=True):
+        assert_member_close(member, algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(extra)).learn(STEPS))
+    assert not th.equal(next(models[0].actor.parameters()), next(models[1].actor.parameters()))
+
+
+def test_lead_model_gets_its_own_networks_back_even_after_an_error():
+    models, _ = _models(CBEAR, {}, seeds=[0, 1])
+    lead = models[0]
+    own = {name: getattr(lead.policy, name) for name in lead._stacked_network_names()}
+    with pytest.raises(RuntimeError, match="stop"), stacked_models(models) as stacked:
+        assert stacked is lead and lead.policy.actor is not own["actor"] and lead._members.count == 2
+        assert lead.policy.critic(th.zeros(6, 3), th.zeros(6, 1)).shape == (2, 6)  # 2 critics x (2 members x 3 rows)
+        lead.train(1, 32)
+        raise RuntimeError("stop")
+    assert all(getattr(lead.policy, name) is module for name, module in own.items())
+    assert lead._members is SINGLE and lead.actor is own["actor"]
+    assert lead.classifier_constraint.classifier is own["classifier"]
+    assert all(m.num_timesteps == 0 and m._n_updates == 1 for m in models)  # the step taken is every member's
+
+
+@pytest.mark.parametrize("algo", [CBEAR, BEAR], ids=["cbear", "bear"])
+def test_members_train_on_alone_or_stacked_again_as_if_always_alone(algo):
+    extra = CONFIGS["bear"][1] if algo is BEAR else {}
+    models, dataset = _models(algo, extra, seeds=[4, 7])
+    train_together(models, 3)
+    models[0].learn(2, reset_num_timesteps=False)  # alone
+    models[1].learn(2, reset_num_timesteps=False)
+    train_together(models, 2)  # stacked again, with two optimizers' states to stack
+    for seed, member in zip([4, 7], models, strict=True):
+        single = algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(extra)).learn(3)
+        single.learn(2, reset_num_timesteps=False)
+        single.learn(2, reset_num_timesteps=True)
+        assert_member_close(member, single)
+
+
+def test_models_of_different_configurations_are_refused():
+    dataset = pendulum_dataset()
+    cbear = CBEAR("MlpPolicy", dataset=dataset, seed=0, **_kwargs({}))
+    with pytest.raises(ValueError, match="one algorithm: model 0 is a CBEAR, model 1 a BEAR"):
+        train_together([cbear, BEAR("MlpPolicy", dataset=dataset, seed=1, **_kwargs({}))], 1)
+    with pytest.raises(ValueError, match="gamma is 0.99 in model 0 and 0.9 in model 1"):
+        train_together([cbear, CBEAR("MlpPolicy", dataset=dataset, seed=1, **_kwargs(dict(gamma=0.9)))], 1)
+    other_data = pendulum_dataset(seed=5)
+    with pytest.raises(ValueError, match="one dataset; model 1's observation statistics"):
+        train_together([cbear, CBEAR("MlpPolicy", dataset=other_data, seed=1, **_kwargs({}))], 1)
+    assert cbear.num_timesteps == 0 and cbear._members is SINGLE
+
+
+def _member_generators(states):
+    generators = []
+    for state in states:
+        generator = th.Generator()
+        generator.set_state(state)
+        generators.append(generator)
+    return generators
+
+
+def test_member_draws_are_each_generator_s_own_single_draws():
+    th.manual_seed(1)
+    states = [th.Generator().manual_seed(s).get_state() for s in (5, 6)]
+    members = Members(_member_generators(states))
+    like = th.empty(8, 3)
+    drawn = [members.randn_like(like), members.rand((8,), like.device, th.float64), members.randint(50, 4, like.device)]
+    for k, state in enumerate(states):
+        outer = th.get_rng_state()
+        th.set_rng_state(state)  # what a single model's _own_rng does
+        alone = [th.randn_like(like[:4]), th.rand((4,), dtype=th.float64), th.randint(50, (4,))]
+        th.set_rng_state(outer)
+        for stacked, single in zip(drawn, alone, strict=True):
+            assert th.equal(stacked[4 * k:4 * (k + 1)], single)
+
+
+def test_row_layout_helpers_keep_each_member_s_rows_together():
+    members = Members(_member_generators([th.get_rng_state()] * 3))
+    a = th.arange(6.0).view(6, 1)  # 3 members x 2 rows
+    b = 100 + th.arange(6.0).view(6, 1)
+    joined = members.rows_cat([a, b])
+    assert joined.view(-1).tolist() == [0, 1, 100, 101, 2, 3, 102, 103, 4, 5, 104, 105]
+    first, second = members.rows_chunk(joined, 2)
+    assert th.equal(first, a) and th.equal(second, b)
+    x = th.tensor([1.0, 3.0, 10.0, 20.0, 0.0, 4.0])
+    assert members.batch_mean(x).tolist() == [2.0, 2.0, 15.0, 15.0, 2.0, 2.0]
+    assert members.member_means(x).tolist() == [2.0, 15.0, 2.0]
+    assert members.per_row(th.tensor([1.0, 2.0, 3.0]), 6).tolist() == [1, 1, 2, 2, 3, 3]
+    # one model: the plain torch calls
+    assert th.equal(SINGLE.rows_cat([a, b]), th.cat([a, b])) and SINGLE.batch_mean(x).dim() == 0
+
+
+def test_gradient_clipping_is_each_member_s_own():
+    th.manual_seed(0)
+    grads = [th.randn(3, 4, 5) * scale for scale in (0.1, 10.0)]  # 3 members; a stacked (3, 4, 5) and a (3, 7)
+    grads[0][1] *= 100.0  # member 1 far above the threshold, the others not
+    params = [th.zeros(3, 4, 5, requires_grad=True), th.zeros(3, 7, requires_grad=True)]
+    params[0].grad, params[1].grad = grads[0].clone(), th.randn(3, 7)
+    expected = []
+    for k in range(3):
+        alone = [th.zeros(4, 5, requires_grad=True), th.zeros(7, requires_grad=True)]
+        alone[0].grad, alone[1].grad = params[0].grad[k].clone(), params[1].grad[k].clone()
+        th.nn.utils.clip_grad_norm_(alone, 1.0)
+        expected.append([p.grad for p in alone])
+    Members(_member_generators([th.get_rng_state()] * 3)).clip_grad_norm_(params, 1.0)
+    for k in range(3):
+        th.testing.assert_close(params[0].grad[k], expected[k][0])
+        th.testing.assert_close(params[1].grad[k], expected[k][1])
