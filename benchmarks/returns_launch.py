@@ -126,19 +126,10 @@ def launch(args: argparse.Namespace) -> None:
     if args.together:
         todo = group_seeds(todo)
         print(f"  --together: our cells' seeds train together: {len(todo)} runs", flush=True)
-    deadline = None
-    if args.deadline:
-        hh, mm = (int(x) for x in args.deadline.split(":"))
-        now = dt.datetime.now(dt.timezone.utc)
-        deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
-        if deadline < now:
-            deadline += dt.timedelta(days=1)
-    est_cell = budget * args.slowdown + args.overhead_seconds
+    deadline = parse_deadline(args.deadline)
 
     def estimate(cell: tuple) -> float:
-        # K seeds trained together: about 0.75 K cells' training (speed.py --members), K evaluations
-        k = len(cell[3]) if isinstance(cell[3], tuple) else 1
-        return est_cell if k == 1 else 0.75 * k * budget * args.slowdown + k * args.overhead_seconds
+        return cell_estimate(cell, budget * args.slowdown, args.overhead_seconds)
 
     total_est = sum(estimate(c) for c in todo)
     end = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=total_est / args.workers)
@@ -196,6 +187,23 @@ def launch(args: argparse.Namespace) -> None:
         # every budget in the CSV, not only this batch's: the summary file is shared by all batches
         aggregate(args.out_csv, os.path.dirname(args.out_csv), None)
     print(f"{common.utc_now()} batch finished", flush=True)
+
+
+def parse_deadline(text: str) -> dt.datetime | None:
+    """``HH:MM`` UTC as the next such moment (today's, or tomorrow's once passed); None for ""."""
+    if not text:
+        return None
+    hh, mm = (int(x) for x in text.split(":"))
+    now = dt.datetime.now(dt.timezone.utc)
+    deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
+    return deadline + dt.timedelta(days=1) if deadline < now else deadline
+
+
+def cell_estimate(cell: tuple, training_s: float, overhead_s: float) -> float:
+    """Wall seconds a cell is expected to take; K seeds trained together: about 0.75 K cells' training (speed.py
+    --members), K evaluations."""
+    k = len(cell[3]) if isinstance(cell[3], tuple) else 1
+    return training_s + overhead_s if k == 1 else 0.75 * k * training_s + k * overhead_s
 
 
 def group_seeds(cells: list[tuple]) -> list[tuple]:

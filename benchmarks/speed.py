@@ -98,9 +98,9 @@ OURS: dict[str, tuple[str, dict]] = {
 VAE_ALGOS = {"BEAR", "HybridBEAR"}
 BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
 MATCHED_PEER = {"BEAR(m=4)": "d3rlpy BEAR(m=4)"}  # like-for-like pairs for the "ours / d3rlpy" column
-MMD_SWEEP = [2, 4, 10, 20, 40]
+MMD_SWEEP = [2, 4, 10, 20, 40]  # BEAR's MMD samples per state in --mmd-sweep (authors: 10; d3rlpy: 4)
 MEMBER_COUNTS = [1, 2, 5, 10]  # --members: K stacked seeds per step (issue 14's sweep)
-MEMBER_ALGOS = ["CBEAR(default)", "BEAR(m=10)", "HybridBEAR"]  # BEAR's MMD samples per state in --mmd-sweep (authors: 10; d3rlpy: 4)
+MEMBER_ALGOS = ["CBEAR(default)", "BEAR(m=10)", "HybridBEAR"]
 
 CSV_COLUMNS = [
     "mode", "date", "commit", "dirty", "machine", "torch_version", "torch_threads", "command",

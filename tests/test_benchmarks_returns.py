@@ -282,7 +282,6 @@ def test_a_cell_of_seeds_trained_together_writes_each_seed_as_its_cell(tmp_path,
     each seed's final policy that of the seed trained alone (the member-batched engine's promise, test_members.py)."""
     import returns_cells
     import returns_model
-
     from tests.algo_fixtures import pendulum_dataset
 
     data_path = str(tmp_path / "tiny.hdf5")
