@@ -171,6 +171,26 @@ def test_policy_saved_alone(trained, tmp_path):
     assert states_equal(policy_state(model), {k: v for k, v in policy.state_dict().items()})
 
 
+def test_policy_file_of_the_flagged_policy_class_loads(trained, tmp_path):
+    """Policy files written when one policy class built the classifier and the VAE behind ``use_classifier`` /
+    ``use_vae`` load into today's per-algorithm classes when the flags name that class's networks, and are refused,
+    naming the key, when they do not."""
+    algo, model, _ = trained
+    path = tmp_path / "policy.pth"
+    model.policy.save(path)
+    saved = th.load(path, weights_only=True)
+    networks = POLICIES[algo].constraint_networks
+    saved["data"].update(use_classifier="classifier" in networks, use_vae="vae" in networks)
+    th.save(saved, tmp_path / "flagged.pth")
+    policy = POLICIES[algo].load(tmp_path / "flagged.pth")
+    assert states_equal(policy_state(model), {k: v for k, v in policy.state_dict().items()})
+    saved["data"]["use_vae"] = "vae" not in networks
+    th.save(saved, tmp_path / "wrong.pth")
+    expected = r"wrong.pth: key 'data.use_vae' is (True|False), but \w+Policy (builds|has no) the vae"
+    with pytest.raises(ValueError, match=expected):
+        POLICIES[algo].load(tmp_path / "wrong.pth")
+
+
 def test_dataset_not_in_zip(tmp_path):
     small = make_model(CBEAR, None, dataset=pendulum_dataset(2, 50))
     big = make_model(CBEAR, None, dataset=pendulum_dataset(40, 500))  # 20 000 rows, ~1.3 MB of float32

@@ -158,7 +158,8 @@ def test_classifier_test_action_executes_the_candidate_that_wins_most_pairwise_c
             ]
             np.testing.assert_allclose(executed[row].numpy(), candidates[row, int(np.argmax(wins))].numpy(), atol=1e-6)
             assert len(set(np.round(wins, 6))) > 1  # the classifier discriminates: the choice is not a tie-break
-    with pytest.raises(ValueError, match="test_action='classifier'.*use_classifier=False"):
+    with pytest.raises(ValueError, match="test_action=.classifier. ranks actions with CBEAR.s pairwise classifier, "
+                                         "which this policy does not have"):
         make_model(BEAR, None, policy_kwargs=dict(test_action="classifier"))
 
 

@@ -1,7 +1,10 @@
-"""The policy that bundles every network of an offline algorithm, so SB3's zip saves them in one ``policy.pth``.
+"""The base of the policies that bundle every network of an offline algorithm, so SB3's zip saves them in one
+``policy.pth``.
 
-Actor, critic ensemble (+ target), and, by flag, CBEAR's pairwise classifier and BEAR's VAE, each with its optimizer
-hanging off the module (``policy.actor.optimizer`` ...). Observation z-score statistics (paper §5.1) are registered
+Here: the actor and the critic ensemble (+ targets) every algorithm has, each with its optimizer hanging off the module
+(``policy.actor.optimizer`` ...). Each algorithm's policy module builds its constraint's networks itself
+(``cbear/policies.py``: the pairwise classifier; ``bear/policies.py``: the behavior VAE; ``hybrid/policies.py``: both)
+in :meth:`OfflinePolicy._build_constraint_networks`. Observation z-score statistics (paper §5.1) are registered
 buffers, fitted on the dataset once and then saved with the weights, so ``predict`` on a loaded model normalizes raw
 env observations exactly as training did.
 """
@@ -10,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import io
-from typing import Any, Literal, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch as th
@@ -19,7 +22,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import get_device
 
-from sb3_cbear.common.networks import BehaviorVAE, PairwiseClassifier, QEnsemble, TanhGaussianActor
+from sb3_cbear.common.networks import QEnsemble, TanhGaussianActor
 from sb3_cbear.common.validation import check_one_of
 from sb3_cbear.fileio import atomic_write_bytes
 
@@ -35,7 +38,7 @@ def _box_from_tensors(saved: dict[str, Any]) -> spaces.Box:
 
 
 class OfflinePolicy(BasePolicy):
-    """Actor + Q-ensemble (+ target) (+ classifier) (+ VAE).
+    """Actor + Q-ensemble (+ target), and what the algorithm's policy class adds (classifier, VAE).
 
     :param observation_space: observation space (a flat Box)
     :param action_space: action space (a Box; actions are handled in [-1, 1] inside)
@@ -45,17 +48,18 @@ class OfflinePolicy(BasePolicy):
         ``decoupled_weight_decay=True``, i.e. AdamW)
     :param net_arch: hidden widths of actor and critics, a list or {"pi": [...], "qf": [...]} ([256, 256], §5.1)
     :param n_critics: Q-ensemble size
-    :param use_classifier: build CBEAR's pairwise classifier C_φ
-    :param classifier_net_arch: its hidden widths ([256, 256, 128], §5.1)
+    :param classifier_net_arch: the pairwise classifier's hidden widths ([256, 256, 128], §5.1), for a policy that has
+        one (CBEAR, HybridBEAR); accepted and unused by the others, so one ``policy_kwargs`` serves every algorithm
     :param use_actor_target: keep a Polyak-averaged copy of the actor (``actor_target``, no optimizer) for the TD
         target, as TD3 does (CBEAR's ``target_actor``)
-    :param use_vae: build BEAR's behavior VAE
-    :param vae_net_arch: its encoder and decoder widths ([750, 750], BEAR authors)
-    :param vae_latent_dim: latent size (None: 2·action_dim, BEAR authors)
+    :param vae_net_arch: the behavior VAE's encoder and decoder widths ([750, 750], BEAR authors), for a policy that
+        has one (BEAR, HybridBEAR); accepted and unused by the others
+    :param vae_latent_dim: the VAE's latent size (None: 2·action_dim, BEAR authors)
     :param test_action: "mean" (tanh of the Gaussian mean), "argmax_q" (BEAR's test-time rule: sample
         ``n_test_samples`` actions and take the one the critic ensemble rates highest; BEAR's default) or
         "classifier" (the same candidates, and the one that wins most of the classifier's pairwise comparisons
-        against the others: the paper's "choose better actions within the support", §3.4; needs the classifier);
+        against the others: the paper's "choose better actions within the support", §3.4; a policy with a classifier
+        only);
         used when deterministic
     :param n_test_samples: candidates for "argmax_q" and "classifier" (BEAR authors: 10)
     :param optimizer_class: optimizer of every network (Adam, §5.1)
@@ -71,10 +75,8 @@ class OfflinePolicy(BasePolicy):
         actor_weight_decay: float = 0.0,
         net_arch: list[int] | dict[str, list[int]] | None = None,
         n_critics: int = 2,
-        use_classifier: bool = False,
         classifier_net_arch: list[int] | None = None,
         use_actor_target: bool = False,
-        use_vae: bool = False,
         vae_net_arch: list[int] | None = None,
         vae_latent_dim: int | None = None,
         test_action: Literal["mean", "argmax_q", "classifier"] = "mean",
@@ -88,10 +90,10 @@ class OfflinePolicy(BasePolicy):
         if not isinstance(action_space, spaces.Box):
             raise ValueError(f"Offline policies need a Box action space, got {action_space}")
         check_one_of("test_action", test_action, ("mean", "argmax_q", "classifier"))
-        if test_action == "classifier" and not use_classifier:
+        if test_action == "classifier" and not self.has_classifier:
             raise ValueError(
                 f"{type(self).__name__}: test_action='classifier' ranks actions with CBEAR's pairwise classifier, "
-                "which this policy does not have (use_classifier=False); use 'mean' or 'argmax_q'"
+                "which this policy does not have (CBEAR's and HybridBEAR's do); use 'mean' or 'argmax_q'"
             )
         super().__init__(
             observation_space,
@@ -112,9 +114,9 @@ class OfflinePolicy(BasePolicy):
         self.actor_learning_rate = actor_learning_rate
         self.actor_weight_decay = actor_weight_decay
         self.n_critics = n_critics
-        self.use_classifier, self.classifier_net_arch = use_classifier, classifier_net_arch
+        self.classifier_net_arch = classifier_net_arch
         self.use_actor_target = use_actor_target
-        self.use_vae, self.vae_net_arch, self.vae_latent_dim = use_vae, vae_net_arch, vae_latent_dim
+        self.vae_net_arch, self.vae_latent_dim = vae_net_arch, vae_latent_dim
         self.test_action, self.n_test_samples = test_action, n_test_samples
 
         obs_dim, action_dim = int(observation_space.shape[0]), int(np.prod(action_space.shape))
@@ -133,12 +135,20 @@ class OfflinePolicy(BasePolicy):
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.critic.optimizer = self._make_optimizer(self.critic, initial_lr)
-        if use_classifier:
-            self.classifier = PairwiseClassifier(obs_dim, action_dim, classifier_net_arch)
-            self.classifier.optimizer = self._make_optimizer(self.classifier, initial_lr)
-        if use_vae:
-            self.vae = BehaviorVAE(obs_dim, action_dim, vae_net_arch, vae_latent_dim)
-            self.vae.optimizer = self._make_optimizer(self.vae, initial_lr)
+        # Built after the actor and critics, in the order the algorithm's policy class gives: the same random draws,
+        # network by network, as when one policy class built everything behind flags.
+        self._build_constraint_networks(obs_dim, action_dim, initial_lr)
+
+    constraint_networks: ClassVar[tuple[str, ...]] = ()
+    """The networks the algorithm's policy class adds, by attribute name ("classifier", "vae")."""
+
+    @property
+    def has_classifier(self) -> bool:
+        """Whether the policy has CBEAR's pairwise classifier (``test_action="classifier"`` needs it)."""
+        return "classifier" in self.constraint_networks
+
+    def _build_constraint_networks(self, obs_dim: int, action_dim: int, lr: float) -> None:
+        """Build the algorithm's own networks (each with its ``optimizer``): nothing here."""
 
     def _make_optimizer(self, module: th.nn.Module, lr: float, weight_decay: float = 0.0) -> th.optim.Optimizer:
         kwargs = dict(self.optimizer_kwargs)
@@ -162,10 +172,8 @@ class OfflinePolicy(BasePolicy):
     def optimizers(self) -> dict[str, th.optim.Optimizer]:
         """Every optimizer of the policy, by the attribute path SB3's zip stores it under."""
         found = {"policy.actor.optimizer": self.actor.optimizer, "policy.critic.optimizer": self.critic.optimizer}
-        if self.use_classifier:
-            found["policy.classifier.optimizer"] = self.classifier.optimizer
-        if self.use_vae:
-            found["policy.vae.optimizer"] = self.vae.optimizer
+        for name in self.constraint_networks:
+            found[f"policy.{name}.optimizer"] = getattr(self, name).optimizer
         return found
 
     def set_observation_statistics(self, mean: np.ndarray, std: np.ndarray) -> None:
@@ -184,10 +192,8 @@ class OfflinePolicy(BasePolicy):
             actor_weight_decay=self.actor_weight_decay,
             net_arch=self.net_arch,
             n_critics=self.n_critics,
-            use_classifier=self.use_classifier,
             classifier_net_arch=self.classifier_net_arch,
             use_actor_target=self.use_actor_target,
-            use_vae=self.use_vae,
             vae_net_arch=self.vae_net_arch,
             vae_latent_dim=self.vae_latent_dim,
             test_action=self.test_action,
@@ -231,12 +237,20 @@ class OfflinePolicy(BasePolicy):
         optimizer_class = getattr(th.optim, str(optimizer_name), None)
         if not (isinstance(optimizer_class, type) and issubclass(optimizer_class, th.optim.Optimizer)):
             raise ValueError(f"{path}: key 'optimizer_class' must name a torch.optim optimizer, got {optimizer_name!r}")
+        data = dict(saved["data"])
+        # Written by versions whose one policy class built the classifier and the VAE behind these flags: they must
+        # name the networks this class builds.
+        for flag, network in (("use_classifier", "classifier"), ("use_vae", "vae")):
+            builds = network in cls.constraint_networks
+            if flag in data and bool(value := data.pop(flag)) != builds:
+                raise ValueError(f"{path}: key 'data.{flag}' is {value!r}, but {cls.__name__} "
+                                 f"{'builds' if builds else 'has no'} the {network}")
         model = cls(
             observation_space=_box_from_tensors(saved["observation_space"]),
             action_space=_box_from_tensors(saved["action_space"]),
             lr_schedule=cls._dummy_schedule,
             optimizer_class=optimizer_class,
-            **saved["data"],
+            **data,
         )
         model.load_state_dict(saved["state_dict"])
         return model.to(device)
@@ -262,24 +276,13 @@ class OfflinePolicy(BasePolicy):
         generator = th.Generator(device=obs.device).manual_seed(0)
         candidates, _, _ = self.actor.sample(obs, self.n_test_samples, generator=generator)  # (B, N, A)
         batch, n, action_dim = candidates.shape
-        if self.test_action == "argmax_q":
-            # BEAR's rule: the highest mean ensemble Q.
-            scores = self.critic(obs.repeat_interleave(n, 0), candidates.reshape(batch * n, action_dim)).mean(0)
-        else:
-            scores = self._classifier_wins(obs, candidates)
-        best = scores.view(batch, n).argmax(dim=1)
+        best = self._candidate_scores(obs, candidates).view(batch, n).argmax(dim=1)
         return candidates[th.arange(batch), best]
 
-    def _classifier_wins(self, obs: th.Tensor, candidates: th.Tensor) -> th.Tensor:
-        """Each candidate's mean C(s, a_i, a_j) over the N candidates j (a Borda count; C(s, a, a) = ½ for all).
-
-        :param candidates: (B, N, A) :return: (B, N)
-        """
+    def _candidate_scores(self, obs: th.Tensor, candidates: th.Tensor) -> th.Tensor:
+        """BEAR's rule ("argmax_q"): each candidate's mean ensemble Q. :param candidates: (B, N, A) :return: (B·N,)"""
         batch, n, action_dim = candidates.shape
-        first = candidates.unsqueeze(2).expand(batch, n, n, action_dim).reshape(-1, action_dim)
-        second = candidates.unsqueeze(1).expand(batch, n, n, action_dim).reshape(-1, action_dim)
-        states = obs.repeat_interleave(n * n, 0)
-        return self.classifier.prob(states, first, second).view(batch, n, n).mean(2)
+        return self.critic(obs.repeat_interleave(n, 0), candidates.reshape(batch * n, action_dim)).mean(0)
 
     def set_training_mode(self, mode: bool) -> None:
         # nn.Module.train recurses into actor, critics, classifier and VAE alike (SACPolicy only toggles two).

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import ClassVar
 
-from sb3_cbear.common.policies import OfflinePolicy
+from sb3_cbear.bear.policies import build_vae
+from sb3_cbear.cbear.policies import CBEARPolicy
 
 
-class HybridBEARPolicy(OfflinePolicy):
-    """:class:`OfflinePolicy` with both the pairwise classifier and the behavior VAE."""
+class HybridBEARPolicy(CBEARPolicy):
+    """:class:`~sb3_cbear.CBEARPolicy` (the pairwise classifier) with BEAR's behavior VAE built after it."""
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        kwargs.setdefault("use_classifier", True)
-        kwargs.setdefault("use_vae", True)
-        super().__init__(*args, **kwargs)
+    constraint_networks: ClassVar[tuple[str, ...]] = ("classifier", "vae")
+
+    def _build_constraint_networks(self, obs_dim: int, action_dim: int, lr: float) -> None:
+        self._build_classifier(obs_dim, action_dim, lr)
+        build_vae(self, obs_dim, action_dim, lr)
 
 
 MlpPolicy = HybridBEARPolicy
