@@ -232,3 +232,27 @@ def test_partners_of_a_buffer_batch(pendulum: gym.Env, pendulum_dataset: Offline
         a = buffer.get_samples(idx[ok]).observations
         b = buffer.get_samples(partners[ok]).observations
         assert th.linalg.norm(a - b, dim=1).max() <= 0.5 + 1e-5
+
+
+def test_shared_neighbor_index_is_built_once_per_rows_and_settings(clustered: np.ndarray) -> None:
+    import gc
+
+    first = NeighborIndex.shared(clustered, epsilon=0.5, max_neighbors=4)
+    assert NeighborIndex.shared(clustered.copy(), epsilon=0.5, max_neighbors=4) is first  # same rows, same answer
+    assert NeighborIndex.shared(clustered, epsilon=0.25, max_neighbors=4) is not first
+    assert NeighborIndex.shared(clustered, epsilon=0.5, max_neighbors=3) is not first
+    moved = clustered.copy()
+    moved[0, 0] += 1e-3
+    assert NeighborIndex.shared(moved, epsilon=0.5, max_neighbors=4) is not first
+    fresh = NeighborIndex(clustered, epsilon=0.5, max_neighbors=4)
+    assert th.equal(first.neighbors, fresh.neighbors) and th.equal(first.counts, fresh.counts)
+    # nothing keeps an index alive but the models that use it
+    import weakref
+
+    from sb3_cbear.data import buffer as buffer_module
+
+    alive = weakref.ref(first)
+    cached = len(buffer_module._SHARED_INDEXES)
+    del first
+    gc.collect()
+    assert alive() is None and len(buffer_module._SHARED_INDEXES) == cached - 1

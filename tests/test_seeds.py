@@ -165,10 +165,11 @@ def test_a_dataset_path_is_loaded_once_and_shared_unchanged(tmp_path, monkeypatc
     assert calls == [path]
     shared = members[0].dataset
     assert isinstance(shared, OfflineDataset) and members[1].dataset is shared
-    # what each model builds from the dataset is its own (a member that trained stacked builds it when it learns alone)
+    # each model's replay buffer is its own (a member that trained stacked builds it when it learns alone); the
+    # read-only neighbor index of the same rows is built once and shared (NeighborIndex.shared)
     members[1].ensure_replay_buffer()
     assert members[0].replay_buffer is not members[1].replay_buffer
-    assert members[0].neighbor_index is not None and members[0].neighbor_index is not members[1].neighbor_index
+    assert members[0].neighbor_index is not None and members[0].neighbor_index is members[1].neighbor_index
     # no model changed the shared dataset: it is what a fresh load of the file gives
     fresh = real_load(path)
     for key, array in fresh.arrays().items():

@@ -308,7 +308,8 @@ class CBEAR(OfflineAlgorithm):
             normalized = self.replay_buffer.observations.reshape(self.replay_buffer.buffer_size, -1)
             # "knn": ε relaxed to "the k nearest" (an infinite radius), so every row with another row has partners.
             epsilon = math.inf if self.pairing == "knn" else self.neighbor_epsilon
-            self.neighbor_index = NeighborIndex(normalized, epsilon, self.max_neighbors, device=self.device)
+            # Shared with every model that has the same normalized rows (K seeds on one dataset): built once.
+            self.neighbor_index = NeighborIndex.shared(normalized, epsilon, self.max_neighbors, device=self.device)
             if self.pairing == "neighbor" and self.neighbor_index.coverage == 0:
                 warnings.warn(
                     f"CBEAR: no state of the dataset has a neighbor within neighbor_epsilon={self.neighbor_epsilon} "

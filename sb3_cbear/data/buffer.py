@@ -12,6 +12,8 @@ batch then costs O(batch) tensor ops and no host synchronisation.
 
 from __future__ import annotations
 
+import hashlib
+import weakref
 from typing import Any
 
 import numpy as np
@@ -214,6 +216,10 @@ def _zscore(array: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
     return out
 
 
+# NeighborIndex.shared's cache: (observations' digest, shape, dtype, epsilon, max_neighbors, device) -> index
+_SHARED_INDEXES: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+
+
 class NeighborIndex:
     """For each transition, up to ``max_neighbors`` partners whose z-scored state is within ``epsilon``.
 
@@ -276,6 +282,25 @@ class NeighborIndex:
 
     def __len__(self) -> int:
         return int(self.counts.shape[0])
+
+    @classmethod
+    def shared(cls, normalized_observations: np.ndarray, epsilon: float = 0.01, max_neighbors: int = 16,
+               device: th.device | str = "cpu") -> NeighborIndex:
+        """The index of these observations, built once while any model holds it.
+
+        An index is a pure function of the z-scored observations, ε and the kept-neighbor count, and nothing writes
+        to it after it is built; K seeds of one configuration on one dataset (``train_seeds``, a benchmark cell's
+        seeds) would otherwise each spend the k-d tree's queries (minutes on 100K MuJoCo rows) on the same answer.
+        Kept in a weak cache: an index no model references any more is freed.
+        """
+        x = np.ascontiguousarray(normalized_observations)
+        key = (hashlib.sha1(x.view(np.uint8).reshape(-1)).hexdigest(), x.shape, str(x.dtype), float(epsilon),
+               int(max_neighbors), str(th.device(device)))
+        index = _SHARED_INDEXES.get(key)
+        if index is None:
+            index = cls(x, epsilon, max_neighbors, device)
+            _SHARED_INDEXES[key] = index
+        return index
 
     def partners(self, indices: th.Tensor, members: Members = SINGLE) -> th.Tensor:
         """One partner per index, uniform among its kept neighbors (torch's global RNG), or -1 if none.
