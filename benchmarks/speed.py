@@ -94,13 +94,21 @@ OURS: dict[str, tuple[str, dict]] = {
     "CBEAR(default)": ("CBEAR", {}),
     "CBEAR(neighbor)": ("CBEAR", {"pairing": "neighbor", "actor_objective": "eq7", "q_weight": 1.0}),
     "CBEAR(policy)": ("CBEAR", {"pairing": "policy", "actor_objective": "eq7", "q_weight": 1.0}),
+    # the packaged halfcheetah.yml's form (TD3+BC with the classifier's batch-normalized cloning weights), which the
+    # HalfCheetah returns cells train
+    "CBEAR(halfcheetah.yml)": ("CBEAR", {"clone_loss": "mse", "q_weight": 2.5, "q_normalization": "mean_abs",
+                                         "actor_weight_decay": 0.0, "policy_delay": 2, "actor_max_grad_norm": None,
+                                         "critic_max_grad_norm": None, "partners_in_batch": True,
+                                         "q_term_critic": "first", "target_action": "smoothed", "target_actor": True,
+                                         "fit_log_std": False, "entropy_weight": 0.0,
+                                         "filter_normalization": "batch_mean"}),
 }
 VAE_ALGOS = {"BEAR", "HybridBEAR"}
 BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
 MATCHED_PEER = {"BEAR(m=4)": "d3rlpy BEAR(m=4)"}  # like-for-like pairs for the "ours / d3rlpy" column
 MMD_SWEEP = [2, 4, 10, 20, 40]  # BEAR's MMD samples per state in --mmd-sweep (authors: 10; d3rlpy: 4)
 MEMBER_COUNTS = [1, 2, 5, 10]  # --members: K stacked seeds per step (issue 14's sweep)
-MEMBER_ALGOS = ["CBEAR(default)", "BEAR(m=10)", "HybridBEAR"]
+MEMBER_ALGOS = ["CBEAR(default)", "CBEAR(halfcheetah.yml)", "BEAR(m=10)", "HybridBEAR"]
 
 CSV_COLUMNS = [
     "mode", "date", "commit", "dirty", "machine", "torch_version", "torch_threads", "command",
