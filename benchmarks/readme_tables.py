@@ -218,19 +218,28 @@ def cbear_default_block() -> str:
     return head + "\n\n" + "\n\n".join(tables)
 
 
+def _newest_run(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    """The rows of the newest run only: a table mixing runs would mix machines' moods."""
+    newest = max(r["date"] for r in rows)
+    return [r for r in rows if r["date"] == newest]
+
+
+def _provenance(csv_name: str, head: dict[str, str]) -> str:
+    """Which command, commit, date, machine and torch wrote a speed CSV's rows."""
+    return (f"Generated from `benchmarks/results/{csv_name}`: `{head['command']}` at commit `{head['commit']}`"
+            f"{' (dirty tree)' if head.get('dirty') == 'True' else ''}, {head['date']}, {head['machine']}, "
+            f"torch {head['torch_version']} with {head['torch_threads']} thread(s)")
+
+
 def speed_block() -> str:
     # HalfCheetah by name: Walker2d has the same (17, 6) shapes and its own rows in a full run
     rows = [r for r in _rows("speed.csv") if r.get("dataset") == "HalfCheetah" and r.get("batch_size") == "256"]
     if not rows:
         return "No speed results committed yet: run `python benchmarks/speed.py --quick`."
-    # The newest run only: a table mixing runs would mix machines' moods.
-    newest = max(r["date"] for r in rows)
-    rows = [r for r in rows if r["date"] == newest]
+    rows = _newest_run(rows)
     head = rows[0]
     lines = [
-        f"Generated from `benchmarks/results/speed.csv`: `{head['command']}` at commit `{head['commit']}`"
-        f"{' (dirty tree)' if head.get('dirty') == 'True' else ''}, {head['date']}, {head['machine']}, "
-        f"torch {head['torch_version']} with {head['torch_threads']} thread(s), 1-minute load average "
+        f"{_provenance('speed.csv', head)}, 1-minute load average "
         f"{_num(head.get('loadavg_1m'), 1)} (the machine is shared: compare rows, not absolute times). HalfCheetah "
         "shapes (17, 6), batch 256. × floor = measured time ÷ (FLOPs executed ÷ this core's sgemm rate at the step's own "
         "GEMM shapes).",
@@ -252,13 +261,10 @@ def members_block() -> str:
     rows = _rows("speed_members.csv")
     if not rows:
         return "No members sweep committed yet: run `python benchmarks/speed.py --members`."
-    newest = max(r["date"] for r in rows)
-    rows = [r for r in rows if r["date"] == newest]
+    rows = _newest_run(rows)
     head = rows[0]
     lines = [
-        f"Generated from `benchmarks/results/speed_members.csv`: `{head['command']}` at commit `{head['commit']}`"
-        f"{' (dirty tree)' if head.get('dirty') == 'True' else ''}, {head['date']}, {head['machine']}, "
-        f"torch {head['torch_version']} with {head['torch_threads']} thread(s), 1-minute load average at the start of "
+        f"{_provenance('speed_members.csv', head)}, 1-minute load average at the start of "
         f"each algorithm's cell {', '.join(sorted({_num(r.get('loadavg_1m'), 1) for r in rows}))}. HalfCheetah shapes "
         "(17, 6), batch 256 per member, every K of one algorithm timed in the same interleaved rounds. K = 1 is the "
         "ordinary single model; K > 1 trains K seeds as the members of one run (`sb3_cbear.train_seeds`). × K = 1: "

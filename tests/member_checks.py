@@ -10,10 +10,10 @@ import torch as th
 RELATIVE_TOLERANCE = 1e-3
 
 
-def flat_tensors(model) -> dict[str, th.Tensor]:
-    """Every saved tensor of a model, flattened by name: all networks, every optimizer's state (Adam's moments and
-    step counts), the algorithm's own tensors (BEAR's log α)."""
-    flat: dict[str, th.Tensor] = {}
+def saved_state(model) -> dict[str, object]:
+    """Every saved tensor and number of a model, flattened by name: all networks and observation statistics, every
+    optimizer's state (Adam's moments and step counts), the algorithm's own tensors (BEAR's log α)."""
+    flat: dict[str, object] = {}
 
     def walk(prefix: str, value: object) -> None:
         if isinstance(value, dict):
@@ -22,13 +22,18 @@ def flat_tensors(model) -> dict[str, th.Tensor]:
         elif isinstance(value, (list, tuple)):
             for i, v in enumerate(value):
                 walk(f"{prefix}.{i}", v)
-        elif isinstance(value, th.Tensor):
-            flat[prefix] = value.detach().clone().double()
+        else:
+            flat[prefix] = value.detach().clone() if isinstance(value, th.Tensor) else value
 
     walk("params", model.get_parameters())
     for name in model._get_torch_save_params()[1]:
         walk(name, getattr(model, name))
     return flat
+
+
+def flat_tensors(model) -> dict[str, th.Tensor]:
+    """The tensors of :func:`saved_state`, in float64 for comparing."""
+    return {name: value.double() for name, value in saved_state(model).items() if isinstance(value, th.Tensor)}
 
 
 def _rounding_driven(model) -> set[str]:

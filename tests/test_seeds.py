@@ -23,7 +23,7 @@ from sb3_cbear import BEAR, CBEAR, HybridBEAR, OfflineDataset, train_seeds
 from sb3_cbear.common import seeds as seeds_module
 from tests.algo_fixtures import ALGO_IDS, ALGOS, pendulum_dataset, small_kwargs
 from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
-from tests.member_checks import assert_member_close
+from tests.member_checks import assert_member_close, saved_state
 
 STEPS = 6
 
@@ -38,26 +38,8 @@ def _kwargs(algo, **overrides) -> dict:
 
 
 def _tensors(model) -> dict[str, object]:
-    """Every saved tensor and number of a model, flattened: the policy (all networks and observation statistics),
-    every optimizer (Adam's moments and steps), BEAR's log α; plus the model's own torch stream."""
-    flat: dict[str, object] = {}
-
-    def walk(prefix: str, value: object) -> None:
-        if isinstance(value, dict):
-            for k, v in value.items():
-                walk(f"{prefix}.{k}", v)
-        elif isinstance(value, (list, tuple)):
-            for i, v in enumerate(value):
-                walk(f"{prefix}.{i}", v)
-        else:
-            flat[prefix] = value.detach().clone() if isinstance(value, th.Tensor) else value
-
-    walk("params", model.get_parameters())
-    _, variables = model._get_torch_save_params()
-    for name in variables:
-        walk(name, getattr(model, name))
-    walk("rng", model.torch_rng_state())
-    return flat
+    """Every saved tensor and number of a model (``member_checks.saved_state``), plus the model's own torch stream."""
+    return {**saved_state(model), "rng": model.torch_rng_state()}
 
 
 def _assert_same(a, b) -> None:
