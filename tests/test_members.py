@@ -165,3 +165,12 @@ def test_gradient_clipping_is_each_member_s_own():
     for k in range(3):
         th.testing.assert_close(params[0].grad[k], expected[k][0])
         th.testing.assert_close(params[1].grad[k], expected[k][1])
+
+
+def test_a_diverging_member_stops_the_run_and_says_the_seeds_trained_together():
+    from sb3_cbear.common.offline_algorithm import DivergenceError
+
+    models, _ = _models(CBEAR, dict(learning_rate=1e30), seeds=[0, 1])
+    with pytest.raises(DivergenceError, match="in one or more of 2 seeds trained together"):
+        train_together(models, 20)
+    assert models[0]._members is SINGLE and all(m._n_updates == models[0]._n_updates for m in models)

@@ -558,8 +558,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if (steps >= 0).any():
             first = int(steps[steps >= 0].min())
             names = [name for name, step in zip(self._stats_names, steps, strict=True) if step == first]
+            where = (f" (in one or more of {self._members.count} seeds trained together: their logged values are the "
+                     "members' means; train_seeds(..., together=False) tells which)") if self._members.stacked else ""
             raise DivergenceError(
-                f"{type(self).__name__}: {', '.join(names)} became NaN or infinite at gradient step {first}; "
+                f"{type(self).__name__}: {', '.join(names)} became NaN or infinite at gradient step {first}{where}; "
                 f"training stopped. Check the dataset for extreme values, lower the learning rate or enable gradient "
                 f"clipping."
             )
