@@ -107,6 +107,9 @@ def test_models_of_different_configurations_are_refused():
     with pytest.raises(ValueError, match="one dataset; model 1's observation statistics"):
         train_together([cbear, CBEAR("MlpPolicy", dataset=other_data, seed=1, **_kwargs({}))], 1)
     assert cbear.num_timesteps == 0 and cbear._members is SINGLE
+    ahead = CBEAR("MlpPolicy", dataset=dataset, seed=1, **_kwargs({})).learn(1)
+    with pytest.raises(ValueError, match="lockstep: model 0 has taken 0 gradient steps .0 timesteps., model 1 1 .1."):
+        train_together([cbear, ahead], 1)
 
 
 def _member_generators(states):

@@ -239,6 +239,9 @@ def _check_stackable(models: Sequence[OfflineAlgorithm]) -> None:
             if type(other) is not type(value) or other != value:
                 raise ValueError(f"stacked members must share their configuration; {name} is {value!r} in model 0 "
                                  f"and {other!r} in model {k}")
+        if model.device != lead.device:
+            raise ValueError(f"stacked members must be on one device: model 0 is on {lead.device}, model {k} on "
+                             f"{model.device}")
         if (model.num_timesteps, model._n_updates) != (lead.num_timesteps, lead._n_updates):
             raise ValueError(f"stacked members train in lockstep: model 0 has taken {lead._n_updates} gradient steps "
                              f"({lead.num_timesteps} timesteps), model {k} {model._n_updates} ({model.num_timesteps})")
