@@ -252,6 +252,7 @@ def test_shared_neighbor_index_is_built_once_per_rows_and_settings(clustered: np
     from sb3_cbear.data import buffer as buffer_module
 
     alive = weakref.ref(first)
+    gc.collect()  # indexes of earlier tests' models that are garbage already leave the cache now, not below
     cached = len(buffer_module._SHARED_INDEXES)
     del first
     gc.collect()
