@@ -125,8 +125,8 @@ class BEAR(OfflineAlgorithm):
         # 3. Actor: N samples per state; the first one is scored by the critic, all N enter the MMD.
         actions, pre_tanh, _ = self.actor.sample(obs, self.n_mmd_samples)
         mmd_value = self.mmd_constraint.distance(obs, pre_tanh)  # (B,)
-        alpha = self.mmd_constraint.alpha_per_row(obs.shape[0])  # each row's own run's α (K stacked members)
-        alpha_before_step = self.mmd_constraint.alpha.detach().mean()
+        alpha_before_step = self.mmd_constraint.alpha.detach()
+        alpha = self._members.per_row(alpha_before_step, obs.shape[0])  # each row's own run's α (K stacked members)
         if self._n_updates < self.warmup_steps:
             # Warm-up: match the behavior's support first, ignoring Q (authors, rlkit, d3rlpy).
             actor_loss = (alpha * mmd_value).mean()
@@ -145,6 +145,6 @@ class BEAR(OfflineAlgorithm):
             "q_mean": q_mean,
             "vae_loss": vae_loss,
             "mmd": mmd_value.detach().mean(),
-            "alpha": alpha_before_step,
+            "alpha": alpha_before_step.mean(),
             "alpha_loss": alpha_loss.squeeze(0) if alpha_loss.dim() else alpha_loss,
         }

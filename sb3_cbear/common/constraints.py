@@ -105,10 +105,6 @@ class MMDConstraint:
         assert self.log_alpha is not None
         return self.log_alpha.exp()
 
-    def alpha_per_row(self, rows: int) -> th.Tensor:
-        """α of each batch row's own run, without gradient (one model: α itself, broadcast)."""
-        return self.members.per_row(self.alpha.detach(), rows)
-
     def update_multiplier(self, mmd_value: th.Tensor) -> th.Tensor:
         """Dual ascent: α grows while E[MMD] > ε and shrinks below it. :return: the dual loss (detached)."""
         assert self.log_alpha is not None and self.alpha_optimizer is not None
