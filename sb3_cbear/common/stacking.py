@@ -32,9 +32,10 @@ class StackedLinear(nn.Module):
         super().__init__()
         self.n_members = len(layers)
         self.in_features, self.out_features = layers[0].in_features, layers[0].out_features
+        stack, _ = _linear_maps()
         with th.no_grad():
-            self.weight = nn.Parameter(th.stack([layer.weight.t() for layer in layers]).contiguous())
-            self.bias = nn.Parameter(th.stack([layer.bias for layer in layers]).unsqueeze(1).contiguous())
+            self.weight = nn.Parameter(stack("weight", [layer.weight for layer in layers]))
+            self.bias = nn.Parameter(stack("bias", [layer.bias for layer in layers]))
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: (K·N, in), member k's rows k·N … (k+1)·N − 1. :return: (K·N, out)"""
