@@ -139,8 +139,8 @@ VARIANT_KEYS: dict[str, tuple[str, Any]] = {
     "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
     "actor_clip": ("actor_max_grad_norm", _float_or_none),  # "none": no clipping
     "critic_clip": ("critic_max_grad_norm", _float_or_none),
-    "batch": ("batch_size", int),
-    "lr": ("learning_rate", float),  # every network's learning rate (the actor's follows it: actor_learning_rate=None)  # minibatch rows; with pairs_in_batch=on, half of them are the other half's partners
+    "batch": ("batch_size", int),  # minibatch rows; with pairs_in_batch=on, half of them are the other half's partners
+    "lr": ("learning_rate", float),  # every network's rate (the actor's follows it: actor_learning_rate=None)
     "yaml": ("", str),  # "yaml=off": no keyword; names the constructor's defaults (see PACKAGED_CBEAR_YAML)
 }
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import pytest
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_cbear import BEAR, CBEAR, HybridBEAR
 from sb3_cbear.common.members import SINGLE, Members
@@ -177,3 +178,82 @@ def test_a_diverging_member_stops_the_run_and_says_the_seeds_trained_together():
     with pytest.raises(DivergenceError, match="in one or more of 2 seeds trained together"):
         train_together(models, 20)
     assert models[0]._members is SINGLE and all(m._n_updates == models[0]._n_updates for m in models)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# member callbacks: train_together(..., callbacks=, callback_every=) (what `train --seeds` evaluates and saves with)
+# ---------------------------------------------------------------------------------------------------------------
+class _Snapshots(BaseCallback):
+    """Every ``every`` calls: a copy of the model's actor weights and the step it was taken at."""
+
+    def __init__(self, every: int) -> None:
+        super().__init__()
+        self.every, self.taken = every, []
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.every == 0:
+            weights = th.cat([p.detach().flatten().double() for p in self.model.actor.parameters()])
+            self.taken.append((self.num_timesteps, self.model.num_timesteps, weights.clone()))
+        return True
+
+
+def _same_snapshots(member: _Snapshots, single: _Snapshots) -> None:
+    assert [t[:2] for t in member.taken] == [t[:2] for t in single.taken]
+    for (_, _, a), (_, _, b) in zip(member.taken, single.taken, strict=True):
+        assert (a - b).abs().max() <= 1e-3 * b.abs().max()
+
+
+@pytest.mark.parametrize("algo", [CBEAR, BEAR])
+def test_member_callbacks_see_each_member_as_its_single_run_at_that_step(algo):
+    # a learning-rate schedule: a segmented run that followed each segment's progress instead of the run's would
+    # train with other rates and fail the comparison
+    extra = dict(learning_rate=lambda progress: 1e-3 * progress)
+    models, dataset = _models(algo, extra, seeds=[0, 1])
+    callbacks = [_Snapshots(every=2), _Snapshots(every=2)]
+    train_together(models, 6, callbacks=callbacks, callback_every=2)
+    for seed, member, callback in zip([0, 1], models, callbacks, strict=True):
+        single_callback = _Snapshots(every=2)
+        single = algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(extra)).learn(6, callback=single_callback)
+        assert [t[:2] for t in callback.taken] == [(2, 2), (4, 4), (6, 6)]
+        _same_snapshots(callback, single_callback)
+        assert_member_close(member, single)
+        assert callback.n_calls == 6
+
+
+def test_a_member_callback_that_returns_false_stops_every_member_there():
+    class StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.n_calls < 4
+
+    models, _ = _models(CBEAR, {}, seeds=[0, 1])
+    train_together(models, 10, callbacks=[None, StopAt()], callback_every=2)
+    assert [m.num_timesteps for m in models] == [4, 4] and [m._n_updates for m in models] == [4, 4]
+
+
+def test_the_group_logger_gets_the_training_values_and_model_0_keeps_its_own(tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    models, _ = _models(CBEAR, {}, seeds=[0, 1])
+    own = configure(str(tmp_path / "own"), ["csv"])
+    models[0].set_logger(own)
+    group = configure(str(tmp_path / "group"), ["csv"])
+    train_together(models, 5, log_interval=2, callbacks=[None, None], callback_every=1, logger=group)
+    group.close()
+    own.close()
+    assert models[0].logger is own
+    rows = (tmp_path / "group" / "progress.csv").read_text().splitlines()
+    assert "train/critic_loss" in rows[0].split(",")
+    steps = [int(float(r.split(",")[rows[0].split(",").index("time/gradient_steps")])) for r in rows[1:]]
+    assert steps == [2, 4, 5]  # every log_interval, then the rest at the end
+    assert (tmp_path / "own" / "progress.csv").read_text() == ""
+
+
+@pytest.mark.parametrize(("callbacks", "every", "words"), [
+    ([None], 2, "one entry per model"),
+    ([None, None], 0, "callback_every must be an integer >= 1"),
+    ([None, None], None, "callback_every must be an integer >= 1"),
+])
+def test_bad_member_callbacks_are_refused(callbacks, every, words):
+    models, _ = _models(CBEAR, {}, seeds=[0, 1])
+    with pytest.raises(ValueError, match=words):
+        train_together(models, 2, callbacks=callbacks, callback_every=every)

@@ -3,7 +3,8 @@
 ``train_seeds`` trains the seeds together (the member-batched engine, ``common/stacking.py``; its own tests are in
 ``test_members.py``): member k is the separate run ``algo_class(..., seed=k).learn(n)`` within float32 rounding, with
 exactly its random stream, whatever else trained in the process; with ``together=False`` it is that run bit for bit.
-Every member is an ordinary model (save, load, learn on). ``train --seeds`` still runs the seeds one after another.
+Every member is an ordinary model (save, load, learn on). ``train --seeds`` trains the seeds together too (each seed's
+folder is its ``--seed`` run within float32 rounding); ``--sequential`` runs them one after another, exactly.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch as th
 import sb3_cbear
 from sb3_cbear import BEAR, CBEAR, HybridBEAR, OfflineDataset, train_seeds
 from sb3_cbear.common import seeds as seeds_module
+from sb3_cbear.common.members import SINGLE
 from tests.algo_fixtures import ALGO_IDS, ALGOS, pendulum_dataset, small_kwargs
 from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
 from tests.member_checks import assert_member_close, saved_state
@@ -238,32 +240,49 @@ def tiny_file(tmp_path_factory):
     return write_tiny_pendulum(tmp_path_factory.mktemp("data") / "tiny.hdf5")
 
 
-@pytest.fixture(scope="module")
-def seeds_run(tiny_file, tmp_path_factory):
-    """``train --seeds 2 0`` once for the CLI tests below: (exit code, stdout, its --out folder)."""
+def _train_main(args: list) -> tuple[int, str]:
     from sb3_cbear import cli
 
-    out = tmp_path_factory.mktemp("seeds") / "out"
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
-        code = cli.main(["train", "--dataset", tiny_file, *CLI_STEPS, "--seeds", "2", "0", "--out", str(out)])
-    return code, stdout.getvalue(), out
+        code = cli.main([str(a) for a in args])
+    return code, stdout.getvalue()
+
+
+@pytest.fixture(scope="module", params=["together", "sequential"])
+def seeds_run(request, tiny_file, tmp_path_factory):
+    """``train --seeds 2 0`` (together, and with --sequential) once for the CLI tests below: (how, exit code, stdout,
+    its --out folder)."""
+    out = tmp_path_factory.mktemp("seeds") / "out"
+    extra = ["--sequential"] if request.param == "sequential" else []
+    code, stdout = _train_main(["train", "--dataset", tiny_file, *CLI_STEPS, "--save-freq", "2", "--seeds", "2", "0",
+                                "--out", out, *extra])
+    return request.param, code, stdout, out
 
 
 def test_cli_seeds_writes_a_run_folder_per_seed_and_seeds_json(seeds_run):
-    code, stdout, out = seeds_run
+    how, code, stdout, out = seeds_run
     assert code == 0, stdout[-3000:]
-    assert sorted(os.listdir(out)) == ["seed-0", "seed-2", "seeds.json"]
+    names = set(os.listdir(out))
+    if how == "together":  # the group's log of training values (the members' means), CSV and TensorBoard
+        assert {"seed-0", "seed-2", "seeds.json", "progress.csv"} <= names
+        assert all(n.startswith("events.out.tfevents") for n in names - {"seed-0", "seed-2", "seeds.json",
+                                                                          "progress.csv"}), names
+    else:
+        assert names == {"seed-0", "seed-2", "seeds.json"}
     finals = []
     for seed in (2, 0):
         folder = out / f"seed-{seed}"
-        for name in ("model.zip", "results.json", "progress.csv", "learning_curve.png"):
+        for name in ("model.zip", "results.json", "progress.csv", "learning_curve.png", "checkpoint_2.zip",
+                     "checkpoint_4.zip"):
             assert (folder / name).is_file(), f"seed-{seed}/{name}"
         results = json.loads((folder / "results.json").read_text())
         assert results["seed"] == seed and results["steps_done"] == 4 and len(results["eval_history"]) == 2
+        assert results["trained_together_with"] == ([2, 0] if how == "together" else None)
         finals.append(results["final_mean_return"])
     summary = json.loads((out / "seeds.json").read_text())
     assert summary["seeds"] == [2, 0] and summary["complete"] is True and summary["algo"] == "cbear"
+    assert summary["trained"] == ("together (one member-batched run)" if how == "together" else "one after another")
     assert [run["seed"] for run in summary["runs"]] == [2, 0]
     assert [run["folder"] for run in summary["runs"]] == [str(out / "seed-2"), str(out / "seed-0")]
     assert [run["final_mean_return"] for run in summary["runs"]] == pytest.approx(finals)
@@ -275,17 +294,64 @@ def test_cli_seeds_writes_a_run_folder_per_seed_and_seeds_json(seeds_run):
     assert f"{np.mean(finals):.1f} ± {np.std(finals, ddof=1):.1f}" in table
 
 
-def test_cli_seed_folder_is_the_single_seed_run(seeds_run, tiny_file, tmp_path):
-    from sb3_cbear import cli
+def test_cli_seeds_together_logs_evaluations_per_seed_and_training_values_once(seeds_run):
+    import pandas as pd
 
-    code, _, out = seeds_run
+    how, code, _, out = seeds_run
+    if how != "together":
+        pytest.skip("the logs of seeds trained together")
+    assert code == 0
+    group = pd.read_csv(out / "progress.csv")
+    assert "train/critic_loss" in group.columns and group["time/gradient_steps"].tolist() == [4]
+    for seed in (2, 0):
+        log = pd.read_csv(out / f"seed-{seed}" / "progress.csv")
+        results = json.loads((out / f"seed-{seed}" / "results.json").read_text())
+        assert log["time/gradient_steps"].tolist() == [2, 4]  # one row per evaluation, the seed's own
+        assert log["eval/mean_reward"].tolist() == pytest.approx([e["mean_reward"] for e in results["eval_history"]])
+        assert "monitor/ood_rate" in log.columns and not any(c.startswith("train/") for c in log.columns)
+
+
+def test_cli_seed_folder_is_the_single_seed_run(seeds_run, tiny_file, tmp_path):
+    how, code, _, out = seeds_run
     assert code == 0
     single = tmp_path / "single"
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert cli.main(["train", "--dataset", tiny_file, *CLI_STEPS, "--seed", "0", "--out", str(single)]) == 0
-    _assert_same(CBEAR.load(out / "seed-0" / "model.zip"), CBEAR.load(single / "model.zip"))
+    assert _train_main(["train", "--dataset", tiny_file, *CLI_STEPS, "--save-freq", "2", "--seed", "0", "--out",
+                        single])[0] == 0
     a, b = (json.loads((d / "results.json").read_text()) for d in (out / "seed-0", single))
-    assert a["eval_history"] == b["eval_history"]
+    for name in ("model.zip", "checkpoint_2.zip"):
+        member, alone = CBEAR.load(out / "seed-0" / name), CBEAR.load(single / name)
+        if how == "sequential":  # exactly the --seed run
+            _assert_same(member, alone)
+        else:  # within float32 rounding, its random stream exactly
+            assert_member_close(member, alone)
+    if how == "sequential":
+        assert a["eval_history"] == b["eval_history"]
+    else:
+        assert [e["step"] for e in a["eval_history"]] == [e["step"] for e in b["eval_history"]]
+        assert [e["mean_reward"] for e in a["eval_history"]] == pytest.approx(
+            [e["mean_reward"] for e in b["eval_history"]], rel=1e-2)
+
+
+def test_cli_seeds_together_interrupted_saves_every_seed_at_the_same_step(tiny_file, tmp_path, monkeypatch):
+    real_step = CBEAR._train_step
+
+    def interrupted_at_step_3(self, batch, indices):
+        if self._n_updates == 3:
+            raise KeyboardInterrupt
+        return real_step(self, batch, indices)
+
+    monkeypatch.setattr(CBEAR, "_train_step", interrupted_at_step_3)
+    out = tmp_path / "out"
+    code, _ = _train_main(["train", "--dataset", tiny_file, *CLI_STEPS, "-n", "10", "--seeds", "4", "5",
+                           "--out", out])
+    assert code == 130
+    summary = json.loads((out / "seeds.json").read_text())
+    assert summary["complete"] is False and [r["steps_done"] for r in summary["runs"]] == [3, 3]
+    for seed in (4, 5):
+        results = json.loads((out / f"seed-{seed}" / "results.json").read_text())
+        assert results["interrupted"] is True and results["steps_done"] == 3
+        model = CBEAR.load(out / f"seed-{seed}" / "model.zip")
+        assert model.num_timesteps == 3 and model._members is SINGLE
 
 
 def test_cli_seeds_auto_out_and_numbering(tiny_file, tmp_path, monkeypatch):

@@ -19,8 +19,15 @@ from sb3_cbear.cli.shared import _normalized
 
 
 def _make_eval_callback(
-    eval_env: Any, dataset: Any, env_id: str, eval_freq: int, n_episodes: int, history: list[dict], log_interval: int
+    eval_env: Any, dataset: Any, env_id: str, eval_freq: int, n_episodes: int, history: list[dict], log_interval: int,
+    member: bool = False,
 ) -> Any:
+    """The evaluation of ``train``.
+
+    :param member: the model is a seed trained together with others (``train --seeds``): each evaluation writes its
+        own log row (gradient steps, evaluation and monitor values); the training values are the group's and go to
+        the group's log, so none is written here
+    """
     from stable_baselines3.common.callbacks import BaseCallback
 
     class PeriodicEval(BaseCallback):
@@ -49,7 +56,10 @@ def _make_eval_callback(
                 {"step": int(self.model.num_timesteps), "mean_reward": float(mean), "std_reward": float(std),
                  "normalized_score": score}
             )
-            if final or not (log_interval and self.model.num_timesteps % log_interval == 0):
+            if member:
+                self.logger.record("time/gradient_steps", int(self.model.num_timesteps), exclude="tensorboard")
+                self.logger.dump(step=self.model.num_timesteps)
+            elif final or not (log_interval and self.model.num_timesteps % log_interval == 0):
                 # a full log row now (gradient steps, train means, eval and monitor values); on log_interval
                 # steps the learn loop dumps right after this callback, so nothing is done here
                 self.model.dump_logs()

@@ -43,30 +43,37 @@ def _numbered_run_dir(path: str) -> str:
     return f"{base}_{n}"
 
 
-def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False) -> tuple[str, str]:
-    """Make the run folder (numbered when ``out_dir`` is taken, see :func:`_numbered_run_dir`) and route the
-    model's logger to it: CSV (and stdout when ``verbose``) there, TensorBoard there or in
-    ``<tensorboard_log>/<run folder name>``. A failed set-up removes the folders it made.
+def _open_logger(out_dir: str, verbose: int, tensorboard_log: str | None) -> tuple[Any, str]:
+    """A logger writing CSV (and stdout when ``verbose``) into ``out_dir``, TensorBoard there or in
+    ``<tensorboard_log>/<out_dir's name>``.
 
-    :return: the run folder and the TensorBoard folder
+    :return: the logger and the TensorBoard folder
     """
     from stable_baselines3.common import logger as sb3_logger
 
+    formats = ["stdout", "csv", "tensorboard"] if verbose > 0 else ["csv", "tensorboard"]
+    if tensorboard_log:  # --tensorboard-log (or the file's tensorboard_log): one sub-folder per run
+        tb_dir = os.path.join(tensorboard_log, os.path.basename(os.path.normpath(out_dir)))
+        os.makedirs(tb_dir, exist_ok=True)
+        new_logger = sb3_logger.configure(out_dir, [f for f in formats if f != "tensorboard"])
+        new_logger.output_formats.append(sb3_logger.make_output_format("tensorboard", tb_dir))
+        return new_logger, tb_dir
+    return sb3_logger.configure(out_dir, formats), out_dir
+
+
+def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False) -> tuple[str, str]:
+    """Make the run folder (numbered when ``out_dir`` is taken, see :func:`_numbered_run_dir`) and route the
+    model's logger to it (:func:`_open_logger`). A failed set-up removes the folders it made.
+
+    :return: the run folder and the TensorBoard folder
+    """
     numbered = out_dir if overwrite else _numbered_run_dir(out_dir)
     if numbered != out_dir:
         print(f"{out_dir} exists: this run goes to {numbered}")
         out_dir = numbered
     created = _make_run_dir(out_dir)
-    tb_dir = out_dir
     try:
-        formats = ["stdout", "csv", "tensorboard"] if verbose > 0 else ["csv", "tensorboard"]
-        if model.tensorboard_log:  # --tensorboard-log (or the file's tensorboard_log): one sub-folder per run
-            tb_dir = os.path.join(model.tensorboard_log, os.path.basename(os.path.normpath(out_dir)))
-            os.makedirs(tb_dir, exist_ok=True)
-            new_logger = sb3_logger.configure(out_dir, [f for f in formats if f != "tensorboard"])
-            new_logger.output_formats.append(sb3_logger.make_output_format("tensorboard", tb_dir))
-        else:
-            new_logger = sb3_logger.configure(out_dir, formats)
+        new_logger, tb_dir = _open_logger(out_dir, verbose, model.tensorboard_log)
         model.set_logger(new_logger)
     except BaseException:
         if created is not None:  # a failed set-up leaves nothing behind (a failed training run keeps its logs)

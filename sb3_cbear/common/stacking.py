@@ -11,9 +11,14 @@ from __future__ import annotations
 import contextlib
 import copy
 import inspect
+import time
 from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import MaybeCallback
 from torch import nn
 
 from sb3_cbear.common.members import SINGLE, Members
@@ -354,11 +359,122 @@ def stacked_models(models: Sequence[OfflineAlgorithm]) -> Iterator[OfflineAlgori
 
 
 def train_together(models: Sequence[OfflineAlgorithm], total_timesteps: int, log_interval: int = 1000,
-                   progress_bar: bool = False) -> list[OfflineAlgorithm]:
+                   progress_bar: bool = False, callbacks: Sequence[MaybeCallback] | None = None,
+                   callback_every: int | None = None, logger: Logger | None = None,
+                   reset_num_timesteps: bool = True) -> list[OfflineAlgorithm]:
     """``model.learn(total_timesteps)`` for every model, as one member-batched run (see :func:`stacked_models`).
 
-    Logged training values are the members' means, written by ``models[0]``'s logger.
+    Logged training values are the members' means, written by ``models[0]`` to ``logger`` (default: its own
+    logger) every ``log_interval`` steps; with ``logger`` given, ``models[0]``'s own logger is left to its callbacks,
+    and the values since the last row are written as one more row at the end.
+
+    Member callbacks: ``callbacks[k]`` (an SB3 callback, a list of them, or None) is model k's, as ``learn``'s
+    ``callback`` argument would be. The members train in segments of ``callback_every`` steps; after each segment
+    the members are written back and each member's callback gets the segment's ``on_step()`` calls, one per
+    gradient step, on model k alone. A callback that acts on steps that are multiples of ``callback_every`` (an
+    evaluation every ``eval_freq`` steps with ``callback_every`` dividing ``eval_freq``, a checkpoint) therefore
+    sees model k exactly as the single run's callback would at that step; on the other steps it sees the model of
+    the segment's end. A callback that returns False stops every member at the end of that segment (they train in
+    lockstep). Re-stacking costs a copy of the weights and optimizer states per segment.
+
+    :param callbacks: one per model, or None (no member callbacks: one segment)
+    :param callback_every: gradient steps per segment, >= 1; required with ``callbacks``
+    :param logger: where ``models[0]`` logs the members' means while stacked
+    :param reset_num_timesteps: as ``learn``'s: count the run's steps from 0 (False: on from the models' count)
     """
-    with stacked_models(models) as lead:
-        lead.learn(total_timesteps, log_interval=log_interval, progress_bar=progress_bar)
+    segment = _segment_length(len(models), total_timesteps, callbacks, callback_every)
+    lead = models[0]
+    start = 0 if reset_num_timesteps else lead.num_timesteps
+    end = start + total_timesteps
+    member_callbacks = [None if callbacks is None or callbacks[k] is None else model._init_callback(callbacks[k])
+                        for k, model in enumerate(models)]
+    for model, callback in zip(models, member_callbacks, strict=True):
+        if callback is not None:
+            model.start_time = time.time_ns()
+            callback.on_training_start({"total_timesteps": end, "self": model}, {})
+    full_run = _FullRunProgress(end)
+    bar = _progress_bar(total_timesteps) if progress_bar else None
+    try:
+        done = 0
+        while done < total_timesteps:
+            steps = min(segment, total_timesteps - done)
+            with stacked_models(models) as stacked, _logging_to(stacked, logger):
+                stacked.learn(steps, callback=full_run, log_interval=log_interval,
+                              reset_num_timesteps=reset_num_timesteps and done == 0)
+            done += steps
+            if bar is not None:
+                bar.update(steps)
+            go_on = True
+            for callback in member_callbacks:
+                if callback is not None:
+                    go_on &= _replay_steps(callback, steps)
+            if not go_on:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    if logger is not None and lead._stats_count > 0:  # the training values since the last log row: one more row
+        with _logging_to(lead, logger):
+            lead.dump_logs()
+    for callback in member_callbacks:
+        if callback is not None:
+            callback.on_training_end()
     return list(models)
+
+
+def _segment_length(n_models: int, total_timesteps: int, callbacks: Sequence[MaybeCallback] | None,
+                    callback_every: Any) -> int:
+    """The steps of one stacked segment: the whole run without member callbacks, else ``callback_every``."""
+    if callbacks is None:
+        return total_timesteps
+    if len(callbacks) != n_models:
+        raise ValueError(f"train_together: callbacks must have one entry per model ({n_models}), got {len(callbacks)}")
+    if not isinstance(callback_every, int) or isinstance(callback_every, bool) or callback_every < 1:
+        raise ValueError(f"train_together: callback_every must be an integer >= 1 with callbacks, "
+                         f"got {callback_every!r}")
+    return callback_every
+
+
+@contextlib.contextmanager
+def _logging_to(model: OfflineAlgorithm, logger: Logger | None) -> Iterator[None]:
+    """``model`` logs to ``logger`` within the block (None: to its own); its own logger is back after."""
+    if logger is None:
+        yield
+        return
+    own = model._logger, model._custom_logger
+    model.set_logger(logger)
+    try:
+        yield
+    finally:
+        model._logger, model._custom_logger = own
+
+
+class _FullRunProgress(BaseCallback):
+    """Segments of one run: each segment's ``learn`` follows the whole run's schedule (progress remaining from the
+    run's first to its last step), as one ``learn(total_timesteps)`` would, not the segment's."""
+
+    def __init__(self, end: int) -> None:
+        super().__init__()
+        self.end = end
+
+    def _on_training_start(self) -> None:
+        self.model._total_timesteps = self.end
+        self.model._update_current_progress_remaining(self.model.num_timesteps, self.end)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def _replay_steps(callback: BaseCallback, steps: int) -> bool:
+    """A segment's ``on_step()`` calls, after the segment (the model holds the segment's last weights)."""
+    for _ in range(steps):
+        if not callback.on_step():
+            return False
+    return True
+
+
+def _progress_bar(total: int) -> Any:
+    """One bar for the whole run (SB3's: tqdm with rich), advanced a segment at a time."""
+    from tqdm.rich import tqdm
+
+    return tqdm(total=total)
