@@ -156,8 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants-only", action="store_true", help="only the --variants cells (no core matrix, no sweep)")
     p.add_argument("--seeds", nargs="+", type=int, default=CORE_SEEDS, help="seeds of the core and variant cells")
     p.add_argument("--sweep-only", action="store_true")
-    p.add_argument("--together", action="store_true",
-                   help="train the seeds of each of our cells together, as one member-batched run (issue 14)")
+    p.add_argument("--together", action=argparse.BooleanOptionalAction, default=True,
+                   help="train the seeds of each of our cells together, as one member-batched run (issue 14; "
+                   "default); --no-together: each seed as its own cell")
     p.add_argument("--deadline", default="", help="HH:MM UTC: no cell is started that would end after it")
     p.add_argument("--overhead-seconds", type=float, default=40.0, help="set-up + evaluation per cell, for estimates")
     p.add_argument("--slowdown", type=float, default=1.65,

@@ -137,7 +137,8 @@ def cpu_hours_estimate(cal_path: str) -> list[str]:
             h += len(SWEEP["lambdas"]) * len(SWEEP["seeds"]) * n * ms / 1000.0 / 3600.0
         total += h
         per.append(f"{key}: {ms:.1f} ms/step")
-    return [f"Full matrix at issue #4's budgets (50K steps MuJoCo, 20K classic control; 3 seeds x 5 datasets x 3 algorithms "
+    return [f"Full matrix at issue #4's budgets (50K steps MuJoCo, 20K classic control; {len(CORE_SEEDS)} seeds x "
+            f"{len(DATASETS)} datasets x {len(ALGOS)} algorithms "
             f"+ the lambda sweep {len(SWEEP['lambdas'])} lambdas x {len(SWEEP['datasets'])} datasets x "
             f"{len(SWEEP['seeds'])} seeds) at the calibrated ms/step: **{total:.1f} CPU hours** of "
             f"training (one thread per cell, evaluation excluded); calibration {cal['date']} on {cal['machine']}, "

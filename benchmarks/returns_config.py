@@ -17,7 +17,8 @@ ALGOS = ["cbear", "bear", "hybrid"]
 PEERS = {"d3rlpy-cql": "cql", "d3rlpy-iql": "iql", "d3rlpy-td3bc": "td3bc", "d3rlpy-bc": "bc"}
 PEER_SPEED_LABEL = {"d3rlpy-cql": "d3rlpy CQL", "d3rlpy-iql": "d3rlpy IQL", "d3rlpy-td3bc": "d3rlpy TD3+BC",
                     "d3rlpy-bc": "d3rlpy BC"}
-CORE_SEEDS = [42, 123, 456]
+# Five seeds per cell (issue 14: rliable's IQM wants >= 5), trained together by default (returns.py --together)
+CORE_SEEDS = [42, 123, 456, 789, 1011]
 SWEEP = {"datasets": ["halfcheetah", "hopper", "walker2d"], "lambdas": [0.0, 0.5], "seeds": [42, 123, 456]}
 ISSUE_STEPS = {"mujoco": 50_000, "classic": 20_000}  # issue #4's suggested step budgets (CPU-hours estimate)
 N_SEGMENTS = 5

@@ -21,11 +21,11 @@ common = _load("common")
 
 def test_matrix_priority_order():
     cells = returns.matrix()
-    core, sweep = cells[:45], cells[45:]
-    assert len(core) == 45 and len(sweep) == 18
+    core, sweep = cells[:75], cells[75:]  # 5 datasets x 3 algorithms x 5 seeds, then the λ sweep
+    assert len(core) == 75 and len(sweep) == 18
     assert {c[2] for c in core} == {"default"}
     assert {c[0] for c in core} == set(returns.DATASETS) and {c[1] for c in core} == set(returns.ALGOS)
-    assert {c[3] for c in core} == {42, 123, 456}
+    assert {c[3] for c in core} == {42, 123, 456, 789, 1011}
     assert all(c[1] == "cbear" and c[2] in ("lambda=0.0", "lambda=0.5") and c[3] in (42, 123, 456) for c in sweep)
     assert returns.variant_kwargs("cbear", "lambda=0.5") == {"quality_weight": 0.5}
 
@@ -78,7 +78,7 @@ def test_resume_and_aggregate(tmp_path):
 
 def test_matrix_with_peers():
     cells = returns.matrix(core=True, sweep=False, algos=list(returns.PEERS))
-    assert len(cells) == 15 * len(returns.PEERS) and {c[1] for c in cells} == set(returns.PEERS)
+    assert len(cells) == 5 * len(returns.CORE_SEEDS) * len(returns.PEERS) and {c[1] for c in cells} == set(returns.PEERS)
     assert set(returns.PEER_SPEED_LABEL) == set(returns.PEERS)
 
 
@@ -190,7 +190,7 @@ def test_peer_cell_end_to_end(tmp_path):
 
 def test_variant_cells():
     cells = returns.matrix(core=False, sweep=False, variants=["q_normalization=mean_abs"])
-    assert len(cells) == 15 and {c[2] for c in cells} == {"q_normalization=mean_abs"}
+    assert len(cells) == 5 * len(returns.CORE_SEEDS) and {c[2] for c in cells} == {"q_normalization=mean_abs"}
     assert returns.variant_kwargs("cbear", "q_normalization=mean_abs") == {"q_normalization": "mean_abs"}
     with pytest.raises(ValueError, match="unknown variant 'tau=0.1'"):
         returns.matrix(core=False, sweep=False, variants=["tau=0.1"])
