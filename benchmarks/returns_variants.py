@@ -91,11 +91,19 @@ def row_variant(row: dict[str, Any]) -> str:
     return variant
 
 
+# Variant keys that change no operation of a train step, only its numbers (a learning rate): no step cost of their own.
+COST_NEUTRAL_KEYS = frozenset({"lr"})
+
+
 def calibration_variant(algo: str, variant: str, dataset: str) -> str:
-    """The variant whose calibration entry a cell uses: the packaged YAML's settings for a "default" CBEAR cell."""
+    """The variant whose calibration entry a cell uses: the packaged YAML's settings for a "default" CBEAR cell,
+    without the keys that cost nothing (``COST_NEUTRAL_KEYS``: the step with them is the step without them)."""
     if algo == "cbear" and variant == "default" and dataset in PACKAGED_CBEAR_YAML:
-        return PACKAGED_CBEAR_YAML[dataset]
-    return variant
+        variant = PACKAGED_CBEAR_YAML[dataset]
+    if variant == "default":
+        return variant
+    kept = [part for part in variant.split(",") if part.partition("=")[0] not in COST_NEUTRAL_KEYS]
+    return ",".join(kept) or "default"
 
 
 def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:

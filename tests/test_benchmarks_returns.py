@@ -253,6 +253,9 @@ def test_cells_are_named_after_todays_packaged_yaml():
     assert returns.calibration_variant("cbear", "default", "halfcheetah") == yaml
     assert returns.calibration_variant("cbear", "default", "hopper") == "default"
     assert returns.calibration_variant("cbear", "lambda=0.0", "halfcheetah") == "lambda=0.0"
+    # a learning rate changes no operation of the step: timed as the variant without it
+    assert returns.calibration_variant("cbear", "lambda=0.0,lr=0.001", "hopper") == "lambda=0.0"
+    assert returns.calibration_variant("cbear", "lr=0.001", "hopper") == "default"
 
 
 def test_cell_log_names_fit_a_file_name_and_stay_distinct():
