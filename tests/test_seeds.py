@@ -376,6 +376,7 @@ def test_cli_seeds_auto_out_and_numbering(tiny_file, tmp_path, monkeypatch):
         (["--seeds", "0", "1", "-i", "model.zip"], "--seeds is not used with -i/--trained-agent"),
         (["--seeds", "0", "1", "--optimize"], "--seeds is not used with --optimize"),
         (["--seeds", "3", "1", "3"], "--seeds: seed 3 is given twice"),
+        (["--sequential"], "--sequential says how --seeds trains its seeds"),
     ],
 )
 def test_cli_seeds_refusals(extra, words, tiny_file, tmp_path, capsys):

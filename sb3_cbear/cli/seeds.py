@@ -30,8 +30,11 @@ from sb3_cbear.cli.training_run import (
 
 
 def _check_seeds_flags(args: argparse.Namespace) -> None:
-    """Refuse what ``--seeds`` cannot go with: ``--seed``, ``-i`` and ``--optimize``; and a seed given twice."""
+    """Refuse what ``--seeds`` cannot go with: ``--seed``, ``-i`` and ``--optimize``; a seed given twice; and
+    ``--sequential`` without ``--seeds``."""
     if args.seeds is None:
+        if args.sequential:
+            raise CLIError("--sequential says how --seeds trains its seeds: add --seeds K1 K2 ..., or drop --sequential")
         return
     if "seed" in args.given:
         raise CLIError("--seed and --seeds are exclusive: --seeds K1 K2 ... trains one run per seed "
