@@ -51,17 +51,20 @@ FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
 PACKAGED_CBEAR_YAML = {
     "halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2,actor_clip=none,"
                    "pairs_in_batch=on,q_critic=first,target=smoothed,target_actor=on,fit_sigma=off,beta=0,"
-                   "critic_clip=none,filter_norm=batch_mean"}
+                   "critic_clip=none,filter_norm=batch_mean,lr=0.001"}
 BEFORE_PACKAGED_YAML = {"halfcheetah": frozenset({
     "0fa7f87", "15bde1f", "1d667df", "2ca0fe5", "2f8da2e", "3db1dec", "4b7e1d3", "4bf1b38", "86511a3", "8845240",
     "8dbb4eb", "b08d285", "ed39634", "ed90367", "f51358d", "f8c22cd", "f18291d"})}
 YAML_OFF = "yaml=off"  # the constructor's defaults on a dataset whose packaged YAML sets CBEAR values
 
 # Earlier packaged YAMLs and the snapshots that shipped each: a "default" cell of such a snapshot ran that YAML, a
-# variant in today's terms. (No default cell ran on them: their cells were launched as explicit variant strings.)
+# variant in today's terms. (No default cell ran on the first three: their cells were launched as explicit variant
+# strings. Default cells of two snapshots ran the fourth, the YAML at the constructor's learning rate.)
 _FIRST_HALFCHEETAH_YAML = "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2"
 _SECOND_HALFCHEETAH_YAML = _FIRST_HALFCHEETAH_YAML + ",actor_clip=none"
 _THIRD_HALFCHEETAH_YAML = _SECOND_HALFCHEETAH_YAML + ",pairs_in_batch=on,q_critic=first"
+_FOURTH_HALFCHEETAH_YAML = (_THIRD_HALFCHEETAH_YAML + ",target=smoothed,target_actor=on,fit_sigma=off,beta=0,critic_clip=none,"
+                            "filter_norm=batch_mean")  # at the constructor's learning rate, 3e-4
 FORMER_PACKAGED_YAML = {"halfcheetah": {
     **dict.fromkeys(("64b959a", "2d2bcf2", "0de4ee8", "998d9a6", "07c4485", "dd1cdc4", "6a39fee", "c6e273a",
                      "1db7d34", "17a969c", "a827a3d", "d865341"), _FIRST_HALFCHEETAH_YAML),
@@ -70,7 +73,8 @@ FORMER_PACKAGED_YAML = {"halfcheetah": {
                     _SECOND_HALFCHEETAH_YAML),
     **dict.fromkeys(("9b7836a", "ed0e664", "373c239", "6243f0e", "2e58020", "ffe4803", "0c1e277", "4e49047",
                      "bc785d9", "7f422e7", "11c170d", "bff3faa", "337d239", "ddf83b6", "0df2f70", "e802cf6",
-                     "2c85044"), _THIRD_HALFCHEETAH_YAML)}}
+                     "2c85044"), _THIRD_HALFCHEETAH_YAML),
+    **dict.fromkeys(("444fb79", "545fcab"), _FOURTH_HALFCHEETAH_YAML)}}
 
 
 def row_variant(row: dict[str, Any]) -> str:

@@ -249,8 +249,8 @@ def test_cells_are_named_after_todays_packaged_yaml():
     assert returns.row_variant({**cell, "variant": former}) == former
     with pytest.raises(ValueError, match="yaml"):
         returns.variant_kwargs("cbear", "yaml=on")
-    # a default cell is timed as the YAML's settings; a variant as itself
-    assert returns.calibration_variant("cbear", "default", "halfcheetah") == yaml
+    # a default cell is timed as the YAML's settings (but its learning rate, which costs nothing); a variant as itself
+    assert returns.calibration_variant("cbear", "default", "halfcheetah") == yaml.replace(",lr=0.001", "")
     assert returns.calibration_variant("cbear", "default", "hopper") == "default"
     assert returns.calibration_variant("cbear", "lambda=0.0", "halfcheetah") == "lambda=0.0"
     # a learning rate changes no operation of the step: timed as the variant without it

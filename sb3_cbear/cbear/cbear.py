@@ -23,8 +23,11 @@ On HalfCheetah these defaults end at ≈ 3840, below BC
 classifier's weights on the cloning term (``clone_loss="mse", q_weight=2.5, q_normalization="mean_abs",
 actor_weight_decay=0, policy_delay=2, actor_max_grad_norm=None, critic_max_grad_norm=None, partners_in_batch=True,
 q_term_critic="first", target_action="smoothed", target_actor=True, fit_log_std=False, entropy_weight=0,
-filter_normalization="batch_mean"``), which ends at ≈ 5120 (10 seeds), above BC and BEAR (≈ 3590), just below TD3+BC
-(≈ 5190, 10 seeds; −0.6 normalized, CI [−1.2, −0.0]; README "Limitations"). On Hopper a TD3+BC form falls to BC's level.
+filter_normalization="batch_mean"``) at TD3's own learning rate 1e-3 (TD3+BC's is 3e-4), which ends at ≈ 5320 (10
+seeds), above BC, BEAR (≈ 3590) and TD3+BC (≈ 5190, 10 seeds; +1.0 normalized, CI [0.6, 1.4]; at 3e-4 the same form
+ends at ≈ 5120, just below it). The gain over TD3+BC is the learning rate, not the classifier: with λ = 0 (every
+weight 1) the same form ends higher still on the two seeds tried (README "Limitations"). On Hopper a TD3+BC form falls
+to BC's level.
 Appendix A.4's form, the package's default before issue 13, ends at −346 on HalfCheetah. The actor's weight decay
 (``actor_weight_decay``) is what holds the Hopper return at that budget (≈ 1350 without it). The paper's form, one
 option away: ``CBEAR(..., actor_objective="eq7", pairing="neighbor", max_neighbors=16)`` (add ``q_weight=1`` for

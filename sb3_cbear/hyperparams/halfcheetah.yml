@@ -26,6 +26,8 @@ cbear:
   fit_log_std: false         # no sigma likelihood fit and no entropy term: TD3+BC's deterministic actor
   entropy_weight: 0.0
   filter_normalization: batch_mean  # the classifier reallocates the clone term among the batch's actions, at mean 1
+  learning_rate: 1.0e-3      # TD3's own rate (Fujimoto et al. 2018; TD3+BC took 3e-4): at the benchmark's 1200 s
+                             # (33K steps) it climbs faster and ends higher (README "CBEAR's default objective")
 
 bear:
   clone_loss: mse            # fit the mean by squared error, as a behavior-cloning MLP (and TD3+BC) does
