@@ -26,8 +26,8 @@ q_term_critic="first", target_action="smoothed", target_actor=True, fit_log_std=
 filter_normalization="batch_mean"``) at TD3's own learning rate 1e-3 (TD3+BC's is 3e-4), which ends at ≈ 5320 (10
 seeds), above BC, BEAR (≈ 3590) and TD3+BC (≈ 5190, 10 seeds; +1.0 normalized, CI [0.6, 1.4]; at 3e-4 the same form
 ends at ≈ 5120, just below it). The gain over TD3+BC is the learning rate, not the classifier: with λ = 0 (every
-weight 1) the same form ends higher still on the two seeds tried (README "Limitations"). On Hopper a TD3+BC form falls
-to BC's level.
+weight 1) the same form ends higher still, ≈ 5410 against ≈ 5300 on the same 5 seeds (README "Limitations"). On
+Hopper a TD3+BC form falls to BC's level.
 Appendix A.4's form, the package's default before issue 13, ends at −346 on HalfCheetah. The actor's weight decay
 (``actor_weight_decay``) is what holds the Hopper return at that budget (≈ 1350 without it). The paper's form, one
 option away: ``CBEAR(..., actor_objective="eq7", pairing="neighbor", max_neighbors=16)`` (add ``q_weight=1`` for
