@@ -16,8 +16,8 @@ transition, so no label ever asks Q′ about an action outside the data; ``pairi
 
 Measured (``benchmarks/results/returns_summary.csv``, written by ``python benchmarks/returns.py --launch --algos cbear
 --variants-only --variants default --budget-seconds 1200 ...``; 1200 s calibrated per cell, 3-5 seeds): the default's
-final return on hopper / walker2d medium is ≈ 2460 / 1120, against d3rlpy's BC ≈ 920 / 1040 and TD3+BC ≈ 1030 / 860
-(Hopper 5 seeds, its peers 3; Walker2d 5): it beats them on Hopper and is above them on Walker2d by means whose CIs include 0.
+final return on hopper / walker2d medium is ≈ 2460 / 1120, against d3rlpy's BC ≈ 890 / 1040 and TD3+BC ≈ 1040 / 860
+(Hopper 5 seeds, BEAR 3; Walker2d 5): it beats them on Hopper and is above them on Walker2d by means whose CIs include 0.
 On HalfCheetah these defaults end at ≈ 3840, below BC
 (≈ 4250); the packaged ``hyperparams/halfcheetah.yml`` therefore trains TD3+BC's actor and critic with the
 classifier's weights on the cloning term (``clone_loss="mse", q_weight=2.5, q_normalization="mean_abs",
