@@ -21,6 +21,7 @@ from sb3_cbear.cli.runs import _RUN_OUTPUTS, _install_sigterm_handler, _open_log
 from sb3_cbear.cli.training_run import (
     _finish_run,
     _Prepared,
+    _print_hyperparameters,
     _restore_sigterm,
     _Run,
     _start_run,
@@ -145,9 +146,10 @@ def _train_sequentially(args: argparse.Namespace, prep: _Prepared, base: str) ->
 
 
 def _segment_steps(args: argparse.Namespace, eval_freq: int) -> int:
-    """Gradient steps between the members' callbacks: every evaluation, checkpoint and log row falls on a
-    segment's end, where each member's model is its own (the gcd of the periods that are set)."""
-    periods = [p for p in (eval_freq, args.save_freq, args.log_interval) if p > 0]
+    """Gradient steps between the members' callbacks: every evaluation and checkpoint falls on a segment's end, where
+    each member's model is its own (the gcd of the periods that are set). The group's log rows need no segment end:
+    the stacked run writes them at every ``--log-interval`` step itself."""
+    periods = [p for p in (eval_freq, args.save_freq) if p > 0]
     return math.gcd(*periods) if periods else args.steps
 
 
@@ -174,8 +176,7 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
     print(f"Training {len(seeds)} seeds together as one member-batched run ({', '.join(map(str, seeds))}) into {base}"
           f" for {args.steps} gradient steps each (dataset: {prep.dataset_label}, evaluation every {prep.eval_freq} "
           "steps)", flush=True)
-    if prep.hyperparams:
-        print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in prep.hyperparams.items()))
+    _print_hyperparameters(prep.hyperparams, prep.overrides)
     interrupted, open_runs = False, list(runs)
     previous_sigterm = _install_sigterm_handler()
     t0 = time.time()

@@ -208,6 +208,13 @@ def _train_one(args: argparse.Namespace, prep: _Prepared, out_dir: str) -> tuple
     return 0, outcome.results_path
 
 
+def _print_hyperparameters(hyperparams: dict[str, Any], overrides: dict[str, Any]) -> None:
+    """The run's hyperparameters on one line, naming those ``-params`` set."""
+    if hyperparams:
+        print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items())
+              + (f" ({PARAMS_FLAG}: {', '.join(overrides)})" if overrides else ""))
+
+
 def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, dataset_label: str, eval_freq: int,
            out_dir: str, callbacks: list, hyperparams: dict[str, Any], overrides: dict[str, Any]) -> bool:
     """``model.learn`` for ``train``; Ctrl-C (or SIGTERM, see :func:`_install_sigterm_handler`) stops it.
@@ -220,9 +227,7 @@ def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, da
             f"(dataset: {dataset_label}, seed {args.seed}, evaluation every {eval_freq} steps, run folder {out_dir})",
             flush=True,
         )
-        if hyperparams:
-            print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items())
-                  + (f" ({PARAMS_FLAG}: {', '.join(overrides)})" if overrides else ""))
+        _print_hyperparameters(hyperparams, overrides)
         if args.trained_agent is not None:
             print(f"Continuing {args.trained_agent} from gradient step {model.num_timesteps}", flush=True)
         model.learn(
