@@ -182,13 +182,26 @@ def loglog_slope(batches: list[int], ms: list[float]) -> float | None:
     return float(np.polyfit(np.log(np.asarray(batches, float)), np.log(np.asarray(ms, float)), 1)[0])
 
 
-def floor_of(model, batch_size: int, threads: int, repeats: int = 7) -> dict:
-    """FLOPs of one train step and its sgemm floor (benchmarks/flops.py)."""
+def sgemm_peak_gflops(threads: int) -> float:
+    """This machine's sgemm rate at its most favourable size (one 2048 x 2048 x 2048 GEMM), GFLOP/s."""
     import flops as fl
 
-    prof = fl.profile_step(lambda: model.train(1, batch_size))
+    with fl._Threads(threads):
+        return fl.gemm_flops(("mm", 1, 2048, 2048, 2048, False, False)) / fl.time_gemm(
+            ("mm", 1, 2048, 2048, 2048, False, False), repeats=3, min_block_s=0.2) / 1e9
+
+
+def floor_of(model, batch_size: int, threads: int, repeats: int = 7) -> dict:
+    """FLOPs of one train step and its sgemm floor (benchmarks/flops.py), averaged over one cycle of the model's
+    delayed updates: with ``policy_delay`` = d only every d-th step updates the actor, classifier and targets, so one
+    step alone would count either the cheap or the full kind (the K = 2 row of an earlier table counted a cheap one)."""
+    import flops as fl
+
+    cycle = int(getattr(model, "policy_delay", 1) or 1)
+    prof = fl.profile_step(lambda: model.train(cycle, batch_size))
     rate = fl.sgemm_rate(prof.shapes, threads=threads, repeats=repeats)
-    return {"flops_per_step": prof.flops, "sgemm_gflops": rate / 1e9, "floor_ms": prof.flops / rate * 1e3}
+    return {"flops_per_step": prof.flops / cycle, "sgemm_gflops": rate / 1e9,
+            "floor_ms": prof.flops / cycle / rate * 1e3}
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -556,6 +569,8 @@ def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: i
     cfg = {"blocks": a.blocks, "block_seconds": a.block_seconds, "warmup_seconds": a.warmup_seconds,
            "threads": a.threads}
     rows: list[dict] = []
+    peak = sgemm_peak_gflops(a.threads)
+    print(f"  sgemm peak (one 2048^3 GEMM, {a.threads} thread(s)): {peak:.1f} GFLOP/s", flush=True)
     for label in a.algos:
         load = common.load_average()[0]
         runners = {count: MembersRunner(label, data, batch_size, count) for count in a.member_counts}
@@ -568,12 +583,18 @@ def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: i
                        "blocks": len(blocks[count]), "block_steps": block_steps[count], "warmup_steps": warm[count],
                        "ms_median": med, "ms_q25": q25, "ms_q75": q75, "ms_iqr": q75 - q25,
                        "ms_blocks": blocks[count], "loadavg_1m": load,
-                       "ms_per_member": med / count, "x_k1": paired_ratio(blocks[count], blocks[1])}
+                       "ms_per_member": med / count, "x_k1": paired_ratio(blocks[count], blocks[1]),
+                       "sgemm_peak_gflops": peak}
                 row["x_k1_per_member"] = row["x_k1"] / count
                 if not a.no_flops:
                     row.update(floor_of(runner.model, batch_size, a.threads, 7))
                     row["x_floor"] = med / row["floor_ms"]
                     row["gflops_per_step"] = row["flops_per_step"] / 1e9
+                if "floor_ms" in row and 1 in blocks:
+                    # The least "x K=1" any schedule of these GEMMs could reach on this machine: the K-member step's
+                    # GEMMs alone at their measured rate, over the single model's whole step. Stacking shares
+                    # per-operation overhead, not GEMM work, so when this is above a goal no fusion can meet it.
+                    row["x_k1_at_floor"] = row["floor_ms"] / quantiles(blocks[1])[0]
                 rows.append(row)
                 print(f"  {label:16s} K={count:3d}: {med:8.1f} ms/step, {med / count:7.1f} ms per member, "
                       f"x K=1 {row['x_k1']:.2f}" + (f", x floor {row['x_floor']:.2f}" if "x_floor" in row else ""),
@@ -585,13 +606,19 @@ def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: i
             gc.collect()
     path = a.out / "speed_members.csv"
     a.out.mkdir(parents=True, exist_ok=True)
-    write_csv(rows, meta, path, [*CSV_COLUMNS, "members", "ms_per_member", "x_k1", "x_k1_per_member"])
-    header = ["algo", "K", "ms/step", "ms per seed", "x K=1", "per-seed cost vs K=1", "x floor", "GFLOP/step", "load"]
+    write_csv(rows, meta, path, [*CSV_COLUMNS, "members", "ms_per_member", "x_k1", "x_k1_per_member", "x_k1_at_floor",
+                                 "sgemm_peak_gflops"])
+    header = ["algo", "K", "ms/step", "ms per seed", "x K=1", "per-seed cost vs K=1", "x floor", "x K=1 at floor",
+              "GFLOP/step", "sgemm GFLOP/s", "load"]
     body = [[r["algo"], str(r["members"]), _fmt(r["ms_median"], 1), _fmt(r["ms_per_member"], 1), _fmt(r["x_k1"]),
-             _fmt(r["x_k1_per_member"]), _fmt(r.get("x_floor")), _fmt(r.get("gflops_per_step")),
-             _fmt(r["loadavg_1m"], 1)] for r in rows]
+             _fmt(r["x_k1_per_member"]), _fmt(r.get("x_floor")), _fmt(r.get("x_k1_at_floor")),
+             _fmt(r.get("gflops_per_step")), _fmt(r.get("sgemm_gflops"), 1), _fmt(r["loadavg_1m"], 1)] for r in rows]
+    notes = (f"x K=1 at floor = the K-member step's GEMM floor over the single model's measured step: the least x K=1 "
+             f"any implementation could reach, since stacking shares per-operation overhead but not GEMM work. The "
+             f"GEMMs cannot get cheaper per member by stacking here: one 2048^3 sgemm, the best case, runs at "
+             f"{peak:.1f} GFLOP/s on this machine, against the sgemm GFLOP/s column at the steps' own shapes.")
     table = render_markdown([("Seeds in parallel: K stacked members per gradient step (HalfCheetah shapes, batch 256 "
-                              "per member, one thread)", header, body)], meta)
+                              "per member, one thread)", header, body)], {**meta, "notes": notes})
     (a.out / "speed_members.md").write_text(table)
     print(f"wrote {path} and speed_members.md")
     return rows

@@ -85,3 +85,33 @@ def test_mmd_sweep_writes_rows_and_slope(speed, tmp_path):
     with open(tmp_path / "speed_mmd.csv") as f:
         got = list(csv.DictReader(f))
     assert [g["n_mmd_samples"] for g in got] == ["2", "4"] and got[0]["mode"] == "mmd-sweep"
+
+
+def test_floor_counts_a_whole_cycle_of_delayed_updates(speed):
+    import torch
+
+    torch.set_num_threads(1)
+    data = speed.make_dataset(3, 1, size=300)
+    on_phase, off_phase = (speed.build_ours("CBEAR(halfcheetah.yml)", data, 4) for _ in range(2))
+    assert on_phase.policy_delay == 2
+    off_phase.train(1, 4)  # the other phase of the delayed update: one step alone would count the other kind of step
+    assert speed.floor_of(off_phase, 4, 1, 1)["flops_per_step"] == speed.floor_of(on_phase, 4, 1, 1)["flops_per_step"]
+
+
+def test_members_sweep_writes_the_floor_bound(speed, tmp_path, monkeypatch):
+    import torch
+
+    torch.set_num_threads(1)
+    monkeypatch.setattr(speed, "sgemm_peak_gflops", lambda threads: 50.0)  # the 2048^3 GEMM takes seconds
+    a = speed.parse_args(["--members", "--member-counts", "2", "--algos", "CBEAR(halfcheetah.yml)", "--blocks", "5",
+                          "--block-seconds", "0.001", "--warmup-seconds", "0", "--out", str(tmp_path)])
+    rows = speed.run_members_sweep(a, {"mode": "members", "date": "2026-01-01", "commit": "abc", "dirty": False,
+                                       "machine": "m", "torch_version": torch.__version__, "torch_threads": 1,
+                                       "command": "pytest"}, dataset="Pendulum", batch_size=4)
+    assert [r["members"] for r in rows] == [1, 2]
+    one, two = rows
+    assert two["flops_per_step"] == pytest.approx(2 * one["flops_per_step"], rel=1e-6)
+    for r in rows:  # the bound: the K-member step's GEMM floor over the single model's measured step
+        assert r["x_k1_at_floor"] == pytest.approx(r["floor_ms"] / one["ms_median"])
+    text = (tmp_path / "speed_members.md").read_text()
+    assert "x K=1 at floor" in text and "50.0 GFLOP/s" in text

@@ -45,7 +45,10 @@ class StackedLinear(nn.Module):
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: (K·N, in), member k's rows k·N … (k+1)·N − 1. :return: (K·N, out)"""
         out = th.baddbmm(self.bias, x.reshape(self.n_members, -1, self.in_features), self.weight)
-        return out.view(-1, self.out_features)
+        # Not ``out.view``: the MLPs' in-place ReLU on a view makes autograd clone and copy the whole gradient back
+        # (CopySlices, ~4% of a K = 5 CBEAR step in the profile). ``_unsafe_view`` is the reshape torch's own matmul
+        # returns: no view bookkeeping, safe here because baddbmm's backward never reads its output.
+        return th.ops.aten._unsafe_view(out, (-1, self.out_features))
 
 
 def _linear_maps() -> tuple[Callable, Callable]:
