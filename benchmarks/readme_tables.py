@@ -269,14 +269,20 @@ def members_block() -> str:
         "(17, 6), batch 256 per member, every K of one algorithm timed in the same interleaved rounds. K = 1 is the "
         "ordinary single model; K > 1 trains K seeds as the members of one run (`sb3_cbear.train_seeds`). × K = 1: "
         "the median over rounds of (K-member step ÷ single-model step); per seed: that ÷ K. × floor: the step's "
-        "time ÷ its FLOPs at this core's sgemm rate for the step's own GEMM shapes.",
+        "time ÷ its FLOPs at this core's sgemm rate for the step's own GEMM shapes. × K = 1 at floor: the K-member "
+        "step's GEMM floor ÷ the single model's measured step, the least × K = 1 that any implementation of these "
+        "GEMMs could reach here (stacking shares per-operation overhead, not GEMM work)"
+        + (f"; one 2048³ sgemm, this core's best case, runs at {_num(head.get('sgemm_peak_gflops'), 1)} GFLOP/s."
+           if head.get("sgemm_peak_gflops") else "."),
         "",
-        "| algorithm | K | ms / step | ms per seed | × K = 1 | per seed ÷ single | × floor | GFLOP / step |",
-        "|---|---|---|---|---|---|---|---|",
+        "| algorithm | K | ms / step | ms per seed | × K = 1 | per seed ÷ single | × floor | × K = 1 at floor | "
+        "sgemm GFLOP/s | GFLOP / step |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(f"| {r['algo']} | {r['members']} | {_num(r['ms_median'])} | {_num(r['ms_per_member'])} | "
                      f"{_num(r['x_k1'], 2)} | {_num(r['x_k1_per_member'], 2)} | {_num(r.get('x_floor'), 2)} | "
+                     f"{_num(r.get('x_k1_at_floor'), 2)} | {_num(r.get('sgemm_gflops'), 1)} | "
                      f"{_num(r.get('gflops_per_step'), 2)} |")
     return "\n".join(lines)
 
