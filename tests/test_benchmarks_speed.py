@@ -115,3 +115,30 @@ def test_members_sweep_writes_the_floor_bound(speed, tmp_path, monkeypatch):
         assert r["x_k1_at_floor"] == pytest.approx(r["floor_ms"] / one["ms_median"])
     text = (tmp_path / "speed_members.md").read_text()
     assert "x K=1 at floor" in text and "50.0 GFLOP/s" in text
+
+
+def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
+    import torch
+
+    spec = importlib.util.spec_from_file_location("bench_profile_step", BENCH / "profile_step.py")
+    profile_step = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(profile_step)
+    torch.set_num_threads(1)
+    data = profile_step.speed.make_dataset(3, 1, size=300)
+    for label, constraint in (("CBEAR(halfcheetah.yml)", "classifier"), ("BEAR(m=10)", "VAE + MMD")):
+        runner = profile_step.speed.MembersRunner(label, data, 4, 1)
+        model = runner.model
+        phases = profile_step.phase_times(model, 2, 4)
+        # each wrapped phase was seen, and the wrappers are gone: the class's methods show through again
+        assert phases["critic"] > 0 and phases["actor_update"] > 0 and phases["sample"] > 0, label
+        assert phases["constraint"] > 0, f"{label}: its {constraint} update was not timed"
+        assert not {"_update_critic", "_update_actor", "_accumulate"} & set(vars(model)), label
+        assert sum(v for k, v in phases.items() if k != "total") == pytest.approx(phases["total"])
+        runner.close()
+    assert profile_step.main(["--algos", "CBEAR(halfcheetah.yml)", "--members", "1,2", "--steps", "2",
+                              "--batch-size", "4", "--out", str(tmp_path)]) == 0
+    with open(tmp_path / "profile_step.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["members"] for r in rows] == ["1", "2"]
+    assert all(0 < float(r["gemm_share"]) < 1 and float(r["floor_ms"]) > 0 for r in rows)
+    assert "| CBEAR(halfcheetah.yml) | 2 |" in (tmp_path / "profile_step.md").read_text()
