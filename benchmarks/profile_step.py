@@ -10,7 +10,7 @@ Writes ``benchmarks/results/profile_step.csv`` and ``profile_step.md`` (generate
 
 What is measured (HalfCheetah shapes (17, 6), batch 256 per member, synthetic data as in ``speed.py``, one thread):
 
-* **Phases**: process time (``time.process_time``, so time the OS gives other jobs is not counted) of the step's
+* **Phases**: exclusive process time (``time.process_time``, so time the OS gives other jobs is not counted) of the step's
   pieces, by wrapping the model's own methods on the instance: sampling (``_minibatch_indices`` and the buffer's
   ``get_samples``), the critic update (``_update_critic``: TD target, forward, backward, Adam), the constraint's models
   (CBEAR: ``_update_constraint_models``, the classifier; BEAR and HybridBEAR: the VAE update, the MMD and the
@@ -72,6 +72,7 @@ def _kind(op: str) -> str:
 def phase_times(model, steps: int, batch_size: int) -> dict[str, float]:
     """Process ms per step of each phase over ``steps`` steps (wrappers on the instance, removed afterwards)."""
     spent: dict[str, float] = defaultdict(float)
+    open_calls: list[list[float]] = []  # per wrapped call in progress: [time spent in wrapped calls inside it]
     patched = []
     for phase, owner_name, method in WRAPPED:
         owner = getattr(model, owner_name, None) if owner_name else model
@@ -81,11 +82,17 @@ def phase_times(model, steps: int, batch_size: int) -> dict[str, float]:
 
         @functools.wraps(original)
         def timed(*args, _original=original, _phase=phase, **kwargs):
+            # Exclusive time: a wrapped call inside another (HybridBEAR's actor loss calls the MMD) counts for its
+            # own phase only, so the phases add up to the step.
             t0 = time.process_time()
+            open_calls.append([0.0])
             try:
                 return _original(*args, **kwargs)
             finally:
-                spent[_phase] += time.process_time() - t0
+                elapsed = time.process_time() - t0
+                spent[_phase] += elapsed - open_calls.pop()[0]
+                if open_calls:
+                    open_calls[-1][0] += elapsed
 
         setattr(owner, method, timed)
         patched.append((owner, method))

@@ -125,7 +125,8 @@ def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
     spec.loader.exec_module(profile_step)
     torch.set_num_threads(1)
     data = profile_step.speed.make_dataset(3, 1, size=300)
-    for label, constraint in (("CBEAR(halfcheetah.yml)", "classifier"), ("BEAR(m=10)", "VAE + MMD")):
+    for label, constraint in (("CBEAR(halfcheetah.yml)", "classifier"), ("BEAR(m=10)", "VAE + MMD"),
+                              ("HybridBEAR", "classifier, VAE + MMD (called inside the actor's loss too)")):
         runner = profile_step.speed.MembersRunner(label, data, 4, 1)
         model = runner.model
         phases = profile_step.phase_times(model, 2, 4)
@@ -134,6 +135,8 @@ def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
         assert phases["constraint"] > 0, f"{label}: its {constraint} update was not timed"
         assert not {"_update_critic", "_update_actor", "_accumulate"} & set(vars(model)), label
         assert sum(v for k, v in phases.items() if k != "total") == pytest.approx(phases["total"])
+        assert all(v >= 0 for k, v in phases.items() if k != "rest"), f"{label}: a phase counted twice: {phases}"
+        assert phases["rest"] > -0.05 * phases["total"], f"{label}: nested phases counted twice: {phases}"
         runner.close()
     assert profile_step.main(["--algos", "CBEAR(halfcheetah.yml)", "--members", "1,2", "--steps", "2",
                               "--batch-size", "4", "--out", str(tmp_path)]) == 0
