@@ -24,6 +24,9 @@ What is measured (HalfCheetah shapes (17, 6), batch 256 per member, synthetic da
 * **Floor**: ``speed.floor_of``: the step's FLOPs at this core's sgemm rate for its own GEMM shapes (operands hot
   in cache). "GEMMs ÷ floor" is the profiled GEMM time over that floor: how much slower the step's GEMMs run in
   the step than alone.
+* **GEMMs only ÷ K = 1** (K > 1): the K-member step's profiled GEMM time over the single model's whole step: the
+  "× K = 1" a K-member step would reach if everything but its GEMMs, as they run inside the step, cost nothing.
+  Issue 14's CPU goal (K = 5 at ≤ 3.5× K = 1) is out of reach wherever this is near or above 3.5.
 """
 
 from __future__ import annotations
@@ -142,7 +145,7 @@ def measure(label: str, count: int, steps: int, batch_size: int, data, threads: 
 
 COLUMNS = ["algo", "members", "steps", "total_ms", *[f"{p}_ms" for p in PHASES], "gemm_ms", "optimizer_ms",
            "other_ms", "gemm_share", "flops_per_step", "sgemm_gflops", "floor_ms", "x_floor", "gemm_x_floor",
-           "loadavg_1m"]
+           "gemm_only_x_k1", "loadavg_1m"]
 
 
 def render(rows: list[dict], meta: dict) -> str:
@@ -155,16 +158,17 @@ def render(rows: list[dict], meta: dict) -> str:
              f"HalfCheetah shapes (17, 6), batch {meta['batch_size']} per member. Process ms per step (the mean over whole "
              "policy_delay cycles). Phases by wrapping the model's methods; kinds by torch.profiler's self CPU time "
              "(profiling adds its own overhead, so kinds sum above the phases' total); floor = FLOPs at this core's "
-             "sgemm rate for the step's own GEMM shapes.", "",
+             "sgemm rate for the step's own GEMM shapes; GEMMs only ÷ K = 1: the K-member step's GEMM time over the single "
+             "model's whole step, the least × K = 1 reachable if all but the GEMMs were free.", "",
              "| algo | K | ms / step | " + " | ".join(PHASES) + " | GEMM | optimizer | other | GEMM share | floor | "
-             "× floor | GEMMs ÷ floor | load |",
-             "|" + "---|" * (len(PHASES) + 12)]
+             "× floor | GEMMs ÷ floor | GEMMs only ÷ K = 1 | load |",
+             "|" + "---|" * (len(PHASES) + 13)]
     for r in rows:
         lines.append("| " + " | ".join([r["algo"], str(r["members"]), f(r["total_ms"], 1),
                                          *[f(r[f"{p}_ms"], 2) for p in PHASES], f(r["gemm_ms"], 1),
                                          f(r["optimizer_ms"], 2), f(r["other_ms"], 1), f(r["gemm_share"]),
                                          f(r["floor_ms"], 1), f(r["x_floor"]), f(r["gemm_x_floor"]),
-                                         f(r["loadavg_1m"], 1)]) + " |")
+                                         f(r.get("gemm_only_x_k1")), f(r["loadavg_1m"], 1)]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -190,6 +194,9 @@ def main(argv=None) -> int:
     for label in a.algos:
         for count in a.members:
             row = measure(label, count, a.steps, a.batch_size, data, threads=1)
+            single = next((r for r in rows if r["algo"] == label and r["members"] == 1), None)
+            if single is not None and count > 1:
+                row["gemm_only_x_k1"] = row["gemm_ms"] / single["total_ms"]
             rows.append(row)
             print(f"  {label:24s} K={count:2d}: {row['total_ms']:7.1f} ms/step, GEMM share {row['gemm_share']:.2f}, "
                   f"x floor {row['x_floor']:.2f}", flush=True)

@@ -144,4 +144,7 @@ def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
         rows = list(csv.DictReader(f))
     assert [r["members"] for r in rows] == ["1", "2"]
     assert all(0 < float(r["gemm_share"]) < 1 and float(r["floor_ms"]) > 0 for r in rows)
+    one, two = rows
+    assert one["gemm_only_x_k1"] == "" and float(two["gemm_only_x_k1"]) == pytest.approx(
+        float(two["gemm_ms"]) / float(one["total_ms"]))
     assert "| CBEAR(halfcheetah.yml) | 2 |" in (tmp_path / "profile_step.md").read_text()
