@@ -126,26 +126,36 @@ def profile_step(fn: Callable[[], object]) -> StepProfile:
     return StepProfile(int(fc.get_total_flops()), rec.gemms, rec.unhandled)
 
 
-def _operand(bs: int, rows: int, cols: int, transposed: bool, batched: bool) -> torch.Tensor:
+def _operand(bs: int, rows: int, cols: int, transposed: bool, batched: bool, device: str = "cpu") -> torch.Tensor:
     if transposed:
-        t = torch.randn(bs, cols, rows) if batched else torch.randn(cols, rows)
+        t = torch.randn(bs, cols, rows, device=device) if batched else torch.randn(cols, rows, device=device)
         return t.transpose(-1, -2)
-    return torch.randn(bs, rows, cols) if batched else torch.randn(rows, cols)
+    return torch.randn(bs, rows, cols, device=device) if batched else torch.randn(rows, cols, device=device)
 
 
-def time_gemm(key: GemmKey, repeats: int = 7, min_block_s: float = 2e-3) -> float:
-    """Median seconds of one GEMM of the given shape/layout (current thread count)."""
+def synchronizer(device: str | torch.device) -> Callable[[], None]:
+    """What waits for the device's queued kernels before a clock is read: nothing on CPU, cuda.synchronize on GPU."""
+    if torch.device(device).type == "cuda":
+        return lambda: torch.cuda.synchronize(device)
+    return lambda: None
+
+
+def time_gemm(key: GemmKey, repeats: int = 7, min_block_s: float = 2e-3, device: str = "cpu") -> float:
+    """Median seconds of one GEMM of the given shape/layout (current thread count; on ``device``)."""
     kind, bs, m, k, n, ta, tb = key
     batched = kind == "bmm"
-    a = _operand(bs, m, k, ta, batched)
-    b = _operand(bs, k, n, tb, batched)
-    out = torch.empty(bs, m, n) if batched else torch.empty(m, n)
+    a = _operand(bs, m, k, ta, batched, device)
+    b = _operand(bs, k, n, tb, batched, device)
+    out = torch.empty(bs, m, n, device=device) if batched else torch.empty(m, n, device=device)
     op = torch.bmm if batched else torch.mm
+    sync = synchronizer(device)
 
     def run(iters: int) -> float:
+        sync()
         t0 = time.perf_counter()
         for _ in range(iters):
             op(a, b, out=out)
+        sync()
         return time.perf_counter() - t0
 
     run(3)  # warm caches, allocator, and pick the kernel
@@ -174,8 +184,9 @@ def sgemm_rate(
     threads: int | None = 1,
     repeats: int = 7,
     min_block_s: float = 2e-3,
+    device: str = "cpu",
 ) -> float:
-    """Measured sgemm throughput (FLOP/s) over the given GEMMs, weighted by count.
+    """Measured sgemm throughput (FLOP/s) over the given GEMMs, weighted by count (on ``device``).
 
     ``shapes`` is a Counter from :func:`record_gemm_shapes` (or any iterable of
     GemmKey, each counted once). ``threads=None`` keeps torch's current setting.
@@ -188,7 +199,7 @@ def sgemm_rate(
     with _Threads(threads), torch.no_grad():
         for key, c in counts.items():
             total_flops += gemm_flops(key) * c
-            total_time += time_gemm(key, repeats, min_block_s) * c
+            total_time += time_gemm(key, repeats, min_block_s, device) * c
     return total_flops / total_time
 
 

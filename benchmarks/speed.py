@@ -142,8 +142,9 @@ def make_dataset(obs_dim: int, act_dim: int, size: int = DATASET_SIZE, episode_l
     return OfflineDataset.from_arrays(obs, act, rew, terminals, timeouts=timeouts, source="synthetic")
 
 
-def build_ours(label: str, dataset, batch_size: int, seed: int = 0):
-    """One of our models (OURS[label]) on ``dataset``, CPU, matched network sizes."""
+def build_ours(label: str, dataset, batch_size: int, seed: int = 0, device: str = "cpu"):
+    """One of our models (OURS[label]) on ``dataset``, on ``device`` (CPU unless ``--members --device cuda``),
+    matched network sizes."""
     import sb3_cbear
 
     cls_name, extra = OURS[label]
@@ -152,7 +153,7 @@ def build_ours(label: str, dataset, batch_size: int, seed: int = 0):
     if cls_name in VAE_ALGOS:
         policy_kwargs["vae_net_arch"] = [750, 750]
     return cls("MlpPolicy", None, dataset=dataset, batch_size=batch_size, n_critics=2, policy_kwargs=policy_kwargs,
-               seed=seed, device="cpu", **extra)
+               seed=seed, device=device, **extra)
 
 
 def settings_of(label: str) -> str:
@@ -182,16 +183,16 @@ def loglog_slope(batches: list[int], ms: list[float]) -> float | None:
     return float(np.polyfit(np.log(np.asarray(batches, float)), np.log(np.asarray(ms, float)), 1)[0])
 
 
-def sgemm_peak_gflops(threads: int) -> float:
-    """This machine's sgemm rate at its most favourable size (one 2048 x 2048 x 2048 GEMM), GFLOP/s."""
+def sgemm_peak_gflops(threads: int, device: str = "cpu") -> float:
+    """This machine's sgemm rate at its most favourable size (one 2048 x 2048 x 2048 GEMM, on ``device``), GFLOP/s."""
     import flops as fl
 
+    key = ("mm", 1, 2048, 2048, 2048, False, False)
     with fl._Threads(threads):
-        return fl.gemm_flops(("mm", 1, 2048, 2048, 2048, False, False)) / fl.time_gemm(
-            ("mm", 1, 2048, 2048, 2048, False, False), repeats=3, min_block_s=0.2) / 1e9
+        return fl.gemm_flops(key) / fl.time_gemm(key, repeats=3, min_block_s=0.2, device=device) / 1e9
 
 
-def floor_of(model, batch_size: int, threads: int, repeats: int = 7) -> dict:
+def floor_of(model, batch_size: int, threads: int, repeats: int = 7, device: str = "cpu") -> dict:
     """FLOPs of one train step and its sgemm floor (benchmarks/flops.py), averaged over one cycle of the model's
     delayed updates: with ``policy_delay`` = d only every d-th step updates the actor, classifier and targets, so one
     step alone would count either the cheap or the full kind (the K = 2 row of an earlier table counted a cheap one)."""
@@ -199,7 +200,7 @@ def floor_of(model, batch_size: int, threads: int, repeats: int = 7) -> dict:
 
     cycle = int(getattr(model, "policy_delay", 1) or 1)
     prof = fl.profile_step(lambda: model.train(cycle, batch_size))
-    rate = fl.sgemm_rate(prof.shapes, threads=threads, repeats=repeats)
+    rate = fl.sgemm_rate(prof.shapes, threads=threads, repeats=repeats, device=device)
     return {"flops_per_step": prof.flops / cycle, "sgemm_gflops": rate / 1e9,
             "floor_ms": prof.flops / cycle / rate * 1e3}
 
@@ -544,16 +545,22 @@ class MembersRunner:
     """K models of one configuration (seeds 0..K-1) as one runner: K = 1 the ordinary model, K > 1 stacked
     (``stacked_models`` is entered here and left by :meth:`close`)."""
 
-    def __init__(self, label: str, dataset, batch_size: int, count: int):
+    def __init__(self, label: str, dataset, batch_size: int, count: int, device: str = "cpu"):
+        import flops as fl
         from sb3_cbear.common.stacking import stacked_models
 
         self.batch_size = batch_size
-        self.models = [build_ours(label, dataset, batch_size, seed=seed) for seed in range(count)]
+        self.sync = fl.synchronizer(device)  # a GPU step is queued, not done, when train() returns
+        self.models = [build_ours(label, dataset, batch_size, seed=seed, device=device) for seed in range(count)]
         self._context = stacked_models(self.models) if count > 1 else None
         self.model = self._context.__enter__() if self._context is not None else self.models[0]
 
     def steps(self, n: int) -> float:
-        return train_ms_per_step(self.model, n, self.batch_size)
+        self.sync()
+        t0 = time.perf_counter()
+        self.model.train(n, self.batch_size)
+        self.sync()
+        return (time.perf_counter() - t0) * 1e3 / n
 
     def close(self) -> None:
         if self._context is not None:
@@ -563,17 +570,18 @@ class MembersRunner:
 
 def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: int = SHAPE_BATCH) -> list[dict]:
     """Every algorithm of ``a.algos`` (default: CBEAR, BEAR, HybridBEAR) at K = ``a.member_counts`` stacked members,
-    the K runners of one algorithm interleaved in one cell; writes ``speed_members.csv`` and ``speed_members.md``."""
+    the K runners of one algorithm interleaved in one cell; writes ``speed_members.csv`` and ``speed_members.md``
+    (``speed_members_cuda.*`` with ``--device cuda``)."""
     obs_dim, act_dim = DATASETS[dataset]
     data = make_dataset(obs_dim, act_dim)
     cfg = {"blocks": a.blocks, "block_seconds": a.block_seconds, "warmup_seconds": a.warmup_seconds,
            "threads": a.threads}
     rows: list[dict] = []
-    peak = sgemm_peak_gflops(a.threads)
-    print(f"  sgemm peak (one 2048^3 GEMM, {a.threads} thread(s)): {peak:.1f} GFLOP/s", flush=True)
+    peak = sgemm_peak_gflops(a.threads, a.device)
+    print(f"  sgemm peak (one 2048^3 GEMM on {a.device}, {a.threads} thread(s)): {peak:.1f} GFLOP/s", flush=True)
     for label in a.algos:
         load = common.load_average()[0]
-        runners = {count: MembersRunner(label, data, batch_size, count) for count in a.member_counts}
+        runners = {count: MembersRunner(label, data, batch_size, count, a.device) for count in a.member_counts}
         try:
             warm, block_steps, blocks = _time_runners(runners, cfg)
             for count, runner in runners.items():
@@ -584,10 +592,10 @@ def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: i
                        "ms_median": med, "ms_q25": q25, "ms_q75": q75, "ms_iqr": q75 - q25,
                        "ms_blocks": blocks[count], "loadavg_1m": load,
                        "ms_per_member": med / count, "x_k1": paired_ratio(blocks[count], blocks[1]),
-                       "sgemm_peak_gflops": peak}
+                       "sgemm_peak_gflops": peak, "device": a.device}
                 row["x_k1_per_member"] = row["x_k1"] / count
                 if not a.no_flops:
-                    row.update(floor_of(runner.model, batch_size, a.threads, 7))
+                    row.update(floor_of(runner.model, batch_size, a.threads, 7, a.device))
                     row["x_floor"] = med / row["floor_ms"]
                     row["gflops_per_step"] = row["flops_per_step"] / 1e9
                 if "floor_ms" in row and 1 in blocks:
@@ -604,10 +612,11 @@ def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: i
                 runner.close()
             runners = None
             gc.collect()
-    path = a.out / "speed_members.csv"
+    stem = "speed_members" if a.device == "cpu" else f"speed_members_{a.device}"  # a GPU run keeps the CPU table
+    path = a.out / f"{stem}.csv"
     a.out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, meta, path, [*CSV_COLUMNS, "members", "ms_per_member", "x_k1", "x_k1_per_member", "x_k1_at_floor",
-                                 "sgemm_peak_gflops"])
+                                 "sgemm_peak_gflops", "device"])
     header = ["algo", "K", "ms/step", "ms per seed", "x K=1", "per-seed cost vs K=1", "x floor", "x K=1 at floor",
               "GFLOP/step", "sgemm GFLOP/s", "load"]
     body = [[r["algo"], str(r["members"]), _fmt(r["ms_median"], 1), _fmt(r["ms_per_member"], 1), _fmt(r["x_k1"]),
@@ -617,10 +626,11 @@ def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: i
              f"any implementation could reach, since stacking shares per-operation overhead but not GEMM work. The "
              f"GEMMs cannot get cheaper per member by stacking here: one 2048^3 sgemm, the best case, runs at "
              f"{peak:.1f} GFLOP/s on this machine, against the sgemm GFLOP/s column at the steps' own shapes.")
+    where = "one thread" if a.device == "cpu" else f"on {a.device}"
     table = render_markdown([("Seeds in parallel: K stacked members per gradient step (HalfCheetah shapes, batch 256 "
-                              "per member, one thread)", header, body)], {**meta, "notes": notes})
-    (a.out / "speed_members.md").write_text(table)
-    print(f"wrote {path} and speed_members.md")
+                              f"per member, {where})", header, body)], {**meta, "notes": notes})
+    (a.out / f"{stem}.md").write_text(table)
+    print(f"wrote {path} and {stem}.md")
     return rows
 
 
@@ -655,6 +665,9 @@ def parse_args(argv=None):
                     + ",".join(map(str, MEMBER_COUNTS)) + " stacked members (HalfCheetah, batch 256) -> speed_members.*")
     ap.add_argument("--member-counts", type=lambda s: [int(v) for v in s.split(",")], default=MEMBER_COUNTS,
                     help="K values of --members (comma list; 1 is always timed, as the baseline)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                    help="--members only: where the models train (the GPU sweep of issue 14: --device cuda "
+                         "--member-counts 1,2,5,10,32,64); timings synchronize the device")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--no-flops", action="store_true")
@@ -673,6 +686,14 @@ def parse_args(argv=None):
         a.algos = list(MEMBER_ALGOS) if a.members else list(OURS)
     if a.members and 1 not in a.member_counts:
         a.member_counts = [1, *a.member_counts]
+    if a.device != "cpu" and not a.members:
+        ap.error("--device cuda goes with --members only (the other modes compare with d3rlpy's CPU peers)")
+    if a.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            ap.error("--device cuda: torch.cuda.is_available() is False on this machine (torch "
+                     f"{torch.__version__}); run the sweep where a GPU and a CUDA build of torch are")
     unknown = [x for x in a.algos if x not in OURS]
     if unknown:
         ap.error(f"unknown algos {unknown}; choose from {list(OURS)}")
@@ -705,6 +726,8 @@ def main(argv=None) -> int:
         return 0
     if a.members:
         meta["mode"] = "members"
+        if a.device == "cuda":  # name the card: the machine line alone describes the host
+            meta["machine"] += f" | {torch.cuda.get_device_name()} (CUDA {torch.version.cuda})"
         run_members_sweep(a, meta)
         return 0
     peers = []

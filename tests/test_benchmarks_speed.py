@@ -102,7 +102,7 @@ def test_members_sweep_writes_the_floor_bound(speed, tmp_path, monkeypatch):
     import torch
 
     torch.set_num_threads(1)
-    monkeypatch.setattr(speed, "sgemm_peak_gflops", lambda threads: 50.0)  # the 2048^3 GEMM takes seconds
+    monkeypatch.setattr(speed, "sgemm_peak_gflops", lambda threads, device: 50.0)  # the 2048^3 GEMM takes seconds
     a = speed.parse_args(["--members", "--member-counts", "2", "--algos", "CBEAR(halfcheetah.yml)", "--blocks", "5",
                           "--block-seconds", "0.001", "--warmup-seconds", "0", "--out", str(tmp_path)])
     rows = speed.run_members_sweep(a, {"mode": "members", "date": "2026-01-01", "commit": "abc", "dirty": False,
@@ -148,3 +148,27 @@ def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
     assert one["gemm_only_x_k1"] == "" and float(two["gemm_only_x_k1"]) == pytest.approx(
         float(two["gemm_ms"]) / float(one["total_ms"]))
     assert "| CBEAR(halfcheetah.yml) | 2 |" in (tmp_path / "profile_step.md").read_text()
+
+
+def test_device_cuda_is_for_the_members_sweep_and_needs_cuda(speed):
+    import torch
+
+    with pytest.raises(SystemExit):
+        speed.parse_args(["--device", "cuda"])  # the other modes compare with d3rlpy's CPU peers
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit):
+            speed.parse_args(["--members", "--device", "cuda"])
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a GPU (issue 14's GPU sweep)")
+def test_members_sweep_on_cuda(speed, tmp_path):
+    import torch
+
+    a = speed.parse_args(["--members", "--device", "cuda", "--member-counts", "2", "--algos", "CBEAR(default)",
+                          "--blocks", "5", "--block-seconds", "0.001", "--warmup-seconds", "0", "--out", str(tmp_path)])
+    rows = speed.run_members_sweep(a, {"mode": "members", "date": "2026-01-01", "commit": "abc", "dirty": False,
+                                       "machine": "m", "torch_version": torch.__version__, "torch_threads": 1,
+                                       "command": "pytest"}, dataset="Pendulum", batch_size=8)
+    assert [r["members"] for r in rows] == [1, 2] and all(r["device"] == "cuda" for r in rows)
+    assert all(r["x_floor"] > 0 for r in rows)
+    assert (tmp_path / "speed_members_cuda.md").exists() and not (tmp_path / "speed_members.md").exists()

@@ -67,6 +67,19 @@ def test_each_member_is_its_single_seed_run(config):
     assert not th.equal(next(models[0].actor.parameters()), next(models[1].actor.parameters()))
 
 
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs a GPU: there members draw from CUDA generators seeded "
+                    "with their models' seeds (stacking._member_generators), a path no CPU run takes")
+@pytest.mark.filterwarnings("ignore:CBEAR. no state of the dataset")
+@pytest.mark.parametrize("config", ["cbear-default", "cbear-halfcheetah-yaml", "bear", "hybrid"])
+def test_each_member_is_its_single_seed_run_on_cuda(config):
+    algo, extra = CONFIGS[config]
+    extra = {**extra, "device": "cuda"}
+    models, dataset = _models(algo, extra)
+    train_together(models, STEPS)
+    for seed, member in zip(SEEDS, models, strict=True):
+        assert_member_close(member, algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(extra)).learn(STEPS))
+
+
 def test_lead_model_gets_its_own_networks_back_even_after_an_error():
     models, _ = _models(CBEAR, {}, seeds=[0, 1])
     lead = models[0]
