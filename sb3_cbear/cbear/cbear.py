@@ -15,16 +15,16 @@ two dataset actions of nearby states (the ε of §4.2.3 relaxed to the k nearest
 transition, so no label ever asks Q′ about an action outside the data; ``pairing="neighbor"`` is the paper's.
 
 Measured (``benchmarks/results/returns_summary.csv``, written by ``python benchmarks/returns.py --launch --algos cbear
---variants-only --variants default --budget-seconds 1200 ...``; 1200 s calibrated per cell, 3-5 seeds): the default's
+--variants-only --variants default --budget-seconds 1200 ...``; 1200 s calibrated per cell, 5-10 seeds): the default's
 final return on hopper / walker2d medium is ≈ 2460 / 1120, against d3rlpy's BC ≈ 890 / 1040 and TD3+BC ≈ 1040 / 860
-(Hopper 5 seeds, BEAR 3; Walker2d 5): it beats them on Hopper and is above them on Walker2d by means whose CIs include 0.
+(5 seeds each, BEAR ≈ 1150 / 920): it beats them on Hopper and is above them on Walker2d by means whose CIs include 0.
 On HalfCheetah these defaults end at ≈ 3840, below BC
 (≈ 4250); the packaged ``hyperparams/halfcheetah.yml`` therefore trains TD3+BC's actor and critic with the
 classifier's weights on the cloning term (``clone_loss="mse", q_weight=2.5, q_normalization="mean_abs",
 actor_weight_decay=0, policy_delay=2, actor_max_grad_norm=None, critic_max_grad_norm=None, partners_in_batch=True,
 q_term_critic="first", target_action="smoothed", target_actor=True, fit_log_std=False, entropy_weight=0,
 filter_normalization="batch_mean"``) at TD3's own learning rate 1e-3 (TD3+BC's is 3e-4), which ends at ≈ 5320 (10
-seeds), above BC, BEAR (≈ 3590) and TD3+BC (≈ 5190, 10 seeds; +1.0 normalized, CI [0.6, 1.4]; at 3e-4 the same form
+seeds), above BC (≈ 4250), BEAR (≈ 3850) and TD3+BC (≈ 5190, 10 seeds; +1.0 normalized, CI [0.6, 1.4]; at 3e-4 the same form
 ends at ≈ 5120, just below it). The gain over TD3+BC is the learning rate, not the classifier: with λ = 0 (every
 weight 1) the same form ends higher still, ≈ 5410 against ≈ 5300 on the same 5 seeds (README "Limitations"). On
 Hopper a TD3+BC form falls to BC's level.
