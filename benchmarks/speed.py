@@ -187,9 +187,8 @@ def sgemm_peak_gflops(threads: int, device: str = "cpu") -> float:
     """This machine's sgemm rate at its most favourable size (one 2048 x 2048 x 2048 GEMM, on ``device``), GFLOP/s."""
     import flops as fl
 
-    key = ("mm", 1, 2048, 2048, 2048, False, False)
-    with fl._Threads(threads):
-        return fl.gemm_flops(key) / fl.time_gemm(key, repeats=3, min_block_s=0.2, device=device) / 1e9
+    return fl.sgemm_rate([("mm", 1, 2048, 2048, 2048, False, False)], threads=threads, repeats=3, min_block_s=0.2,
+                         device=device) / 1e9
 
 
 def floor_of(model, batch_size: int, threads: int, repeats: int = 7, device: str = "cpu") -> dict:
@@ -556,11 +555,7 @@ class MembersRunner:
         self.model = self._context.__enter__() if self._context is not None else self.models[0]
 
     def steps(self, n: int) -> float:
-        self.sync()
-        t0 = time.perf_counter()
-        self.model.train(n, self.batch_size)
-        self.sync()
-        return (time.perf_counter() - t0) * 1e3 / n
+        return train_ms_per_step(self.model, n, self.batch_size, self.sync)
 
     def close(self) -> None:
         if self._context is not None:
@@ -598,7 +593,7 @@ def run_members_sweep(a, meta: dict, dataset: str = SWEEP_DATASET, batch_size: i
                     row.update(floor_of(runner.model, batch_size, a.threads, 7, a.device))
                     row["x_floor"] = med / row["floor_ms"]
                     row["gflops_per_step"] = row["flops_per_step"] / 1e9
-                if "floor_ms" in row and 1 in blocks:
+                if "floor_ms" in row:
                     # The least "x K=1" any schedule of these GEMMs could reach on this machine: the K-member step's
                     # GEMMs alone at their measured rate, over the single model's whole step. Stacking shares
                     # per-operation overhead, not GEMM work, so when this is above a goal no fusion can meet it.

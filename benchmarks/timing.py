@@ -19,10 +19,19 @@ from typing import Any
 Runner = Callable[[int], float]
 
 
-def train_ms_per_step(model: Any, n: int, batch_size: int | None = None) -> float:
-    """Wall ms per step of ``n`` consecutive ``model.train`` gradient steps (batch: the model's own by default)."""
+def train_ms_per_step(model: Any, n: int, batch_size: int | None = None,
+                      sync: Callable[[], None] | None = None) -> float:
+    """Wall ms per step of ``n`` consecutive ``model.train`` gradient steps (batch: the model's own by default).
+
+    :param sync: waits for the device's queued work before each clock read (``flops.synchronizer``: a GPU step is
+        queued, not done, when ``train`` returns); None on CPU.
+    """
+    if sync is not None:
+        sync()
     t0 = time.perf_counter()
     model.train(gradient_steps=n, batch_size=model.batch_size if batch_size is None else batch_size)
+    if sync is not None:
+        sync()
     return (time.perf_counter() - t0) * 1e3 / n
 
 
