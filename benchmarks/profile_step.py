@@ -128,7 +128,7 @@ def measure(label: str, count: int, steps: int, batch_size: int, data, threads: 
     runner = speed.MembersRunner(label, data, batch_size, count)
     try:
         model = runner.model
-        cycle = int(getattr(model, "policy_delay", 1) or 1)
+        cycle = speed.update_cycle(model)
         steps = max(cycle, steps // cycle * cycle)  # whole cycles of the delayed update
         model.train(2 * cycle, batch_size)  # warm-up
         row = {"algo": label, "members": count, "steps": steps, "loadavg_1m": common.load_average()[0]}

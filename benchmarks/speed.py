@@ -191,13 +191,18 @@ def sgemm_peak_gflops(threads: int, device: str = "cpu") -> float:
                          device=device) / 1e9
 
 
+def update_cycle(model) -> int:
+    """Steps in one cycle of the model's delayed updates (CBEAR's ``policy_delay``; 1 for the others)."""
+    return int(getattr(model, "policy_delay", 1) or 1)
+
+
 def floor_of(model, batch_size: int, threads: int, repeats: int = 7, device: str = "cpu") -> dict:
     """FLOPs of one train step and its sgemm floor (benchmarks/flops.py), averaged over one cycle of the model's
     delayed updates: with ``policy_delay`` = d only every d-th step updates the actor, classifier and targets, so one
     step alone would count either the cheap or the full kind (the K = 2 row of an earlier table counted a cheap one)."""
     import flops as fl
 
-    cycle = int(getattr(model, "policy_delay", 1) or 1)
+    cycle = update_cycle(model)
     prof = fl.profile_step(lambda: model.train(cycle, batch_size))
     rate = fl.sgemm_rate(prof.shapes, threads=threads, repeats=repeats, device=device)
     return {"flops_per_step": prof.flops / cycle, "sgemm_gflops": rate / 1e9,
