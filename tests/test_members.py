@@ -12,10 +12,11 @@ from __future__ import annotations
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
+from torch import nn
 
 from sb3_cbear import BEAR, CBEAR, HybridBEAR
 from sb3_cbear.common.members import SINGLE, Members
-from sb3_cbear.common.stacking import stacked_models, train_together
+from sb3_cbear.common.stacking import StackedLinear, stacked_models, train_together
 from tests.algo_fixtures import pendulum_dataset, small_kwargs
 from tests.member_checks import assert_member_close
 
@@ -270,3 +271,11 @@ def test_bad_member_callbacks_are_refused(callbacks, every, words):
     models, _ = _models(CBEAR, {}, seeds=[0, 1])
     with pytest.raises(ValueError, match=words):
         train_together(models, 2, callbacks=callbacks, callback_every=every)
+
+
+def test_a_stacked_layer_s_output_is_no_view_so_in_place_relu_costs_no_gradient_copy():
+    layer = StackedLinear([nn.Linear(3, 4), nn.Linear(3, 4)])
+    out = layer(th.randn(6, 3, requires_grad=True))
+    assert out.shape == (6, 4) and not out._is_view()
+    out.relu_()  # what the MLPs do: on a view, autograd would record CopySlices (a clone of the whole gradient)
+    assert type(out.grad_fn).__name__ != "CopySlices"
