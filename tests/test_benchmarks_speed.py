@@ -150,14 +150,16 @@ def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
     assert "| CBEAR(halfcheetah.yml) | 2 |" in (tmp_path / "profile_step.md").read_text()
 
 
-def test_device_cuda_is_for_the_members_sweep_and_needs_cuda(speed):
+def test_device_cuda_is_for_the_members_sweep_and_needs_cuda(speed, capsys):
     import torch
 
     with pytest.raises(SystemExit):
         speed.parse_args(["--device", "cuda"])  # the other modes compare with d3rlpy's CPU peers
+    assert "--device cuda goes with --members only" in capsys.readouterr().err
     if not torch.cuda.is_available():
         with pytest.raises(SystemExit):
             speed.parse_args(["--members", "--device", "cuda"])
+        assert "torch.cuda.is_available() is False" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a GPU (issue 14's GPU sweep)")
