@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", nargs="*", default=[],
                    help="extra CBEAR cells per dataset and core seed, e.g. q_normalization=mean_abs (with --core-only "
                         "and --algos cbear: only those, the default cells being done)")
+    p.add_argument("--variant-algos", nargs="+", choices=["cbear", "bear", "hybrid"], default=["cbear"],
+                   help="the algorithms the --variants cells run (default cbear), e.g. bear with test_action=mean")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--mujoco-episodes", type=int, default=5)
     p.add_argument("--classic-episodes", type=int, default=10)

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -57,10 +58,11 @@ def worker_env(snap: str) -> dict[str, str]:
 
 
 def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None,
-           variants: list[str] | None = None, seeds: list[int] | None = None) -> list[tuple[str, str, str, int]]:
+           variants: list[str] | None = None, seeds: list[int] | None = None,
+           variant_algos: Sequence[str] = ("cbear",)) -> list[tuple[str, str, str, int]]:
     """Cells (dataset, algo, variant, seed) in launch order: the core matrix, the λ sweep, then ``variants`` (extra
-    CBEAR variants, e.g. ``objective=eq7,q_weight=1``, on every dataset and seed). ``seeds``: the core and variant
-    seeds (default ``CORE_SEEDS``)."""
+    cells of each of ``variant_algos``, CBEAR by default, e.g. ``objective=eq7,q_weight=1``, or BEAR's
+    ``test_action=mean``, on every dataset and seed). ``seeds``: the core and variant seeds (default ``CORE_SEEDS``)."""
     seeds = list(CORE_SEEDS if seeds is None else seeds)
     cells = []
     if core:
@@ -74,10 +76,13 @@ def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None
                 for lam in SWEEP["lambdas"]:
                     cells.append((ds, "cbear", f"lambda={lam}", seed))
     for variant in variants or []:
-        variant_kwargs("cbear", variant)  # fail before anything runs
-        for seed in seeds:
-            for ds in DATASETS:
-                cells.append((ds, "cbear", variant, seed))
+        for algo in variant_algos:
+            variant_kwargs(algo, variant)  # fail before anything runs
+    for variant in variants or []:
+        for algo in variant_algos:
+            for seed in seeds:
+                for ds in DATASETS:
+                    cells.append((ds, algo, variant, seed))
     return cells
 
 
@@ -116,7 +121,7 @@ def launch(args: argparse.Namespace) -> None:
     cells = [c for c in matrix(core=not (args.sweep_only or args.variants_only),
                                sweep=not (args.core_only or args.variants_only) and "cbear" in args.algos,
                                algos=[a for a in [*ALGOS, *PEERS] if a in args.algos], variants=args.variants,
-                               seeds=args.seeds)
+                               seeds=args.seeds, variant_algos=args.variant_algos)
              if c[0] in args.datasets]
     done = finished_keys(args.out_csv)
     budget = float(args.budget_seconds)

@@ -157,6 +157,9 @@ VARIANT_KEYS: dict[str, tuple[str, Any]] = {
 }
 
 POLICY_VARIANT_KEYS = {"test_action"}
+# The keys a BEAR cell takes (the rest are CBEAR's; HybridBEAR, a CBEAR, takes them all). "lr" is not among them:
+# BEAR's actor has its own rate (actor_learning_rate), so one "every network's rate" would mean something else there.
+BEAR_VARIANT_KEYS = frozenset({"test_action", "batch", "actor_clip", "critic_clip"})
 
 
 def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
@@ -169,6 +172,8 @@ def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
         if not sep or key not in VARIANT_KEYS:
             raise ValueError(f"unknown variant {variant!r}: expected 'default' or KEY=VALUE[,KEY=VALUE...] with KEY in "
                              f"{sorted(VARIANT_KEYS)}")
+        if algo == "bear" and key not in BEAR_VARIANT_KEYS:
+            raise ValueError(f"unknown variant {variant!r} for bear: its keys are {sorted(BEAR_VARIANT_KEYS)}")
         name, cast = VARIANT_KEYS[key]
         if key == "yaml":
             if value != "off":

@@ -302,3 +302,13 @@ def test_a_cell_of_seeds_trained_together_writes_each_seed_as_its_cell(tmp_path,
     assert alone[0]["seeds_together"] == ""
     # the same policy at every evaluation (Pendulum returns are continuous in the weights: float32 rounding only)
     np.testing.assert_allclose([r["mean_return"] for r in together], [r["mean_return"] for r in alone], rtol=1e-3)
+
+
+def test_variant_cells_of_bear():
+    """--variant-algos bear: BEAR cells of a variant (its test-time rule); CBEAR's keys are refused for BEAR."""
+    cells = returns.matrix(core=False, sweep=False, variants=["test_action=mean"], variant_algos=["bear"], seeds=[7])
+    assert cells == [(ds, "bear", "test_action=mean", 7) for ds in returns.DATASETS]
+    assert returns.variant_kwargs("bear", "test_action=mean") == {"policy_kwargs": {"test_action": "mean"}}
+    with pytest.raises(ValueError, match="unknown variant 'lambda=0' for bear"):
+        returns.matrix(core=False, sweep=False, variants=["lambda=0"], variant_algos=["bear"])
+    assert {c[1] for c in returns.matrix(core=False, sweep=False, variants=["lambda=0"])} == {"cbear"}
