@@ -12,6 +12,7 @@ from __future__ import annotations
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import KVWriter, Logger
 from torch import nn
 
 from sb3_cbear import BEAR, CBEAR, HybridBEAR
@@ -189,9 +190,79 @@ def test_a_diverging_member_stops_the_run_and_says_the_seeds_trained_together():
     from sb3_cbear.common.offline_algorithm import DivergenceError
 
     models, _ = _models(CBEAR, dict(learning_rate=1e30), seeds=[0, 1])
-    with pytest.raises(DivergenceError, match="in one or more of 2 seeds trained together"):
+    with pytest.raises(DivergenceError, match=r"in seeds 0, 1 of the 2 seeds trained together"):
         train_together(models, 20)
     assert models[0]._members is SINGLE and all(m._n_updates == models[0]._n_updates for m in models)
+
+
+class _Rows(KVWriter):
+    """A logger output that keeps every row dumped: (step, {key: value})."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, dict]] = []
+
+    def write(self, key_values, key_excluded, step=0) -> None:
+        self.rows.append((step, dict(key_values)))
+
+
+def _captured(model) -> _Rows:
+    rows = _Rows()
+    model.set_logger(Logger(folder=None, output_formats=[rows]))
+    return rows
+
+
+def _train_values(rows: _Rows) -> list[tuple[int, dict]]:
+    return [(step, {k: v for k, v in row.items() if k.startswith("train/")}) for step, row in rows.rows]
+
+
+@pytest.mark.filterwarnings("ignore:CBEAR. no state of the dataset")
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_each_member_s_log_is_its_single_seed_run_s_log(config):
+    """member_loggers[k] gets member k's own training values: the rows its single run logs (float32 rounding apart),
+    not the members' means; the means logger gets their mean."""
+    algo, extra = CONFIGS[config]
+    models, dataset = _models(algo, extra)
+    members = [_Rows() for _ in models]
+    means = _Rows()
+    train_together(models, 6, log_interval=2, logger=Logger(folder=None, output_formats=[means]),
+                   member_loggers=[Logger(folder=None, output_formats=[rows]) for rows in members])
+    for seed, rows in zip(SEEDS, members, strict=True):
+        single = algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(extra))
+        expected = _captured(single)
+        single.learn(6, log_interval=2)
+        got, want = _train_values(rows), _train_values(expected)
+        assert [step for step, _ in got] == [step for step, _ in want] == [2, 4, 6]
+        for (_, g), (_, w) in zip(got, want, strict=True):
+            assert g.keys() == w.keys()
+            for key in w:
+                assert g[key] == pytest.approx(w[key], rel=1e-3, abs=1e-5), (config, seed, key)
+    # the means row is the members' mean, value by value
+    for i, (_, row) in enumerate(_train_values(means)):
+        for key, value in row.items():
+            assert value == pytest.approx(sum(_train_values(m)[i][1][key] for m in members) / len(members), rel=1e-6)
+    # members differ: their logs are their own
+    assert _train_values(members[0])[-1][1]["train/critic_loss"] != _train_values(members[1])[-1][1]["train/critic_loss"]
+
+
+def test_member_loggers_are_checked():
+    models, _ = _models(CBEAR, {}, seeds=[0, 1])
+    with pytest.raises(ValueError, match=r"member_loggers must have one entry per model \(2\), got 1"):
+        train_together(models, 2, member_loggers=[None])
+    shared = Logger(folder=None, output_formats=[])
+    with pytest.raises(ValueError, match=r"member_loggers\[0\] is the logger the members' means go to"):
+        train_together(models, 2, logger=shared, member_loggers=[shared, None])
+
+
+@pytest.mark.parametrize("algo", [CBEAR, BEAR])
+def test_the_divergence_names_the_one_member_that_diverged(algo):
+    """Member values are logged per member, so the error names the seed whose run broke, not the group."""
+    from sb3_cbear.common.offline_algorithm import DivergenceError
+
+    models, _ = _models(algo, {}, seeds=[3, 5, 7])
+    with th.no_grad():
+        next(models[1].policy.critic.parameters()).fill_(float("nan"))  # seed 5's critic only
+    with pytest.raises(DivergenceError, match=r"critic_loss.* \(in seed 5 of the 3 seeds trained together\)"):
+        train_together(models, 4, log_interval=2)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -294,7 +294,7 @@ def test_cli_seeds_writes_a_run_folder_per_seed_and_seeds_json(seeds_run):
     assert f"{np.mean(finals):.1f} ± {np.std(finals, ddof=1):.1f}" in table
 
 
-def test_cli_seeds_together_logs_evaluations_per_seed_and_training_values_once(seeds_run):
+def test_cli_seeds_together_logs_each_seed_s_own_values_and_the_means_once(seeds_run):
     import pandas as pd
 
     how, code, _, out = seeds_run
@@ -303,12 +303,22 @@ def test_cli_seeds_together_logs_evaluations_per_seed_and_training_values_once(s
     assert code == 0
     group = pd.read_csv(out / "progress.csv")
     assert "train/critic_loss" in group.columns and group["time/gradient_steps"].tolist() == [4]
+    train_keys = [c for c in group.columns if c.startswith("train/")]
+    own = {}
     for seed in (2, 0):
         log = pd.read_csv(out / f"seed-{seed}" / "progress.csv")
         results = json.loads((out / f"seed-{seed}" / "results.json").read_text())
-        assert log["time/gradient_steps"].tolist() == [2, 4]  # one row per evaluation, the seed's own
-        assert log["eval/mean_reward"].tolist() == pytest.approx([e["mean_reward"] for e in results["eval_history"]])
-        assert "monitor/ood_rate" in log.columns and not any(c.startswith("train/") for c in log.columns)
+        evals = log[log["eval/mean_reward"].notna()]
+        assert evals["time/gradient_steps"].tolist() == [2, 4]  # one row per evaluation, the seed's own
+        assert evals["eval/mean_reward"].tolist() == pytest.approx([e["mean_reward"] for e in results["eval_history"]])
+        assert "monitor/ood_rate" in log.columns
+        # its own training values, in a row of their own at the group's log step (the run's end here)
+        trained = log[log["train/critic_loss"].notna()]
+        assert trained["time/gradient_steps"].tolist() == [4] and set(train_keys) <= set(log.columns)
+        own[seed] = trained.iloc[0]
+    assert own[2]["train/critic_loss"] != own[0]["train/critic_loss"]
+    for key in train_keys:  # the group's row is the seeds' mean
+        assert group[key].iloc[0] == pytest.approx((own[2][key] + own[0][key]) / 2, rel=1e-5), key
 
 
 def test_cli_seed_folder_is_the_single_seed_run(seeds_run, tiny_file, tmp_path):

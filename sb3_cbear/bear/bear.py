@@ -129,11 +129,11 @@ class BEAR(OfflineAlgorithm):
         alpha = self._members.per_row(alpha_before_step, obs.shape[0])  # each row's own run's α (K stacked members)
         if self._n_updates < self.warmup_steps:
             # Warm-up: match the behavior's support first, ignoring Q (authors, rlkit, d3rlpy).
-            actor_loss = (alpha * mmd_value).mean()
+            actor_loss = self._members.member_means(alpha * mmd_value)
         else:
             # Lagrangian −Q + α·(MMD − ε); the constant −α·ε has no gradient for the actor and is left out.
             q = self.critic(obs, actions[:, 0]).min(0).values
-            actor_loss = (-q + alpha * mmd_value).mean()
+            actor_loss = self._members.member_means(-q + alpha * mmd_value)
         self._update_actor(actor_loss)
         # 4. Dual ascent on log α, clamped to (−5, 10).
         alpha_loss = self.mmd_constraint.update_multiplier(mmd_value)
@@ -144,7 +144,7 @@ class BEAR(OfflineAlgorithm):
             "actor_loss": actor_loss.detach(),
             "q_mean": q_mean,
             "vae_loss": vae_loss,
-            "mmd": mmd_value.detach().mean(),
-            "alpha": alpha_before_step.mean(),
-            "alpha_loss": alpha_loss.squeeze(0) if alpha_loss.dim() else alpha_loss,
+            "mmd": self._members.member_means(mmd_value.detach()),
+            "alpha": self._members.per_member(alpha_before_step),
+            "alpha_loss": self._members.per_member(alpha_loss),
         }

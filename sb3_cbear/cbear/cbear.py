@@ -376,7 +376,7 @@ class CBEAR(OfflineAlgorithm):
         self._pair_logits = rows.rows_cat([logits, -logits])
         assert self._batch_partner_index is not None
         return {"classifier_loss": loss, "classifier_accuracy": accuracy,
-                "neighbor_pair_rate": (self._batch_partner_index >= 0).float().mean()}
+                "neighbor_pair_rate": rows.member_means((self._batch_partner_index >= 0).float())}
 
     def _update_classifier(self, batch, indices: th.Tensor, td_target: th.Tensor) -> dict[str, th.Tensor]:
         """GenerateActionPairs + TrainClassifier of Algorithm 1. :return: loss, accuracy (and partner rate).
@@ -403,7 +403,8 @@ class CBEAR(OfflineAlgorithm):
         self._pair_partner_actions = pairs[2]
         stats = {"classifier_loss": loss, "classifier_accuracy": accuracy}
         if self.pairing in ("neighbor", "knn"):
-            stats["neighbor_pair_rate"] = (partner_index >= 0).float().mean() if partner_index is not None else loss * 0.0
+            stats["neighbor_pair_rate"] = (self._members.member_means((partner_index >= 0).float())
+                                           if partner_index is not None else loss * 0.0)
         return stats
 
     def _q_term(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -464,31 +465,32 @@ class CBEAR(OfflineAlgorithm):
         support" of the paper's §3.4); the classifier decides which dataset actions to pull towards.
         """
         obs, data_actions = batch.observations, batch.actions
+        mean_of = self._members.member_means  # one model: x.mean(); K stacked members: each member's own, (K,)
         weights = self._filter_weights(obs, data_actions, self._pair_partner_actions)
         mean, log_std = self.actor.mean_log_std(obs)
         if self.clone_loss == "mse":
             squared_error = (th.tanh(mean) - data_actions).pow(2).mean(-1)
             data_log_prob = squashed_log_prob(mean.detach(), log_std, data_actions)
             # The σ fit trains the trunk the mean shares; fit_log_std=False drops it (TD3+BC's actor has no σ).
-            clone = (weights * (squared_error - data_log_prob if self.fit_log_std else squared_error)).mean()
+            clone = mean_of(weights * (squared_error - data_log_prob if self.fit_log_std else squared_error))
         else:
             data_log_prob = squashed_log_prob(mean, log_std, data_actions)
-            clone = -(weights * data_log_prob).mean()
+            clone = -mean_of(weights * data_log_prob)
         # One reparameterized sample of the same distribution (the same forward) for the entropy estimate.
         _, _, log_prob = squashed_sample(mean, log_std, self._members.randn_like(mean))
-        loss = clone + self.entropy_weight * log_prob.mean()
+        loss = clone + self.entropy_weight * mean_of(log_prob)
         stats = {
-            "filter_weight_mean": weights.mean(),
-            "filter_weight_max": weights.max(),
-            "bc_log_prob": data_log_prob.detach().mean(),
-            "entropy": -log_prob.detach().mean(),
+            "filter_weight_mean": mean_of(weights),
+            "filter_weight_max": self._members.member_max(weights),
+            "bc_log_prob": mean_of(data_log_prob.detach()),
+            "entropy": -mean_of(log_prob.detach()),
         }
         if self.q_weight != 0:
             # TD3+BC's improvement term at the action the policy is evaluated with, tanh μ(s): the clone above is the
             # support term that keeps it near the data, the classifier's weight chooses which data to stay near.
             q = self._q_term(obs, th.tanh(mean))
-            loss = loss - self.q_weight * q.mean()
-            stats["policy_q"] = q.detach().mean()
+            loss = loss - self.q_weight * mean_of(q)
+            stats["policy_q"] = mean_of(q.detach())
         return loss, stats
 
     def _eq7_loss(self, batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
@@ -498,15 +500,16 @@ class CBEAR(OfflineAlgorithm):
         a_π ~ π(·|s),   H[π] ≈ −log π(a_π|s).   (q_weight = bc_weight = 0: Eq. 7 / Algorithm 1 exactly.)
         """
         obs = batch.observations
+        mean_of = self._members.member_means  # one model: x.mean(); K stacked members: each member's own, (K,)
         actions, _, log_prob = self.actor.sample(obs)
         quality = self.classifier_constraint.score(obs, actions, batch.actions)
-        loss = -self.quality_weight * quality.mean() + self.entropy_weight * log_prob.mean()
+        loss = -self.quality_weight * mean_of(quality) + self.entropy_weight * mean_of(log_prob)
         if self.q_weight != 0:
-            loss = loss - self.q_weight * self._q_term(obs, actions).mean()
+            loss = loss - self.q_weight * mean_of(self._q_term(obs, actions))
         if self.bc_weight != 0:
             # TD3+BC's (π(s) − a)², mean over batch and action dimensions as Fujimoto & Gu write it.
-            loss = loss + self.bc_weight * (actions - batch.actions).pow(2).mean()
-        return loss, {"policy_quality": quality.detach().mean(), "entropy": -log_prob.detach().mean()}
+            loss = loss + self.bc_weight * mean_of((actions - batch.actions).pow(2))
+        return loss, {"policy_quality": mean_of(quality.detach()), "entropy": -mean_of(log_prob.detach())}
 
     def _train_step(self, batch, indices: th.Tensor) -> dict[str, th.Tensor]:
         # 1. Q-learning update (Algorithm 1, UpdateQNetwork).

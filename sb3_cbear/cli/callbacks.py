@@ -25,8 +25,8 @@ def _make_eval_callback(
     """The evaluation of ``train``.
 
     :param member: the model is a seed trained together with others (``train --seeds``): each evaluation writes its
-        own log row (gradient steps, evaluation and monitor values); the training values are the group's and go to
-        the group's log, so none is written here
+        own log row (gradient steps, evaluation and monitor values); the stacked run writes the member's training
+        values to the same log in rows of their own (it has no model of this seed to dump them from here)
     """
     from stable_baselines3.common.callbacks import BaseCallback
 

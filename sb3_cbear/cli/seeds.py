@@ -154,10 +154,10 @@ def _segment_steps(args: argparse.Namespace, eval_freq: int) -> int:
 
 
 def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int:
-    """The seeds as the members of one member-batched run: each seed's model, run folder, evaluations and checkpoints
-    are its own, as in its ``--seed`` run; the training values logged (losses, Q, classifier accuracy) are the
-    members' means, in ``<out>/progress.csv``. Member k equals its ``--seed`` run within float32 rounding (its random
-    stream exactly). Ctrl-C stops every seed at the same step; each is saved."""
+    """The seeds as the members of one member-batched run: each seed's model, run folder, evaluations, checkpoints and
+    training values (losses, Q, classifier accuracy: its ``progress.csv``) are its own, as in its ``--seed`` run; the
+    members' means of the training values go to ``<out>/progress.csv``. Member k equals its ``--seed`` run within
+    float32 rounding (its random stream exactly). Ctrl-C stops every seed at the same step; each is saved."""
     from sb3_cbear.common.stacking import train_together
 
     seeds = list(args.seeds)
@@ -183,7 +183,8 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
     try:
         try:
             train_together(models, args.steps, log_interval=args.log_interval, progress_bar=args.progress_bar,
-                           callbacks=[run.callbacks for run in runs], callback_every=segment, logger=group_logger)
+                           callbacks=[run.callbacks for run in runs], callback_every=segment, logger=group_logger,
+                           member_loggers=[model.logger for model in models])
         except KeyboardInterrupt:
             interrupted = True
             print(f"\n{PROG} train: interrupted at gradient step {models[0].num_timesteps}: saving the {len(seeds)} "
@@ -216,7 +217,8 @@ def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, r
     """Write ``<base>/seeds.json`` and print the summary table of a ``--seeds`` run.
 
     :param trained: how the seeds were trained ("one after another", "together (one member-batched run)")
-    :param log: the group's log of training values (the members' means), when trained together
+    :param log: the group's log of training values (the members' means; each seed's are in its own folder), when
+        trained together
     :param tensorboard: the group log's TensorBoard folder
     """
     summary = {
@@ -231,7 +233,7 @@ def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, r
         "complete": complete,
         "error": error,
         "trained": trained,
-        "training_log": log,  # trained together: the members' mean training values (each seed's log: its evaluations)
+        "training_log": log,  # trained together: the members' mean training values (each seed's log: its own)
         "training_tensorboard": tensorboard,
         "runs": runs,
         # over the seeds' final evaluations (sample std, ddof 1)
@@ -259,7 +261,7 @@ def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, r
                        rows)
     print(f"seeds:   {path}")
     if log is not None:
-        print(f"logs:    {log} (the members' mean training values; each seed's folder: its evaluations)")
+        print(f"logs:    {log} (the members' mean training values; each seed's folder: its own values and evaluations)")
 
 
 def _print_seeds_table(title: str, header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:

@@ -85,8 +85,8 @@ def _start_run(args: argparse.Namespace, prep: _Prepared, out_dir: str, member: 
     """Build (or load) the model of ``args.seed``, make its run folder (numbered when ``out_dir`` holds an earlier
     run) with its logger, and its callbacks: evaluation, OOD monitor, checkpoints.
 
-    :param member: a seed trained together with others (``--seeds``): its log holds a row per evaluation (the
-        training values are the group's, logged once in the ``--seeds`` folder) and nothing on stdout
+    :param member: a seed trained together with others (``--seeds``): its log gets its own training values from the
+        stacked run (``train_together(..., member_loggers=)``) and a row per evaluation, and nothing goes to stdout
     """
     algo_cls, env_id, dataset, overrides = prep.algo_cls, prep.env_id, prep.dataset, prep.overrides
     env = _make_env(env_id, seed=args.seed)

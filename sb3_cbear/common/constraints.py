@@ -111,10 +111,8 @@ class MMDConstraint:
         # Minimizing −α·(MMD − ε) over log α is gradient ascent on the Lagrangian's dual (authors' algos.py).
         # K stacked members: the sum of the K members' losses, each with its own α and its own rows' mean MMD.
         loss = -(self.log_alpha.exp() * (self.members.member_means(mmd_value.detach()) - self.threshold))
-        if self.members.stacked:
-            loss = loss.sum()
         self.alpha_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        self.members.total(loss).backward()
         self.alpha_optimizer.step()
         with th.no_grad():
             self.log_alpha.clamp_(*self.log_alpha_bounds)
@@ -258,10 +256,14 @@ class ClassifierConstraint:
         """
         target = soft_labels(q1, q2, self.temperature, self.label_smoothing)
         logits = self.classifier.logits(obs, a1, a2)
-        loss = F.binary_cross_entropy_with_logits(logits, target)  # L_C, §4.2.2
-        optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm, self.members)
+        rows = self.members
+        if rows.stacked:  # each member's own L_C: (K,)
+            loss = rows.member_means(F.binary_cross_entropy_with_logits(logits, target, reduction="none"))
+        else:
+            loss = F.binary_cross_entropy_with_logits(logits, target)  # L_C, §4.2.2
+        optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm, rows)
         self.last_logits = logits.detach()
-        accuracy = ((self.last_logits > 0) == (q1 > q2)).float().mean()
+        accuracy = rows.member_means(((self.last_logits > 0) == (q1 > q2)).float())
         return loss.detach(), accuracy
 
     def score(self, obs: th.Tensor, policy_actions: th.Tensor, data_actions: th.Tensor) -> th.Tensor:

@@ -12,8 +12,9 @@ What keeps the members independent runs, each equal to ``algo_class(..., seed=k)
 
 - randomness: member k draws from its own generator, started from model k's stream, with the shapes the single run
   draws, in the same order (``randn_like``, ``rand``, ``randint`` below);
-- losses: each network's loss is a mean over rows, so the stacked loss is scaled by K (:attr:`Members.count`): the sum
-  of the K members' means, whose gradient on member k's weights is exactly member k's own;
+- losses: each network's loss is one value per member, each a mean over that member's rows (:meth:`Members.
+  member_means`), and the optimizer steps on their sum (:meth:`Members.total`), whose gradient on member k's weights
+  is exactly member k's own loss's; the logged values are per member too, so each member's log is its own run's;
 - batch statistics (TD3+BC's mean |Q|, the cloning weights' batch mean): per member (:meth:`Members.batch_mean`);
 - gradient clipping: per member, over that member's slice of every parameter (:meth:`Members.clip_grad_norm_`);
 - the optimizers are elementwise (Adam), so one optimizer over stacked tensors is K optimizers.
@@ -22,6 +23,7 @@ What keeps the members independent runs, each equal to ``algo_class(..., seed=k)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch as th
 
@@ -31,11 +33,20 @@ class Members:
 
     :param generators: member k's random generator, for k = 0..K-1 (None: one model, drawing from torch's global
         generator)
+    :param seeds: member k's model's seed (what a message about member k names), K of them or None
+    :param loggers: member k's logger, where its own training values are written (None for a member: nowhere), K of
+        them or None (no member logs)
     """
 
-    def __init__(self, generators: Sequence[th.Generator] | None = None) -> None:
+    def __init__(self, generators: Sequence[th.Generator] | None = None, seeds: Sequence[int | None] | None = None,
+                 loggers: Sequence[Any] | None = None) -> None:
         self.generators = None if generators is None else list(generators)
         self.count = 1 if self.generators is None else len(self.generators)
+        for name, given in (("seeds", seeds), ("loggers", loggers)):
+            if given is not None and len(given) != self.count:
+                raise ValueError(f"Members: {name} must have one entry per member ({self.count}), got {len(given)}")
+        self.seeds = list(seeds) if seeds is not None else [None] * self.count
+        self.loggers = list(loggers) if loggers is not None else [None] * self.count
 
     @property
     def stacked(self) -> bool:
@@ -98,10 +109,38 @@ class Members:
         return means.repeat_interleave(x.shape[0] // self.count).view(-1, *([1] * (x.dim() - 1)))
 
     def member_means(self, x: th.Tensor) -> th.Tensor:
-        """The mean of each member's rows: (K,); a scalar for one model."""
+        """The mean of each member's rows (over every other dimension too): (K,); a scalar for one model."""
         if self.generators is None:
             return x.mean()
         return x.reshape(self.count, -1).mean(1)
+
+    def row_means(self, x: th.Tensor, dim: int) -> th.Tensor:
+        """``x.mean(dim)`` where ``dim`` holds the rows, per member: the member axis K takes ``dim``'s place (one
+        model: ``x.mean(dim)`` itself). The Q-ensemble's (C, K·N) values give (C, K)."""
+        if self.generators is None:
+            return x.mean(dim)
+        return x.unflatten(dim, (self.count, -1)).mean(dim + 1)
+
+    def member_max(self, x: th.Tensor) -> th.Tensor:
+        """The largest value of each member's rows: (K,); a scalar for one model."""
+        if self.generators is None:
+            return x.max()
+        return x.reshape(self.count, -1).amax(1)
+
+    def per_member(self, values: th.Tensor) -> th.Tensor:
+        """A tensor of one value per member ((1,) for one model, (K,) stacked: BEAR's α) as logged: a scalar for one
+        model, (K,) for K."""
+        return values.mean() if self.generators is None else values.reshape(self.count)
+
+    def total(self, loss: th.Tensor) -> th.Tensor:
+        """What the optimizer minimizes: one model's loss itself; K members' (K,) losses summed (each member's
+        gradient is its own loss's, as :meth:`member_means` keeps the rows apart)."""
+        if self.generators is None:
+            return loss
+        if loss.numel() != self.count:
+            raise ValueError(f"a loss of {self.count} stacked members must hold one value per member, got shape "
+                             f"{tuple(loss.shape)} (a mean over all members' rows mixes their runs)")
+        return loss.sum()
 
     def per_row(self, values: th.Tensor, rows: int) -> th.Tensor:
         """A per-member value (K,) repeated over each member's ``rows // K`` rows (one model: as it is)."""

@@ -519,10 +519,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         """
         target = self._td_target(batch)
         q = self.critic(batch.observations, batch.actions)  # (C, B)
-        # Sum of each critic's MSE: every member gets its own, unscaled, TD gradient.
-        loss = (q - target).pow(2).mean(1).sum()
+        # Sum of each critic's MSE: every critic gets its own, unscaled, TD gradient (per stacked member: (K,)).
+        loss = self._members.row_means((q - target).pow(2), 1).sum(0)
         optimizer_step(self.critic.optimizer, loss, self._critic_params, self.critic_max_grad_norm, self._members)
-        return loss.detach(), q.detach().mean(), target
+        return loss.detach(), self._members.row_means(q.detach(), 1).mean(0), target
 
     def _update_actor(self, loss: th.Tensor) -> None:
         optimizer_step(self.actor.optimizer, loss, self._actor_params, self.actor_max_grad_norm, self._members)
@@ -539,8 +539,20 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self._first_nonfinite_step: th.Tensor | None = None
 
     def _accumulate(self, stats: dict[str, th.Tensor]) -> None:
-        values = th.stack(list(stats.values()))
-        if self._stats_sum is None or len(self._stats_names) != len(stats):
+        """Add one step's values to the sums logged at the next dump: (n_values,) for one model, (n_values, K) for K
+        stacked members, each member's own (``Members.member_means``)."""
+        if self._members.stacked:
+            k = self._members.count
+            for name, value in stats.items():
+                if value.numel() != k:
+                    raise ValueError(f"{type(self).__name__}: the logged value {name!r} must hold one value per stacked "
+                                     f"member ({k}), got shape {tuple(value.shape)}")
+            values = th.stack([value.reshape(k) for value in stats.values()])
+        else:
+            values = th.stack(list(stats.values()))
+        # (Re)start the sums on the first step, or when the set or layout of values changed (a model that trained
+        # stacked and now trains alone starts its own sums).
+        if self._stats_sum is None or self._stats_names != list(stats) or self._stats_sum.shape != values.shape:
             self._stats_names = list(stats)
             self._stats_sum = th.zeros_like(values)
             self._first_nonfinite_step = th.full(values.shape, -1, dtype=th.long, device=values.device)
@@ -557,9 +569,15 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         steps = self._first_nonfinite_step.cpu().numpy()
         if (steps >= 0).any():
             first = int(steps[steps >= 0].min())
-            names = [name for name, step in zip(self._stats_names, steps, strict=True) if step == first]
-            where = (f" (in one or more of {self._members.count} seeds trained together: their logged values are the "
-                     "members' means; train_seeds(..., together=False) tells which)") if self._members.stacked else ""
+            at_first = steps == first  # (n_values,), or (n_values, K) for stacked members
+            names = [name for name, bad in zip(self._stats_names, at_first, strict=True) if bad.any()]
+            where = ""
+            if self._members.stacked:
+                bad = [k for k in range(self._members.count) if at_first[:, k].any()]
+                seeds = [self._members.seeds[k] for k in bad]
+                which = (f"seed{'s' if len(bad) > 1 else ''} {', '.join(map(str, seeds))}" if None not in seeds
+                         else f"member{'s' if len(bad) > 1 else ''} {', '.join(map(str, bad))}")
+                where = f" (in {which} of the {self._members.count} seeds trained together)"
             raise DivergenceError(
                 f"{type(self).__name__}: {', '.join(names)} became NaN or infinite at gradient step {first}{where}; "
                 f"training stopped. Check the dataset for extreme values, lower the learning rate or enable gradient "
@@ -567,20 +585,33 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             )
 
     def dump_logs(self) -> None:
-        """Log the means of the train-step values since the last dump, and gradient steps per second."""
+        """Log the means of the train-step values since the last dump, and gradient steps per second.
+
+        K stacked members: this model's logger gets the members' means; member k's logger (``Members.loggers``), where
+        one is given, gets member k's own values, the row its single run would write.
+        """
         elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
         steps = self.num_timesteps - self._num_timesteps_at_start
-        self.logger.record("time/gradient_steps", self.num_timesteps, exclude="tensorboard")
-        self.logger.record("time/gradient_steps_per_second", steps / elapsed)
-        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        means = None
         if self._stats_sum is not None and self._stats_count > 0:
             means = (self._stats_sum / self._stats_count).cpu().numpy()
-            for name, value in zip(self._stats_names, means, strict=True):
-                self.logger.record(f"train/{name}", float(value))
             self._stats_sum.zero_()
             self._stats_count = 0
-        self.logger.dump(step=self.num_timesteps)
+        # (logger, its values): this model's (one model's own; K members' means), then each member logger's own
+        own = means if means is None or means.ndim == 1 else means.mean(1)
+        rows = [(self.logger, own), *((logger, None if means is None else means[:, k])
+                                      for k, logger in enumerate(self._members.loggers) if logger is not None)]
+        for logger, values in rows:
+            logger.record("time/gradient_steps", self.num_timesteps, exclude="tensorboard")
+            logger.record("time/gradient_steps_per_second", steps / elapsed)
+            logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+            logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+            if logger is not self.logger:  # the lead's logger got it from _update_learning_rate
+                logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
+            if values is not None:
+                for name, value in zip(self._stats_names, values, strict=True):
+                    logger.record(f"train/{name}", float(value))
+            logger.dump(step=self.num_timesteps)
 
     # --- saving and loading (see common/serialization.py) ---
     def save(

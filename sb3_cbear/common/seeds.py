@@ -66,8 +66,9 @@ def train_seeds(algo_class: type[OfflineAlgorithm], seeds: Sequence[int], total_
     generator, with the shapes and in the order the single run does, its losses, batch statistics and gradient
     clipping are its own: each returned model equals the separate ``algo_class(..., seed=k).learn(n)`` run within
     float32 rounding (the random streams exactly), and is an ordinary model: ``save``, ``load``, ``predict`` and
-    ``learn`` work on it alone. Logged training values are the members' means. ``together=False`` trains one model
-    after another, each exactly (bit for bit) the separate run.
+    ``learn`` work on it alone. Logged training values (``models[0]``'s logger) are the members' means
+    (:func:`~sb3_cbear.common.stacking.train_together`'s ``member_loggers`` logs each member's own).
+    ``together=False`` trains one model after another, each exactly (bit for bit) the separate run.
 
     A dataset given as a path, a Minari id or an SB3 ``ReplayBuffer`` is loaded once (:func:`sb3_cbear.load_dataset`)
     and the one :class:`~sb3_cbear.OfflineDataset` is given to every model, which is safe: each model builds its own

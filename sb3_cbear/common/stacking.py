@@ -288,10 +288,10 @@ def _member_generators(models: Sequence[OfflineAlgorithm]) -> list[th.Generator]
 class _StackedModels:
     """The K models' networks, optimizers and own tensors stacked into ``models[0]``, and how to undo it."""
 
-    def __init__(self, models: Sequence[OfflineAlgorithm]) -> None:
+    def __init__(self, models: Sequence[OfflineAlgorithm], member_loggers: Sequence[Logger | None] | None = None) -> None:
         self.models, self.lead = list(models), models[0]
         self.generators = _member_generators(models)
-        self.members = Members(self.generators)
+        self.members = Members(self.generators, seeds=[m.seed for m in models], loggers=member_loggers)
         self.parameter_map = ParameterMap()
         names = self.lead._stacked_network_names()
         self.singles = {name: getattr(self.lead.policy, name) for name in names}
@@ -342,9 +342,12 @@ class _StackedModels:
 
 
 @contextlib.contextmanager
-def stacked_models(models: Sequence[OfflineAlgorithm]) -> Iterator[OfflineAlgorithm]:
+def stacked_models(models: Sequence[OfflineAlgorithm],
+                   member_loggers: Sequence[Logger | None] | None = None) -> Iterator[OfflineAlgorithm]:
     """Within the block, ``models[0]`` trains all K models at once: its policy holds the K models' networks stacked,
     its optimizers their optimizers, its random draws come from K generators, member k's from model k's own stream.
+    Its logger gets the members' mean training values; ``member_loggers[k]``, where given, member k's own (the rows
+    model k's single run would write).
 
     On exit (also after an error) every member's weights, optimizer states, own tensors (BEAR's log α), random
     stream and run counters are written back into its model, and ``models[0]`` has its own networks again: each
@@ -354,7 +357,7 @@ def stacked_models(models: Sequence[OfflineAlgorithm]) -> Iterator[OfflineAlgori
         raise ValueError("stacked_models needs at least one model")
     _check_stackable(models)
     models[0].ensure_replay_buffer()
-    stack = _StackedModels(models)
+    stack = _StackedModels(models, member_loggers)
     try:
         yield stack.lead
     finally:
@@ -364,12 +367,14 @@ def stacked_models(models: Sequence[OfflineAlgorithm]) -> Iterator[OfflineAlgori
 def train_together(models: Sequence[OfflineAlgorithm], total_timesteps: int, log_interval: int = 1000,
                    progress_bar: bool = False, callbacks: Sequence[MaybeCallback] | None = None,
                    callback_every: int | None = None, logger: Logger | None = None,
-                   reset_num_timesteps: bool = True) -> list[OfflineAlgorithm]:
+                   reset_num_timesteps: bool = True,
+                   member_loggers: Sequence[Logger | None] | None = None) -> list[OfflineAlgorithm]:
     """``model.learn(total_timesteps)`` for every model, as one member-batched run (see :func:`stacked_models`).
 
-    Logged training values are the members' means, written by ``models[0]`` to ``logger`` (default: its own
-    logger) every ``log_interval`` steps; with ``logger`` given, ``models[0]``'s own logger is left to its callbacks,
-    and the values since the last row are written as one more row at the end.
+    Logged training values: the members' means, written by ``models[0]`` to ``logger`` (default: its own logger)
+    every ``log_interval`` steps; with ``logger`` given, ``models[0]``'s own logger is left to its callbacks, and the
+    values since the last row are written as one more row at the end. ``member_loggers[k]`` (where not None) gets
+    member k's own values at the same steps: the rows model k's own ``learn`` would log (``train/*`` and ``time/*``).
 
     Member callbacks: ``callbacks[k]`` (an SB3 callback, a list of them, or None) is model k's, as ``learn``'s
     ``callback`` argument would be. The members train in segments of ``callback_every`` steps; after each segment
@@ -383,10 +388,13 @@ def train_together(models: Sequence[OfflineAlgorithm], total_timesteps: int, log
     :param callbacks: one per model, or None (no member callbacks: one segment)
     :param callback_every: gradient steps per segment, >= 1; required with ``callbacks``
     :param logger: where ``models[0]`` logs the members' means while stacked
+    :param member_loggers: one per model, or None: where each member's own training values go (e.g. ``[m.logger for m
+        in models]`` with a ``logger`` for the means)
     :param reset_num_timesteps: as ``learn``'s: count the run's steps from 0 (False: on from the models' count)
     """
     segment = _segment_length(len(models), total_timesteps, callbacks, callback_every)
     lead = models[0]
+    _check_member_loggers(len(models), member_loggers, logger if logger is not None else lead.logger)
     start = 0 if reset_num_timesteps else lead.num_timesteps
     end = start + total_timesteps
     member_callbacks = [None if callbacks is None or callbacks[k] is None else model._init_callback(callbacks[k])
@@ -401,7 +409,7 @@ def train_together(models: Sequence[OfflineAlgorithm], total_timesteps: int, log
         done = 0
         while done < total_timesteps:
             steps = min(segment, total_timesteps - done)
-            with stacked_models(models) as stacked, _logging_to(stacked, logger):
+            with stacked_models(models, member_loggers) as stacked, _logging_to(stacked, logger):
                 stacked.learn(steps, callback=full_run, log_interval=log_interval,
                               reset_num_timesteps=reset_num_timesteps and done == 0)
             done += steps
@@ -417,12 +425,25 @@ def train_together(models: Sequence[OfflineAlgorithm], total_timesteps: int, log
         if bar is not None:
             bar.close()
     if logger is not None and lead._stats_count > 0:  # the training values since the last log row: one more row
-        with _logging_to(lead, logger):
-            lead.dump_logs()
+        with stacked_models(models, member_loggers) as stacked, _logging_to(stacked, logger):
+            stacked.dump_logs()
     for callback in member_callbacks:
         if callback is not None:
             callback.on_training_end()
     return list(models)
+
+
+def _check_member_loggers(n_models: int, member_loggers: Sequence[Logger | None] | None, means_logger: Logger) -> None:
+    """One entry per model, none of them the logger the members' means go to (it would get two rows a step)."""
+    if member_loggers is None:
+        return
+    if len(member_loggers) != n_models:
+        raise ValueError(f"train_together: member_loggers must have one entry per model ({n_models}), got "
+                         f"{len(member_loggers)}")
+    for k, member_logger in enumerate(member_loggers):
+        if member_logger is not None and member_logger is means_logger:
+            raise ValueError(f"train_together: member_loggers[{k}] is the logger the members' means go to; give "
+                             "train_together a logger= of its own for the means")
 
 
 def _segment_length(n_models: int, total_timesteps: int, callbacks: Sequence[MaybeCallback] | None,

@@ -51,11 +51,11 @@ def optimizer_step(
     and restricting autograd to the actor's parameters skips their weight gradients entirely (less work than
     computing and then discarding them), and leaves their ``.grad`` untouched.
 
-    With K stacked ``members`` the loss is a mean over all K·N rows: K times it is the sum of the members' own means,
-    whose gradient on member k's weights is member k's own; clipping is per member (``common/members.py``).
+    With K stacked ``members`` the loss holds one value per member (each the mean over its own rows): their sum's
+    gradient on member k's weights is member k's own; clipping is per member (``common/members.py``).
     """
     optimizer.zero_grad(set_to_none=True)
-    (loss * members.count if members.stacked else loss).backward(inputs=params)
+    members.total(loss).backward(inputs=params)
     if max_grad_norm is not None:
         members.clip_grad_norm_(params, max_grad_norm)
     optimizer.step()

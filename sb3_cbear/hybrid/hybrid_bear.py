@@ -95,15 +95,16 @@ class HybridBEAR(CBEAR):
         first_action, first_log_prob = actions[:, 0], log_prob[:, 0]
         quality = self.classifier_constraint.score(obs, first_action, batch.actions)
         mmd_value = self.mmd_constraint.distance(obs, pre_tanh)
+        mean = self._members.member_means  # one model: x.mean(); K stacked members: each member's own, (K,)
         loss = (
-            -self.q_weight * self._q_term(obs, first_action).mean()
-            - self.quality_weight * quality.mean()
-            + self.mmd_weight * mmd_value.mean()
-            + self.entropy_weight * first_log_prob.mean()
+            -self.q_weight * mean(self._q_term(obs, first_action))
+            - self.quality_weight * mean(quality)
+            + self.mmd_weight * mean(mmd_value)
+            + self.entropy_weight * mean(first_log_prob)
         )
         stats = {
-            "policy_quality": quality.detach().mean(),
-            "entropy": -first_log_prob.detach().mean(),
-            "mmd": mmd_value.detach().mean(),
+            "policy_quality": mean(quality.detach()),
+            "entropy": -mean(first_log_prob.detach()),
+            "mmd": mean(mmd_value.detach()),
         }
         return loss, stats
