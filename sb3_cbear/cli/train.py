@@ -158,14 +158,14 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
     p.add_argument("--seed", type=_seed, default=0, action=_Given, help="random seed")
     p.add_argument("--seeds", type=_seed, nargs="+", default=None, metavar="SEED",
-                   help="train one run per SEED into <out>/seed-<SEED>/ (its model zip, results, evaluation log and "
-                   "plot), then print a summary table and write <out>/seeds.json (each seed's final evaluation, their "
-                   "mean and std); auto --out = runs/<algo>-<env>-seeds; not with --seed, -i or --optimize. The seeds "
-                   "train together, as one member-batched run (each seed its --seed run within float32 rounding; the "
-                   "training values logged in <out>/progress.csv are the seeds' means)")
+                   help="train one run per SEED into <out>/seed-<SEED>/ (its model zip, results, training and "
+                   "evaluation log and plot), then print a summary table and write <out>/seeds.json (each seed's final "
+                   "evaluation, their mean and std); auto --out = runs/<algo>-<env>-seeds; not with --seed, -i or "
+                   "--optimize. The seeds train together, as one member-batched run (each seed its --seed run within "
+                   "float32 rounding; <out>/progress.csv logs the seeds' mean training values)")
     p.add_argument("--sequential", action="store_true",
                    help="with --seeds: train the seeds one after another instead, each exactly (bit for bit) its "
-                   "--seed run, with its own training log")
+                   "--seed run")
     p.add_argument("--out", default=AUTO,
                    help="run folder; auto = runs/<algo>-<env>-<seed> (with --seeds: runs/<algo>-<env>-seeds). "
                    "A folder holding an earlier run (model.zip, "
