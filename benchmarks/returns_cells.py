@@ -33,14 +33,13 @@ def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     seg = steps // N_SEGMENTS
     train_wall = 0.0
     for k in range(N_SEGMENTS + 1):
-        clf_train = float("nan")
         if k > 0:
             t0 = time.time()
             _learn_together([m.model for m in members], seg, reset=(k == 1))
             train_wall += time.time() - t0
-            # the logged training accuracy is the first model's logger's: with several seeds, their mean
-            clf_train = float(members[0].writer.last.get("train/classifier_accuracy", float("nan")))
         for member in members:
+            # each seed's own logged training accuracy (trained together too: member_loggers)
+            clf_train = float(member.writer.last.get("train/classifier_accuracy", float("nan"))) if k > 0 else float("nan")
             member.evaluate(k, clf_train, train_wall, t_start)
     return [row for m in members for row in m.finish()]
 
@@ -50,10 +49,13 @@ def _learn_together(models: list, steps: int, reset: bool) -> None:
     if len(models) == 1:
         models[0].learn(total_timesteps=steps, log_interval=steps, reset_num_timesteps=reset)
         return
-    from sb3_cbear.common.stacking import stacked_models
+    from stable_baselines3.common.logger import Logger
 
-    with stacked_models(models) as lead:
-        lead.learn(total_timesteps=steps, log_interval=steps, reset_num_timesteps=reset)
+    from sb3_cbear.common.stacking import train_together
+
+    # each model's own logger (its capture writer) gets its own values; the members' means go nowhere
+    train_together(models, steps, log_interval=steps, logger=Logger(folder=None, output_formats=[]),
+                   member_loggers=[m.logger for m in models], reset_num_timesteps=reset)
 
 
 class _Member:

@@ -302,6 +302,9 @@ def test_a_cell_of_seeds_trained_together_writes_each_seed_as_its_cell(tmp_path,
     assert alone[0]["seeds_together"] == ""
     # the same policy at every evaluation (Pendulum returns are continuous in the weights: float32 rounding only)
     np.testing.assert_allclose([r["mean_return"] for r in together], [r["mean_return"] for r in alone], rtol=1e-3)
+    # and each seed's own logged classifier accuracy, not the members' mean
+    np.testing.assert_allclose([r["clf_acc_train"] for r in together[1:]], [r["clf_acc_train"] for r in alone[1:]],
+                               rtol=1e-3)
 
 
 def test_variant_cells_of_bear():
