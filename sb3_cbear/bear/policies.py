@@ -20,7 +20,9 @@ class BEARPolicy(OfflinePolicy):
 
     The deterministic (test-time) action is BEAR's own rule by default, ``test_action="argmax_q"``: sample
     ``n_test_samples`` = 10 actions from π and execute the one the critic ensemble rates highest (the authors'
-    ``select_action``; rlkit and d3rlpy do the same). ``policy_kwargs=dict(test_action="mean")`` gives tanh of the mean.
+    ``select_action``; rlkit and d3rlpy do the same). ``policy_kwargs=dict(test_action="mean")`` gives tanh of the mean,
+    which scores higher early in training: on the same weights after returns.py's 300 s cells (1550 steps), Pendulum
+    84.2 against 50.0 normalized and MountainCar 72.8 against 2.2, 5 seeds (``benchmarks/action_rules.py``).
     """
 
     constraint_networks: ClassVar[tuple[str, ...]] = ("vae",)
