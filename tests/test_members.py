@@ -350,3 +350,16 @@ def test_a_stacked_layer_s_output_is_no_view_so_in_place_relu_costs_no_gradient_
     assert out.shape == (6, 4) and not out._is_view()
     out.relu_()  # what the MLPs do: on a view, autograd would record CopySlices (a clone of the whole gradient)
     assert type(out.grad_fn).__name__ != "CopySlices"
+
+
+def test_a_loss_or_logged_value_mixing_the_members_is_refused():
+    """One value per member or an error: a mean over all members' rows would mix their runs (and their logs)."""
+    members = Members([th.Generator().manual_seed(k) for k in range(3)])
+    assert members.total(th.tensor([1.0, 2.0, 3.0])).item() == 6.0
+    with pytest.raises(ValueError, match=r"one value per member, got shape \(\)"):
+        members.total(th.tensor(6.0))
+    models, _ = _models(CBEAR, {}, seeds=[0, 1])
+    with stacked_models(models) as lead:
+        with pytest.raises(ValueError, match=r"logged value 'critic_loss' must hold one value per stacked member \(2\)"):
+            lead._accumulate({"critic_loss": th.tensor(1.0)})
+    assert SINGLE.total(th.tensor(6.0)).item() == 6.0
