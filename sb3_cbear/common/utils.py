@@ -74,29 +74,26 @@ class FusedAdam(th.optim.Adam):
 
     Why: at these network sizes that bookkeeping (the per-parameter state walk, grouping the tensors by device and
     dtype, checks for CUDA graphs, AMP scalers and differentiable optimizers) took about 100 µs of each ~180 µs Adam
-    step, and a CBEAR step makes two to three of them. Measured on HalfCheetah shapes, batch 256, one thread:
-    CBEAR's default step 0.97× the time (paired process-time ratio, median of 8 rounds, beside two benchmark cells).
-    Step hooks still run (torch wraps this ``step`` as any other). Anything that path handles and this one does not
-    (a closure, a missing state: the first step, amsgrad, maximize, capturable, differentiable, a tensor learning
-    rate, several devices or dtypes) goes through ``th.optim.Adam``'s step as before.
+    step; a CBEAR step makes two to three of them. (Step hooks still run: torch wraps this ``step`` as any other.) Measured on HalfCheetah shapes, batch 256, one
+    thread: CBEAR's default step 0.97× the time (paired process-time ratio, median of 8 rounds, beside two benchmark
+    cells). Anything that path handles and this one does not (a closure, a missing state: the first step, amsgrad,
+    maximize, capturable, differentiable, a tensor learning rate, several devices or dtypes) goes through
+    ``th.optim.Adam.step`` as before.
     """
 
     def step(self, closure=None):  # type: ignore[override]
         groups = [self._fused_arguments(group) for group in self.param_groups] if closure is None else [None]
         if any(arguments is None for arguments in groups):
-            general = th.optim.Adam.step
-            # Not through torch's hook wrapper of Adam.step: this step's own wrapper has run the hooks already.
-            return (general.__wrapped__ if getattr(general, "hooked", False) else general)(self, closure)
-        with th.no_grad():  # as Adam.step (not differentiable): in-place updates of leaf parameters
-            for group, (params, grads, exp_avgs, exp_avg_sqs, steps) in zip(self.param_groups, groups, strict=True):
-                if not params:
-                    continue
-                # What th.optim.adam._fused_adam does for one device and dtype, in the same order.
-                th._foreach_add_(steps, 1)
-                kernel = th._fused_adamw_ if group.get("decoupled_weight_decay") else th._fused_adam_
-                kernel(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
-                       beta1=group["betas"][0], beta2=group["betas"][1], weight_decay=group["weight_decay"],
-                       eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
+            return super().step(closure)
+        for group, (params, grads, exp_avgs, exp_avg_sqs, steps) in zip(self.param_groups, groups, strict=True):
+            if not params:
+                continue
+            # What th.optim.adam._fused_adam does for one device and dtype, in the same order.
+            th._foreach_add_(steps, 1)
+            kernel = th._fused_adamw_ if group.get("decoupled_weight_decay") else th._fused_adam_
+            kernel(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
+                   beta1=group["betas"][0], beta2=group["betas"][1], weight_decay=group["weight_decay"],
+                   eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
         return None
 
     def _fused_arguments(self, group: dict) -> tuple[list, list, list, list, list] | None:
