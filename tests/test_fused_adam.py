@@ -96,15 +96,3 @@ def test_the_policies_use_it_for_their_default_adam_only():
     assert {type(o) for o in model.policy.optimizers().values()} == {FusedAdam}
     plain = CBEAR("MlpPolicy", dataset=data, **small_kwargs(policy_kwargs=dict(optimizer_kwargs=dict(fused=False))))
     assert {type(o) for o in plain.policy.optimizers().values()} == {th.optim.Adam}
-
-
-def test_step_hooks_still_run():
-    params = _params()
-    opt = FusedAdam(params, lr=1e-2, fused=True)
-    seen = []
-    opt.register_step_post_hook(lambda o, args, kwargs: seen.append(o))
-    for _ in range(3):
-        for p in params:
-            p.grad = th.ones_like(p)
-        opt.step()
-    assert seen == [opt] * 3

@@ -72,9 +72,9 @@ class FusedAdam(th.optim.Adam):
     """``th.optim.Adam(fused=True)`` (``decoupled_weight_decay`` too: AdamW) whose ``step`` calls the fused kernel
     directly: bit for bit the same update, state and ``state_dict``, without the general path's per-call bookkeeping.
 
-    Why: at these network sizes that bookkeeping (the per-parameter state walk, grouping the tensors by device and
-    dtype, checks for CUDA graphs, AMP scalers and differentiable optimizers) took about 100 µs of each ~180 µs Adam
-    step; a CBEAR step makes two to three of them. (Step hooks still run: torch wraps this ``step`` as any other.) Measured on HalfCheetah shapes, batch 256, one
+    Why: at these network sizes that bookkeeping (grouping the tensors by device and dtype, profiler ranges, checks for
+    CUDA graphs, AMP scalers and differentiable optimizers, ``torch._dynamo`` guards) took about 100 µs of each
+    ~180 µs Adam step; a CBEAR step makes two to three of them. Measured on HalfCheetah shapes, batch 256, one
     thread: CBEAR's default step 0.97× the time (paired process-time ratio, median of 8 rounds, beside two benchmark
     cells). Anything that path handles and this one does not (a closure, a missing state: the first step, amsgrad,
     maximize, capturable, differentiable, a tensor learning rate, several devices or dtypes) goes through
