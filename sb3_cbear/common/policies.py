@@ -23,7 +23,6 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import get_device
 
 from sb3_cbear.common.networks import QEnsemble, TanhGaussianActor
-from sb3_cbear.common.utils import FusedAdam
 from sb3_cbear.common.validation import check_one_of
 from sb3_cbear.fileio import atomic_write_bytes
 
@@ -164,10 +163,7 @@ class OfflinePolicy(BasePolicy):
                     f"actor_weight_decay={weight_decay} needs optimizer_class Adam or AdamW, "
                     f"got {self.optimizer_class.__name__}"
                 )
-        optimizer_class = self.optimizer_class
-        if optimizer_class is th.optim.Adam and kwargs.get("fused"):
-            optimizer_class = FusedAdam  # the same Adam, its step without the general path's overhead
-        optimizer = optimizer_class(module.parameters(), lr=lr, **kwargs)
+        optimizer = self.optimizer_class(module.parameters(), lr=lr, **kwargs)
         for group in optimizer.param_groups:
             # The schedule scales every optimizer from its own starting rate (the actor may start lower).
             group["base_lr"] = lr
