@@ -256,14 +256,11 @@ class ClassifierConstraint:
         """
         target = soft_labels(q1, q2, self.temperature, self.label_smoothing)
         logits = self.classifier.logits(obs, a1, a2)
-        rows = self.members
-        if rows.stacked:  # each member's own L_C: (K,)
-            loss = rows.member_means(F.binary_cross_entropy_with_logits(logits, target, reduction="none"))
-        else:
-            loss = F.binary_cross_entropy_with_logits(logits, target)  # L_C, §4.2.2
-        optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm, rows)
+        mean_of = self.members.member_means  # one model: x.mean(); K stacked members: each member's own, (K,)
+        loss = mean_of(F.binary_cross_entropy_with_logits(logits, target, reduction="none"))  # L_C, §4.2.2
+        optimizer_step(self.classifier.optimizer, loss, self._classifier_params, self.max_grad_norm, self.members)
         self.last_logits = logits.detach()
-        accuracy = rows.member_means(((self.last_logits > 0) == (q1 > q2)).float())
+        accuracy = mean_of(((self.last_logits > 0) == (q1 > q2)).float())
         return loss.detach(), accuracy
 
     def score(self, obs: th.Tensor, policy_actions: th.Tensor, data_actions: th.Tensor) -> th.Tensor:

@@ -240,10 +240,9 @@ class BehaviorVAE(nn.Module):
         std = log_std.exp()
         z = mean + std * self.members.randn_like(std)
         reconstruction = th.tanh(self.decoder(th.cat([obs, z], -1)))
-        rows = self.members  # K stacked members: each member's own loss, (K,)
-        kl = -0.5 * rows.member_means(1.0 + 2.0 * log_std - mean.pow(2) - std.pow(2))
-        mse = rows.member_means((reconstruction - actions).pow(2)) if rows.stacked else F.mse_loss(reconstruction, actions)
-        return mse + 0.5 * kl
+        mean_of = self.members.member_means  # one model: x.mean(); K stacked members: each member's own, (K,)
+        kl = -0.5 * mean_of(1.0 + 2.0 * log_std - mean.pow(2) - std.pow(2))
+        return mean_of((reconstruction - actions).pow(2)) + 0.5 * kl
 
     def sample_pre_tanh(self, obs: th.Tensor, n_samples: int) -> th.Tensor:
         """N decoded behavior actions per state, before tanh (BEAR's MMD compares pre-tanh actions).

@@ -95,16 +95,16 @@ class HybridBEAR(CBEAR):
         first_action, first_log_prob = actions[:, 0], log_prob[:, 0]
         quality = self.classifier_constraint.score(obs, first_action, batch.actions)
         mmd_value = self.mmd_constraint.distance(obs, pre_tanh)
-        mean = self._members.member_means  # one model: x.mean(); K stacked members: each member's own, (K,)
+        mean_of = self._members.member_means  # one model: x.mean(); K stacked members: each member's own, (K,)
         loss = (
-            -self.q_weight * mean(self._q_term(obs, first_action))
-            - self.quality_weight * mean(quality)
-            + self.mmd_weight * mean(mmd_value)
-            + self.entropy_weight * mean(first_log_prob)
+            -self.q_weight * mean_of(self._q_term(obs, first_action))
+            - self.quality_weight * mean_of(quality)
+            + self.mmd_weight * mean_of(mmd_value)
+            + self.entropy_weight * mean_of(first_log_prob)
         )
         stats = {
-            "policy_quality": mean(quality.detach()),
-            "entropy": -mean(first_log_prob.detach()),
-            "mmd": mean(mmd_value.detach()),
+            "policy_quality": mean_of(quality.detach()),
+            "entropy": -mean_of(first_log_prob.detach()),
+            "mmd": mean_of(mmd_value.detach()),
         }
         return loss, stats
