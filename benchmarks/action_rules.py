@@ -38,7 +38,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
-from returns_config import CALIBRATION_JSON, N_SEGMENTS  # noqa: E402
+from returns_config import CALIBRATION_JSON, cell_steps  # noqa: E402
 from returns_model import build_model  # noqa: E402
 
 RULES = ("mean", "argmax_q", "classifier")
@@ -53,7 +53,7 @@ def calibrated_steps(calibration: dict[str, Any], algo: str, dataset: str, budge
     ms = calibration.get("ms_per_step", {}).get(key)
     if ms is None:
         raise SystemExit(f"action_rules.py: the calibration has no entry {key!r}; run returns.py --calibrate first")
-    return max(N_SEGMENTS, int(round(budget_s * 1000.0 / ms / N_SEGMENTS)) * N_SEGMENTS), float(ms)
+    return cell_steps(budget_s, ms), float(ms)
 
 
 def evaluate_rules(model: Any, env_id: str, data: Any, seed: int, rules: list[str], episodes: int) -> list[dict]:

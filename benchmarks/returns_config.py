@@ -40,6 +40,11 @@ COLUMNS = [
 ]
 
 
+
+def cell_steps(budget_s: float, ms_per_step: float) -> int:
+    """The gradient steps of a cell: its calibrated budget at ``ms_per_step``, in whole evaluation segments."""
+    return max(N_SEGMENTS, int(round(budget_s * 1000.0 / ms_per_step / N_SEGMENTS)) * N_SEGMENTS)
+
 def dataset_path(name: str) -> str:
     return common.dataset_file(name)  # $SB3_CBEAR_DATASETS or shared/datasets beside the checkout
 

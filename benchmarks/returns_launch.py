@@ -24,10 +24,10 @@ from returns_config import (  # noqa: E402
     CORE_SEEDS,
     DATASETS,
     MUJOCO,
-    N_SEGMENTS,
     PEER_RUNNER,
     PEERS,
     SWEEP,
+    cell_steps,
     command_line,
 )
 from returns_variants import calibration_variant, variant_key, variant_kwargs  # noqa: E402
@@ -167,7 +167,7 @@ def launch(args: argparse.Namespace) -> None:
             spec = {
                 "dataset": ds, "algo": algo, "variant": variant, "seed": seeds[0], "seeds": seeds, "budget_s": budget,
                 "ms_per_step": ms[key],
-                "steps": max(N_SEGMENTS, int(round(budget * 1000.0 / ms[key] / N_SEGMENTS)) * N_SEGMENTS),
+                "steps": cell_steps(budget, ms[key]),
                 "n_eval_episodes": args.mujoco_episodes if ds in MUJOCO else args.classic_episodes,
                 "snapshot_commit": commit, "snapshot_dir": snap, "command": command, "run_id": run_id, "out_csv": args.out_csv,
             }
