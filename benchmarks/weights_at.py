@@ -1,6 +1,6 @@
 """The same BEAR run at several commits of sb3_cbear: do the trained weights differ, or only the evaluation?
 
-For each ``--commits`` revision, sb3_cbear is taken from git (``git archive``, as returns.py's snapshots) and one BEAR
+For each ``--commits`` revision, sb3_cbear is taken from git (returns.py's snapshot, ``git archive``) and one BEAR
 model is trained the way returns.py's cell builds it, using only the API every version has: that version's packaged
 YAML (``load_hyperparams``), BEAR's warm-up at 20% of the steps, ``--steps`` gradient steps in 5 ``learn`` segments,
 seed ``--seed``. Each run reports a digest of the policy's weights (the float64 sum of their absolute values and a
@@ -26,10 +26,10 @@ import os
 import shlex
 import subprocess
 import sys
-import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
+from returns_launch import make_snapshot  # noqa: E402
 
 # Run inside the snapshot's interpreter: argv = dataset file, seed, steps. Prints one JSON line.
 _RUN = r'''
@@ -71,21 +71,8 @@ print(json.dumps(out))
 '''
 
 
-def snapshot(rev: str) -> tuple[str, str]:
-    """``sb3_cbear`` at ``rev`` in a temporary folder: (short commit, folder)."""
-    commit = subprocess.run(["git", "rev-parse", "--short", rev], cwd=common.REPO_ROOT, capture_output=True, text=True,
-                            check=True).stdout.strip()
-    folder = os.path.join(tempfile.gettempdir(), f"weights-at-{commit}")
-    if not os.path.isdir(os.path.join(folder, "sb3_cbear")):
-        os.makedirs(folder, exist_ok=True)
-        archive = subprocess.run(["git", "archive", commit, "sb3_cbear"], cwd=common.REPO_ROOT, capture_output=True,
-                                 check=True)
-        subprocess.run(["tar", "-x", "-C", folder], input=archive.stdout, check=True)
-    return commit, folder
-
-
 def run_at(rev: str, dataset_file: str, seed: int, steps: int) -> dict:
-    commit, folder = snapshot(rev)
+    commit, folder = make_snapshot(rev)  # returns.py's snapshot of that commit (sb3_cbear and the peer runner)
     env = {**os.environ, "PYTHONPATH": folder, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     # cwd: ``python -c`` puts the working directory first on sys.path, which must be the snapshot, not a checkout
     done = subprocess.run([sys.executable, "-c", _RUN, dataset_file, str(seed), str(steps)], env=env, cwd=folder,

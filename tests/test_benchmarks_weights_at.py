@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 
 import pytest
 
@@ -23,7 +24,7 @@ def test_two_runs_of_one_commit_train_the_same_weights(tmp_path, monkeypatch):
     result = json.loads(out.read_text())
     first, second = result["runs"]
     assert result["same_weights"] is True and first["sha256"] == second["sha256"] and first["steps"] == 10
-    assert first["sb3_cbear"].startswith(weights_at.tempfile.gettempdir())  # the snapshot's package, not a checkout's
+    assert first["sb3_cbear"].startswith(tempfile.gettempdir())  # the snapshot's package, not a checkout's
     assert first["default_rule"] == "argmax_q" and set(first["returns"]) == {"default", "mean", "argmax_q"}
     assert first["returns"]["default"] == first["returns"]["argmax_q"] == second["returns"]["argmax_q"]
     assert result["command"].startswith("python benchmarks/weights_at.py --commits HEAD HEAD")
