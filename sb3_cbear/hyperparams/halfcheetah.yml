@@ -30,16 +30,6 @@ cbear:
                              # (33K steps) it climbs faster and ends higher (README "CBEAR's default objective")
 
 bear:
-  clone_loss: mse            # fit the mean by squared error, as a behavior-cloning MLP (and TD3+BC) does
-  q_weight: 2.5              # TD3+BC's alpha: -2.5 * Q(s, tanh mu(s)) / mean|Q| beside the weighted cloning
-  q_normalization: mean_abs
-  actor_weight_decay: 0.0    # the decay that holds Hopper also holds back the Q term's improvement here
-  policy_delay: 2            # TD3's delayed update of classifier, actor and targets (0.74-0.77x the step's cost)
-  actor_max_grad_norm: null  # no clipping of the actor's gradient (TD3+BC has none; §5.1's 0.5 changed nothing measurable)
-  partners_in_batch: true    # the minibatch's second half is the first half's kNN partners: no second valuation of them
-  q_term_critic: first       # TD3's Q1-only actor term; with partners_in_batch the step costs 0.56x the default's
-
-bear:
   mmd_kernel: gaussian  # not laplacian: the BEAR authors' advice for HalfCheetah (aviralkumar2907/BEAR#8)
 
 hybrid:
