@@ -30,7 +30,7 @@ import torch as th
 CONFIGURATIONS: list[tuple[str, str, dict[str, Any]]] = [
     ("cbear_default", "cbear", {}),
     ("cbear_halfcheetah_yaml", "cbear", {"yaml": "HalfCheetah-v5"}),
-    ("cbear_paper_eq7", "cbear", {"actor_objective": "eq7", "pairing": "neighbor", "max_neighbors": 16}),
+    ("cbear_paper_eq7", "cbear", {"actor_objective": "eq7", "pairing": "neighbor"}),
     ("bear_default", "bear", {"warmup_steps": 10}),
     ("hybrid_default", "hybrid", {}),
 ]

@@ -165,10 +165,7 @@ def settings_of(label: str) -> str:
 
 
 def neighbor_pair_rate(model) -> float | None:
-    names = getattr(model, "_stats_names", [])
-    if "neighbor_pair_rate" not in names or model._stats_sum is None or not model._stats_count:
-        return None
-    return float(model._stats_sum[names.index("neighbor_pair_rate")] / model._stats_count)
+    return model.logged_mean("neighbor_pair_rate")
 
 
 # ------------------------------------------------------------------------------------------------------------------

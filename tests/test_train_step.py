@@ -12,6 +12,7 @@ from torch import distributions as D
 from torch.nn import functional as F
 
 from sb3_cbear import BEAR, CBEAR, HybridBEAR, OfflineDataset
+from sb3_cbear.cbear.pairing import ActionPairs
 from sb3_cbear.common.constraints import mmd, soft_labels
 from sb3_cbear.common.networks import PairwiseClassifier, QEnsemble, TanhGaussianActor
 from tests.algo_fixtures import make_model
@@ -106,7 +107,9 @@ def test_classifier_update_uses_the_configured_soft_labels():
         logits = model.policy.classifier.logits(obs, a1, a2)
     expected_labels = 0.8 * th.sigmoid((q1 - q2) / 0.3) + 0.1
     expected_loss = F.binary_cross_entropy_with_logits(logits, expected_labels)
-    loss, accuracy = constraint.update(obs, a1, a2, q1, q2)
+    stats, step_logits = constraint.update(ActionPairs(obs, a1, a2, q1, q2))
+    loss, accuracy = stats["classifier_loss"], stats["classifier_accuracy"]
+    th.testing.assert_close(step_logits, logits)  # the step's logits are those before its update
     assert loss.item() == pytest.approx(expected_loss.item(), rel=1e-6)
     assert accuracy.item() == pytest.approx(((logits > 0) == (q1 > q2)).float().mean().item())
 
@@ -119,13 +122,26 @@ def _deterministic_actor(model) -> None:
         model.actor.head.bias[action_dim:].fill_(-20.0)
 
 
+class _FixedPartners:
+    """A neighbor index whose partners are given by the test (-1: none), with partial coverage."""
+
+    coverage = 0.5
+
+    def __init__(self, partner_index: th.Tensor) -> None:
+        self.partner_index = partner_index
+
+    def partners(self, indices, members):
+        return self.partner_index
+
+
 def _neighbor_pairs(model, indices: th.Tensor, partner_index: th.Tensor):
-    """What ``CBEAR._update_classifier`` hands the constraint: the batch, the partners and the critic's TD target."""
+    """What the pairing hands the classifier for these rows and partners: (batch, partner rows, pairs)."""
     buffer = model.ensure_replay_buffer()
+    model._pairs.index = _FixedPartners(partner_index)
     batch = buffer.get_samples(indices)
     partner = buffer.get_samples(partner_index.clamp(min=0))
-    td_target = model._td_target(batch)
-    return batch, partner, model.classifier_constraint.make_pairs(batch, partner, partner_index, td_target, model._td_target)
+    pairs = model._pairs.pairs(batch, indices, model._td_target(batch))
+    return batch, partner, (pairs.obs, pairs.first, pairs.second, pairs.first_values, pairs.second_values)
 
 
 def test_neighbor_pairs_follow_eq_4():
@@ -152,31 +168,6 @@ def test_neighbor_pairs_follow_eq_4():
     th.testing.assert_close(q2[has], value(partner)[has], atol=1e-5, rtol=1e-5)
     th.testing.assert_close(q1[~has], q_data[~has], atol=1e-5, rtol=1e-5)
     th.testing.assert_close(q2[~has], q_policy[~has], atol=1e-5, rtol=1e-5)
-
-
-def test_advantage_pairs_are_eq_4_minus_each_state_value():
-    # pair_values="advantage": each partnered side is its Eq. 4 value minus V′(s_k) = min_j Q′_j(s_k, μ_π(s_k)) at its
-    # own state; partnerless rows keep the policy pair (Appendix A.6), whose two values share a state anyway.
-    model = make_model(CBEAR, None, pairing="neighbor", pair_values="advantage")
-    _deterministic_actor(model)
-    indices = th.arange(0, 12)
-    partner_index = th.tensor([5, -1, 40, -1, 7, 8, -1, 0, 199, 3, -1, 11])
-    model.classifier_constraint.pair_values = "td"
-    _, _, (_, _, a2_td, q1_td, q2_td) = _neighbor_pairs(model, indices, partner_index)
-    model.classifier_constraint.pair_values = "advantage"
-    batch, partner, (_, _, a2, q1, q2) = _neighbor_pairs(model, indices, partner_index)
-
-    def state_value(obs):
-        with th.no_grad():
-            return model.critic_target(obs, model.actor.action(obs, deterministic=True)).min(0).values
-
-    has = partner_index >= 0
-    th.testing.assert_close(a2, a2_td)
-    th.testing.assert_close(q1[has], (q1_td - state_value(batch.observations))[has], atol=1e-5, rtol=1e-5)
-    th.testing.assert_close(q2[has], (q2_td - state_value(partner.observations))[has], atol=1e-5, rtol=1e-5)
-    th.testing.assert_close(q1[~has], q1_td[~has], atol=1e-5, rtol=1e-5)
-    th.testing.assert_close(q2[~has], q2_td[~has], atol=1e-5, rtol=1e-5)
-    assert not th.allclose(q1[has], q1_td[has])  # the state values are not all zero: the test can tell them apart
 
 
 SELF_PAIR_CASES = [
@@ -365,18 +356,18 @@ def test_neighbor_pairing_without_any_partner_trains_on_policy_pairs():
     indices = th.arange(0, 16)
     batch = model.replay_buffer.get_samples(indices)
     th.manual_seed(0)
-    stats = model._update_classifier(batch, indices, model._td_target(batch))
+    _, _, stats = model._update_classifier(batch, indices, model._td_target(batch))
     assert stats["neighbor_pair_rate"].item() == 0.0
     model.learn(20)
     assert model.num_timesteps == 20
 
 
 # ------------------------------------------------------------------------------------------------------------
-# policy_delay: TD3's delayed update of the classifier, the actor and the targets
+# the "td3" backbone's delayed update of the classifier, the actor and the targets
 # ------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("algo", [CBEAR, HybridBEAR], ids=["CBEAR", "HybridBEAR"])
-def test_policy_delay_updates_actor_classifier_and_targets_every_kth_step(algo):
-    model = make_model(algo, seed=0, policy_delay=3)
+@pytest.mark.parametrize("backbone, expected", [("sac", [True] * 6), ("td3", [True, False] * 3)])
+def test_td3_backbone_updates_actor_classifier_and_targets_every_second_step(backbone, expected):
+    model = make_model(CBEAR, seed=0, backbone=backbone)
     model.ensure_replay_buffer()
     groups = {"actor": model.actor, "classifier": model.policy.classifier, "target": model.critic_target,
               "critic": model.critic}
@@ -388,66 +379,60 @@ def test_policy_delay_updates_actor_classifier_and_targets_every_kth_step(algo):
             moved[name].append(any(not th.equal(a, b) for a, b in zip(before[name], net.parameters(), strict=True)))
     assert moved["critic"] == [True] * 6
     for name in ("actor", "classifier", "target"):
-        assert moved[name] == [True, False, False, True, False, False], name
+        assert moved[name] == expected, name
 
 
-def test_policy_delay_one_is_algorithm_1():
-    # policy_delay=1 (the default) is the step of Algorithm 1: the same as a model built without the argument.
-    a, b = make_model(CBEAR, seed=3), make_model(CBEAR, seed=3, policy_delay=1)
-    a.learn(6)
-    b.learn(6)
-    for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
-        assert th.equal(p, q)
-    with pytest.raises(ValueError, match="policy_delay"):
-        make_model(CBEAR, policy_delay=0)
+def test_delayed_values_are_logged_as_means_over_the_steps_that_ran_them():
+    # "td3": the actor's values come from every second step; each logged value is its mean over the steps that gave it.
+    model = make_model(CBEAR, seed=0, backbone="td3")
+    model.learn(3, log_interval=0)
+    names = model._stats_names
+    counts = dict(zip(names, model._stats_count.tolist(), strict=True))
+    assert counts["critic_loss"] == 3 and counts["actor_loss"] == 2 and counts["classifier_accuracy"] == 2
 
 
 # ------------------------------------------------------------------------------------------------------------
 # partners_in_batch: the minibatch's second half is the first half's "knn" partners
 # ------------------------------------------------------------------------------------------------------------
 def test_partners_in_batch_trains_the_classifier_on_row_pairs_valued_by_the_critics_targets():
-    import copy
-
     model = make_model(CBEAR, None, partners_in_batch=True)
     model.ensure_replay_buffer()
     seen: dict = {}
-    train_step, update_models = model._train_step, model._update_constraint_models
-    update = model.classifier_constraint.update
+    train_step, update_classifier = model._train_step, model._update_classifier
+    loss_of = model._objective.loss
 
     def record_step(batch, indices):
         seen["batch"], seen["indices"] = batch, indices
         seen["classifier"] = copy.deepcopy(model.policy.classifier)  # C before this step's update
         return train_step(batch, indices)
 
-    def record_models(batch, indices, td_target):
+    def record_classifier(batch, indices, td_target):
         seen["td_target"] = td_target
-        return update_models(batch, indices, td_target)
+        return update_classifier(batch, indices, td_target)
 
-    def record_update(*pair):
-        seen["pair"] = pair
-        return update(*pair)
+    def record_loss(batch, pairs, logits):
+        seen["pairs"], seen["logits"] = pairs, logits
+        return loss_of(batch, pairs, logits)
 
-    model._train_step, model._update_constraint_models = record_step, record_models
-    model.classifier_constraint.update = record_update
+    model._train_step, model._update_classifier, model._objective.loss = record_step, record_classifier, record_loss
     model.train(gradient_steps=1, batch_size=32)
-    batch, indices, td_target = seen["batch"], seen["indices"], seen["td_target"]
-    assert indices.shape == (32,) and batch.actions.shape[0] == 32
+    batch, indices, td_target, pairs = seen["batch"], seen["indices"], seen["td_target"], seen["pairs"]
+    assert indices.shape == (32,) and batch.actions.shape[0] == 32 and pairs.in_batch
     # Rows 16..31 are the kNN partners of rows 0..15.
     neighbors = model.neighbor_index.neighbors
     for anchor, partner in zip(indices[:16].tolist(), indices[16:].tolist(), strict=True):
         assert partner in neighbors[anchor].tolist()
-    obs, a1, a2, q1, q2 = seen["pair"]
-    assert th.equal(obs, batch.observations[:16]) and th.equal(a1, batch.actions[:16])
-    assert th.equal(a2, batch.actions[16:])
+    assert th.equal(pairs.obs, batch.observations[:16]) and th.equal(pairs.first, batch.actions[:16])
+    assert th.equal(pairs.second, batch.actions[16:])
     # Eq. 4's values of both sides are the critic's own TD targets (no second valuation of the partners).
-    assert th.equal(q1, td_target[:16]) and th.equal(q2, td_target[16:])
+    assert th.equal(pairs.first_values, td_target[:16]) and th.equal(pairs.second_values, td_target[16:])
     # The cloning weights are the update's own (pre-step) logits: ℓ for a row, −ℓ for its partner.
     with th.no_grad():
-        expected = seen["classifier"].logits(obs, a1, a2)
-    th.testing.assert_close(model._pair_logits[:16], expected, atol=1e-5, rtol=1e-5)
-    assert th.equal(model._pair_logits[16:], -model._pair_logits[:16])
-    weights = model._filter_weights(batch.observations, batch.actions, None)
-    th.testing.assert_close(weights, th.exp(model.quality_weight * model._pair_logits).clamp(max=model.max_filter_weight))
+        expected = seen["classifier"].logits(pairs.obs, pairs.first, pairs.second)
+    th.testing.assert_close(seen["logits"], expected, atol=1e-5, rtol=1e-5)
+    weights = model._objective.weights(batch.observations, batch.actions, pairs, seen["logits"])
+    both = th.cat([seen["logits"], -seen["logits"]])
+    th.testing.assert_close(weights, th.exp(model.quality_weight * both).clamp(max=model.max_filter_weight))
 
 
 def test_partners_in_batch_changes_the_step_and_survives_save_load(tmp_path):
@@ -461,7 +446,7 @@ def test_partners_in_batch_changes_the_step_and_survives_save_load(tmp_path):
 
 
 @pytest.mark.parametrize("bad, match", [
-    (dict(pairing="neighbor"), "pairing='knn'"),
+    (dict(pairing="neighbor"), "partners_in_batch=True is a setting of pairing='knn'"),
     (dict(batch_size=31), "even batch_size"),
 ])
 def test_partners_in_batch_rejects_what_it_cannot_pair(bad, match):
@@ -476,37 +461,38 @@ def test_q_ensemble_member_is_that_critic_of_the_batched_forward():
         th.testing.assert_close(critic.member(index, obs, actions), critic(obs, actions)[index])
 
 
-@pytest.mark.parametrize("objective", ["filtered_bc", "eq7"])
-def test_q_term_critic_first_maximizes_q1_alone(objective):
-    # TD3 / TD3+BC's actor reads Q1 only: with q_term_critic="first" the actor's Q term is critic 0's value, and the
-    # other critic's weights get no gradient from it; "min" (default) reads the ensemble minimum.
-    extra = dict(clone_loss="mse") if objective == "filtered_bc" else {}
-    model = make_model(CBEAR, seed=1, actor_objective=objective, q_weight=1.0, q_term_critic="first", **extra)
+def test_td3_backbone_maximizes_q1_alone_and_sac_the_ensemble_minimum():
+    # TD3 / TD3+BC's actor reads Q1 only: the "td3" backbone's actor Q is critic 0's value, and the other critic's
+    # weights get no gradient from it; "sac" reads the ensemble minimum.
+    model = make_model(CBEAR, seed=1, backbone="td3")
     obs, actions = th.randn(9, 3), th.rand(9, 1) * 2 - 1
     with th.no_grad():
         q1 = model.critic(obs, actions)[0]
-    th.testing.assert_close(model._q_term(obs, actions), q1)
+    th.testing.assert_close(model._backbone.actor_q(obs, actions), q1)
     actions.requires_grad_(True)
-    model._q_term(obs, actions).sum().backward()
+    model._backbone.actor_q(obs, actions).sum().backward()
     grads = [p.grad for p in model.critic.parameters()]
     assert all(g is not None and g[1].abs().sum() == 0 and g[0].abs().sum() > 0 for g in grads)
-    model.q_term_critic = "min"
+    sac = make_model(CBEAR, seed=1)
     with th.no_grad():
-        th.testing.assert_close(model._q_term(obs, actions), model.critic(obs, actions).min(0).values)
+        th.testing.assert_close(sac._backbone.actor_q(obs, actions), sac.critic(obs, actions).min(0).values)
 
 
-def test_smoothed_target_action_is_td3_target_policy_smoothing():
-    # target_action="smoothed": a′ = clip(tanh μ(s′) + clip(ε, ±c), ±1), ε ~ N(0, σ_t²) (TD3's), in the TD target.
-    model = make_model(CBEAR, None, target_action="smoothed", target_noise=0.3, target_noise_clip=0.4)
+def test_td3_target_action_is_target_policy_smoothing_of_the_target_actor():
+    # a′ = clip(tanh μ′(s′) + clip(ε, ±0.5), ±1), ε ~ N(0, 0.2²) (TD3's), μ′ the target actor, in the TD target.
+    model = make_model(CBEAR, None, backbone="td3")
     next_obs = th.randn(64, 3)
+    with th.no_grad():
+        for p in model.policy.actor_target.parameters():  # the target actor, not the actor, gives a′
+            p.add_(0.1 * th.randn_like(p))
     th.manual_seed(3)
     actions = model._target_action(next_obs)
     th.manual_seed(3)
     with th.no_grad():
-        mean = th.tanh(model.actor.mean_log_std(next_obs)[0])
-        noise = (th.randn_like(mean) * 0.3).clamp(-0.4, 0.4)
+        mean = th.tanh(model.policy.actor_target.mean_log_std(next_obs)[0])
+        noise = (th.randn_like(mean) * 0.2).clamp(-0.5, 0.5)
     th.testing.assert_close(actions, (mean + noise).clamp(-1, 1))
-    assert (actions - mean).abs().max() <= 0.4 + 1e-6 and (actions - mean).abs().max() > 0.1
+    assert (actions - mean).abs().max() <= 0.5 + 1e-6 and (actions - mean).abs().max() > 0.1
     batch = model.ensure_replay_buffer().get_samples(th.arange(8))
     th.manual_seed(5)
     target = model._td_target(batch)
@@ -516,13 +502,13 @@ def test_smoothed_target_action_is_td3_target_policy_smoothing():
     expected = batch.rewards.squeeze(-1) + model.gamma * (1 - batch.dones.squeeze(-1)) * q
     th.testing.assert_close(target, expected)
     with pytest.raises(ValueError, match="n_target_samples"):
-        make_model(CBEAR, target_action="smoothed", n_target_samples=4)
+        make_model(CBEAR, backbone="td3", n_target_samples=4)
 
 
-def test_target_actor_is_a_polyak_copy_used_by_the_td_target(tmp_path):
-    # target_actor=True: a′ of the TD target comes from policy.actor_target, which starts as the actor's copy and
-    # follows it by τ on the delayed steps only (as the critic's target does); saved and loaded with the policy.
-    model = make_model(CBEAR, seed=2, target_actor=True, target_action="smoothed", policy_delay=2, tau=0.5)
+def test_td3_target_actor_is_a_polyak_copy_moved_on_the_delayed_steps(tmp_path):
+    # The "td3" target actor starts as the actor's copy and follows it by τ on the delayed steps only (as the
+    # critic's target does); saved and loaded with the policy.
+    model = make_model(CBEAR, seed=2, backbone="td3", tau=0.5)
     actor, target = model.actor, model.policy.actor_target
     assert all(th.equal(p, q) for p, q in zip(actor.parameters(), target.parameters(), strict=True))
     assert not any(p.requires_grad for p in target.parameters())
@@ -532,115 +518,61 @@ def test_target_actor_is_a_polyak_copy_used_by_the_td_target(tmp_path):
     assert not all(th.equal(p, q) for p, q in zip(actor.parameters(), moved, strict=True))
     model.train(gradient_steps=1, batch_size=16)  # step 1: critic only, the target stays
     assert all(th.equal(p, q) for p, q in zip(moved, target.parameters(), strict=True))
-    # The TD target reads the target actor: change it and the target action changes.
-    next_obs = th.randn(5, 3)
-    th.manual_seed(0)
-    before = model._target_action(next_obs)
-    with th.no_grad():
-        for p in target.parameters():
-            p.add_(1.0)
-    th.manual_seed(0)
-    assert not th.allclose(before, model._target_action(next_obs))
     model.save(tmp_path / "ta")
     loaded = CBEAR.load(tmp_path / "ta")
     assert all(th.equal(p, q) for p, q in zip(target.parameters(), loaded.policy.actor_target.parameters(), strict=True))
-    assert loaded._actor_target_params[0] is next(loaded.policy.actor_target.parameters())
-    # Without the option there is no copy (the default's zip is unchanged).
+    assert loaded._backbone._actor_target_params[0] is next(loaded.policy.actor_target.parameters())
+    # The "sac" backbone has no copy (the default's zip is unchanged).
     assert not hasattr(make_model(CBEAR).policy, "actor_target")
 
 
-def test_fit_log_std_off_leaves_sigma_out_of_the_mse_clone():
-    # clone_loss="mse", fit_log_std=False, entropy_weight=0: the loss is the weighted squared error alone, so the
-    # log-std half of the head gets no gradient; with the default fit it does.
-    grads = {}
-    for fit in (True, False):
-        model = make_model(CBEAR, seed=4, clone_loss="mse", entropy_weight=0.0, fit_log_std=fit)
-        batch = model.ensure_replay_buffer().get_samples(th.arange(16))
-        model.classifier_constraint.update(*model.classifier_constraint.make_pairs(batch))
-        model._pair_partner_actions = batch.actions.flip(0)
-        loss, _ = model._filtered_bc_loss(batch)
-        model.actor.zero_grad()
-        loss.backward()
-        head = model.actor.head.weight.grad
-        grads[fit] = head[model.actor.action_dim:].abs().sum().item()
-    assert grads[True] > 0 and grads[False] == 0
+def _clone_gradient_of_log_std(model) -> float:
+    batch = model.ensure_replay_buffer().get_samples(th.arange(16))
+    pairs = model._pairs.pairs(batch, th.arange(16), model._td_target(batch))
+    _, logits = model.classifier_constraint.update(pairs)
+    loss, _ = model._objective.loss(batch, pairs, logits)
+    model.actor.zero_grad()
+    loss.backward()
+    return model.actor.head.weight.grad[model.actor.action_dim:].abs().sum().item()
 
 
-@pytest.mark.parametrize("other", [dict(clone_loss="log_prob"), dict(actor_objective="eq7")])
-def test_fit_log_std_off_is_refused_where_it_would_be_ignored(other):
-    with pytest.raises(ValueError, match="fit_log_std=False"):
-        make_model(CBEAR, fit_log_std=False, **other)
+def test_td3_clone_leaves_sigma_out_and_sac_fits_it():
+    # "td3": the weighted squared error (and TD3+BC's Q term) alone, so the log-std half of the head gets no gradient;
+    # "sac": the log-likelihood fits σ.
+    assert _clone_gradient_of_log_std(make_model(CBEAR, seed=4, backbone="td3")) == 0
+    assert _clone_gradient_of_log_std(make_model(CBEAR, seed=4)) > 0
 
 
-def test_filter_normalization_batch_mean_keeps_the_ratios_at_mean_one():
-    model = make_model(CBEAR, seed=3, filter_normalization="batch_mean")
+@pytest.mark.parametrize("given, match", [
+    (dict(backbone="td3", entropy_weight=0.01), "entropy_weight=0.01 is a setting of backbone='sac'"),
+    (dict(actor_objective="eq7", max_filter_weight=5.0), "max_filter_weight=5.0 is a setting of "
+                                                         "actor_objective='filtered_bc'"),
+    (dict(neighbor_epsilon=0.1), "neighbor_epsilon=0.1 is a setting of pairing='neighbor'"),
+    (dict(pairing="policy", max_neighbors=4), "max_neighbors=4 is a setting of pairing='knn' or pairing='neighbor'"),
+    (dict(backbone="td3", actor_objective="eq7"), "actor_objective='eq7' needs backbone='sac'"),
+])
+def test_a_setting_the_chosen_parts_do_not_read_is_refused(given, match):
+    with pytest.raises(ValueError, match=match):
+        make_model(CBEAR, **given)
+
+
+@pytest.mark.parametrize("retired", ["clone_loss", "q_term_critic", "policy_delay", "target_action", "pair_values",
+                                     "filter_weight", "bc_weight", "fit_log_std", "filter_normalization"])
+def test_settings_now_given_by_the_parts_are_not_arguments(retired):
+    with pytest.raises(TypeError, match=retired):
+        make_model(CBEAR, **{retired: None})
+
+
+def test_filtered_cloning_with_a_q_term_keeps_the_weights_at_batch_mean_one():
+    # q_weight > 0 (TD3+BC's balance): the weights are divided by their batch mean; without a Q term they are not.
+    model = make_model(CBEAR, seed=3, backbone="td3")
     model.learn(2)
-    assert model.filter_normalization == "batch_mean"
     batch = model.ensure_replay_buffer().get_samples(th.arange(32))
-    others = th.flip(batch.actions, [0])
-    weights = model._filter_weights(batch.observations, batch.actions, others)
-    model.filter_normalization = "none"
-    raw = model._filter_weights(batch.observations, batch.actions, others)
+    pairs = ActionPairs(batch.observations, batch.actions, th.flip(batch.actions, [0]), th.zeros(32), th.zeros(32))
+    weights = model._objective.weights(batch.observations, batch.actions, pairs, th.zeros(16))
+    model._objective.q_weight = 0.0
+    raw = model._objective.weights(batch.observations, batch.actions, pairs, th.zeros(16))
     th.testing.assert_close(weights.mean(), th.tensor(1.0))
     th.testing.assert_close(weights, raw / raw.mean())
     assert not th.allclose(raw, th.ones_like(raw))  # the check means something: the raw weights are not all 1
-    with pytest.raises(ValueError, match="filter_normalization='batch_mean'.*filtered_bc"):
-        make_model(CBEAR, actor_objective="eq7", filter_normalization="batch_mean")
-    with pytest.raises(ValueError, match="filter_normalization"):
-        make_model(CBEAR, filter_normalization="softmax")
-
-
-def test_partners_in_batch_critic_values_both_actions_at_the_first_rows_state():
-    model = make_model(CBEAR, seed=4, partners_in_batch=True, pair_values="critic")
-    seen = {}
-    update = model.classifier_constraint.update
-
-    def record_update(*pair):
-        seen["pair"] = pair
-        seen["critic_target"] = [p.clone() for p in model.critic_target.parameters()]
-        return update(*pair)
-
-    model.classifier_constraint.update = record_update
-    original_step = model._train_step
-
-    def record_step(batch, indices):
-        seen["batch"] = batch
-        return original_step(batch, indices)
-
-    model._train_step = record_step
-    model.train(gradient_steps=1, batch_size=32)
-    obs, a1, a2, q1, q2 = seen["pair"]
-    batch = seen["batch"]
-    assert th.equal(obs, batch.observations[:16]) and th.equal(a2, batch.actions[16:])
-    target = copy.deepcopy(model.critic_target)
-    with th.no_grad():
-        for p, saved in zip(target.parameters(), seen["critic_target"], strict=True):
-            p.copy_(saved)
-        th.testing.assert_close(q1, target(obs, a1).min(0).values)
-        th.testing.assert_close(q2, target(obs, a2).min(0).values)  # the partner's action at the first row's state
-
-
-def test_partners_in_batch_advantage_subtracts_each_rows_own_state_value():
-    model = make_model(CBEAR, seed=6, partners_in_batch=True, pair_values="advantage")
-    seen = {}
-    update, update_critic = model.classifier_constraint.update, model._update_critic
-
-    def record_critic(batch):
-        loss, q_mean, td_target = update_critic(batch)
-        seen["batch"], seen["td_target"] = batch, td_target
-        return loss, q_mean, td_target
-
-    def record_update(*pair):
-        seen["pair"] = pair
-        seen["nets"] = copy.deepcopy(model.critic_target), copy.deepcopy(model.actor)
-        return update(*pair)
-
-    model._update_critic, model.classifier_constraint.update = record_critic, record_update
-    model.train(gradient_steps=1, batch_size=32)
-    _, _, _, q1, q2 = seen["pair"]
-    target, actor = seen["nets"]
-    obs = seen["batch"].observations
-    with th.no_grad():
-        advantage = seen["td_target"] - target(obs, actor.action(obs, deterministic=True)).min(0).values
-    th.testing.assert_close(q1, advantage[:16])
-    th.testing.assert_close(q2, advantage[16:])
+    assert model.q_weight == 2.5 and model.actor_weight_decay == 0.0  # TD3+BC's α, no decay: the "td3" defaults

@@ -535,12 +535,15 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     # ----------------------------------------------------------------------------------------------------------
     def _reset_stats(self) -> None:
         self._stats_sum: th.Tensor | None = None
-        self._stats_count = 0
+        self._stats_count: th.Tensor | None = None  # steps that gave each value since the last dump, (n_values,)
         self._first_nonfinite_step: th.Tensor | None = None
 
     def _accumulate(self, stats: dict[str, th.Tensor]) -> None:
         """Add one step's values to the sums logged at the next dump: (n_values,) for one model, (n_values, K) for K
-        stacked members, each member's own (``Members.member_means``)."""
+        stacked members, each member's own (``Members.member_means``).
+
+        A step may give a subset of the values (CBEAR's "td3" backbone updates its policy every second step only):
+        each value is then the mean over the steps that gave it."""
         if self._members.stacked:
             k = self._members.count
             for name, value in stats.items():
@@ -550,18 +553,51 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             values = th.stack([value.reshape(k) for value in stats.values()])
         else:
             values = th.stack(list(stats.values()))
-        # (Re)start the sums on the first step, or when the set or layout of values changed (a model that trained
-        # stacked and now trains alone starts its own sums).
-        if self._stats_sum is None or self._stats_names != list(stats) or self._stats_sum.shape != values.shape:
-            self._stats_names = list(stats)
-            self._stats_sum = th.zeros_like(values)
-            self._first_nonfinite_step = th.full(values.shape, -1, dtype=th.long, device=values.device)
-            self._stats_count = 0
-        self._stats_sum += values
-        self._stats_count += 1
+        names = list(stats)
+        layout = (len(self._stats_names), *values.shape[1:])
+        # (Re)start the sums on the first step, or when the layout of values changed (a model that trained stacked
+        # and now trains alone starts its own sums); a value not seen before joins them.
+        if self._stats_sum is None or self._stats_sum.shape != layout:
+            self._stats_names, self._stats_sum = [], values.new_zeros((0, *values.shape[1:]))
+            self._first_nonfinite_step = th.full(self._stats_sum.shape, -1, dtype=th.long, device=values.device)
+            self._stats_count = th.zeros(0, dtype=th.long, device=values.device)
+        if names != self._stats_names:
+            new = [name for name in names if name not in self._stats_names]
+            if new:
+                extra = (len(new), *values.shape[1:])
+                self._stats_names = self._stats_names + new
+                self._stats_sum = th.cat([self._stats_sum, values.new_zeros(extra)])
+                self._first_nonfinite_step = th.cat([self._first_nonfinite_step, th.full(
+                    extra, -1, dtype=th.long, device=values.device)])
+                self._stats_count = th.cat([self._stats_count, self._stats_count.new_zeros(len(new))])
+        if names == self._stats_names:
+            self._stats_sum += values
+            self._stats_count += 1
+            first_bad = self._first_nonfinite_step
+        else:
+            rows = th.tensor([self._stats_names.index(name) for name in names], device=values.device)
+            self._stats_sum.index_add_(0, rows, values)
+            self._stats_count.index_add_(0, rows, th.ones_like(rows))
+            first_bad = self._first_nonfinite_step.index_select(0, rows)
         # Remember, per logged value, the first step at which it was NaN/inf: checked (one sync) at log intervals.
-        newly_bad = ~th.isfinite(values) & (self._first_nonfinite_step < 0)
-        self._first_nonfinite_step = th.where(newly_bad, self._n_updates, self._first_nonfinite_step)
+        newly_bad = ~th.isfinite(values) & (first_bad < 0)
+        first_bad = th.where(newly_bad, self._n_updates, first_bad)
+        if names == self._stats_names:
+            self._first_nonfinite_step = first_bad
+        else:
+            self._first_nonfinite_step.index_copy_(0, rows, first_bad)
+
+    def has_unlogged_values(self) -> bool:
+        """Training values were accumulated since the last ``dump_logs`` (a final row would not be empty)."""
+        return self._stats_count is not None and bool((self._stats_count > 0).any())
+
+    def logged_mean(self, name: str) -> float | None:
+        """The mean of train value ``name`` since the last ``dump_logs`` (the members' mean when stacked), or None."""
+        if name not in self._stats_names or self._stats_sum is None or self._stats_count is None:
+            return None
+        row = self._stats_names.index(name)
+        count = int(self._stats_count[row])
+        return float(self._stats_sum[row].mean() / count) if count else None
 
     def _check_divergence(self) -> None:
         if self._first_nonfinite_step is None:
@@ -593,10 +629,12 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
         steps = self.num_timesteps - self._num_timesteps_at_start
         means = None
-        if self._stats_sum is not None and self._stats_count > 0:
-            means = (self._stats_sum / self._stats_count).cpu().numpy()
+        if self._stats_sum is not None and self._stats_count is not None and self.has_unlogged_values():
+            count = self._stats_count.view(-1, *([1] * (self._stats_sum.dim() - 1)))
+            # A value no step gave since the last dump (a delayed update's, with log_interval 1) is NaN: not written.
+            means = (self._stats_sum / count.clamp(min=1)).masked_fill(count == 0, float("nan")).cpu().numpy()
             self._stats_sum.zero_()
-            self._stats_count = 0
+            self._stats_count.zero_()
         # (logger, its values): this model's (one model's own; K members' means), then each member logger's own
         own = means if means is None or means.ndim == 1 else means.mean(1)
         rows = [(self.logger, own), *((logger, None if means is None else means[:, k])
@@ -610,7 +648,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
                 logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
             if values is not None:
                 for name, value in zip(self._stats_names, values, strict=True):
-                    logger.record(f"train/{name}", float(value))
+                    if not np.isnan(value):
+                        logger.record(f"train/{name}", float(value))
             logger.dump(step=self.num_timesteps)
 
     # --- saving and loading (see common/serialization.py) ---

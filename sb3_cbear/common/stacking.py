@@ -424,7 +424,7 @@ def train_together(models: Sequence[OfflineAlgorithm], total_timesteps: int, log
     finally:
         if bar is not None:
             bar.close()
-    if logger is not None and lead._stats_count > 0:  # the training values since the last log row: one more row
+    if logger is not None and lead.has_unlogged_values():  # the training values since the last log row: one more row
         # stacked again (a copy of the weights, no step) so that the members' loggers get their own rows too
         with stacked_models(models, member_loggers) as stacked, _logging_to(stacked, logger):
             stacked.dump_logs()

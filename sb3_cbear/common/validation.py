@@ -98,9 +98,9 @@ def choice(*options: Any) -> Check:
     return Check(lambda x: x in options, "one of " + ", ".join(repr(o) for o in options), (type(options[0]),))
 
 
-def flag() -> Check:
+def flag(optional: bool = False) -> Check:
     """``True`` or ``False``."""
-    return Check(lambda x: True, "True or False", (bool,))
+    return Check(lambda x: True, "True or False", (bool,), optional)
 
 
 def learning_rate(optional: bool = False) -> Check:
@@ -142,6 +142,38 @@ def check_arguments(owner: str, checks: Mapping[str, Check], values: Mapping[str
     for name, check in checks.items():
         if name in values:
             check(owner, name, values[name])
+
+
+def resolve_part_settings(owner: str, parts: Mapping[str, str], tables: Mapping[str, Mapping[str, Mapping[str, Any]]],
+                          given: Mapping[str, Any]) -> dict[str, Any]:
+    """The settings of an algorithm built from parts (CBEAR's backbone, objective and pairing), each read by some parts
+    only: a setting given (not None) that no chosen part reads is refused; one left None gets the default of the part
+    that reads it, or stays None when none does.
+
+    :param parts: the chosen part of each kind, e.g. ``{"backbone": "td3", "pairing": "knn"}``
+    :param tables: for each kind, each part's settings with their defaults; a dict default is keyed by the chosen
+        ``backbone`` (a setting whose default depends on the backbone, such as TD3+BC's α)
+    :param given: the part settings as passed to the constructor
+    :return: every setting of ``given``, resolved
+    :raises ValueError: naming the setting, the parts that read it and the chosen combination
+    """
+    read: dict[str, Any] = {}
+    for kind, chosen in parts.items():
+        for name, default in tables[kind][chosen].items():
+            read[name] = default[parts["backbone"]] if isinstance(default, dict) else default
+    resolved = {}
+    for name, value in given.items():
+        if name in read:
+            resolved[name] = read[name] if value is None else value
+        elif value is not None:
+            readers = [f"{kind}={part!r}" for kind, table in tables.items() for part, settings in table.items()
+                       if name in settings]
+            combination = ", ".join(f"{kind}={chosen!r}" for kind, chosen in parts.items())
+            raise ValueError(f"{owner}: {name}={value!r} is a setting of {' or '.join(readers)}, which {combination} "
+                             f"does not use; leave it out (or None)")
+        else:
+            resolved[name] = None
+    return resolved
 
 
 def warn_if_device_unavailable(owner: str, requested: Any) -> None:

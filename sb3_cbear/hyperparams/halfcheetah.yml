@@ -12,22 +12,13 @@
 # term (issue 13; README "CBEAR's default objective"). Hopper and Walker2d keep the constructor's cloning with weight
 # decay, which the TD3+BC forms lose to there (1200 s, benchmarks/results/returns_summary.md).
 cbear:
-  clone_loss: mse            # fit the mean by squared error, as a behavior-cloning MLP (and TD3+BC) does
-  q_weight: 2.5              # TD3+BC's alpha: -2.5 * Q(s, tanh mu(s)) / mean|Q| beside the weighted cloning
-  q_normalization: mean_abs
-  actor_weight_decay: 0.0    # the decay that holds Hopper also holds back the Q term's improvement here
-  policy_delay: 2            # TD3's delayed update of classifier, actor and targets
+  backbone: td3              # TD3's critic and deterministic actor, as TD3+BC keeps them (its alpha 2.5 on the Q term,
+                             # the cloning by squared error, no actor weight decay: the "td3" backbone's defaults)
+  partners_in_batch: true    # the minibatch's second half is the first half's kNN partners: no second valuation of them
   actor_max_grad_norm: null  # TD3+BC clips neither the actor's gradient ...
   critic_max_grad_norm: null # ... nor the critic's
-  partners_in_batch: true    # the minibatch's second half is the first half's kNN partners: no second valuation of them
-  q_term_critic: first       # TD3's Q1-only actor term
-  target_action: smoothed    # TD3's target policy smoothing, a' = clip(tanh mu(s') + clip(N(0, 0.2^2), +-0.5), +-1) ...
-  target_actor: true         # ... from a Polyak-averaged copy of the actor
-  fit_log_std: false         # no sigma likelihood fit and no entropy term: TD3+BC's deterministic actor
-  entropy_weight: 0.0
-  filter_normalization: batch_mean  # the classifier reallocates the clone term among the batch's actions, at mean 1
   learning_rate: 1.0e-3      # TD3's own rate (Fujimoto et al. 2018; TD3+BC took 3e-4): at the benchmark's 1200 s
-                             # (33K steps) it climbs faster and ends higher (README "CBEAR's default objective")
+                             # (33K steps) it climbs faster and ends higher (the benchmark report)
 
 bear:
   mmd_kernel: gaussian  # not laplacian: the BEAR authors' advice for HalfCheetah (aviralkumar2907/BEAR#8)
