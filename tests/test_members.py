@@ -25,20 +25,15 @@ STEPS = 5
 SEEDS = [3, 0, 11]
 
 # The halfcheetah.yml form (TD3+BC with the classifier's batch-normalized weights)
-HALFCHEETAH_FORM = dict(clone_loss="mse", q_weight=2.5, q_normalization="mean_abs", actor_weight_decay=0.0, policy_delay=2,
-                        actor_max_grad_norm=None, critic_max_grad_norm=None, partners_in_batch=True,
-                        q_term_critic="first", target_action="smoothed", target_actor=True, fit_log_std=False,
-                        entropy_weight=0.0, filter_normalization="batch_mean")
+HALFCHEETAH_FORM = dict(backbone="td3", partners_in_batch=True, actor_max_grad_norm=None, critic_max_grad_norm=None)
 CONFIGS = {
     "cbear-default": (CBEAR, {}),
     "cbear-halfcheetah-yaml": (CBEAR, HALFCHEETAH_FORM),
     "cbear-eq7-neighbor": (CBEAR, dict(actor_objective="eq7", pairing="neighbor", neighbor_epsilon=0.5, max_neighbors=4,
                                        q_weight=1.0)),
-    "cbear-advantage": (CBEAR, dict(pair_values="advantage")),
-    "cbear-critic-policy-pairs": (CBEAR, dict(pair_values="critic", pairing="policy", filter_weight="binary")),
-    "cbear-in-batch-critic": (CBEAR, dict(partners_in_batch=True, pair_values="critic")),
-    "cbear-sampled-target": (CBEAR, dict(n_target_samples=3, target_min_weight=0.75, q_weight=1.0,
-                                         q_normalization="mean_abs")),
+    "cbear-policy-pairs": (CBEAR, dict(pairing="policy")),
+    "cbear-td3-knn": (CBEAR, dict(backbone="td3")),
+    "cbear-sampled-target": (CBEAR, dict(n_target_samples=3, target_min_weight=0.75, q_weight=1.0)),
     # warm-up ends within the run: both of BEAR's actor losses, and a fast dual step so that log α moves
     "bear": (BEAR, dict(warmup_steps=2, alpha_learning_rate=0.05, critic_max_grad_norm=0.5, actor_max_grad_norm=0.5)),
     "hybrid": (HybridBEAR, {}),
@@ -56,7 +51,7 @@ def _models(algo, extra: dict, seeds=SEEDS, dataset=None):
     return [algo("MlpPolicy", dataset=dataset, seed=seed, **_kwargs(extra)) for seed in seeds], dataset
 
 
-@pytest.mark.filterwarnings("ignore:CBEAR. no state of the dataset")
+@pytest.mark.filterwarnings("ignore:pairing=.neighbor.. no state of the dataset")
 @pytest.mark.parametrize("config", list(CONFIGS))
 def test_each_member_is_its_single_seed_run(config):
     algo, extra = CONFIGS[config]
@@ -71,7 +66,7 @@ def test_each_member_is_its_single_seed_run(config):
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs a GPU: there members draw from CUDA generators seeded "
                     "with their models' seeds (stacking._member_generators), a path no CPU run takes")
-@pytest.mark.filterwarnings("ignore:CBEAR. no state of the dataset")
+@pytest.mark.filterwarnings("ignore:pairing=.neighbor.. no state of the dataset")
 @pytest.mark.parametrize("config", ["cbear-default", "cbear-halfcheetah-yaml", "bear", "hybrid"])
 def test_each_member_is_its_single_seed_run_on_cuda(config):
     algo, extra = CONFIGS[config]
@@ -215,7 +210,7 @@ def _train_values(rows: _Rows) -> list[tuple[int, dict]]:
     return [(step, {k: v for k, v in row.items() if k.startswith("train/")}) for step, row in rows.rows]
 
 
-@pytest.mark.filterwarnings("ignore:CBEAR. no state of the dataset")
+@pytest.mark.filterwarnings("ignore:pairing=.neighbor.. no state of the dataset")
 @pytest.mark.parametrize("config", list(CONFIGS))
 def test_each_member_s_log_is_its_single_seed_run_s_log(config):
     """member_loggers[k] gets member k's own training values: the rows its single run logs (float32 rounding apart),

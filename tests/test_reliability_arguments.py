@@ -27,6 +27,7 @@ import torch as th
 from sb3_cbear import BEAR, CBEAR, HybridBEAR
 from sb3_cbear.bear.bear import BEAR_CHECKS
 from sb3_cbear.cbear.cbear import CBEAR_CHECKS
+from sb3_cbear.cbear.classifier import CLASSIFIER_CHECKS
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
 from sb3_cbear.common.validation import LEARN_CHECKS, OFFLINE_CHECKS
 from sb3_cbear.data import DatasetNotFoundError, OfflineDataset, ShapeError, UnsafeFileError, load_dataset
@@ -37,8 +38,8 @@ from tests.data_fixtures import pendulum_arrays
 # Parameters that are not values to range-check: the policy, the env, the dataset (validated by the data layer) and
 # SB3's private set-up switch.
 NOT_CHECKED = {"self", "policy", "env", "dataset", "_init_setup_model", "kwargs"}
-CHECKS = {CBEAR: {**OFFLINE_CHECKS, **CBEAR_CHECKS}, BEAR: {**OFFLINE_CHECKS, **BEAR_CHECKS},
-          HybridBEAR: {**OFFLINE_CHECKS, **CBEAR_CHECKS, **HYBRID_CHECKS}}
+CHECKS = {CBEAR: {**OFFLINE_CHECKS, **CLASSIFIER_CHECKS, **CBEAR_CHECKS}, BEAR: {**OFFLINE_CHECKS, **BEAR_CHECKS},
+          HybridBEAR: {**OFFLINE_CHECKS, **CLASSIFIER_CHECKS, **HYBRID_CHECKS}}
 HOSTILE = [-1, 0, -1e-9, float("nan"), float("inf"), -float("inf"), 1e400, "abc", True, [], 2.5, 10**12]
 
 
@@ -54,6 +55,12 @@ def _constructor_parameters(algo) -> set[str]:
 def test_every_constructor_argument_has_a_check(algo):
     missing = _constructor_parameters(algo) - set(CHECKS[algo])
     assert not missing, f"{algo.__name__} arguments without a check in sb3_cbear.common.validation tables: {missing}"
+
+
+@pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
+def test_the_algorithms_table_of_rules_is_its_constructors(algo):
+    # One table: what the constructor checks is what load's arguments and a saved model's values are checked against.
+    assert algo.argument_checks() == CHECKS[algo]
 
 
 @pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)

@@ -59,7 +59,8 @@ def test_learn_200_steps(algo, extra, with_env):
         assert model.action_space == reference.action_space
     # Mirror the settings the combo asked for (a typo'd kwarg would silently test the default).
     if "pairing" in extra:
-        assert model.classifier_constraint.pairing == extra["pairing"]
+        assert model.pairing == extra["pairing"]
+        assert type(model._pairs).__name__ == ("PolicyPairs" if extra["pairing"] == "policy" else "NeighborPairs")
     if "mmd_kernel" in extra:
         assert model.mmd_constraint.kernel == extra["mmd_kernel"]
     before = {k: v.clone() for k, v in model.policy.state_dict().items()}

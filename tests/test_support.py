@@ -75,12 +75,12 @@ def test_filtered_cloning_gradient_points_at_the_data():
     buffer = model.ensure_replay_buffer()
     indices = buffer.sample_indices(256)
     batch = buffer.get_samples(indices)
-    model._update_classifier(batch, indices, model._td_target(batch))
+    pairs, logits, _ = model._update_classifier(batch, indices, model._td_target(batch))
     mean, _ = model.actor._mean_log_std(batch.observations)
     mean.retain_grad()
     original = model.actor._mean_log_std
     model.actor._mean_log_std = lambda obs: (mean, original(obs)[1])  # the loss sees this very tensor
-    loss, _ = model._actor_loss(batch)
+    loss, _ = model._objective.loss(batch, pairs, logits)
     loss.backward()
     model.actor._mean_log_std = original
     descent = -mean.grad[:, 0]
@@ -90,7 +90,7 @@ def test_filtered_cloning_gradient_points_at_the_data():
 
 
 def test_eq7_classifier_pushes_away_from_the_data_in_the_failure_regime():
-    """What issue 13 measured, reproduced small: with policy pairs, C learns Q′'s extrapolation, so under Eq. 7 + Q its
+    """What the benchmark measured, reproduced small: with policy pairs, C learns Q′'s extrapolation, so under Eq. 7 + Q its
     gradient at a_π points the way Q climbs, away from the data (here a_π sits above every dataset action)."""
     model, _ = _train(actor_objective="eq7", q_weight=1.0, pairing="policy")
     buffer = model.ensure_replay_buffer()
@@ -188,8 +188,9 @@ def test_actor_weight_decay_survives_save_and_load(tmp_path):
 def test_filtered_bc_q_term_is_td3bc_normalized_q_at_the_mean_action():
     """q_weight with filtered_bc adds −q_weight · min_j Q_j(s, tanh μ(s)) / mean|Q| (detached) to the cloning loss:
     TD3+BC's term at the action the policy is evaluated with. Checked on the actor's gradient (the term's value is −1 ·
-    q_weight whenever every Q has one sign, so only the gradient tells); q_weight = 0 (the default) adds nothing."""
-    model = make_model(CBEAR, pairing="policy", q_weight=3.0, q_normalization="mean_abs")
+    q_weight whenever every Q has one sign, so only the gradient tells); q_weight = 0 (the default) adds nothing.
+    λ = 0, so every cloning weight is 1 and their normalization to batch mean 1 (with a Q term) changes nothing."""
+    model = make_model(CBEAR, pairing="policy", q_weight=3.0, quality_weight=0.0)
     assert make_model(CBEAR, pairing="policy").q_weight == 0.0
     model.learn(10)
     with th.no_grad():  # means well away from 0, where tanh μ and μ differ: the test tells which the term uses
@@ -197,10 +198,12 @@ def test_filtered_bc_q_term_is_td3bc_normalized_q_at_the_mean_action():
     batch = model.ensure_replay_buffer().sample(model.batch_size)
     weight = model.actor.head.weight
 
+    pairs = model._pairs.pairs(batch, th.arange(model.batch_size), model._td_target(batch))
+
     def actor_grad(q_weight: float) -> th.Tensor:
-        model.q_weight = q_weight
+        model._objective.q_weight = q_weight
         th.manual_seed(0)
-        loss, _ = model._filtered_bc_loss(batch)
+        loss, _ = model._objective.loss(batch, pairs, None)
         return th.autograd.grad(loss, weight)[0]
 
     obs = batch.observations

@@ -58,6 +58,7 @@ class BEAR(OfflineAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": BEARPolicy}
     policy: BEARPolicy
+    own_checks = BEAR_CHECKS
 
     def __init__(
         self,

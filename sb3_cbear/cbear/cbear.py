@@ -81,6 +81,7 @@ class CBEAR(ClassifierAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": CBEARPolicy}
     policy: CBEARPolicy
+    own_checks = CBEAR_CHECKS
 
     def __init__(
         self,

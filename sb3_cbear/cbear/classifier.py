@@ -45,6 +45,8 @@ class ClassifierAlgorithm(OfflineAlgorithm):
         targets are then the partners' Eq. 4 values (None: False; see :class:`~sb3_cbear.cbear.pairing.NeighborPairs`)
     """
 
+    own_checks = CLASSIFIER_CHECKS
+
     def __init__(
         self,
         policy: Any,
@@ -83,14 +85,13 @@ class ClassifierAlgorithm(OfflineAlgorithm):
             max_grad_norm=self.classifier_max_grad_norm,
             members=self._members,
         )
-        attached = getattr(self, "_pairs", None)
         self._pairs: PolicyPairs = make_pairing(
             self.pairing, self.actor, self.critic_target, self._members, self._td_target,
             neighbor_epsilon=self.neighbor_epsilon, max_neighbors=self.max_neighbors,
             partners_in_batch=self.partners_in_batch,
         )
-        if attached is not None and self.replay_buffer is not None:
-            self._pairs.attach(self.replay_buffer, self.device)  # the shared neighbor index: no second build
+        if self.replay_buffer is not None:  # networks rebound (stacked members): the shared index, no second build
+            self._pairs.attach(self.replay_buffer, self.device, warn=False)
 
     def _constraint_attributes(self) -> list[str]:
         return ["classifier_constraint", "_pairs"]

@@ -70,7 +70,7 @@ class PolicyPairs:
     def __init__(self, actor: TanhGaussianActor, critic_target: QEnsemble, members: Members) -> None:
         self.actor, self.critic_target, self.members = actor, critic_target, members
 
-    def attach(self, buffer: Any, device: th.device) -> None:
+    def attach(self, buffer: Any, device: th.device, warn: bool = True) -> None:
         """Build what the pairing needs from the replay buffer (nothing, here)."""
 
     def sample_indices(self, buffer: Any, batch_size: int) -> th.Tensor:
@@ -114,16 +114,20 @@ class NeighborPairs(PolicyPairs):
         self.index: NeighborIndex | None = None
         self.buffer: Any = None
 
-    def attach(self, buffer: Any, device: th.device) -> None:
+    def attach(self, buffer: Any, device: th.device, warn: bool = True) -> None:
         """The neighbor index of the buffer's normalized rows, shared with every model that has the same rows (K
-        seeds on one dataset build it once)."""
+        seeds on one dataset build it once).
+
+        :param warn: warn when no state has a partner within ε (once per model: not again when its networks are
+            rebound for stacked training)
+        """
         self.buffer = buffer
         observations = buffer.observations.reshape(buffer.buffer_size, -1)
         self.index = NeighborIndex.shared(observations, self.epsilon, self.max_neighbors, device=device)
-        if math.isfinite(self.epsilon) and self.index.coverage == 0:
+        if warn and math.isfinite(self.epsilon) and self.index.coverage == 0:
             warnings.warn(
-                f"CBEAR: no state of the dataset has a neighbor within neighbor_epsilon={self.epsilon} (z-scored L2, "
-                "§4.2.3), so pairing='neighbor' trains on policy pairs (Appendix A.6) only",
+                f"pairing='neighbor': no state of the dataset has a neighbor within neighbor_epsilon={self.epsilon} "
+                "(z-scored L2, §4.2.3), so pairing='neighbor' trains on policy pairs (Appendix A.6) only",
                 stacklevel=4,
             )
 

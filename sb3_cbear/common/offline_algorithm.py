@@ -35,6 +35,7 @@ from sb3_cbear.common.utils import configure_cpu_allocator, optimizer_step, soft
 from sb3_cbear.common.validation import (
     LEARN_CHECKS,
     OFFLINE_CHECKS,
+    Check,
     check_arguments,
     check_spaces,
     check_total_timesteps,
@@ -93,6 +94,17 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
     policy: OfflinePolicy
     replay_buffer: OfflineReplayBuffer | None
+    #: this class's own constructor arguments and their rules; each subclass sets its own table
+    own_checks: ClassVar[dict[str, Check]] = OFFLINE_CHECKS
+
+    @classmethod
+    def argument_checks(cls) -> dict[str, Check]:
+        """Every constructor argument's rule, from this class up to ``OfflineAlgorithm``: the one table the
+        constructors, ``load``'s keyword arguments and a saved model's values are checked against."""
+        checks: dict[str, Check] = {}
+        for klass in reversed(cls.__mro__):
+            checks.update(vars(klass).get("own_checks", {}))
+        return checks
 
     def __init__(
         self,

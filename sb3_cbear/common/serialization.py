@@ -841,8 +841,21 @@ def json_to_data_safe(
                 f"({type(value).__name__})")
         if accepted is not None and key == "policy_class":
             _check_algorithm(algorithm, value, source)
+        if algorithm is not None:
+            _check_saved_value(algorithm, key, value, source)
         data[key] = value
     return data
+
+
+def _check_saved_value(algorithm: type[OfflineAlgorithm], key: str, value: Any, source: str) -> None:
+    """A saved constructor argument must pass the constructor's own check (the algorithm's one table of rules)."""
+    check = algorithm.argument_checks().get(key)
+    if check is None:
+        return
+    try:
+        check(algorithm.__name__, key, value)
+    except (TypeError, ValueError) as exc:
+        raise CorruptModelFileError(f"{source}: entry 'data', key '{key}': {exc}") from None
 
 
 # ---------------------------------------------------------------------------------------------- the archive
@@ -1194,11 +1207,14 @@ def _apply_load_arguments(cls: type, data: dict[str, Any], kwargs: dict[str, Any
     :raises ValueError: a :data:`FIXED_AT_BUILD` argument, or ``policy_kwargs``, that differs from the saved model's
     """
     accepted = saved_attribute_types(cls)
-    for name in kwargs:
+    checks = cls.argument_checks()
+    for name, value in kwargs.items():
         if name not in accepted and name not in ("dataset", *POLICY_ARGUMENTS):
             raise TypeError(
                 f"{cls.__name__}.load() got an unexpected keyword argument '{name}': not an attribute of "
                 f"{cls.__name__} (load sets attributes such as learning_rate=... or dataset=...)")
+        if name in checks:  # the constructor's rule, so that load cannot set what the constructor refuses
+            checks[name](f"{cls.__name__}.load", name, value)
     saved_policy_kwargs = dict(data.get("policy_kwargs") or {})
     saved_policy_kwargs.pop("device", None)
     if "policy_kwargs" in kwargs and kwargs["policy_kwargs"] != saved_policy_kwargs:

@@ -51,6 +51,7 @@ class HybridBEAR(ClassifierAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": HybridBEARPolicy}
     policy: HybridBEARPolicy
+    own_checks = HYBRID_CHECKS
 
     def __init__(
         self,
