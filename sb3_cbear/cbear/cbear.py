@@ -27,6 +27,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_cbear.cbear.backbones import BACKBONES, SACBackbone, make_backbone
 from sb3_cbear.cbear.classifier import ClassifierAlgorithm
+from sb3_cbear.cbear.legacy import upgrade_cbear
 from sb3_cbear.cbear.objectives import OBJECTIVES, Eq7, FilteredCloning
 from sb3_cbear.cbear.policies import CBEARPolicy
 from sb3_cbear.common.validation import OFFLINE_CHECKS, Check, check_arguments, choice, real, resolve_part_settings
@@ -117,6 +118,10 @@ class CBEAR(ClassifierAlgorithm):
         # The actor's optimizer is the policy's: the decay travels in policy_kwargs (and is saved with the policy).
         kwargs["policy_kwargs"] = {"actor_weight_decay": self.actor_weight_decay, **(kwargs.get("policy_kwargs") or {})}
         super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)
+
+    @classmethod
+    def upgrade_saved_data(cls, data: dict[str, Any], source: str) -> dict[str, Any]:
+        return upgrade_cbear(data, source)
 
     def _policy_arguments(self) -> dict[str, Any]:
         arguments = super()._policy_arguments()

@@ -98,6 +98,12 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     own_checks: ClassVar[dict[str, Check]] = OFFLINE_CHECKS
 
     @classmethod
+    def upgrade_saved_data(cls, data: dict[str, Any], source: str) -> dict[str, Any]:
+        """A model file's saved attributes (as JSON values) in this version's terms: an algorithm whose settings were
+        renamed reads its earlier files here. :raises ValueError: a setting this version no longer has"""
+        return data
+
+    @classmethod
     def argument_checks(cls) -> dict[str, Check]:
         """Every constructor argument's rule, from this class up to ``OfflineAlgorithm``: the one table the
         constructors, ``load``'s keyword arguments and a saved model's values are checked against."""

@@ -809,6 +809,8 @@ def json_to_data_safe(
         raise CorruptModelFileError(f"{source}: entry 'data' is not valid JSON ({exc})") from exc
     if not isinstance(json_dict, dict):
         raise CorruptModelFileError(f"{source}: entry 'data' is a JSON {type(json_dict).__name__}; expected an object")
+    if algorithm is not None:  # a file of an earlier version: its settings in this version's terms
+        json_dict = algorithm.upgrade_saved_data(json_dict, source)
     accepted = saved_attribute_types(algorithm) if algorithm is not None else None
     data: dict[str, Any] = {}
     # The policy class first: which algorithm saved the file decides how every other key is read, and the message.

@@ -13,6 +13,7 @@ import torch as th
 from stable_baselines3.common.policies import BasePolicy
 
 from sb3_cbear.cbear.classifier import ClassifierAlgorithm
+from sb3_cbear.cbear.legacy import upgrade_hybrid
 from sb3_cbear.common.constraints import MMDConstraint
 from sb3_cbear.common.validation import Check, check_arguments, choice, integer, real
 from sb3_cbear.hybrid.policies import HybridBEARPolicy
@@ -72,6 +73,10 @@ class HybridBEAR(ClassifierAlgorithm):
         self.quality_weight, self.mmd_weight, self.entropy_weight = quality_weight, mmd_weight, entropy_weight
         self.mmd_kernel, self.mmd_sigma, self.n_mmd_samples = mmd_kernel, mmd_sigma, n_mmd_samples
         super().__init__(policy, env, dataset, pairing=pairing, _init_setup_model=_init_setup_model, **kwargs)
+
+    @classmethod
+    def upgrade_saved_data(cls, data: dict[str, Any], source: str) -> dict[str, Any]:
+        return upgrade_hybrid(data, source)
 
     def _setup_constraints(self) -> None:
         super()._setup_constraints()
