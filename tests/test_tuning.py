@@ -208,6 +208,9 @@ def _space_file(tmp_path, text: str) -> str:
          ["space.yml", "cbear.quality_weight", "above high"]),
         (["--search-space", "SPACE:bear: {}"], ["space.yml", "no search space for cbear"]),
         (["--search-space", "SPACE:[1"], ["space.yml", "YAML"]),
+        # a searched setting the configuration's parts do not read would fail every trial
+        (["-params", "backbone:td3", "--search-space", "SPACE:cbear: {entropy_weight: {type: float, low: 0, high: 1}}"],
+         ["space.yml", "cbear.entropy_weight", "a setting of backbone='sac'"]),
     ],
 )
 def test_tuning_errors_one_line_exit_2(extra, expected, data_file, tmp_path, capsys):
@@ -240,6 +243,17 @@ def test_missing_driver_names_the_extra(data_file, tmp_path, capsys, monkeypatch
     line = one_line(err)
     assert "--storage" in line and "tune-postgres" in line and "secret" not in line, line
     assert not out.exists()
+
+
+def test_packaged_space_leaves_out_what_the_configuration_does_not_read(data_file, tmp_path, capsys):
+    # The packaged space searches the "sac" backbone's β; under "td3" it is left out, with a line saying so.
+    out = tmp_path / "study"
+    code, stdout, err = run_main(["train", "--optimize", "--dataset", data_file, *BUDGET, *QUIET, *SMALL, "backbone:td3",
+                                  "--n-trials", "1", "--out", out], capsys)
+    assert code == 0, err
+    assert "search space: entropy_weight left out (a setting of backbone='sac'" in stdout
+    trials = optuna.load_study(study_name="cbear-Pendulum-v1", storage=f"sqlite:///{out / tuning.STUDY_FILE}").trials
+    assert trials and "entropy_weight" not in trials[0].params and "quality_weight" in trials[0].params
 
 
 def test_tuning_option_needs_optimize(capsys):

@@ -119,6 +119,11 @@ class CBEAR(ClassifierAlgorithm):
         kwargs["policy_kwargs"] = {"actor_weight_decay": self.actor_weight_decay, **(kwargs.get("policy_kwargs") or {})}
         super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)
 
+    def _part_choices(self) -> tuple[dict[str, str], dict[str, dict[str, dict[str, Any]]]]:
+        parts, tables = super()._part_choices()
+        return ({"backbone": self.backbone, "actor_objective": self.actor_objective, **parts},
+                {"backbone": BACKBONES, "actor_objective": OBJECTIVES, **tables})
+
     @classmethod
     def upgrade_saved_data(cls, data: dict[str, Any], source: str) -> dict[str, Any]:
         return upgrade_cbear(data, source)

@@ -14,7 +14,16 @@ import torch as th
 from sb3_cbear.cbear.pairing import PAIRINGS, ActionPairs, PolicyPairs, make_pairing
 from sb3_cbear.common.constraints import ClassifierConstraint
 from sb3_cbear.common.offline_algorithm import OfflineAlgorithm
-from sb3_cbear.common.validation import Check, check_arguments, choice, flag, integer, real, resolve_part_settings
+from sb3_cbear.common.validation import (
+    Check,
+    check_arguments,
+    choice,
+    flag,
+    integer,
+    real,
+    resolve_part_settings,
+    unread_part_settings,
+)
 
 #: The classifier layer's arguments and their rules (its pairing's settings are ``None`` for "the pairing's default").
 CLASSIFIER_CHECKS: dict[str, Check] = {
@@ -76,6 +85,15 @@ class ClassifierAlgorithm(OfflineAlgorithm):
             raise ValueError(f"{type(self).__name__}: partners_in_batch=True needs an even batch_size (B/2 rows + "
                              f"their partners), got batch_size={kwargs['batch_size']}")
         super().__init__(policy, env, dataset, _init_setup_model=_init_setup_model, **kwargs)
+
+    def _part_choices(self) -> tuple[dict[str, str], dict[str, dict[str, dict[str, Any]]]]:
+        """The chosen part of each kind and the kinds' tables (a subclass adds its own kinds)."""
+        return {"pairing": self.pairing}, {"pairing": PAIRINGS}
+
+    def settings_not_read(self) -> dict[str, str]:
+        """The part settings this model's parts do not read (giving one is refused), each with the parts that would:
+        ``{"neighbor_epsilon": "pairing='neighbor'", ...}``. The tuner leaves them out of its search space."""
+        return unread_part_settings(*self._part_choices())
 
     def _setup_constraints(self) -> None:
         self.classifier_constraint = ClassifierConstraint(

@@ -11,7 +11,7 @@ import sys
 import time
 from typing import Any
 
-from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, _nonneg_int, _positive_int, _TuningOption
+from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, CLIError, _nonneg_int, _positive_int, _TuningOption
 from sb3_cbear.cli.output import _print_table
 from sb3_cbear.cli.params import _build_model, _check_hyperparam_keys
 from sb3_cbear.cli.runs import _install_sigterm_handler, _make_run_dir
@@ -80,9 +80,19 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
     model_kwargs: dict[str, Any] = {} if args.device == AUTO else {"device": args.device}
     # the hyperparameters (file and -params) are checked as train checks them, with one model built here
     env = _make_env(env_id, seed=args.seed)
-    _build_model(args.algo, algo_cls, env, dataset, args.seed, {**base, "verbose": 0, **model_kwargs}, file_hyperparams,
-                 hp_source, overrides)
+    model = _build_model(args.algo, algo_cls, env, dataset, args.seed, {**base, "verbose": 0, **model_kwargs},
+                         file_hyperparams, hp_source, overrides)
     env.close()
+    # A searched setting the configuration's parts do not read (the packaged space's entropy_weight under CBEAR's
+    # "td3" backbone) would fail every trial: left out of the packaged space with a line saying so, refused in a
+    # user's file.
+    unread = {key: why for key, why in getattr(model, "settings_not_read", dict)().items() if key in space}
+    for key, why in unread.items():
+        if args.search_space != AUTO:
+            raise CLIError(f"{space_path}: key {args.algo}.{key}: a setting of {why}, which this configuration does not "
+                           "use; remove it from the search space")
+        print(f"search space: {key} left out (a setting of {why}, which this configuration does not use)")
+        del space[key]
 
     created = _make_run_dir(out_dir)
     try:

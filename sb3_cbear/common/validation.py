@@ -176,6 +176,21 @@ def resolve_part_settings(owner: str, parts: Mapping[str, str], tables: Mapping[
     return resolved
 
 
+def unread_part_settings(parts: Mapping[str, str], tables: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[str, str]:
+    """The part settings the chosen parts do not read, each with the parts that would (``"backbone='sac'"``).
+
+    :param parts: the chosen part of each kind; :param tables: as :func:`resolve_part_settings` takes them
+    """
+    read = {name for kind, chosen in parts.items() for name in tables[kind][chosen]}
+    readers: dict[str, list[str]] = {}
+    for kind, table in tables.items():
+        for part, settings in table.items():
+            for name in settings:
+                if name not in read:
+                    readers.setdefault(name, []).append(f"{kind}={part!r}")
+    return {name: " or ".join(who) for name, who in readers.items()}
+
+
 def warn_if_device_unavailable(owner: str, requested: Any) -> None:
     """SB3 falls back to the CPU without a word when CUDA is asked for and absent; say so."""
     if requested == "auto":
