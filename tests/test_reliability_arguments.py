@@ -57,6 +57,13 @@ def test_every_constructor_argument_has_a_check(algo):
     assert not missing, f"{algo.__name__} arguments without a check in sb3_cbear.common.validation tables: {missing}"
 
 
+@pytest.mark.parametrize("algo", [CBEAR, HybridBEAR], ids=lambda a: a.__name__)
+def test_an_algorithm_built_from_parts_has_at_most_14_arguments_of_its_own(algo):
+    # Its own: those of every class between it and OfflineAlgorithm (the classifier layer's counted), not the shared.
+    shared = set(inspect.signature(OfflineAlgorithm.__init__).parameters)
+    assert len(_constructor_parameters(algo) - shared) <= 14, sorted(_constructor_parameters(algo) - shared)
+
+
 @pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
 def test_the_algorithms_table_of_rules_is_its_constructors(algo):
     # One table: what the constructor checks is what load's arguments and a saved model's values are checked against.
