@@ -286,3 +286,35 @@ def test_shared_datasets_load(name: str) -> None:
     assert ds.timeouts[-1] or ds.terminals[-1]
     obs_space, act_space = ds.infer_spaces()
     ds.check_spaces(obs_space, act_space)
+
+
+def test_best_episodes_keeps_the_top_fraction_by_return_in_order():
+    from tests.data_fixtures import make_episodes
+
+    arrays = make_episodes(lengths=(3, 4, 2, 5, 3), ends=("terminal", "timeout", "terminal", "timeout", "terminal"),
+                           obs_dim=2, act_dim=1, seed=0)
+    arrays["rewards"] = np.repeat([1.0, 5.0, 2.0, 4.0, 3.0], [3, 4, 2, 5, 3]).astype(np.float32)
+    data = OfflineDataset.from_arrays(**arrays, source="five")
+    best = data.best_episodes(0.4)  # 2 of 5 episodes: returns 20 (ep 1) and 20 (ep 3)
+    np.testing.assert_array_equal(best.episode_returns(), [20.0, 20.0])
+    np.testing.assert_array_equal(best.observations, np.concatenate([arrays["observations"][3:7],
+                                                                     arrays["observations"][9:14]]))
+    assert len(data.best_episodes(0.01).episode_returns()) >= 1  # never empty
+    with pytest.raises(ValueError, match=r"fraction in \(0, 1\]"):
+        data.best_episodes(0.0)
+
+
+def test_concatenate_keeps_every_episode_and_refuses_other_sizes():
+    from tests.data_fixtures import make_episodes
+
+    medium = OfflineDataset.from_arrays(**make_episodes(lengths=(3, 2), ends=("terminal", "timeout"), obs_dim=2,
+                                                        act_dim=1, seed=1), source="medium")
+    expert = OfflineDataset.from_arrays(**make_episodes(lengths=(4,), ends=("timeout",), obs_dim=2, act_dim=1, seed=2),
+                                        source="expert")
+    both = OfflineDataset.concatenate([medium, expert])
+    assert len(both) == 9 and both.source == "medium + expert"
+    np.testing.assert_array_equal(both.episode_lengths(), [3, 2, 4])  # the seam is an episode end
+    other = OfflineDataset.from_arrays(**make_episodes(lengths=(2,), ends=("timeout",), obs_dim=3, act_dim=1, seed=3),
+                                       source="other")
+    with pytest.raises(ValueError, match="other: observations and actions of sizes 3"):
+        OfflineDataset.concatenate([medium, other])

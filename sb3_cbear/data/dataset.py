@@ -18,7 +18,7 @@ copies what still shares memory with the caller's arrays unless ``copy=False``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from os import PathLike
 from typing import TYPE_CHECKING, Any
 
@@ -443,6 +443,45 @@ class OfflineDataset:
             write_npz(self.arrays(), self.metadata, path)
         else:
             write_hdf5(self.arrays(), self.metadata, path)
+
+    def best_episodes(self, fraction: float) -> OfflineDataset:
+        """The episodes whose undiscounted return is in the top ``fraction``, their rows in the order they had: the data
+        of 10%BC (behavior cloning of the best tenth of the episodes, Chen et al. 2021), the simplest filter that uses
+        the returns. At least one episode is kept; ties at the threshold are all kept.
+
+        :param fraction: in (0, 1]
+        """
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"{self.source}: best_episodes needs a fraction in (0, 1], got {fraction!r}")
+        returns, starts, lengths = self.episode_returns(), self.episode_starts(), self.episode_lengths()
+        count = max(1, int(round(fraction * len(returns))))
+        threshold = np.sort(returns)[::-1][count - 1]
+        rows = np.concatenate([np.arange(start, start + length) for start, length, ret
+                               in zip(starts, lengths, returns, strict=True) if ret >= threshold])
+        columns = {key: value[rows] for key, value in self.arrays().items()}
+        return type(self).from_arrays(**columns, metadata=dict(self.metadata),
+                                      source=f"{self.source} (best {fraction:g} of its episodes)")
+
+    @classmethod
+    def concatenate(cls, datasets: Sequence[OfflineDataset], source: str | None = None) -> OfflineDataset:
+        """One dataset of several of one env, one after another (D4RL's medium-expert: medium, then expert). Every part
+        ends with an episode end (the door marks a trailing partial episode as truncated), so no episode crosses a seam.
+
+        :param datasets: two or more datasets with the same observation and action sizes (and env, where recorded)
+        :param source: the result's name (default: the parts' names joined by " + ")
+        """
+        if len(datasets) < 2:
+            raise ValueError(f"concatenate needs two or more datasets, got {len(datasets)}")
+        first = datasets[0]
+        for other in datasets[1:]:
+            if (other.observation_dim, other.action_dim) != (first.observation_dim, first.action_dim):
+                raise ValueError(f"{other.source}: observations and actions of sizes {other.observation_dim} and "
+                                 f"{other.action_dim}; {first.source} has {first.observation_dim} and {first.action_dim}")
+            if other.env_id and first.env_id and other.env_id != first.env_id:
+                raise ValueError(f"{other.source}: env {other.env_id}; {first.source} is of {first.env_id}")
+        columns = {key: np.concatenate([d.arrays()[key] for d in datasets]) for key in first.arrays()}
+        return cls.from_arrays(**columns, metadata=dict(first.metadata),
+                               source=source or " + ".join(d.source for d in datasets))
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The six arrays by their D4RL key."""
