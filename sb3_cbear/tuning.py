@@ -30,6 +30,7 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
+from sb3_cbear.common.messages import short_repr, shorten
 from sb3_cbear.hyperparams import read_yaml
 
 SEARCH_SPACES_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hyperparams", "search_spaces.yml")
@@ -55,14 +56,14 @@ def _check_distribution(where: str, spec: Any) -> dict[str, Any]:
     :raises TuningError: an entry Optuna could not sample
     """
     if not isinstance(spec, dict):
-        raise TuningError(f"{where}: expected a mapping with a type ({', '.join(_TYPES)}), got {spec!r}")
+        raise TuningError(f"{where}: expected a mapping with a type ({', '.join(_TYPES)}), got {short_repr(spec)}")
     kind = spec.get("type")
     if kind not in _TYPES:
-        raise TuningError(f"{where}: type must be one of {', '.join(_TYPES)}, got {kind!r}")
+        raise TuningError(f"{where}: type must be one of {', '.join(_TYPES)}, got {short_repr(kind)}")
     allowed = {"type", "choices"} if kind == "categorical" else {"type", "low", "high", "log", "step", "scale"}
-    unknown = sorted(set(spec) - allowed)
+    unknown = sorted(set(spec) - allowed, key=str)
     if unknown:
-        raise TuningError(f"{where}: unknown field(s) {', '.join(map(str, unknown))} for type {kind}")
+        raise TuningError(f"{where}: unknown field(s) {shorten(', '.join(map(str, unknown)))} for type {kind}")
     if kind == "categorical":
         choices = spec.get("choices")
         if not isinstance(choices, list) or not choices:
@@ -78,20 +79,20 @@ def _check_range(where: str, kind: str, out: dict[str, Any]) -> dict[str, Any]:
     for bound in ("low", "high"):
         value = out.get(bound)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise TuningError(f"{where}: {bound} must be a finite number, got {value!r}")
+            raise TuningError(f"{where}: {bound} must be a finite number, got {short_repr(value)}")
     if not out["low"] <= out["high"]:
         raise TuningError(f"{where}: low {out['low']} is above high {out['high']}")
     if not isinstance(out["log"], bool):
-        raise TuningError(f"{where}: log must be true or false, got {out['log']!r}")
+        raise TuningError(f"{where}: log must be true or false, got {short_repr(out['log'])}")
     if out["log"] and out["low"] <= 0:
         raise TuningError(f"{where}: a log-scale range needs low > 0, got {out['low']}")
     if out["log"] and out["step"] is not None:
         raise TuningError(f"{where}: step and log cannot be combined (Optuna refuses it)")
     if out["step"] is not None and (isinstance(out["step"], bool) or not isinstance(out["step"], (int, float))
                                     or not out["step"] > 0):
-        raise TuningError(f"{where}: step must be a number > 0, got {out['step']!r}")
+        raise TuningError(f"{where}: step must be a number > 0, got {short_repr(out['step'])}")
     if out["scale"] is not None and out["scale"] not in _SCALES:
-        raise TuningError(f"{where}: scale must be {' or '.join(_SCALES)}, got {out['scale']!r}")
+        raise TuningError(f"{where}: scale must be {' or '.join(_SCALES)}, got {short_repr(out['scale'])}")
     if kind == "int" and out["scale"] is None and not all(float(out[b]).is_integer() for b in ("low", "high")):
         raise TuningError(f"{where}: an int range needs integer bounds (or scale: n_timesteps)")
     return out
@@ -112,7 +113,7 @@ def load_search_space(algo: str, path: str | None = None) -> dict[str, dict[str,
     space = data.get(algo)
     if not isinstance(space, dict) or not space:
         raise TuningError(f"{path}: no search space for {algo} (a non-empty mapping under the key {algo})")
-    return {str(name): _check_distribution(f"{path}: key {algo}.{name}", spec) for name, spec in space.items()}
+    return {str(name): _check_distribution(f"{path}: key {algo}.{shorten(str(name))}", spec) for name, spec in space.items()}
 
 
 def suggest(trial: optuna.Trial, space: dict[str, dict[str, Any]], n_timesteps: int) -> dict[str, Any]:
@@ -324,7 +325,7 @@ def _sampled_error(config: TuningConfig, sampled: dict[str, Any], exc: Exception
     key = next((k for k in sampled if re.search(rf"\b{re.escape(k)}\b", message)), None)
     if key is None:
         return None
-    return TuningError(f"{config.search_space_path}: key {config.algo}.{key}: sampled {sampled[key]!r}: {message}")
+    return TuningError(f"{config.search_space_path}: key {config.algo}.{key}: sampled {short_repr(sampled[key])}: {message}")
 
 
 def objective(trial: optuna.Trial, config: TuningConfig) -> float:

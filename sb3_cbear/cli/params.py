@@ -7,7 +7,8 @@ from __future__ import annotations
 import re
 from typing import Any, Sequence
 
-from sb3_cbear.cli.arguments import _NUMBER, PARAMS_FLAG, CLIError, _first_line
+from sb3_cbear.cli.arguments import PARAMS_FLAG, CLIError, _first_line
+from sb3_cbear.common.messages import short_repr, shorten
 
 # set by the command line, so a hyperparameter file may not set them (the constructor would get them twice)
 _COMMAND_LINE_KEYS = {"policy": "fixed to MlpPolicy", "env": "--env", "dataset": "--dataset", "seed": "--seed"}
@@ -35,41 +36,40 @@ def _check_hyperparam_keys(algo: str, algo_cls: type, hyperparams: dict[str, Any
     known = {k for k in known if not k.startswith("_") and k not in _COMMAND_LINE_KEYS and k != "self"}
     where = f"{source}: key {algo}." if source != PARAMS_FLAG else f"{PARAMS_FLAG}: key "
     for key in hyperparams:
+        shown = shorten(str(key))  # a key is the user's text too, and may be any length
         if key in _COMMAND_LINE_KEYS:
             place = "a hyperparameter file" if source != PARAMS_FLAG else PARAMS_FLAG
-            raise CLIError(f"{where}{key} is set on the command line ({_COMMAND_LINE_KEYS[key]}), not in {place}")
+            raise CLIError(f"{where}{shown} is set on the command line ({_COMMAND_LINE_KEYS[key]}), not in {place}")
         if key not in known:
-            near = difflib.get_close_matches(str(key), sorted(known), n=1)
+            near = difflib.get_close_matches(shown, sorted(known), n=1)
             hint = f"; did you mean {near[0]}?" if near else ""
-            raise CLIError(f"{where}{key} is not an argument of {algo_cls.__name__}{hint}")
+            raise CLIError(f"{where}{shown} is not an argument of {algo_cls.__name__}{hint}")
 
 
 def _parse_params(items: Sequence[str] | None) -> dict[str, Any]:
-    """``-params key:value ...`` (rl-zoo's spelling) as a mapping; each value is read with YAML's types
-    (``3`` an int, ``true`` a bool, ``[64, 64]`` a list, ``{net_arch: [64]}`` a mapping, ``null`` None), and
-    ``1e-3``, which YAML 1.1 reads as a string, as a float.
+    """``-params key:value ...`` (rl-zoo's spelling) as a mapping; each value is read by the package's one YAML
+    reader (:func:`sb3_cbear.yaml_reader.load_yaml_value`), with the YAML 1.2 core schema's types, as in the
+    hyperparameter files: ``3`` an int, ``1e-3`` a float, ``true`` a bool, ``[64, 64]`` a list,
+    ``{net_arch: [64]}`` a mapping, ``null`` None; ``yes`` and ``1:30`` stay strings.
 
     :param items: the ``key:value`` strings
-    :raises CLIError: an item without a colon or key, a value YAML cannot read, a key given twice
+    :raises CLIError: an item without a colon or key, a key given twice, a value the reader refuses (not YAML,
+        too long, a repeated key inside it, an alias bomb)
     """
-    import yaml
+    from sb3_cbear.yaml_reader import YAMLReadError, load_yaml_value
 
     params: dict[str, Any] = {}
     for item in items or ():
         key, colon, text = item.partition(":")
         key = key.strip()
         if not colon or not key:
-            raise CLIError(f"{PARAMS_FLAG}: expected key:value, got {item!r}")
+            raise CLIError(f"{PARAMS_FLAG}: expected key:value, got {short_repr(item)}")
         if key in params:
-            raise CLIError(f"{PARAMS_FLAG}: key {key} is given twice")
+            raise CLIError(f"{PARAMS_FLAG}: key {shorten(key)} is given twice")
         try:
-            value = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise CLIError(f"{PARAMS_FLAG}: key {key}: cannot read {text!r} as a YAML value "
-                           f"({_first_line(e)})") from None
-        if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
-            value = float(value)
-        params[key] = value
+            params[key] = load_yaml_value(text, f"{PARAMS_FLAG}: key {shorten(key)}")
+        except YAMLReadError as e:
+            raise CLIError(_first_line(e)) from None
     return params
 
 

@@ -1,7 +1,8 @@
 """Argument checks at the door: every constructor and ``learn`` argument is checked before anything is built.
 
 A bad value raises ``ValueError`` (``TypeError`` when the type is wrong) naming the owner, the argument, the value
-and what is accepted, e.g. ``CBEAR: batch_size must be an integer >= 1, got 0``. Each algorithm declares its checks
+and what is accepted, e.g. ``CBEAR: batch_size must be an integer >= 1, got 0``. The value is shown by
+:func:`~sb3_cbear.common.messages.short_repr` (at most 200 characters, whatever its size). Each algorithm declares its checks
 as a ``{argument: Check}`` table (``OFFLINE_CHECKS`` here, the algorithm's own beside its constructor) and calls
 :func:`check_arguments` first thing in ``__init__``; ``tests/test_reliability_arguments.py`` fails when a constructor
 gains an argument without a check, so the table cannot drift from the signature.
@@ -17,6 +18,8 @@ from typing import Any
 
 import torch as th
 from gymnasium import spaces
+
+from sb3_cbear.common.messages import short_repr
 
 
 class Check:
@@ -37,9 +40,9 @@ class Check:
         expected = self.describe + (" or None" if self.optional else "")
         is_bool = isinstance(value, bool) and bool not in self.types
         if is_bool or not isinstance(value, self.types):
-            raise TypeError(f"{owner}: {name} must be {expected}, got {value!r} ({type(value).__name__})")
+            raise TypeError(f"{owner}: {name} must be {expected}, got {short_repr(value)} ({type(value).__name__})")
         if not self.accepts(value):
-            raise ValueError(f"{owner}: {name} must be {expected}, got {value!r}")
+            raise ValueError(f"{owner}: {name} must be {expected}, got {short_repr(value)}")
         return value
 
 
@@ -129,12 +132,12 @@ def device() -> Check:
 
 
 def check_one_of(name: str, value: Any, options: tuple[str, ...]) -> None:
-    """Refuse a value that is not one of ``options``: ``ValueError("<name> must be 'a', 'b' or 'c', got <value!r>")``
+    """Refuse a value that is not one of ``options``: ``ValueError("<name> must be 'a', 'b' or 'c', got <value>")``
     (the check of a component's constructor, whose message names no owner; an algorithm's arguments use
     :func:`choice`)."""
     if value not in options:
         listed = ", ".join(repr(o) for o in options[:-1]) + f" or {options[-1]!r}"
-        raise ValueError(f"{name} must be {listed}, got {value!r}")
+        raise ValueError(f"{name} must be {listed}, got {short_repr(value)}")
 
 
 def check_arguments(owner: str, checks: Mapping[str, Check], values: Mapping[str, Any]) -> None:
@@ -208,8 +211,8 @@ def check_total_timesteps(owner: str, total_timesteps: Any) -> int:
     """
     expected = "an integer >= 1 (gradient steps)"
     if isinstance(total_timesteps, bool) or not isinstance(total_timesteps, numbers.Real):
-        raise TypeError(f"{owner}.learn: total_timesteps must be {expected}, got {total_timesteps!r}")
+        raise TypeError(f"{owner}.learn: total_timesteps must be {expected}, got {short_repr(total_timesteps)}")
     value = float(total_timesteps)
     if not math.isfinite(value) or value != int(value) or value < 1:
-        raise ValueError(f"{owner}.learn: total_timesteps must be {expected}, got {total_timesteps!r}")
+        raise ValueError(f"{owner}.learn: total_timesteps must be {expected}, got {short_repr(total_timesteps)}")
     return int(value)

@@ -11,9 +11,9 @@ import os
 import re
 from typing import Any
 
-import yaml
-
 from sb3_cbear import ALGORITHMS
+from sb3_cbear.common.messages import short_repr
+from sb3_cbear.yaml_reader import YAMLReadError, read_yaml_file
 
 ALGOS = tuple(ALGORITHMS)  # the top-level keys of a file
 HYPERPARAMS_DIR = os.path.dirname(os.path.abspath(__file__))
@@ -42,34 +42,35 @@ def available_envs() -> list[str]:
 
 
 def read_yaml(path: str, not_found: str, error: type[Exception] = ValueError) -> Any:
-    """The YAML document of ``path`` (None when empty): one reader for the hyperparameter and search-space files.
+    """The YAML document of ``path`` (None when empty), read by the package's one strict reader
+    (:func:`sb3_cbear.yaml_reader.read_yaml_file`: YAML 1.2 scalars, repeated keys refused, size caps).
 
+    :param path: the hyperparameter or search-space file
     :param not_found: the FileNotFoundError's message when there is no such file
-    :param error: raised, naming the file and the parser's first line, when it is not YAML
+    :param error: raised with the reader's one-line message (file, line, problem) when the file is refused
     """
     if not os.path.isfile(path):
         raise FileNotFoundError(not_found)
     try:
-        with open(path, encoding="utf-8") as f:
-            return yaml.safe_load(f)
-    except yaml.YAMLError as e:
-        raise error(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+        return read_yaml_file(path)
+    except YAMLReadError as e:
+        raise error(str(e)) from None
 
 
 def read_hyperparams_file(path: str) -> dict[str, Any]:
     """Read and check a hyperparameter YAML file.
 
     :raises FileNotFoundError: no such file.
-    :raises ValueError: not YAML, not a mapping, or an unknown top-level key.
+    :raises ValueError: refused by the YAML reader, not a mapping, or an unknown top-level key.
     """
     data = read_yaml(path, f"hyperparameter file not found: {path}")
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping with keys {', '.join(ALGOS)}, got {type(data).__name__}")
-    unknown = sorted(set(data) - set(ALGOS))
+    unknown = sorted(set(data) - set(ALGOS), key=str)  # key=str: YAML keys may be of mixed types (1, true, "x")
     if unknown:
-        raise ValueError(f"{path}: unknown top-level key(s) {unknown}; expected some of {list(ALGOS)}")
+        raise ValueError(f"{path}: unknown top-level key(s) {short_repr(unknown)}; expected some of {list(ALGOS)}")
     for algo, params in data.items():
         if params is None:
             data[algo] = {}
@@ -85,7 +86,7 @@ def load_hyperparams(env_id: str, algo: str, path: str | None = None) -> dict[st
         file has no entry for ``algo``).
     """
     if algo not in ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; expected one of {list(ALGOS)}")
+        raise ValueError(f"unknown algorithm {short_repr(algo)}; expected one of {list(ALGOS)}")
     if path is None:
         path = hyperparams_path(env_id)
         if path is None:
