@@ -5,8 +5,9 @@ PyYAML's ``safe_load`` runs no code but trusts its input in other ways, each of 
 - a repeated key keeps the last value without a word (a second ``bear:`` block shadowing the first), so a repeated
   key is refused at any depth, naming the key, the file and the line;
 - an alias bomb (``billion laughs``) is a few hundred bytes whose value expands to billions of items once walked
-  (by ``repr`` in an error message), so a document may hold at most :data:`MAX_ALIASES` aliases, at most
-  :data:`MAX_NODES` values, counted with its aliases expanded too, and at most :data:`MAX_DEPTH` levels of nesting;
+  (by ``repr`` in an error message), so a document may hold at most :data:`MAX_ALIASES` aliases and at most
+  :data:`MAX_NODES` values, counted with its aliases expanded too;
+- deep nesting makes PyYAML's look-ahead quadratic and its composer recurse, so at most :data:`MAX_DEPTH` levels;
 - a large file takes minutes to parse, so a file may hold at most :data:`MAX_FILE_BYTES` and a ``-params`` value
   at most :data:`MAX_TEXT_CHARS` characters;
 - YAML 1.1's scalar rules read ``1:30`` as 90, ``yes`` / ``on`` as true and ``012`` as 10, but ``1e-5`` as a string,
@@ -190,6 +191,27 @@ def _check_expanded_size(root: yaml.Node | None) -> None:
         size(root)
 
 
+_FLOW_BRACKET = re.compile(r"[\[\]{}]")
+
+
+def _refuse_deep_flow_nesting(text: str, source: str) -> None:
+    """Refuse more than :data:`MAX_DEPTH` unclosed ``[`` / ``{`` before PyYAML sees them.
+
+    PyYAML's scanner looks ahead over every open bracket of a line before the composer can count the levels (each
+    may start a key), at a cost that grows with the square of their number: 4000 of them took 14 s, so a 1 MiB file
+    of them would take hours. The count here ignores quotes and comments: it is an upper bound, and no
+    hyperparameter holds 64 brackets unclosed.
+    """
+    if text.count("[") + text.count("{") <= MAX_DEPTH:
+        return
+    depth = 0
+    for match in _FLOW_BRACKET.finditer(text):
+        depth = depth + 1 if match.group() in "[{" else max(0, depth - 1)
+        if depth > MAX_DEPTH:
+            line = text.count("\n", 0, match.start()) + 1
+            raise YAMLReadError(f"{source}: line {line}: more than {MAX_DEPTH} levels of nesting ([ or {{ unclosed)")
+
+
 def _one_line(error: yaml.YAMLError, source: str) -> str:
     """PyYAML's error as one line: ``SOURCE: line N, column C: PROBLEM``, the problem cut to a readable length."""
     mark = getattr(error, "problem_mark", None)
@@ -208,6 +230,7 @@ def load_yaml(text: str, source: str) -> Any:
     :param source: how the messages name it (a file's path, ``-params: key K``)
     :raises YAMLReadError: not one YAML document, a repeated key, or a cap passed
     """
+    _refuse_deep_flow_nesting(text, source)
     loader = None
     try:
         loader = StrictLoader(text)  # its reader refuses control characters here already

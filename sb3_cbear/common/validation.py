@@ -77,7 +77,10 @@ def real(
     describe = "a " + ("" if allow_inf else "finite ") + "number" + (f" {bounds}" if bounds else "")
 
     def accepts(x: Any) -> bool:
-        x = float(x)
+        try:
+            x = float(x)
+        except OverflowError:  # an integer beyond a float's range (YAML reads 0x with 5000 digits as one)
+            return False
         if math.isnan(x) or (math.isinf(x) and not allow_inf):
             return False
         return _within(x, low, high, low_open, high_open)
