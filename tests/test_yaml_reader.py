@@ -123,6 +123,15 @@ def test_repeated_key_in_hyperparams_file_exit_2(case, data_file, tmp_path, caps
     assert not out.exists()
 
 
+def test_repeated_key_in_search_space_exit_2(data_file, tmp_path, capsys):
+    path, out = tmp_path / "space.yml", tmp_path / "run"
+    path.write_text("cbear:\n  tau: {type: float, low: 0.1, high: 0.9}\n  tau: {type: float, low: 0.5, high: 0.6}\n")
+    code, _, err = run_main(_optimize(data_file, out, "--search-space", path), capsys)
+    assert code == 2, err
+    assert f"{path}: line 3, column 3: key 'tau' is given twice (first at line 2)" in one_line(err)
+    assert not out.exists()
+
+
 def test_repeated_key_in_params_value_exit_2(data_file, tmp_path, capsys):
     out = tmp_path / "run"
     code, _, err = run_main(_train(data_file, out, "-params", "policy_kwargs:{net_arch: [16], net_arch: [32]}"),
