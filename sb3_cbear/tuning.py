@@ -16,6 +16,7 @@ This module imports Optuna, torch and Stable-Baselines3 at the top: the CLI impo
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 import os
@@ -182,6 +183,7 @@ def shown_url(url: str) -> str:
         return url
 
 
+_DEFAULT_DRIVERS = {"postgresql": "psycopg", "mysql": "MySQLdb"}  # what a URL without "+driver" loads
 _DRIVER_HINTS = {"psycopg2": "pip install 'sb3-cbear[tune-postgres]'", "psycopg": "pip install 'sb3-cbear[tune-postgres]'",
                  "pymysql": "pip install pymysql", "MySQLdb": "pip install mysqlclient"}
 
@@ -202,6 +204,13 @@ def check_storage_url(url: str) -> None:
     try:
         dialect = parsed.get_dialect()
     except NoSuchModuleError:
+        backend = parsed.get_backend_name()
+        if importlib.util.find_spec(f"sqlalchemy.dialects.{backend}") is not None:
+            # A database SQLAlchemy knows whose driver is missing: SQLAlchemy 2.1 imports the default driver (psycopg
+            # for postgresql://) when it loads the dialect, and reports a missing one as an unknown plugin.
+            name = parsed.drivername.partition("+")[2] or _DEFAULT_DRIVERS.get(backend, backend)
+            hint = _DRIVER_HINTS.get(name, f"pip install {name}")
+            raise TuningError(f"--storage {shown_url(url)}: the database driver {name} is not installed ({hint})") from None
         raise TuningError(f"--storage {shown_url(url)}: unknown database {parsed.drivername!r} (expected sqlite, "
                           "postgresql, mysql, ... as SQLAlchemy names them)") from None
     try:  # the driver (psycopg2 for postgresql://, pymysql for mysql+pymysql://), before anything is made

@@ -30,6 +30,7 @@ from sb3_cbear.cbear.classifier import ClassifierAlgorithm
 from sb3_cbear.cbear.legacy import upgrade_cbear
 from sb3_cbear.cbear.objectives import OBJECTIVES, Eq7, FilteredCloning
 from sb3_cbear.cbear.policies import CBEARPolicy
+from sb3_cbear.common.messages import short_repr
 from sb3_cbear.common.validation import OFFLINE_CHECKS, Check, check_arguments, choice, real, resolve_part_settings
 
 #: CBEAR's own arguments and their rules (its parts' settings are ``None`` for "the part's default"); the classifier
@@ -108,7 +109,7 @@ class CBEAR(ClassifierAlgorithm):
                              "a_π need the stochastic actor); backbone='td3' trains actor_objective='filtered_bc'")
         if backbone == "td3" and kwargs.get("n_target_samples", 1) != 1:
             raise ValueError(f"{owner}: backbone='td3' values one smoothed action per s′; got "
-                             f"n_target_samples={kwargs['n_target_samples']!r} (pass 1, or backbone='sac')")
+                             f"n_target_samples={short_repr(kwargs['n_target_samples'])} (pass 1, or backbone='sac')")
         self.backbone, self.actor_objective, self.quality_weight = backbone, actor_objective, quality_weight
         parts = {"backbone": backbone, "actor_objective": actor_objective}
         settings = {"entropy_weight": entropy_weight, "max_filter_weight": max_filter_weight, "q_weight": q_weight,

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from sb3_cbear.common.messages import short_repr
+
 # The switches of the flat form, with the value each backbone meant.
 _BACKBONE_SWITCHES: dict[str, dict[str, Any]] = {
     "sac": {"target_action": "sample", "target_actor": False, "q_term_critic": "min", "policy_delay": 1,
@@ -39,7 +41,7 @@ def _refuse(source: str, owner: str, what: str) -> RetiredSettingError:
 def _require(data: dict[str, Any], expected: dict[str, Any], source: str, owner: str) -> None:
     for name, value in expected.items():
         if name in data and data[name] != value:
-            raise _refuse(source, owner, f"{name}={data[name]!r}")
+            raise _refuse(source, owner, f"{name}={short_repr(data[name])}")
 
 
 def upgrade_cbear(data: dict[str, Any], source: str) -> dict[str, Any]:

@@ -175,8 +175,8 @@ def resolve_part_settings(owner: str, parts: Mapping[str, str], tables: Mapping[
             readers = [f"{kind}={part!r}" for kind, table in tables.items() for part, settings in table.items()
                        if name in settings]
             combination = ", ".join(f"{kind}={chosen!r}" for kind, chosen in parts.items())
-            raise ValueError(f"{owner}: {name}={value!r} is a setting of {' or '.join(readers)}, which {combination} "
-                             f"does not use; leave it out (or None)")
+            raise ValueError(f"{owner}: {name}={short_repr(value)} is a setting of {' or '.join(readers)}, which "
+                             f"{combination} does not use; leave it out (or None)")
         else:
             resolved[name] = None
     return resolved
