@@ -186,3 +186,31 @@ def test_evaluate_policy_with_a_model():
     assert score == pytest.approx(100 * (mean2 + 1500.0) / 1350.0)
     with pytest.raises(ValueError, match="Observation spaces do not match"):
         evaluate_policy(model, gym.make("MountainCarContinuous-v0"), n_eval_episodes=1, warn=False)
+
+
+def test_score_names_live_in_the_data_layer_and_stay_importable_from_evaluation():
+    import sb3_cbear
+    from sb3_cbear.common import evaluation
+    from sb3_cbear.data import scores
+
+    for name in scores.__all__:
+        assert getattr(evaluation, name) is getattr(scores, name), name
+        assert name in evaluation.__all__, name
+    assert sb3_cbear.normalized_score is scores.normalized_score
+
+
+def test_a_dataset_summary_gives_the_normalized_score_of_its_data():
+    from sb3_cbear.data import OfflineDataset
+    from sb3_cbear.data.scores import normalize_return
+    from tests.algo_fixtures import pendulum_dataset
+
+    dataset = pendulum_dataset()
+    columns = {name: getattr(dataset, name) for name in
+               ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")}
+    mean_return = float(dataset.episode_returns().mean())
+    low, high = mean_return - 100.0, mean_return + 300.0
+    with_refs = OfflineDataset.from_arrays(**columns, metadata={"random_return": low, "expert_return": high})
+    assert normalize_return(mean_return, low, high) == pytest.approx(25.0)
+    assert "normalized score of the data (mean episode return): 25.0" in with_refs.summary()
+    reversed_refs = OfflineDataset.from_arrays(**columns, metadata={"random_return": high, "expert_return": low})
+    assert "normalized score: n/a" in reversed_refs.summary()

@@ -6,7 +6,11 @@ validate it at the door; ``OfflineReplayBuffer`` serves it to SB3; ``NeighborInd
 
 Modules, each importing only those above it: ``errors`` → ``validation`` (the door's checks and the
 ``Columns`` a reader returns) → ``formats`` (one reader / writer per format) → ``dataset``
-(``OfflineDataset``) → ``loading`` (``load_dataset``, the dispatcher) and ``buffer``.
+(``OfflineDataset``) → ``loading`` (``load_dataset``, the dispatcher) and ``buffer``; ``scores`` (the
+normalized score and its reference returns) imports none of them, and ``dataset`` uses it.
+
+The data layer is the bottom of the package: it imports nothing of the algorithms, of their shared base
+(``sb3_cbear.common``) or of the command line, which all build on it.
 """
 
 from sb3_cbear.data.buffer import NeighborIndex, OfflineReplayBuffer, scale_actions

@@ -34,6 +34,7 @@ from sb3_cbear.data.formats import (
     write_hdf5,
     write_npz,
 )
+from sb3_cbear.data.scores import normalize_return
 from sb3_cbear.data.validation import (
     CHUNK_ROWS,
     Columns,
@@ -309,8 +310,6 @@ class OfflineDataset:
         if refs is not None:
             low, high = refs
             lines.append(f"  reference returns: random {low:.4g}, expert {high:.4g}")
-            from sb3_cbear.common.evaluation import normalize_return
-
             score = normalize_return(returns.mean(), low, high)
             if score is not None:
                 lines.append(f"  normalized score of the data (mean episode return): {score:.1f}")
