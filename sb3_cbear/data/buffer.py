@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import hashlib
 import weakref
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import torch as th
@@ -23,13 +24,27 @@ from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_cbear.common.members import SINGLE, Members
 from sb3_cbear.data.dataset import OfflineDataset
 from sb3_cbear.data.errors import DatasetError, ShapeError
 from sb3_cbear.data.validation import box_bounds
 
 # Names of the tensor views; they are dropped from pickles and rebuilt from the numpy arrays.
 _TENSOR_ATTR = "_tensors"
+
+
+class MemberSampler(Protocol):
+    """Where the random draws of K models trained together come from, one generator per model, each model's rows a
+    contiguous block. :class:`sb3_cbear.common.members.Members` is one; the caller passes it, so that the data layer
+    needs nothing of the training code.
+    """
+
+    def randint(self, high: int, rows_per_member: int, device: th.device) -> th.Tensor:
+        """``rows_per_member`` uniform integers in [0, high) per member, member blocks in order."""
+        ...
+
+    def rand(self, shape: Sequence[int], device: th.device, dtype: th.dtype = th.float32) -> th.Tensor:
+        """U[0, 1) draws of ``shape``, whose first dimension counts the rows of all members."""
+        ...
 
 
 class OfflineReplayBuffer(ReplayBuffer):
@@ -142,12 +157,15 @@ class OfflineReplayBuffer(ReplayBuffer):
             return super().sample(batch_size, env=env)
         return self.get_samples(th.randint(self.buffer_size, (batch_size,), device=self.device))
 
-    def sample_indices(self, batch_size: int, members: Members = SINGLE) -> th.Tensor:
+    def sample_indices(self, batch_size: int, members: MemberSampler | None = None) -> th.Tensor:
         """Uniform transition indices drawn with torch's global RNG (K stacked ``members``: each from its own).
 
         :param batch_size: number of indices (per member)
+        :param members: the generators of K models trained together (None: one model, torch's global generator)
         :return: ``(batch_size,)`` int64 tensor on the buffer's device (``(K·batch_size,)``, member blocks in order)
         """
+        if members is None:
+            return th.randint(self.buffer_size, (batch_size,), device=self.device)
         return members.randint(self.buffer_size, batch_size, device=self.device)
 
     def get_samples(self, indices: th.Tensor) -> ReplayBufferSamples:
@@ -302,15 +320,21 @@ class NeighborIndex:
             _SHARED_INDEXES[key] = index
         return index
 
-    def partners(self, indices: th.Tensor, members: Members = SINGLE) -> th.Tensor:
+    def partners(self, indices: th.Tensor, members: MemberSampler | None = None) -> th.Tensor:
         """One partner per index, uniform among its kept neighbors (torch's global RNG), or -1 if none.
 
         :param indices: ``(B,)`` int64 row indices on the index's device
+        :param members: the generators of K models trained together, whose rows ``indices`` holds in member blocks
+            (None: one model, torch's global generator)
         :return: ``(B,)`` int64 partner indices, -1 where a row has no neighbor within ε
         """
         count = th.index_select(self.counts, 0, indices)
         # float64: u * count < count holds exactly for u < 1 (float32 could round up to count).
         # Rows with no neighbor get pick 0 and read column 0, which is -1.
-        pick = (members.rand(indices.shape, device=self.device, dtype=th.float64) * count).long()
+        if members is None:
+            uniform = th.rand(tuple(indices.shape), device=self.device, dtype=th.float64)
+        else:
+            uniform = members.rand(indices.shape, device=self.device, dtype=th.float64)
+        pick = (uniform * count).long()
         # One flat gather instead of 2-D advanced indexing (several times faster on CPU).
         return th.take(self.neighbors, indices * self.max_neighbors + pick)
