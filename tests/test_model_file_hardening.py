@@ -22,9 +22,12 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
 import pickle
 import random
 import struct
+import subprocess
+import sys
 import warnings
 import zipfile
 from pathlib import Path
@@ -34,7 +37,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_cbear import BEAR, CBEAR
+from sb3_cbear import BEAR, CBEAR, HybridBEAR
 from sb3_cbear.common import serialization
 from sb3_cbear.common.serialization import CorruptModelFileError, UnsafeModelFileError
 from tests.algo_fixtures import ALGOS, SMALL_POLICY_KWARGS, make_model, pendulum_dataset
@@ -362,6 +365,48 @@ def test_a_model_of_another_algorithm_is_named(saved, saved_by, loaded_by) -> No
     assert str(saved[saved_by]) in message, message
     assert f"{saved_by.__name__} model" in message and f"{saved_by.__name__}.load" in message, message
     assert f"{loaded_by.__name__}.load" in message, message
+
+
+def test_the_saving_algorithm_is_named_where_only_the_loading_one_was_imported(saved) -> None:
+    """The shared base names no algorithm: they register themselves as they are imported, and reading a zip's policy
+    class imports the package of the algorithm that saved it. In a fresh process that imported only BEAR, a
+    HybridBEAR zip is still named as such, and BEAR's own zip loads."""
+    script = (
+        "import sys\n"
+        "from sb3_cbear.bear import BEAR\n"
+        "assert 'sb3_cbear.hybrid' not in sys.modules, 'BEAR imports HybridBEAR: this test shows nothing'\n"
+        "BEAR.load(sys.argv[1])\n"
+        "try:\n"
+        "    BEAR.load(sys.argv[2])\n"
+        "except ValueError as exc:\n"
+        "    print(type(exc).__name__, exc)\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(root)}
+    proc = subprocess.run([sys.executable, "-c", script, str(saved[BEAR]), str(saved[HybridBEAR])],
+                          capture_output=True, text=True, cwd=root, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("WrongAlgorithmError "), proc.stdout
+    assert "this is a HybridBEAR model" in proc.stdout and "use HybridBEAR.load, not BEAR.load" in proc.stdout
+
+
+def test_algorithms_register_themselves_and_a_subclass_takes_no_models_of_its_parent() -> None:
+    from sb3_cbear.common.registry import algorithm_of_policy, policy_class_of, registered_algorithms
+
+    assert {CBEAR, BEAR, HybridBEAR} <= set(registered_algorithms())
+    for algo in ALGOS:
+        assert algorithm_of_policy(policy_class_of(algo)) is algo
+    # HybridBEAR's policy derives from CBEAR's: the most specific owner is HybridBEAR
+    assert issubclass(policy_class_of(HybridBEAR), policy_class_of(CBEAR))
+
+    class Tweaked(CBEAR):  # no policy of its own: not an algorithm a zip can come from
+        pass
+
+    class Redeclared(CBEAR):  # CBEAR's policy declared again: CBEAR's zips stay CBEAR's
+        policy_aliases = dict(CBEAR.policy_aliases)
+
+    assert Tweaked not in registered_algorithms() and Redeclared not in registered_algorithms()
+    assert algorithm_of_policy(policy_class_of(CBEAR), also=[Redeclared]) is CBEAR
 
 
 def test_a_stable_baselines3_model_is_named_as_such(tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ from stable_baselines3.common.utils import configure_logger
 
 from sb3_cbear.common.members import SINGLE, Members
 from sb3_cbear.common.policies import OfflinePolicy
+from sb3_cbear.common.registry import register_algorithm
 from sb3_cbear.common.serialization import keep_optimizer_settings, load_model, read_model_zip, save_model
 from sb3_cbear.common.utils import configure_cpu_allocator, optimizer_step, soft_update
 from sb3_cbear.common.validation import (
@@ -93,6 +94,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
     policy: OfflinePolicy
     replay_buffer: OfflineReplayBuffer | None
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Register every algorithm that declares its own policy (see :mod:`sb3_cbear.common.registry`): loading a
+        model zip asks the registry which algorithm saved it, so that this base never names the algorithms built on
+        it."""
+        super().__init_subclass__(**kwargs)
+        if "policy_aliases" in cls.__dict__:
+            register_algorithm(cls)
 
     def __init__(
         self,

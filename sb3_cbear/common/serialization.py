@@ -108,6 +108,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from sb3_cbear.common.registry import algorithm_of_policy, policy_class_of
 from sb3_cbear.fileio import atomic_write_bytes
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -731,18 +732,16 @@ def _short_repr(value: Any, limit: int = 120) -> str:
 # ---------------------------------------------------------------------------------------------- which algorithm
 def _check_algorithm(algorithm: type[OfflineAlgorithm], policy_class: Any, source: str) -> None:
     """The zip must hold a model of ``algorithm``: its policy class is (a subclass of) the algorithm's own, and not of
-    a more specific sb3_cbear algorithm's (HybridBEAR's policy is neither CBEAR's nor BEAR's)."""
-    import sb3_cbear
+    a more specific sb3_cbear algorithm's (HybridBEAR's policy is neither CBEAR's nor BEAR's).
 
+    The algorithms are those of the registry (:mod:`sb3_cbear.common.registry`, filled as each algorithm is
+    imported; reading the policy class has imported the package of the algorithm that saved the file), so this
+    module never imports an algorithm."""
     if not isinstance(policy_class, type):
         raise CorruptModelFileError(
             f"{source}: entry 'data', key 'policy_class': expected a policy class, got {_short_repr(policy_class)}")
-    known = {sb3_cbear.CBEAR, sb3_cbear.BEAR, sb3_cbear.HybridBEAR, algorithm}
-    known = [a for a in known if "MlpPolicy" in a.policy_aliases]
-    owners = [a for a in known if issubclass(policy_class, a.policy_aliases["MlpPolicy"])]
-    # The most specific owner: the algorithm whose policy class is the deepest base of the saved one.
-    owner = max(owners, key=lambda a: len(a.policy_aliases["MlpPolicy"].__mro__), default=None)
-    if owner is not None and owner.policy_aliases["MlpPolicy"] is algorithm.policy_aliases.get("MlpPolicy"):
+    owner = algorithm_of_policy(policy_class, also=[algorithm])
+    if owner is not None and policy_class_of(owner) is policy_class_of(algorithm):
         return
     if owner is not None:
         raise WrongAlgorithmError(
