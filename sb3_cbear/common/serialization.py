@@ -50,7 +50,8 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
    saved yourself or fully trust.
 4. **Which algorithm.** The policy class is read first: a zip of another sb3_cbear algorithm, or of
    Stable-Baselines3 itself, is a :class:`WrongAlgorithmError` saying which (``this is a BEAR model: use
-   BEAR.load``), instead of an error from deep inside the rebuild.
+   BEAR.load``), instead of an error from deep inside the rebuild. The algorithm that saved it is looked up in
+   :mod:`sb3_cbear.common.registry`, which the algorithms fill as they are imported: this module names none.
 5. **Arguments of load.** ``load(path, learning_rate=..., dataset=..., ...)`` sets attributes before the model is
    built, as in SB3; a name that is not an attribute of the algorithm is a ``TypeError``; one the policy also keeps
    (``actor_learning_rate``, CBEAR's ``actor_weight_decay``) goes into ``policy_kwargs`` too. The optimizers' state
