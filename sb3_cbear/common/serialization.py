@@ -50,7 +50,8 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
    saved yourself or fully trust.
 4. **Which algorithm.** The policy class is read first: a zip of another sb3_cbear algorithm, or of
    Stable-Baselines3 itself, is a :class:`WrongAlgorithmError` saying which (``this is a BEAR model: use
-   BEAR.load``), instead of an error from deep inside the rebuild.
+   BEAR.load``), instead of an error from deep inside the rebuild. The algorithm that saved it is looked up in
+   :mod:`sb3_cbear.common.registry`, which the algorithms fill as they are imported: this module names none.
 5. **Arguments of load.** ``load(path, learning_rate=..., dataset=..., ...)`` sets attributes before the model is
    built, as in SB3; a name that is not an attribute of the algorithm is a ``TypeError``; one the policy also keeps
    (``actor_learning_rate``, CBEAR's ``actor_weight_decay``) goes into ``policy_kwargs`` too. The optimizers' state
@@ -108,6 +109,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from sb3_cbear.common.registry import algorithm_of_policy, policy_class_of
 from sb3_cbear.fileio import atomic_write_bytes
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -731,18 +733,16 @@ def _short_repr(value: Any, limit: int = 120) -> str:
 # ---------------------------------------------------------------------------------------------- which algorithm
 def _check_algorithm(algorithm: type[OfflineAlgorithm], policy_class: Any, source: str) -> None:
     """The zip must hold a model of ``algorithm``: its policy class is (a subclass of) the algorithm's own, and not of
-    a more specific sb3_cbear algorithm's (HybridBEAR's policy is neither CBEAR's nor BEAR's)."""
-    import sb3_cbear
+    a more specific sb3_cbear algorithm's (HybridBEAR's policy is neither CBEAR's nor BEAR's).
 
+    The algorithms are those of the registry (:mod:`sb3_cbear.common.registry`, filled as each algorithm is
+    imported; reading the policy class has imported the package of the algorithm that saved the file), so this
+    module never imports an algorithm."""
     if not isinstance(policy_class, type):
         raise CorruptModelFileError(
             f"{source}: entry 'data', key 'policy_class': expected a policy class, got {_short_repr(policy_class)}")
-    known = {sb3_cbear.CBEAR, sb3_cbear.BEAR, sb3_cbear.HybridBEAR, algorithm}
-    known = [a for a in known if "MlpPolicy" in a.policy_aliases]
-    owners = [a for a in known if issubclass(policy_class, a.policy_aliases["MlpPolicy"])]
-    # The most specific owner: the algorithm whose policy class is the deepest base of the saved one.
-    owner = max(owners, key=lambda a: len(a.policy_aliases["MlpPolicy"].__mro__), default=None)
-    if owner is not None and owner.policy_aliases["MlpPolicy"] is algorithm.policy_aliases.get("MlpPolicy"):
+    owner = algorithm_of_policy(policy_class, also=[algorithm])
+    if owner is not None and policy_class_of(owner) is policy_class_of(algorithm):
         return
     if owner is not None:
         raise WrongAlgorithmError(
