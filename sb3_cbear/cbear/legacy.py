@@ -46,7 +46,8 @@ def _require(data: dict[str, Any], expected: dict[str, Any], source: str, owner:
 
 def upgrade_cbear(data: dict[str, Any], source: str) -> dict[str, Any]:
     """A flat-form CBEAR's saved attributes in today's terms (a file of today's form is returned as it is)."""
-    if "backbone" in data or not any(name in data for name in _RETIRED):
+    # (A HybridBEAR's file, told by its MMD weight, is left as it is: loading it as a CBEAR is refused by name later.)
+    if "backbone" in data or "mmd_weight" in data or not any(name in data for name in _RETIRED):
         return data
     data = dict(data)
     objective = data.get("actor_objective", "filtered_bc")
@@ -89,7 +90,7 @@ _HYBRID_UNREAD = ("actor_objective", "q_weight", "max_filter_weight", "actor_wei
 
 def upgrade_hybrid(data: dict[str, Any], source: str) -> dict[str, Any]:
     """A HybridBEAR saved when it was a CBEAR subclass, in today's terms."""
-    if "actor_objective" not in data:
+    if "actor_objective" not in data or "mmd_weight" not in data:  # not a HybridBEAR's (a CBEAR's is refused by name)
         return data
     data = dict(data)
     _require(data, _HYBRID_FIXED, source, "HybridBEAR")
