@@ -34,8 +34,9 @@ setup(
     ],
     extras_require={
         # moviepy and pygame: the tests of `enjoy --record-video` run with them (and skip without); onnx and onnxscript:
-        # the ONNX export test
-        "tests": ["pytest>=7", "pytest-timeout", "moviepy>=1.0", "pygame>=2.1", "onnx>=1.16", "onnxscript>=0.2"],
+        # the ONNX export test; pytest-xdist: pytest.ini runs the suite on 2 workers (-n 2)
+        "tests": ["pytest>=7", "pytest-timeout", "pytest-xdist>=3", "moviepy>=1.0", "pygame>=2.1", "onnx>=1.16",
+                  "onnxscript>=0.2"],
         # `sb3-cbear export --format onnx`: torch's exporter writes the file with onnxscript
         "onnx": ["onnx>=1.16", "onnxscript>=0.2"],
         # `sb3-cbear enjoy --record-video`: gymnasium's RecordVideo writes MP4 with moviepy; the classic-control envs

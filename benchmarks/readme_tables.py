@@ -11,7 +11,7 @@ Each generated block sits between ``<!-- BEGIN GENERATED: name -->`` and ``<!-- 
 - ``cli``: ``sb3-cbear train --help`` as argparse prints it
 
     python benchmarks/readme_tables.py           # rewrite README.md in place
-    python benchmarks/readme_tables.py --check   # exit 1 if README.md is out of date (tests/test_readme.py)
+    python benchmarks/readme_tables.py --check   # exit 1 if README.md is out of date (benchmarks/tests/test_readme_tables.py)
 """
 
 from __future__ import annotations

@@ -42,8 +42,8 @@ FORMER_BEAR_DEFAULTS = {commit: "test_action=mean" for commit in PRE_ISSUE13_SNA
 FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
 
 
-# CBEAR's packaged per-env YAML where it is not empty, as a variant (tests/test_benchmarks_returns.py checks it against
-# sb3_cbear/hyperparams), and the snapshots that ran before it (when the YAML was empty). A CBEAR *variant* cell is the
+# CBEAR's packaged per-env YAML where it is not empty, as a variant (benchmarks/tests/test_benchmarks_returns.py checks it
+# against sb3_cbear/hyperparams), and the snapshots that ran before it (when the YAML was empty). A CBEAR *variant* cell is the
 # constructor's defaults plus the variant, never the YAML (so a variant means the same on every dataset and in every
 # snapshot); the "default" cell is what a user gets: the constructor plus the packaged YAML. Hence, on such a dataset,
 # a variant cell whose settings are the YAML's is a "default" cell, and a "default" cell of an older snapshot ran the

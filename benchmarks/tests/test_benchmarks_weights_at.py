@@ -9,10 +9,10 @@ import tempfile
 
 import pytest
 
-from tests.bench_modules import load_benchmark
+from bench_modules import REPO, load_benchmark
 
 weights_at = load_benchmark("weights_at")
-ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sb3_cbear", "assets")
+ASSETS = os.path.join(REPO, "sb3_cbear", "assets")
 
 
 @pytest.mark.skipif(shutil.which("git") is None or not os.path.isdir(os.path.join(weights_at.common.REPO_ROOT, ".git")),

@@ -11,7 +11,8 @@ import sys
 
 import pytest
 
-BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+from bench_modules import BENCH
+
 PEERS_DIR = os.path.join(BENCH, "peers")
 
 

@@ -2,7 +2,7 @@
 
 The full run (50K CBEAR steps on ``../shared/datasets/halfcheetah-medium.hdf5``, about 25 min) is ``slow``::
 
-    pytest -m slow tests/test_reliability_long_run.py
+    pytest -m slow benchmarks/tests/test_reliability_long_run.py
     # or directly, writing benchmarks/results/long_run.json:
     OMP_NUM_THREADS=1 python benchmarks/long_run.py
 

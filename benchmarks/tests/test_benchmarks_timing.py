@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from tests.bench_modules import BENCH
-from tests.bench_modules import load_benchmark as _load
+from bench_modules import BENCH
+from bench_modules import load_benchmark as _load
 
 timing = _load("timing")
 common = _load("common")

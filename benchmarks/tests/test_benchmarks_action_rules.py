@@ -8,10 +8,10 @@ import os
 import numpy as np
 import pytest
 
-from tests.bench_modules import load_benchmark
+from bench_modules import REPO, load_benchmark
 
 rules = load_benchmark("action_rules")
-ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sb3_cbear", "assets")
+ASSETS = os.path.join(REPO, "sb3_cbear", "assets")
 
 
 def _row(seed, rule, score, dataset="pendulum"):

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tests.bench_modules import load_benchmark
+from bench_modules import load_benchmark
 
 clone_decay = load_benchmark("clone_decay")
 

@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from tests.bench_modules import BENCH
-from tests.bench_modules import load_benchmark as _load
+from bench_modules import BENCH
+from bench_modules import load_benchmark as _load
 
 returns = _load("returns")
 common = _load("common")

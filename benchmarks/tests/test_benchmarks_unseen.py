@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from tests.bench_modules import load_benchmark as _load
+from bench_modules import load_benchmark as _load
 
 unseen = _load("unseen")
 

@@ -1,4 +1,8 @@
-"""Load a ``benchmarks/<name>.py`` script as a module for the benchmark tests (benchmarks/ is not a package)."""
+"""Load a ``benchmarks/<name>.py`` script as a module for the benchmark tests (benchmarks/ is not a package).
+
+Imported by the tests of this folder as ``bench_modules`` (pytest puts ``benchmarks/tests/`` on ``sys.path``: the folder
+is no package, so its modules cannot clash with ``tests.*``).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,8 @@ import importlib.util
 import os
 import sys
 
-BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+BENCH = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # benchmarks/
+REPO = os.path.dirname(BENCH)
 
 
 def load_benchmark(name: str):
