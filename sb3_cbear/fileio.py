@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pathlib
 import tempfile
+from typing import Iterator
 
 
 def default_file_mode() -> int:
@@ -24,19 +26,38 @@ def temporary_sibling(path: str | os.PathLike) -> str:
     return tmp
 
 
-def atomic_write_bytes(path: str | pathlib.Path, blob: bytes) -> None:
-    """Write ``blob`` to ``path`` atomically: a temporary file in the same folder, fsync, then ``os.replace``.
+def _fsync_path(path: str, strict: bool) -> None:
+    """Flush a file, or a folder (which makes a rename in it durable), to disk.
 
-    Readers see either the old file or the new one, never a partial write; the file gets the usual
-    ``0o666 & ~umask`` permissions.
+    :param strict: raise the ``OSError`` (a file whose data may not have reached the disk must not replace the old
+        one); else ignore it (a file system that cannot sync folders)
     """
-    target = pathlib.Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        if strict:
+            raise
+
+
+@contextlib.contextmanager
+def replacing(path: str | os.PathLike) -> Iterator[str]:
+    """Write ``path`` atomically through a writer that needs a file name (``torch.jit.save``, an exporter).
+
+    Yields a temporary file in ``path``'s folder; when the block ends without an error it is flushed to disk and
+    renamed onto ``path`` (``os.replace``), else it is removed and ``path`` is left as it was. Readers see the
+    old file or the new one, never a partial write; the file gets the usual ``0o666 & ~umask`` permissions.
+
+    :param path: the file to write
+    """
+    target = os.path.abspath(os.fspath(path))
     tmp = temporary_sibling(target)
     try:
-        with open(tmp, "wb") as handle:
-            handle.write(blob)
-            handle.flush()
-            os.fsync(handle.fileno())
+        yield tmp
+        _fsync_path(tmp, strict=True)
         os.replace(tmp, target)
     except BaseException:
         try:
@@ -44,11 +65,27 @@ def atomic_write_bytes(path: str | pathlib.Path, blob: bytes) -> None:
         except OSError:
             pass
         raise
-    try:  # make the rename itself durable
-        dir_fd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
+    _fsync_path(os.path.dirname(target), strict=False)
+
+
+def atomic_write_bytes(path: str | pathlib.Path, blob: bytes) -> None:
+    """Write ``blob`` to ``path`` atomically: a temporary file in the same folder, fsync, then ``os.replace``
+    (see :func:`replacing`).
+
+    :param path: the file to write
+    :param blob: its new content
+    """
+    with replacing(path) as tmp:
+        with open(tmp, "wb") as handle:
+            handle.write(blob)
+
+
+def atomic_write_text(path: str | pathlib.Path, text: str, encoding: str = "utf-8") -> None:
+    """Write ``text`` to ``path`` atomically (see :func:`replacing`): the results files (JSON, CSV, YAML) that a
+    second Ctrl-C or a crash must never leave half written.
+
+    :param path: the file to write
+    :param text: its new content
+    :param encoding: the text encoding
+    """
+    atomic_write_bytes(path, text.encode(encoding))

@@ -30,6 +30,7 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
+from sb3_cbear.fileio import atomic_write_text
 from sb3_cbear.hyperparams import read_yaml
 
 SEARCH_SPACES_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hyperparams", "search_spaces.yml")
@@ -449,12 +450,9 @@ def best_hyperparams_text(study: optuna.Study, trial: optuna.trial.FrozenTrial, 
 
 
 def write_atomic(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename: workers sharing a folder never leave a
-    half-written file."""
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    """Write ``text`` to ``path`` through a temporary file and a rename (:func:`sb3_cbear.fileio.atomic_write_text`):
+    workers sharing a folder, a crash or a second Ctrl-C never leave a half-written file."""
+    atomic_write_text(path, text)
 
 
 def write_trials_csv(study: optuna.Study, path: str) -> None:

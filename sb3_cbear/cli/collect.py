@@ -4,18 +4,35 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_cbear.cli.arguments import AUTO, DEFAULT_ENV, Command, _nonneg_int, _positive_int, _probability, _seed
+from sb3_cbear.cli.arguments import (
+    AUTO,
+    DEFAULT_ENV,
+    CLIError,
+    Command,
+    _nonneg_int,
+    _positive_int,
+    _probability,
+    _seed,
+)
+from sb3_cbear.cli.files import OVERWRITE_HELP, check_output_file
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     from sb3_cbear.collect import collect  # checks env, policy and output before training (CollectError)
     from sb3_cbear.hyperparams import env_key
 
+    stem = env_key(args.env)
+    quality = {"sac": "medium", "random": "random"}.get(args.policy, "policy")
     out = args.out
     if out == AUTO:
-        stem = env_key(args.env)
-        quality = {"sac": "medium", "random": "random"}.get(args.policy, "policy")
         out = f"sb3cbear/{stem}-{quality}-v0" if args.format == "minari" else f"{stem}-{quality}.hdf5"
+    if args.format == "minari":
+        if args.overwrite:  # collect() refuses an existing id: Minari never replaces a dataset
+            raise CLIError("--overwrite applies to --format d4rl files; a Minari dataset is never replaced: "
+                           "choose another dataset id or version")
+    else:  # before any SAC training is spent
+        policy_file = None if args.policy in ("sac", "random") else args.policy
+        check_output_file(out, args.overwrite, {"--policy": policy_file}, f"{stem}-{quality}.hdf5")
     collect(
         args.env,
         policy=args.policy,
@@ -40,7 +57,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=_positive_int, default=100_000, help="transitions to record")
     p.add_argument("--epsilon", type=_probability, default=0.1, help="probability of a uniform random action at each step")
     p.add_argument("--out", default=AUTO,
-                   help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or sb3cbear/<env>-<quality>-v0")
+                   help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or "
+                   "sb3cbear/<env>-<quality>-v0. An existing file is kept unless --overwrite (a Minari dataset is "
+                   "never replaced); a --policy file is never written over")
+    p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP + "; d4rl only")
     p.add_argument("--format", choices=("d4rl", "minari"), default="d4rl", help="output format")
     p.add_argument("--sac-steps", type=_positive_int, default=20_000,
                    help="env steps of SAC behavior training (--policy sac)")

@@ -12,9 +12,10 @@ import time
 from typing import Any
 
 from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, _nonneg_int, _positive_int, _TuningOption
+from sb3_cbear.cli.files import refuse_own_input
 from sb3_cbear.cli.output import _print_table
 from sb3_cbear.cli.params import _build_model, _check_hyperparam_keys
-from sb3_cbear.cli.runs import _install_sigterm_handler, _make_run_dir
+from sb3_cbear.cli.runs import _install_sigterm_handler, _make_run_dir, _signals_deferred
 from sb3_cbear.cli.shared import _make_env
 
 TUNING_SAMPLERS = ("tpe", "random")  # sb3_cbear.tuning.SAMPLERS / PRUNERS (not imported here: Optuna is heavy)
@@ -83,6 +84,12 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
     _build_model(args.algo, algo_cls, env, dataset, args.seed, {**base, "verbose": 0, **model_kwargs}, file_hyperparams,
                  hp_source, overrides)
     env.close()
+    # a later --optimize into the study folder rewrites these two; never when they are this run's input
+    inputs = {"--hyperparams": None if args.hyperparams == AUTO else args.hyperparams,
+              "--search-space": None if args.search_space == AUTO else args.search_space,
+              "--dataset": None if args.dataset == EMBEDDED else args.dataset}
+    for name in (tuning.BEST_FILE, tuning.TRIALS_FILE):
+        refuse_own_input(os.path.join(out_dir, name), inputs, "copy it elsewhere first, or choose another --out")
 
     created = _make_run_dir(out_dir)
     try:
@@ -120,7 +127,9 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
             import signal
 
             signal.signal(signal.SIGTERM, previous_sigterm)
-    return _report_study(args, study, storage_url, out_dir, env_id, time.time() - t0, interrupted)
+    with _signals_deferred() as received:  # a second Ctrl-C does not cut the report's files short
+        code = _report_study(args, study, storage_url, out_dir, env_id, time.time() - t0, interrupted)
+    return 130 if received and code == 0 else code
 
 
 def _report_study(args: argparse.Namespace, study: Any, storage_url: str, out_dir: str, env_id: str, wall: float,

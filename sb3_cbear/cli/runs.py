@@ -1,13 +1,17 @@
 """Run folders and signals of ``train``: the numbered run folder (rl-zoo's ``_1``, ``_2``), the logger routed into it,
-and SIGTERM stopping training as Ctrl-C does.
+SIGTERM stopping training as Ctrl-C does, and the final save that a second signal does not cut short.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
-from typing import Any
+from typing import Any, Iterator, Mapping
+
+from sb3_cbear.cli.arguments import PROG
+from sb3_cbear.cli.files import refuse_own_input
 
 
 def _make_run_dir(path: str) -> str | None:
@@ -24,7 +28,7 @@ def _make_run_dir(path: str) -> str | None:
 
 
 # what a train run writes: a folder holding any of them holds an earlier run
-_RUN_OUTPUTS = re.compile(r"model\.zip|results\.json|progress\.csv|checkpoint_\d+\.zip")
+_RUN_OUTPUTS = re.compile(r"model\.zip|results\.json|progress\.csv|learning_curve\.png|checkpoint_\d+\.zip")
 
 
 def _numbered_run_dir(path: str) -> str:
@@ -61,13 +65,34 @@ def _open_logger(out_dir: str, verbose: int, tensorboard_log: str | None) -> tup
     return sb3_logger.configure(out_dir, formats), out_dir
 
 
-def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False) -> tuple[str, str]:
+def _refuse_run_over_inputs(out_dir: str, inputs: Mapping[str, str | None], checkpoints: bool) -> None:
+    """Refuse a run folder where the run would write over one of its inputs (``train -i run/model.zip --out run
+    --overwrite``): an earlier run's files there are replaced, the input never is.
+
+    :param out_dir: the run folder
+    :param inputs: the run's input files (see :func:`sb3_cbear.cli.files.refuse_own_input`)
+    :param checkpoints: the run writes ``checkpoint_<steps>.zip`` files (``--save-freq``)
+    """
+    if not os.path.isdir(out_dir):
+        return
+    for name in sorted(os.listdir(out_dir)):
+        if _RUN_OUTPUTS.fullmatch(name) and (checkpoints or not name.startswith("checkpoint_")):
+            refuse_own_input(os.path.join(out_dir, name), inputs, "choose another --out, or drop --overwrite")
+
+
+def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False,
+                     inputs: Mapping[str, str | None] | None = None, checkpoints: bool = False) -> tuple[str, str]:
     """Make the run folder (numbered when ``out_dir`` is taken, see :func:`_numbered_run_dir`) and route the
     model's logger to it (:func:`_open_logger`). A failed set-up removes the folders it made.
 
+    :param overwrite: ``--overwrite``: write into ``out_dir`` even when it holds an earlier run
+    :param inputs: the run's input files (``-i``, the dataset), which the run must not write over
+    :param checkpoints: the run writes checkpoints (``--save-freq``)
     :return: the run folder and the TensorBoard folder
+    :raises CLIError: the run would write over one of ``inputs``
     """
     numbered = out_dir if overwrite else _numbered_run_dir(out_dir)
+    _refuse_run_over_inputs(numbered, inputs or {}, checkpoints)
     if numbered != out_dir:
         print(f"{out_dir} exists: this run goes to {numbered}")
         out_dir = numbered
@@ -95,3 +120,37 @@ def _install_sigterm_handler() -> Any:
     if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGTERM"):
         return None
     return signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[list[int]]:
+    """Run the block with SIGINT and SIGTERM only recorded, then put the handlers back.
+
+    The final save of a run (model zip, plot, ``results.json``) follows a first Ctrl-C within seconds, and an
+    impatient second one would otherwise raise ``KeyboardInterrupt`` half way and lose the results. A signal that
+    arrives here is noted on stderr and handed to the caller, which treats it as an interruption once the files
+    are written (exit code 130). Outside the main thread, where signals cannot be set, nothing is changed.
+
+    :return: (yields) the signals received during the block, in order
+    """
+    import signal
+    import threading
+
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def record(signum: int, frame: Any) -> None:
+        if not received:  # os.write, not print: a handler may run inside a print to stderr
+            os.write(2, f"\n{PROG}: saving: the signal takes effect once the files are written\n".encode())
+        received.append(signum)
+
+    numbers = [getattr(signal, name) for name in ("SIGINT", "SIGTERM") if hasattr(signal, name)]
+    previous = {signum: signal.signal(signum, record) for signum in numbers}
+    try:
+        yield received
+    finally:
+        for signum, handler in previous.items():
+            # None: a handler set outside Python, which cannot be put back; the default is the nearest
+            signal.signal(signum, signal.SIG_DFL if handler is None else handler)

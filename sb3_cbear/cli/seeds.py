@@ -17,7 +17,7 @@ from typing import Any
 
 from sb3_cbear import provenance
 from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, CLIError, _first_line
-from sb3_cbear.cli.runs import _RUN_OUTPUTS, _install_sigterm_handler, _open_logger
+from sb3_cbear.cli.runs import _RUN_OUTPUTS, _install_sigterm_handler, _open_logger, _signals_deferred
 from sb3_cbear.cli.training_run import (
     _finish_run,
     _Prepared,
@@ -139,9 +139,9 @@ def _train_sequentially(args: argparse.Namespace, prep: _Prepared, base: str) ->
         error = f"{type(e).__name__}: {_first_line(e)}"
         raise
     finally:
-        if runs:
-            _write_seeds_summary(args, prep, base, runs, complete=code == 0 and error is None
-                                 and len(runs) == len(args.seeds), error=error, trained="one after another")
+        if runs and _write_seeds_summary(args, prep, base, runs, complete=code == 0 and error is None
+                                         and len(runs) == len(args.seeds), error=error, trained="one after another"):
+            code = 130  # a signal during the summary's write
     return code
 
 
@@ -194,6 +194,8 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
         for seed, run in zip(seeds, runs, strict=True):
             open_runs.remove(run)  # its envs are closed by _finish_run, whatever happens there
             outcome = _finish_run(run, prep, train_time, t0, interrupted, together=seeds)
+            # a signal during a seed's save: the seeds after it are saved without their final evaluation
+            interrupted = interrupted or outcome.interrupted
             records.append(_seed_record(seed, outcome.results_path))
     finally:
         _restore_sigterm(previous_sigterm)
@@ -201,10 +203,10 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
         for run in open_runs:  # an error: the runs not finished close their envs
             run.env.close()
             run.eval_env.close()
-    _write_seeds_summary(args, prep, base, records, complete=not interrupted, error=None,
-                         trained="together (one member-batched run)", log=os.path.join(base, "progress.csv"),
-                         tensorboard=tb_dir)
-    if interrupted:
+    signalled = _write_seeds_summary(args, prep, base, records, complete=not interrupted, error=None,
+                                     trained="together (one member-batched run)", log=os.path.join(base, "progress.csv"),
+                                     tensorboard=tb_dir)
+    if interrupted or signalled:
         print(f"{PROG} train: interrupted after {models[0].num_timesteps} of {args.steps} gradient steps; "
               f"saved every seed's model.zip and results.json in {base}", file=sys.stderr)
         return 130
@@ -213,13 +215,15 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
 
 def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, runs: list[dict[str, Any]],
                          complete: bool, error: str | None, trained: str, log: str | None = None,
-                         tensorboard: str | None = None) -> None:
-    """Write ``<base>/seeds.json`` and print the summary table of a ``--seeds`` run.
+                         tensorboard: str | None = None) -> bool:
+    """Write ``<base>/seeds.json`` (a second signal does not cut it short: :func:`_signals_deferred`) and print the
+    summary table of a ``--seeds`` run.
 
     :param trained: how the seeds were trained ("one after another", "together (one member-batched run)")
     :param log: the group's log of training values (the members' means; each seed's are in its own folder), when
         trained together
     :param tensorboard: the group log's TensorBoard folder
+    :return: whether a signal arrived while ``seeds.json`` was written (the caller exits as interrupted)
     """
     summary = {
         "algo": args.algo,
@@ -242,7 +246,8 @@ def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, r
         **provenance.run_record(PROG),
     }
     path = os.path.join(base, "seeds.json")
-    _write_json(path, summary)
+    with _signals_deferred() as received:
+        _write_json(path, summary)
 
     def pm(mean: float | None, std: float | None) -> str:
         if mean is None:
@@ -262,6 +267,7 @@ def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, r
     print(f"seeds:   {path}")
     if log is not None:
         print(f"logs:    {log} (the members' mean training values; each seed's folder: its own values and evaluations)")
+    return bool(received)
 
 
 def _print_seeds_table(title: str, header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:

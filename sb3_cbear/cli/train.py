@@ -169,10 +169,11 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=AUTO,
                    help="run folder; auto = runs/<algo>-<env>-<seed> (with --seeds: runs/<algo>-<env>-seeds). "
                    "A folder holding an earlier run (model.zip, "
-                   "results.json, progress.csv or checkpoints) is kept: the run goes to <out>_1, <out>_2, ... "
-                   "(the first free one)")
+                   "results.json, progress.csv, learning_curve.png or checkpoints) is kept: the run goes to <out>_1, "
+                   "<out>_2, ... (the first free one)")
     p.add_argument("--overwrite", action="store_true",
-                   help="write into --out even when it holds an earlier run (its files are replaced)")
+                   help="write into --out even when it holds an earlier run (its files are replaced; never the run's "
+                   "own -i model or dataset)")
     p.add_argument(
         "--hyperparams",
         default=AUTO,

@@ -21,8 +21,9 @@ from sb3_cbear.cli.callbacks import _make_checkpoint_callback, _make_eval_callba
 from sb3_cbear.cli.output import _print_table, _to_jsonable
 from sb3_cbear.cli.params import _build_model
 from sb3_cbear.cli.plotting import plot_learning_curve
-from sb3_cbear.cli.runs import _install_sigterm_handler, _open_run_folder
+from sb3_cbear.cli.runs import _install_sigterm_handler, _open_run_folder, _signals_deferred
 from sb3_cbear.cli.shared import _make_env, _resolve_dataset
+from sb3_cbear.fileio import atomic_write_text
 
 
 def _dataset_spec(spec: str) -> str:
@@ -107,7 +108,9 @@ def _start_run(args: argparse.Namespace, prep: _Prepared, out_dir: str, member: 
     model.train_dataset = _dataset_spec(args.dataset)
 
     # everything the user gave has been checked: only now is the run folder made
-    out_dir, tb_dir = _open_run_folder(model, out_dir, 0 if member else args.verbose, args.overwrite)
+    inputs = {"-i": prep.resumed_from, "--dataset": _resolve_dataset(args.dataset)}
+    out_dir, tb_dir = _open_run_folder(model, out_dir, 0 if member else args.verbose, args.overwrite, inputs,
+                                       checkpoints=args.save_freq > 0)
 
     history: list[dict] = []
     eval_cb = _make_eval_callback(
@@ -136,14 +139,18 @@ class _Outcome:
     std: float | None
     score: float | None
     wall: float
+    interrupted: bool  # stopped by a signal: in training, or during the final save (see _signals_deferred)
 
 
 def _finish_run(run: _Run, prep: _Prepared, train_time: float, t0: float, interrupted: bool,
                 together: list[int] | None = None) -> _Outcome:
     """The final evaluation (unless interrupted, or the last periodic one was at the last step), then the model zip,
-    the plot and ``results.json``; the run's envs are closed.
+    the plot and ``results.json``, which a second signal does not cut short (:func:`_signals_deferred`); the run's
+    envs are closed.
 
+    :param interrupted: training was stopped by a signal
     :param together: the seeds this one was trained with as one member-batched run, or None (trained alone)
+    :return: what was written; ``interrupted`` also when a signal arrived during the save
     """
     model, history = run.model, run.history
     try:
@@ -153,13 +160,14 @@ def _finish_run(run: _Run, prep: _Prepared, train_time: float, t0: float, interr
         last = history[-1] if history else {}
         mean, std, score = last.get("mean_reward"), last.get("std_reward"), last.get("normalized_score")
         wall = time.time() - t0
-        paths = _save_run(model, run.args, prep.algo_cls, prep.env_id, prep.md, prep.dataset_label, prep.hp_file,
-                          prep.hyperparams, prep.overrides, run.tb_dir, run.out_dir, history, mean, std, score,
-                          train_time, wall, interrupted, together)
+        with _signals_deferred() as received:
+            paths = _save_run(model, run.args, prep.algo_cls, prep.env_id, prep.md, prep.dataset_label, prep.hp_file,
+                              prep.hyperparams, prep.overrides, run.tb_dir, run.out_dir, history, mean, std, score,
+                              train_time, wall, interrupted, together)
     finally:
         run.env.close()
         run.eval_env.close()
-    return _Outcome(*paths, mean=mean, std=std, score=score, wall=wall)
+    return _Outcome(*paths, mean=mean, std=std, score=score, wall=wall, interrupted=interrupted or bool(received))
 
 
 def _restore_sigterm(previous: Any) -> None:
@@ -186,7 +194,7 @@ def _train_one(args: argparse.Namespace, prep: _Prepared, out_dir: str) -> tuple
         outcome = _finish_run(run, prep, time.time() - t0, t0, interrupted)
     finally:
         _restore_sigterm(previous_sigterm)
-    if interrupted:
+    if outcome.interrupted:
         print(f"{PROG} train: interrupted after {model.num_timesteps} of {args.steps} gradient steps; "
               f"saved {outcome.model_path} and {outcome.results_path}", file=sys.stderr)
         return 130, outcome.results_path
@@ -294,7 +302,11 @@ def _save_run(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str,
 
 
 def _write_json(path: str, record: dict[str, Any]) -> None:
-    """A run's results (``results.json``, ``seeds.json``) as indented JSON."""
-    with open(path, "w", encoding="utf-8") as f:
-        json.dump(_to_jsonable(record), f, indent=2)
+    """A run's results (``results.json``, ``seeds.json``) as indented JSON, written atomically: a crash or a signal
+    leaves the previous file or the new one, never half of it.
+
+    :param path: the file to write
+    :param record: the results (made JSON-safe by :func:`_to_jsonable`)
+    """
+    atomic_write_text(path, json.dumps(_to_jsonable(record), indent=2))
 
