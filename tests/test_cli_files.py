@@ -2,8 +2,9 @@
 
 - No command replaces a file it did not create in this run unless ``--overwrite`` is given (``export``, ``collect``;
   ``train`` numbers its run folder), and none ever writes over its own input, even with ``--overwrite``: the model of
-  ``export`` and ``train -i``, the ``--policy`` of ``collect``, the ``--hyperparams`` of ``train --optimize``. A
-  refusal is one line on stderr naming the file and what to do, exit code 2, and leaves the file as it was.
+  ``export`` and ``train -i``, the ``--policy`` of ``collect``, the ``--hyperparams`` of ``train --optimize``;
+  ``enjoy --record-video`` keeps an earlier run's videos unless ``--overwrite``. A refusal is one line on stderr
+  naming the file and what to do, exit code 2, and leaves the file as it was.
 - ``export --out DIR`` is refused the same way (the help says ``--out`` is a file).
 - ``results.json``, ``seeds.json``, ``trials.csv`` and ``best_hyperparams.yml`` are written atomically
   (``sb3_cbear.fileio``), and a second Ctrl-C (or SIGTERM) during the final save waits until the files are written.
@@ -136,6 +137,29 @@ def test_collect_never_writes_over_its_policy_nor_into_a_folder(tmp_path, capsys
 def test_collect_overwrite_is_refused_for_minari(capsys):
     line = _refused([*COLLECT, "--format", "minari", "--out", "sb3cbear/unused-v0", "--overwrite"], capsys)
     assert "Minari" in line and "--overwrite" in line, line
+
+
+# ------------------------------------------------------------------------------------------ enjoy
+def test_enjoy_keeps_the_videos_of_an_earlier_run_unless_overwrite(model_file, tmp_path, capfd, monkeypatch):
+    """RecordVideo wrote over <algo>-<env>-episode-<k>.mp4 of an earlier run in the folder (with a warning only)."""
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    earlier = videos / "cbear-Pendulum-v1-episode-0.mp4"
+    earlier.write_bytes(b"an earlier video")
+    base = ["enjoy", model_file, "-n", "1", "--max-episode-steps", "5", "--record-video", videos]
+    code, _, err = run_main(base, capfd)
+    assert code == 2, err
+    line = one_line(err)
+    assert str(videos) in line and earlier.name in line and "--overwrite" in line, line
+    assert earlier.read_bytes() == b"an earlier video"
+    import importlib.util
+
+    if importlib.util.find_spec("moviepy") is None or importlib.util.find_spec("pygame") is None:
+        return  # the refusal needs neither; recording does
+    monkeypatch.delenv("DISPLAY", raising=False)
+    code, _, err = run_main([*base, "--overwrite"], capfd)
+    assert code == 0, err
+    assert earlier.read_bytes()[4:8] == b"ftyp"  # replaced by this run's MP4
 
 
 # ------------------------------------------------------------------------------------------ train

@@ -19,6 +19,7 @@ from sb3_cbear.cli.arguments import (
     _positive_int,
     _seed,
 )
+from sb3_cbear.cli.files import refuse_own_input
 from sb3_cbear.cli.models import _check_model_file, _detect_algo, _load_model, _recorded_env
 
 
@@ -58,6 +59,25 @@ def _enjoy_env(env_id: str, video_dir: str | None, max_episode_steps: int | None
                        disable_logger=True)
 
 
+def _check_video_folder(folder: str, prefix: str, overwrite: bool, model: str) -> None:
+    """Refuse a ``--record-video`` folder holding this command's videos of an earlier run (RecordVideo would write over
+    them) unless ``--overwrite``, and one where a video would replace the model itself.
+
+    :param folder: the ``--record-video`` folder
+    :param prefix: the videos' name prefix, ``<algo>-<env>``
+    :param overwrite: ``--overwrite`` was given
+    :param model: the model file (an input: never written over)
+    """
+    if not os.path.isdir(folder):
+        return
+    earlier = sorted(f for f in os.listdir(folder) if f.startswith(f"{prefix}-episode-") and f.endswith(".mp4"))
+    for name in earlier:
+        refuse_own_input(os.path.join(folder, name), {"the model": model}, "choose another --record-video folder")
+    if earlier and not overwrite:
+        raise CLIError(f"--record-video {folder} holds videos of an earlier run ({earlier[0]}, ...); pass --overwrite "
+                       "to replace them, or choose another folder")
+
+
 def cmd_enjoy(args: argparse.Namespace) -> int:
     _check_model_file(args.model)
     if args.deterministic and args.stochastic:
@@ -77,6 +97,8 @@ def cmd_enjoy(args: argparse.Namespace) -> int:
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame's greeting would go into enjoy's output
     algo = args.algo if args.algo != AUTO else (_detect_algo(args.model) or "model")
     prefix = f"{algo}-{env_id.replace('/', '-')}"
+    if args.record_video is not None:
+        _check_video_folder(args.record_video, prefix, args.overwrite, args.model)
     env = _enjoy_env(env_id, args.record_video, args.max_episode_steps, prefix)
     try:
         model, algo = _load_model(args.model, args.algo, None, device)
@@ -119,7 +141,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    "the env of results.json next to the model")
     p.add_argument("-n", "--n-episodes", dest="episodes", type=_positive_int, default=5, help="episodes to run")
     p.add_argument("--record-video", default=None, metavar="DIR",
-                   help="write <DIR>/<algo>-<env>-episode-<k>.mp4 for every episode (default: no video)")
+                   help="write <DIR>/<algo>-<env>-episode-<k>.mp4 for every episode (default: no video); a folder "
+                   "holding such videos of an earlier run is refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace the videos of an earlier run in --record-video")
     p.add_argument("--max-episode-steps", type=_positive_int, default=None,
                    help="end each episode after K steps (default: the env's own time limit)")
     p.add_argument("--deterministic", action="store_true",
