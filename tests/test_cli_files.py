@@ -273,7 +273,7 @@ def test_second_signal_during_the_final_save_waits_for_it(second, pendulum_file,
     out = tmp_path / "run"
     code, _, err = run_main(["train", "--dataset", pendulum_file, "-n", "1000", "--out", out, *TINY, *SMALL], capfd)
     assert calls and code == 130, err
-    assert "Traceback" not in err and "takes effect once the files are written" in err
+    assert "Traceback" not in err and "once its files are written" in err
     results = json.loads((out / "results.json").read_text())
     assert results["interrupted"] is True and results["steps_done"] == 3
     assert CBEAR.load(str(out / "model.zip")).num_timesteps == 3
@@ -304,6 +304,58 @@ def test_second_signal_during_a_seeds_save_saves_every_seed(pendulum_file, tmp_p
     assert summary["complete"] is False and [r["steps_done"] for r in summary["runs"]] == [3, 3]
     for seed in (4, 5):
         assert json.loads((out / f"seed-{seed}" / "results.json").read_text())["interrupted"] is True
+
+
+def test_second_signal_while_seeds_are_written_back_is_ignored(pendulum_file, tmp_path, monkeypatch, capfd):
+    """Seeds trained together: the second Ctrl-C arrives while the first one unwinds the member-batched run (the
+    members' weights are written back into their models). It cut the write-back short, so the seeds were saved
+    at the wrong step or not at all; now it is ignored and each seed is saved at the step the first one stopped."""
+    from sb3_cbear.common import stacking
+
+    real_write_back = stacking._StackedModels.write_back
+    unwinding: list[bool] = []
+
+    def write_back_with_a_signal(self):
+        if not unwinding:  # the first write-back: one segment, ended by the first signal
+            unwinding.append(True)
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_write_back(self)
+
+    monkeypatch.setattr(stacking._StackedModels, "write_back", write_back_with_a_signal)
+    _signal_at_step(monkeypatch, 3, signal.SIGINT)
+    out = tmp_path / "seeds"
+    code, _, err = run_main(["train", "--dataset", pendulum_file, "-n", "1000", "--seeds", "4", "5", "--out", out,
+                             *TINY, *SMALL], capfd)
+    assert unwinding and code == 130, err
+    for seed in (4, 5):
+        results = json.loads((out / f"seed-{seed}" / "results.json").read_text())
+        assert results["interrupted"] is True and results["steps_done"] == 3
+        assert CBEAR.load(str(out / f"seed-{seed}" / "model.zip")).num_timesteps == 3
+    assert "Traceback" not in err and "once its files are written" in err
+
+
+def test_stop_handlers_stop_once_and_keep_an_ignored_sigint():
+    from sb3_cbear.cli.runs import _install_stop_handlers, _restore_signal_handlers
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    previous = _install_stop_handlers()
+    try:
+        with pytest.raises(KeyboardInterrupt):  # the first stops training
+            os.kill(os.getpid(), signal.SIGTERM)
+            sum(range(1000))  # the handler runs between bytecodes
+        os.kill(os.getpid(), signal.SIGINT)  # a later one is ignored
+        sum(range(1000))
+    finally:
+        _restore_signal_handlers(previous)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    # a job started in the background ignores SIGINT: it goes on ignoring it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        previous = _install_stop_handlers()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.SIGINT not in previous
+        _restore_signal_handlers(previous)
+    finally:
+        signal.signal(signal.SIGINT, before[0])
 
 
 def test_signals_deferred_records_and_restores():

@@ -15,7 +15,7 @@ from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, _nonneg_int, _positive
 from sb3_cbear.cli.files import refuse_own_input
 from sb3_cbear.cli.output import _print_table
 from sb3_cbear.cli.params import _build_model, _check_hyperparam_keys
-from sb3_cbear.cli.runs import _install_sigterm_handler, _make_run_dir, _signals_deferred
+from sb3_cbear.cli.runs import _install_stop_handlers, _make_run_dir, _restore_signal_handlers, _signals_deferred
 from sb3_cbear.cli.shared import _make_env
 
 TUNING_SAMPLERS = ("tpe", "random")  # sb3_cbear.tuning.SAMPLERS / PRUNERS (not imported here: Optuna is heavy)
@@ -115,20 +115,19 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
           f"search space {space_path} ({', '.join(space)})", flush=True)
     interrupted = False
     t0 = time.time()
-    previous_sigterm = _install_sigterm_handler()  # SIGTERM as Ctrl-C: the running trial is marked failed, not left
+    # SIGTERM as Ctrl-C: the running trial is marked failed, not left running; a second signal does not cut that short
+    previous_handlers = _install_stop_handlers()
     try:
-        study.optimize(lambda trial: tuning.objective(trial, config), n_trials=args.n_trials, n_jobs=args.n_jobs,
-                       gc_after_trial=True)
-    except KeyboardInterrupt:  # the running trial is marked failed by Optuna; the finished ones stand
-        interrupted = True
-        print(f"\n{PROG} train --optimize: interrupted: writing the study's results so far", file=sys.stderr)
+        try:
+            study.optimize(lambda trial: tuning.objective(trial, config), n_trials=args.n_trials, n_jobs=args.n_jobs,
+                           gc_after_trial=True)
+        except KeyboardInterrupt:  # the running trial is marked failed by Optuna; the finished ones stand
+            interrupted = True
+            print(f"\n{PROG} train --optimize: interrupted: writing the study's results so far", file=sys.stderr)
+        with _signals_deferred() as received:  # a signal does not cut the report's files short
+            code = _report_study(args, study, storage_url, out_dir, env_id, time.time() - t0, interrupted)
     finally:
-        if previous_sigterm is not None:
-            import signal
-
-            signal.signal(signal.SIGTERM, previous_sigterm)
-    with _signals_deferred() as received:  # a second Ctrl-C does not cut the report's files short
-        code = _report_study(args, study, storage_url, out_dir, env_id, time.time() - t0, interrupted)
+        _restore_signal_handlers(previous_handlers)
     return 130 if received and code == 0 else code
 
 

@@ -1,5 +1,5 @@
 """Run folders and signals of ``train``: the numbered run folder (rl-zoo's ``_1``, ``_2``), the logger routed into it,
-SIGTERM stopping training as Ctrl-C does, and the final save that a second signal does not cut short.
+Ctrl-C and SIGTERM stopping training once, and the final save that a second signal does not cut short.
 """
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import contextlib
 import os
 import re
 import shutil
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 from sb3_cbear.cli.arguments import PROG
 from sb3_cbear.cli.files import refuse_own_input
@@ -107,19 +107,57 @@ def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = F
     return out_dir, tb_dir
 
 
-def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
+# what a signal that arrives while the run stops or saves prints (os.write, not print: a handler may run inside a
+# print to stderr)
+_SAVING_NOTE = f"\n{PROG}: saving the run first: the command stops (exit code 130) once its files are written\n"
 
 
-def _install_sigterm_handler() -> Any:
-    """Make SIGTERM stop training as Ctrl-C does (the model and the results are saved); returns the handler to
-    restore, or None where signals cannot be set (not the main thread, no SIGTERM)."""
+def _set_stop_signals(handler: Callable[[int, Any], None]) -> dict[int, Any]:
+    """Give SIGINT and SIGTERM ``handler``, in the main thread only (elsewhere signals cannot be set). A signal the
+    process ignores stays ignored: a job started in the background (``nohup``, ``cmd &``) ignores SIGINT.
+
+    :return: the handlers replaced, for :func:`_restore_signal_handlers` (empty where none was)
+    """
     import signal
     import threading
 
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGTERM"):
-        return None
-    return signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {}
+    for name in ("SIGINT", "SIGTERM"):
+        signum = getattr(signal, name, None)
+        if signum is not None and signal.getsignal(signum) is not signal.SIG_IGN:
+            previous[signum] = signal.signal(signum, handler)
+    return previous
+
+
+def _restore_signal_handlers(previous: dict[int, Any]) -> None:
+    """Put back the handlers :func:`_set_stop_signals` replaced."""
+    import signal
+
+    for signum, handler in previous.items():
+        # None: a handler set outside Python, which cannot be put back; the default is the nearest
+        signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+
+
+def _install_stop_handlers() -> dict[int, Any]:
+    """Make Ctrl-C and SIGTERM stop training once: the first raises ``KeyboardInterrupt`` (training stops, the model
+    and the results are saved); a later one is noted on stderr and ignored, so that it cannot cut short the clean-up
+    after the first (seeds trained together are written back into their models) or the save.
+
+    :return: the handlers to restore with :func:`_restore_signal_handlers`
+    """
+    stopping = False
+
+    def stop_once(signum: int, frame: Any) -> None:
+        nonlocal stopping
+        if stopping:
+            os.write(2, _SAVING_NOTE.encode())
+            return
+        stopping = True
+        raise KeyboardInterrupt
+
+    return _set_stop_signals(stop_once)
 
 
 @contextlib.contextmanager
@@ -127,30 +165,20 @@ def _signals_deferred() -> Iterator[list[int]]:
     """Run the block with SIGINT and SIGTERM only recorded, then put the handlers back.
 
     The final save of a run (model zip, plot, ``results.json``) follows a first Ctrl-C within seconds, and an
-    impatient second one would otherwise raise ``KeyboardInterrupt`` half way and lose the results. A signal that
-    arrives here is noted on stderr and handed to the caller, which treats it as an interruption once the files
-    are written (exit code 130). Outside the main thread, where signals cannot be set, nothing is changed.
+    impatient second one would otherwise raise ``KeyboardInterrupt`` half way and lose the results; so would a first
+    one during the save of a run that finished. A signal that arrives here is noted on stderr and handed to the
+    caller, which treats it as an interruption once the files are written (exit code 130).
 
     :return: (yields) the signals received during the block, in order
     """
-    import signal
-    import threading
-
     received: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield received
-        return
 
     def record(signum: int, frame: Any) -> None:
-        if not received:  # os.write, not print: a handler may run inside a print to stderr
-            os.write(2, f"\n{PROG}: saving: the signal takes effect once the files are written\n".encode())
+        os.write(2, _SAVING_NOTE.encode())
         received.append(signum)
 
-    numbers = [getattr(signal, name) for name in ("SIGINT", "SIGTERM") if hasattr(signal, name)]
-    previous = {signum: signal.signal(signum, record) for signum in numbers}
+    previous = _set_stop_signals(record)
     try:
         yield received
     finally:
-        for signum, handler in previous.items():
-            # None: a handler set outside Python, which cannot be put back; the default is the nearest
-            signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+        _restore_signal_handlers(previous)

@@ -17,12 +17,17 @@ from typing import Any
 
 from sb3_cbear import provenance
 from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, CLIError, _first_line
-from sb3_cbear.cli.runs import _RUN_OUTPUTS, _install_sigterm_handler, _open_logger, _signals_deferred
+from sb3_cbear.cli.runs import (
+    _RUN_OUTPUTS,
+    _install_stop_handlers,
+    _open_logger,
+    _restore_signal_handlers,
+    _signals_deferred,
+)
 from sb3_cbear.cli.training_run import (
     _finish_run,
     _Prepared,
     _print_hyperparameters,
-    _restore_sigterm,
     _Run,
     _start_run,
     _train_one,
@@ -178,7 +183,7 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
           "steps)", flush=True)
     _print_hyperparameters(prep.hyperparams, prep.overrides)
     interrupted, open_runs = False, list(runs)
-    previous_sigterm = _install_sigterm_handler()
+    previous_handlers = _install_stop_handlers()
     t0 = time.time()
     try:
         try:
@@ -198,7 +203,7 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
             interrupted = interrupted or outcome.interrupted
             records.append(_seed_record(seed, outcome.results_path))
     finally:
-        _restore_sigterm(previous_sigterm)
+        _restore_signal_handlers(previous_handlers)
         group_logger.close()
         for run in open_runs:  # an error: the runs not finished close their envs
             run.env.close()

@@ -21,7 +21,7 @@ from sb3_cbear.cli.callbacks import _make_checkpoint_callback, _make_eval_callba
 from sb3_cbear.cli.output import _print_table, _to_jsonable
 from sb3_cbear.cli.params import _build_model
 from sb3_cbear.cli.plotting import plot_learning_curve
-from sb3_cbear.cli.runs import _install_sigterm_handler, _open_run_folder, _signals_deferred
+from sb3_cbear.cli.runs import _install_stop_handlers, _open_run_folder, _restore_signal_handlers, _signals_deferred
 from sb3_cbear.cli.shared import _make_env, _resolve_dataset
 from sb3_cbear.fileio import atomic_write_text
 
@@ -170,14 +170,6 @@ def _finish_run(run: _Run, prep: _Prepared, train_time: float, t0: float, interr
     return _Outcome(*paths, mean=mean, std=std, score=score, wall=wall, interrupted=interrupted or bool(received))
 
 
-def _restore_sigterm(previous: Any) -> None:
-    """Put back the SIGTERM handler :func:`_install_sigterm_handler` replaced (None: it replaced none)."""
-    if previous is not None:
-        import signal
-
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _train_one(args: argparse.Namespace, prep: _Prepared, out_dir: str) -> tuple[int, str]:
     """One training run with ``args.seed`` into ``out_dir`` (numbered when it holds an earlier run): build (or load)
     the model, train, evaluate, write the model zip, the logs, the plot and ``results.json``, print the table.
@@ -186,14 +178,14 @@ def _train_one(args: argparse.Namespace, prep: _Prepared, out_dir: str) -> tuple
     """
     run = _start_run(args, prep, out_dir)
     model = run.model
-    previous_sigterm = _install_sigterm_handler()
+    previous_handlers = _install_stop_handlers()
     try:
         t0 = time.time()
         interrupted = _learn(model, args, prep.algo_cls, prep.env_id, prep.dataset_label, prep.eval_freq, run.out_dir,
                              run.callbacks, prep.hyperparams, prep.overrides)
         outcome = _finish_run(run, prep, time.time() - t0, t0, interrupted)
     finally:
-        _restore_sigterm(previous_sigterm)
+        _restore_signal_handlers(previous_handlers)
     if outcome.interrupted:
         print(f"{PROG} train: interrupted after {model.num_timesteps} of {args.steps} gradient steps; "
               f"saved {outcome.model_path} and {outcome.results_path}", file=sys.stderr)
@@ -225,7 +217,7 @@ def _print_hyperparameters(hyperparams: dict[str, Any], overrides: dict[str, Any
 
 def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, dataset_label: str, eval_freq: int,
            out_dir: str, callbacks: list, hyperparams: dict[str, Any], overrides: dict[str, Any]) -> bool:
-    """``model.learn`` for ``train``; Ctrl-C (or SIGTERM, see :func:`_install_sigterm_handler`) stops it.
+    """``model.learn`` for ``train``; Ctrl-C (or SIGTERM, see :func:`_install_stop_handlers`) stops it.
 
     :return: whether it was interrupted
     """
