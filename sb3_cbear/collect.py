@@ -47,7 +47,7 @@ def _command_line() -> str:
     return " ".join([prog] + [shlex.quote(a) for a in sys.argv[1:]])
 
 
-def _make_box_env(env_id: str) -> gym.Env:
+def make_box_env(env_id: str) -> gym.Env:
     """``gym.make(env_id)``, refusing unknown ids and non-continuous action spaces.
 
     :param env_id: a Gymnasium id
@@ -264,7 +264,7 @@ def record(
         raise CollectError(f"steps must be >= 1, got {steps}")
     if not 0.0 <= epsilon <= 1.0:
         raise CollectError(f"epsilon must be in [0, 1], got {epsilon}")
-    env = _make_box_env(env_id)
+    env = make_box_env(env_id)
     rng = np.random.default_rng(seed)
     env.action_space.seed(seed)
     obs_dim = int(np.prod(env.observation_space.shape))
@@ -566,7 +566,7 @@ def collect(
     if out is None:
         out = _default_out(env_id, policy, format)
     # every input is checked before SAC trains, so a bad one costs seconds, not the training run
-    _make_box_env(env_id).close()
+    make_box_env(env_id).close()
     _check_output(out, format)
     if policy not in ("sac", "random") and not os.path.isfile(policy):
         # FileNotFoundError, as open() would raise: an OSError, which the command line also reports in one line

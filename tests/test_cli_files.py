@@ -204,13 +204,13 @@ def test_optimize_never_writes_over_its_hyperparams_file(pendulum_file, tmp_path
 def test_results_json_write_is_atomic(tmp_path):
     """A record that fails to serialize truncated the earlier results.json; now it is left whole, with no temporary
     file, and a written file has the usual permissions."""
-    from sb3_cbear.cli.training_run import _write_json
+    from sb3_cbear.cli.training_run import write_json
 
     path = tmp_path / "results.json"
-    _write_json(str(path), {"steps_done": 4})
+    write_json(str(path), {"steps_done": 4})
     before = path.read_text()
     with pytest.raises(TypeError):
-        _write_json(str(path), {"steps_done": 8, "unserializable": object()})
+        write_json(str(path), {"steps_done": 8, "unserializable": object()})
     assert path.read_text() == before and json.loads(before) == {"steps_done": 4}
     assert os.listdir(tmp_path) == ["results.json"]
     umask = os.umask(0)
@@ -335,10 +335,10 @@ def test_second_signal_while_seeds_are_written_back_is_ignored(pendulum_file, tm
 
 
 def test_stop_handlers_stop_once_and_keep_an_ignored_sigint():
-    from sb3_cbear.cli.runs import _install_stop_handlers, _restore_signal_handlers
+    from sb3_cbear.cli.runs import install_stop_handlers, restore_signal_handlers
 
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    previous = _install_stop_handlers()
+    previous = install_stop_handlers()
     try:
         with pytest.raises(KeyboardInterrupt):  # the first stops training
             os.kill(os.getpid(), signal.SIGTERM)
@@ -346,23 +346,23 @@ def test_stop_handlers_stop_once_and_keep_an_ignored_sigint():
         os.kill(os.getpid(), signal.SIGINT)  # a later one is ignored
         sum(range(1000))
     finally:
-        _restore_signal_handlers(previous)
+        restore_signal_handlers(previous)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
     # a job started in the background ignores SIGINT: it goes on ignoring it
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        previous = _install_stop_handlers()
+        previous = install_stop_handlers()
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.SIGINT not in previous
-        _restore_signal_handlers(previous)
+        restore_signal_handlers(previous)
     finally:
         signal.signal(signal.SIGINT, before[0])
 
 
 def test_signals_deferred_records_and_restores():
-    from sb3_cbear.cli.runs import _signals_deferred
+    from sb3_cbear.cli.runs import signals_deferred
 
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    with _signals_deferred() as received:
+    with signals_deferred() as received:
         os.kill(os.getpid(), signal.SIGINT)
         os.kill(os.getpid(), signal.SIGTERM)
     assert received == [signal.SIGINT, signal.SIGTERM]

@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import pytest
 
-from sb3_cbear.cli.shared import _normalized
+from sb3_cbear.cli.shared import normalized_or_none
 from tests.cli_helpers import one_line, run_main
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -120,7 +120,7 @@ def test_info_and_scores_ignore_reversed_references_of_an_existing_file(tmp_path
     assert code == 0
     assert "normalized score of the data" not in text  # the summary would print 204-style numbers here
     assert "n/a" in text and "-900" in text
-    assert _normalized(-500.0, load_dataset(path), "Pendulum-v1") is None
+    assert normalized_or_none(-500.0, load_dataset(path), "Pendulum-v1") is None
 
 
 # ---------------------------------------------------------------------------------- 3. the error contract

@@ -10,8 +10,8 @@ import os
 import pytest
 
 from sb3_cbear import cli
-from sb3_cbear.cli.models import _saved_data
-from sb3_cbear.cli.params import _parse_params
+from sb3_cbear.cli.models import saved_data
+from sb3_cbear.cli.params import parse_params
 from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -54,7 +54,7 @@ def test_params_override_file_and_are_recorded(pendulum_file, tmp_path, capsys):
 
 
 def test_parse_params_yaml_types():
-    parsed = _parse_params(["a:3", "b:true", "c:[1, 2]", "d:null", "e:1e-4", "f:hello", "g:{x: 1}", "h:-2.5"])
+    parsed = parse_params(["a:3", "b:true", "c:[1, 2]", "d:null", "e:1e-4", "f:hello", "g:{x: 1}", "h:-2.5"])
     assert parsed == {"a": 3, "b": True, "c": [1, 2], "d": None, "e": 1e-4, "f": "hello", "g": {"x": 1}, "h": -2.5}
 
 
@@ -206,7 +206,7 @@ def test_zip_records_env_and_dataset(pendulum_file, tmp_path, capsys):
     out = tmp_path / "run"
     _train(pendulum_file, out, capsys, "--save-freq", "3")
     for name in ("model.zip", "checkpoint_3.zip"):
-        data = _saved_data(str(out / name))
+        data = saved_data(str(out / name))
         assert data["train_env_id"] == "Pendulum-v1"
         assert data["train_dataset"] == os.path.abspath(pendulum_file)
     from sb3_cbear import CBEAR

@@ -28,8 +28,8 @@ import pytest
 import yaml
 
 from sb3_cbear import algorithm_class, tuning
-from sb3_cbear.cli.params import _check_hyperparam_keys
-from sb3_cbear.cli.shared import _make_env
+from sb3_cbear.cli.params import check_hyperparam_keys
+from sb3_cbear.cli.shared import make_cli_env
 from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -157,7 +157,7 @@ def test_pruner_stops_training(data_file):
                 steps_trained.append(int(self.num_timesteps))
 
     config = tuning.TuningConfig(
-        algo="cbear", algo_cls=Recording, env_id="Pendulum-v1", dataset=load_dataset(data_file), make_env=_make_env,
+        algo="cbear", algo_cls=Recording, env_id="Pendulum-v1", dataset=load_dataset(data_file), make_env=make_cli_env,
         base_hyperparams={"batch_size": 16, "policy_kwargs": {"net_arch": [16], "classifier_net_arch": [16]}},
         search_space=tuning.load_search_space("cbear"), search_space_path=tuning.SEARCH_SPACES_PATH, n_timesteps=40,
         eval_freq=10, eval_episodes=1,
@@ -173,7 +173,7 @@ def test_pruner_stops_training(data_file):
 @pytest.mark.parametrize("algo", ["cbear", "bear", "hybrid"])
 def test_packaged_search_spaces_fit_the_constructors(algo):
     space = tuning.load_search_space(algo)
-    _check_hyperparam_keys(algo, algorithm_class(algo), space, tuning.SEARCH_SPACES_PATH)  # raises if not
+    check_hyperparam_keys(algo, algorithm_class(algo), space, tuning.SEARCH_SPACES_PATH)  # raises if not
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     for _ in range(30):
         params = tuning.suggest(study.ask(), space, n_timesteps=1000)

@@ -19,7 +19,7 @@ import tracemalloc
 import pytest
 
 from sb3_cbear.cli.arguments import CLIError
-from sb3_cbear.cli.params import _parse_params
+from sb3_cbear.cli.params import parse_params
 from sb3_cbear.hyperparams import HYPERPARAMS_DIR, read_hyperparams_file
 from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
 
@@ -160,7 +160,7 @@ def test_params_scalars_by_yaml_1_2():
                 "1_000": "1_000", "2024-01-01": "2024-01-01", "1e-5": 1e-5, ".5": 0.5, "-1.0e3": -1000.0,
                 "True": True, "FALSE": False, "null": None, "~": None, "": None, "[1e-3, yes]": [1e-3, "yes"]}
     items = [f"k{i}:{text}" for i, text in enumerate(expected)]
-    assert _parse_params(items) == {f"k{i}": value for i, value in enumerate(expected.values())}
+    assert parse_params(items) == {f"k{i}": value for i, value in enumerate(expected.values())}
 
 
 def test_params_yes_is_not_a_bool_on_the_command_line(data_file, tmp_path, capsys):
@@ -185,7 +185,7 @@ def test_alias_bombs_and_deep_nesting_refused_at_once_in_little_memory(text, sai
     start = time.perf_counter()
     try:
         with pytest.raises(CLIError) as info:
-            _parse_params([f"policy_kwargs:{text}"])
+            parse_params([f"policy_kwargs:{text}"])
         seconds = time.perf_counter() - start
         peak = tracemalloc.get_traced_memory()[1]
     finally:
@@ -246,8 +246,8 @@ def test_file_over_1_mib_exit_2(flag, data_file, tmp_path, capsys):
 
 def test_params_value_over_the_length_cap():
     with pytest.raises(CLIError, match=r"-params: key policy_kwargs: the value is 20000 characters long; at most 10000"):
-        _parse_params(["policy_kwargs:" + "x" * 20000])
-    assert _parse_params(["tb_log_name:" + "x" * 9000]) == {"tb_log_name": "x" * 9000}
+        parse_params(["policy_kwargs:" + "x" * 20000])
+    assert parse_params(["tb_log_name:" + "x" * 9000]) == {"tb_log_name": "x" * 9000}
 
 
 # ------------------------------------------------------------------------------ messages show a bounded value

@@ -38,14 +38,22 @@ import traceback
 from typing import Any, Sequence
 
 from sb3_cbear.cli import collect, enjoy, evaluate, export, info, train
-from sb3_cbear.cli.arguments import _NUMBER, DEBUG_HELP, PROG, CLIError, _first_line, _Formatter, _Parser
+from sb3_cbear.cli.arguments import (
+    DEBUG_HELP,
+    NUMBER_PATTERN,
+    PROG,
+    CLIError,
+    HelpFormatter,
+    OneLineErrorParser,
+    first_message_line,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineErrorParser(
         prog=PROG,
         description="Offline RL with Classification-BEAR, BEAR and HybridBEAR on Stable-Baselines3.",
-        formatter_class=_Formatter,
+        formatter_class=HelpFormatter,
         epilog="Run `sb3-cbear COMMAND --help` for the options of a command. "
         "`python -m sb3_cbear train` trains CBEAR on the embedded Pendulum-v1 dataset.",
     )
@@ -53,12 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
 
     def add_command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
         # allow_abbrev=False: a misspelt option (--n-timestep) is an error with a suggestion, never a silent
         # prefix match that a later option could make ambiguous
-        return sub.add_parser(name, formatter_class=_Formatter, allow_abbrev=False, **kwargs)
+        return sub.add_parser(name, formatter_class=HelpFormatter, allow_abbrev=False, **kwargs)
 
     for module in (train, collect, evaluate, enjoy, export, info):  # the order of the commands in --help
         module.add_parser(add_command)
@@ -105,15 +113,15 @@ def _report(args: argparse.Namespace, exc: BaseException) -> int:
         traceback.print_exception(type(exc), exc, exc.__traceback__)
     where = f"{PROG} {args.command}"
     if _is_user_error(exc):
-        print(f"{where}: error: {_first_line(exc)}", file=sys.stderr)
+        print(f"{where}: error: {first_message_line(exc)}", file=sys.stderr)
         return 2
     if type(exc).__name__ == "DivergenceError":  # not a bug and not a bad argument: the run itself failed
-        print(f"{where}: training diverged: {_first_line(exc)}", file=sys.stderr)
+        print(f"{where}: training diverged: {first_message_line(exc)}", file=sys.stderr)
         return 1
     frames = traceback.extract_tb(exc.__traceback__)
     at = f" at {os.path.basename(frames[-1].filename)}:{frames[-1].lineno}" if frames else ""
     hint = "" if debug else "; a bug in sb3-cbear: rerun with --debug for the traceback, and please report it"
-    print(f"{where}: internal error: {type(exc).__name__}: {_first_line(exc)}{at}{hint}", file=sys.stderr)
+    print(f"{where}: internal error: {type(exc).__name__}: {first_message_line(exc)}{at}{hint}", file=sys.stderr)
     return 1
 
 
@@ -134,7 +142,7 @@ def _unrecognized(parser: argparse.ArgumentParser, args: argparse.Namespace, ext
     options = [o for a in scope._actions for o in a.option_strings if o not in ("-h",)]
     hints = []
     for extra in extras:
-        if extra.startswith("-") and not _NUMBER.fullmatch(extra):
+        if extra.startswith("-") and not NUMBER_PATTERN.fullmatch(extra):
             near = difflib.get_close_matches(extra.partition("=")[0], options, n=1, cutoff=0.6)
             if near:
                 hints.append(f"{extra}: did you mean {near[0]}?")

@@ -27,27 +27,27 @@ MISMATCH_HELP = (
     "reference returns are then not used for the normalized score"
 )
 PARAMS_FLAG = "-params"  # rl-zoo's spelling of the hyperparameter overrides (train)
-_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+NUMBER_PATTERN = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
 class CLIError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
 
 
-def _first_line(exc: BaseException) -> str:
+def first_message_line(exc: BaseException) -> str:
     """The first non-empty line of an exception's message, or its class name when it has none."""
     lines = str(exc).strip().splitlines()
     return lines[0] if lines else type(exc).__name__
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineErrorParser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line on stderr (exit code 2)."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Show every option's default, but not for positionals without one or for flags that default to False."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
@@ -117,14 +117,14 @@ def _integer(low: int, high: int | None = None) -> Callable[[str], int]:
     return parse
 
 
-_positive_int = _integer(1)
-_nonneg_int = _integer(0)
-_seed = _integer(0, 2**32 - 1)  # numpy's seed range: a larger seed fails inside SB3's set_random_seed
+positive_int = _integer(1)
+nonneg_int = _integer(0)
+seed_arg = _integer(0, 2**32 - 1)  # numpy's seed range: a larger seed fails inside SB3's set_random_seed
 # more threads than cores never helps, and torch.set_num_threads(100000) crashes the interpreter (SIGSEGV)
-_threads = _integer(0, os.cpu_count() or 1)
+threads_arg = _integer(0, os.cpu_count() or 1)
 
 
-def _probability(text: str) -> float:
+def probability_arg(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -134,27 +134,27 @@ def _probability(text: str) -> float:
     return value
 
 
-def _eval_freq(text: str) -> str | int:
+def eval_freq_arg(text: str) -> str | int:
     if text == AUTO:
         return AUTO
-    return _nonneg_int(text)
+    return nonneg_int(text)
 
 
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 
-def _device(text: str) -> str:
+def device_arg(text: str) -> str:
     """An argparse ``type`` for ``--device``: the spelling is checked here without importing torch (torch would
-    raise RuntimeError on ``foo`` only once the model is built); availability is :func:`_check_device`'s."""
+    raise RuntimeError on ``foo`` only once the model is built); availability is :func:`check_device`'s."""
     if not _DEVICE.fullmatch(text):
         raise argparse.ArgumentTypeError(f"expected auto, cpu, cuda or cuda:N, got {text!r}")
     return text
 
 
-def _check_device(device: str) -> None:
+def check_device(device: str) -> None:
     """Refuse a CUDA device this machine lacks: SB3 would silently train on the CPU instead.
 
-    :param device: a value :func:`_device` accepted
+    :param device: a value :func:`device_arg` accepted
     """
     if not device.startswith("cuda"):
         return
@@ -167,7 +167,7 @@ def _check_device(device: str) -> None:
         raise CLIError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
-class _Given(argparse._StoreAction):
+class Given(argparse._StoreAction):
     """An option stored as usual and noted in ``given`` (its dest), so that a command can tell a value typed on the
     command line from the default (``train -i`` takes the model's algorithm and dataset unless they are typed)."""
 
@@ -177,7 +177,7 @@ class _Given(argparse._StoreAction):
         namespace.given = {*getattr(namespace, "given", ()), self.dest}
 
 
-class _TuningOption(argparse._StoreAction):
+class TuningOption(argparse._StoreAction):
     """A ``--optimize``-only option: stored as usual and noted in ``tuning_given``, so that train can refuse it
     without ``--optimize`` while its help shows the real default."""
 

@@ -15,10 +15,10 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from sb3_cbear.cli.shared import _normalized
+from sb3_cbear.cli.shared import normalized_or_none
 
 
-def _make_eval_callback(
+def make_eval_callback(
     eval_env: Any, dataset: Any, env_id: str, eval_freq: int, n_episodes: int, history: list[dict], log_interval: int,
     member: bool = False,
 ) -> Any:
@@ -47,7 +47,7 @@ def _make_eval_callback(
             from sb3_cbear import evaluate_policy
 
             mean, std = evaluate_policy(self.model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
-            score = _normalized(float(mean), dataset, env_id)
+            score = normalized_or_none(float(mean), dataset, env_id)
             self.logger.record("eval/mean_reward", float(mean))
             self.logger.record("eval/std_reward", float(std))
             if score is not None:
@@ -67,7 +67,7 @@ def _make_eval_callback(
     return PeriodicEval()
 
 
-def _make_checkpoint_callback(save_freq: int, out_dir: str, verbose: int) -> Any:
+def make_checkpoint_callback(save_freq: int, out_dir: str, verbose: int) -> Any:
     """SB3's CheckpointCallback, saving ``checkpoint_<gradient steps>.zip`` in the run folder every ``save_freq``
     gradient steps (offline, ``num_timesteps`` counts gradient steps and ``n_calls`` equals it)."""
     from stable_baselines3.common.callbacks import CheckpointCallback
@@ -79,7 +79,7 @@ def _make_checkpoint_callback(save_freq: int, out_dir: str, verbose: int) -> Any
     return GradientStepCheckpoint(save_freq, out_dir, name_prefix="checkpoint", verbose=min(verbose, 1))
 
 
-def _make_ood_callback(eval_freq: int) -> Any | None:
+def make_ood_callback(eval_freq: int) -> Any | None:
     """The package's OOD-rate monitor (``monitor/ood_rate``, paper Appendix B.3), when available."""
     try:
         from sb3_cbear.common.callbacks import OODRateCallback

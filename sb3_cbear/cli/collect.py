@@ -9,10 +9,10 @@ from sb3_cbear.cli.arguments import (
     DEFAULT_ENV,
     CLIError,
     Command,
-    _nonneg_int,
-    _positive_int,
-    _probability,
-    _seed,
+    nonneg_int,
+    positive_int,
+    probability_arg,
+    seed_arg,
 )
 from sb3_cbear.cli.files import OVERWRITE_HELP, check_output_file
 
@@ -54,25 +54,25 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``sb3-cbear collect``."""
     p.add_argument("--env", default=DEFAULT_ENV, help="Gymnasium env id (continuous actions)")
     p.add_argument("--policy", default="sac", help="sac (train SB3 SAC), random, or PATH.zip of a saved SB3 SAC model")
-    p.add_argument("--steps", type=_positive_int, default=100_000, help="transitions to record")
-    p.add_argument("--epsilon", type=_probability, default=0.1, help="probability of a uniform random action at each step")
+    p.add_argument("--steps", type=positive_int, default=100_000, help="transitions to record")
+    p.add_argument("--epsilon", type=probability_arg, default=0.1, help="probability of a uniform random action at each step")
     p.add_argument("--out", default=AUTO,
                    help="output file (d4rl) or Minari dataset id; auto = <env>-<quality>.hdf5 or "
                    "sb3cbear/<env>-<quality>-v0. An existing file is kept unless --overwrite (a Minari dataset is "
                    "never replaced); a --policy file is never written over")
     p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP + "; d4rl only")
     p.add_argument("--format", choices=("d4rl", "minari"), default="d4rl", help="output format")
-    p.add_argument("--sac-steps", type=_positive_int, default=20_000,
+    p.add_argument("--sac-steps", type=positive_int, default=20_000,
                    help="env steps of SAC behavior training (--policy sac)")
-    p.add_argument("--eval-interval", type=_nonneg_int, default=0,
+    p.add_argument("--eval-interval", type=nonneg_int, default=0,
                    help="env steps between SAC checkpoints; 0 = sac_steps // 20")
-    p.add_argument("--eval-episodes", type=_positive_int, default=10, help="evaluation episodes per SAC checkpoint")
+    p.add_argument("--eval-episodes", type=positive_int, default=10, help="evaluation episodes per SAC checkpoint")
     p.add_argument(
         "--medium-mix",
         action="store_true",
         help="if no checkpoint lies within 60-80%% of random->best, record an episode mix of the checkpoints around 70%%",
     )
-    p.add_argument("--seed", type=_seed, default=0, help="random seed")
+    p.add_argument("--seed", type=seed_arg, default=0, help="random seed")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false",
                    help="hide the progress bars (shown by default)")
 

@@ -13,14 +13,14 @@ from sb3_cbear.cli.arguments import (
     AUTO,
     CLIError,
     Command,
-    _check_device,
-    _device,
-    _first_line,
-    _positive_int,
-    _seed,
+    check_device,
+    device_arg,
+    first_message_line,
+    positive_int,
+    seed_arg,
 )
 from sb3_cbear.cli.files import refuse_own_input
-from sb3_cbear.cli.models import _check_model_file, _detect_algo, _load_model, _recorded_env
+from sb3_cbear.cli.models import check_model_file, detect_algo, load_cli_model, recorded_env
 
 
 def _enjoy_env(env_id: str, video_dir: str | None, max_episode_steps: int | None, prefix: str) -> Any:
@@ -30,9 +30,9 @@ def _enjoy_env(env_id: str, video_dir: str | None, max_episode_steps: int | None
     """
     import gymnasium as gym
 
-    from sb3_cbear.collect import _make_box_env
+    from sb3_cbear.collect import make_box_env
 
-    _make_box_env(env_id).close()  # an unknown id or discrete actions: the one-line CollectError
+    make_box_env(env_id).close()  # an unknown id or discrete actions: the one-line CollectError
     kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     if video_dir is None:
         return gym.make(env_id, **kwargs)
@@ -44,11 +44,11 @@ def _enjoy_env(env_id: str, video_dir: str | None, max_episode_steps: int | None
         frame = env.render()
     except gym.error.DependencyNotInstalled as e:
         env.close()
-        raise CLIError(f"--record-video: {env_id} cannot render: {_first_line(e)} (pip install 'sb3-cbear[video]')"
+        raise CLIError(f"--record-video: {env_id} cannot render: {first_message_line(e)} (pip install 'sb3-cbear[video]')"
                        ) from e
     except Exception as e:  # MuJoCo without an OpenGL backend fails in several ways (FatalError, AttributeError)
         env.close()
-        raise CLIError(f"--record-video: {env_id} cannot render offscreen here ({type(e).__name__}: {_first_line(e)}); "
+        raise CLIError(f"--record-video: {env_id} cannot render offscreen here ({type(e).__name__}: {first_message_line(e)}); "
                        f"MuJoCo envs need MUJOCO_GL=egl or MUJOCO_GL=osmesa (now {os.environ.get('MUJOCO_GL')})") from e
     if frame is None:
         env.close()
@@ -79,12 +79,12 @@ def _check_video_folder(folder: str, prefix: str, overwrite: bool, model: str) -
 
 
 def cmd_enjoy(args: argparse.Namespace) -> int:
-    _check_model_file(args.model)
+    check_model_file(args.model)
     if args.deterministic and args.stochastic:
         raise CLIError("--deterministic and --stochastic exclude each other")
     device = "cpu" if args.device == AUTO else args.device
-    _check_device(device)
-    env_id = args.env if args.env != AUTO else _recorded_env(args.model)
+    check_device(device)
+    env_id = args.env if args.env != AUTO else recorded_env(args.model)
     if args.record_video is not None:
         if os.path.exists(args.record_video) and not os.path.isdir(args.record_video):
             raise CLIError(f"--record-video {args.record_video}: not a folder")
@@ -95,19 +95,19 @@ def cmd_enjoy(args: argparse.Namespace) -> int:
             # SDL prints "error: XDG_RUNTIME_DIR is invalid" on a headless machine
             os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame's greeting would go into enjoy's output
-    algo = args.algo if args.algo != AUTO else (_detect_algo(args.model) or "model")
+    algo = args.algo if args.algo != AUTO else (detect_algo(args.model) or "model")
     prefix = f"{algo}-{env_id.replace('/', '-')}"
     if args.record_video is not None:
         _check_video_folder(args.record_video, prefix, args.overwrite, args.model)
     env = _enjoy_env(env_id, args.record_video, args.max_episode_steps, prefix)
     try:
-        model, algo = _load_model(args.model, args.algo, None, device)
+        model, algo = load_cli_model(args.model, args.algo, None, device)
         from sb3_cbear.common.evaluation import check_env_spaces
 
         try:
             check_env_spaces(model, env)
         except ValueError as e:
-            raise CLIError(f"--env {env_id}: {_first_line(e)}") from e
+            raise CLIError(f"--env {env_id}: {first_message_line(e)}") from e
         deterministic = not args.stochastic
         print(f"{type(model).__name__} ({args.model}) on {env_id}, {args.episodes} episode(s), "
               f"{'deterministic' if deterministic else 'stochastic'} actions", flush=True)
@@ -139,19 +139,19 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="saved model (.zip)")
     p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env recorded in the zip by train, else "
                    "the env of results.json next to the model")
-    p.add_argument("-n", "--n-episodes", dest="episodes", type=_positive_int, default=5, help="episodes to run")
+    p.add_argument("-n", "--n-episodes", dest="episodes", type=positive_int, default=5, help="episodes to run")
     p.add_argument("--record-video", default=None, metavar="DIR",
                    help="write <DIR>/<algo>-<env>-episode-<k>.mp4 for every episode (default: no video); a folder "
                    "holding such videos of an earlier run is refused unless --overwrite")
     p.add_argument("--overwrite", action="store_true", help="replace the videos of an earlier run in --record-video")
-    p.add_argument("--max-episode-steps", type=_positive_int, default=None,
+    p.add_argument("--max-episode-steps", type=positive_int, default=None,
                    help="end each episode after K steps (default: the env's own time limit)")
     p.add_argument("--deterministic", action="store_true",
                    help="the deterministic policy (what enjoy uses unless --stochastic; kept for rl-zoo's spelling)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
     p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of the first episode's reset")
-    p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")
+    p.add_argument("--seed", type=seed_arg, default=0, help="seed of the first episode's reset")
+    p.add_argument("--device", type=device_arg, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")
 
 
 COMMAND = Command(

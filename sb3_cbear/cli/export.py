@@ -11,14 +11,14 @@ from typing import Any
 
 from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, CLIError, Command
 from sb3_cbear.cli.files import OVERWRITE_HELP, check_output_file
-from sb3_cbear.cli.models import _check_model_file, _load_model
+from sb3_cbear.cli.models import check_model_file, load_cli_model
 from sb3_cbear.fileio import replacing
 
 
 def cmd_export(args: argparse.Namespace) -> int:
     from sb3_cbear.export import ONNX_PACKAGES, ExportError, export_actor
 
-    _check_model_file(args.model)
+    check_model_file(args.model)
     missing = [name for name in ONNX_PACKAGES if importlib.util.find_spec(name) is None]
     if args.format == "onnx" and missing:  # before loading anything
         raise CLIError(f"--format onnx needs the {' and '.join(missing)} package(s), which are not installed "
@@ -32,7 +32,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     parent = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(parent):  # torch's writer would raise a RuntimeError, not an OSError
         raise FileNotFoundError(f"--out {out}: folder {parent} does not exist")
-    model, _ = _load_model(args.model, args.algo, None, "cpu")
+    model, _ = load_cli_model(args.model, args.algo, None, "cpu")
     # written next to --out and checked there: a refused or failed export leaves --out as it was
     with replacing(out) as written:
         try:

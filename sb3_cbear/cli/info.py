@@ -6,20 +6,20 @@ import argparse
 import copy
 
 from sb3_cbear.cli.arguments import Command
-from sb3_cbear.cli.shared import _dataset_metadata, _load_dataset, _reference_problem
+from sb3_cbear.cli.shared import dataset_metadata, load_cli_dataset, reference_problem
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    dataset = _load_dataset(args.dataset)
+    dataset = load_cli_dataset(args.dataset)
     refs = dataset.reference_returns()
-    problem = None if refs is None else _reference_problem(refs)
+    problem = None if refs is None else reference_problem(refs)
     shown = dataset
     if problem is not None:
         # a file written before collect withheld such pairs: the summary must not score the data with it
         shown = copy.copy(dataset)
         shown.metadata = {k: v for k, v in dataset.metadata.items() if k != "expert_return"}
     print(shown.summary())
-    why = problem or _dataset_metadata(dataset).get("reference_returns_note")
+    why = problem or dataset_metadata(dataset).get("reference_returns_note")
     if why:
         print(f"  normalized score:  n/a ({why})")
     return 0

@@ -9,10 +9,10 @@ import os
 from typing import Any
 
 from sb3_cbear import ALGORITHMS, algorithm_class
-from sb3_cbear.cli.arguments import AUTO, CLIError, _first_line
+from sb3_cbear.cli.arguments import AUTO, CLIError, first_message_line
 
 
-def _saved_data(path: str) -> dict[str, Any]:
+def saved_data(path: str) -> dict[str, Any]:
     """The JSON of a model zip's ``data`` entry, read through the package's capped archive reader (nothing is
     unpickled: the serialized values stay base64 strings); ``{}`` for a file that is not such a zip."""
     from sb3_cbear.common.serialization import ModelArchive
@@ -25,13 +25,13 @@ def _saved_data(path: str) -> dict[str, Any]:
     return data if isinstance(data, dict) else {}
 
 
-def _detect_algo(path: str) -> str | None:
+def detect_algo(path: str) -> str | None:
     """The algorithm of a saved model, from the policy class recorded in the zip's ``data`` entry.
 
     Read through the package's capped archive reader (an uncapped ``zf.read("data")`` would inflate a zip bomb);
     any unreadable file gives no guess, and ``load`` then reports the error itself.
     """
-    data = _saved_data(path)
+    data = saved_data(path)
     policy_class = data.get("policy_class")
     module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
     # sb3_cbear.<algo>.policies: the sub-package names the algorithm
@@ -41,7 +41,7 @@ def _detect_algo(path: str) -> str | None:
     return None
 
 
-def _check_model_file(path: str) -> None:
+def check_model_file(path: str) -> None:
     import zipfile
 
     if not os.path.isfile(path):
@@ -50,14 +50,14 @@ def _check_model_file(path: str) -> None:
         raise CLIError(f"{path} is not a saved model (.zip)")
 
 
-def _load_model(path: str, algo: str, env: Any, device: str) -> tuple[Any, str]:
+def load_cli_model(path: str, algo: str, env: Any, device: str) -> tuple[Any, str]:
     """Load a saved model as ``algo``, or (``auto``) as the algorithm its zip names, else as each in turn.
 
     :return: the model and its algorithm's name
     """
     order = [algo] if algo != AUTO else []
     if not order:
-        guess = _detect_algo(path)
+        guess = detect_algo(path)
         # the zip names its policy's sub-package: try only that one; otherwise try each class
         order = [guess] if guess else ["hybrid", "cbear", "bear"]
     errors = []
@@ -65,17 +65,17 @@ def _load_model(path: str, algo: str, env: Any, device: str) -> tuple[Any, str]:
         try:
             return algorithm_class(name).load(path, env=env, device=device), name
         except Exception as e:  # wrong class: try the next one
-            errors.append(f"{name}: {_first_line(e)}")
+            errors.append(f"{name}: {first_message_line(e)}")
     raise CLIError(f"cannot load {path} as {'/'.join(order)} ({'; '.join(errors)[:300]})")
 
 
-def _recorded_env(model_path: str) -> str:
+def recorded_env(model_path: str) -> str:
     """The env of a saved model: the one ``train`` recorded in the zip, else the ``env`` of ``results.json`` next to
     it (a model saved before the zip recorded it).
 
     :raises CLIError: neither says
     """
-    recorded = _saved_data(model_path).get("train_env_id")
+    recorded = saved_data(model_path).get("train_env_id")
     if isinstance(recorded, str) and recorded:
         return recorded
     results = os.path.join(os.path.dirname(os.path.abspath(model_path)), "results.json")

@@ -11,18 +11,18 @@ import sys
 import time
 from typing import Any
 
-from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, CLIError, _nonneg_int, _positive_int, _TuningOption
+from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, CLIError, TuningOption, nonneg_int, positive_int
 from sb3_cbear.cli.files import refuse_own_input
-from sb3_cbear.cli.output import _print_table
-from sb3_cbear.cli.params import _build_model, _check_hyperparam_keys
-from sb3_cbear.cli.runs import _install_stop_handlers, _make_run_dir, _restore_signal_handlers, _signals_deferred
-from sb3_cbear.cli.shared import _make_env
+from sb3_cbear.cli.output import print_table
+from sb3_cbear.cli.params import build_cli_model, check_hyperparam_keys
+from sb3_cbear.cli.runs import install_stop_handlers, make_run_dir, restore_signal_handlers, signals_deferred
+from sb3_cbear.cli.shared import make_cli_env
 
 TUNING_SAMPLERS = ("tpe", "random")  # sb3_cbear.tuning.SAMPLERS / PRUNERS (not imported here: Optuna is heavy)
 TUNING_PRUNERS = ("median", "none")
 
 
-def _add_tuning_arguments(p: argparse.ArgumentParser) -> None:
+def add_tuning_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
         "tuning (Optuna, rl-zoo's --optimize)",
         "With --optimize, train runs --n-trials Optuna trials instead of one run: each samples the algorithm's search "
@@ -34,29 +34,29 @@ def _add_tuning_arguments(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--optimize", "-optimize", "--optimize-hyperparameters", dest="optimize", action="store_true",
                    help="tune the hyperparameters with Optuna instead of training once")
-    g.add_argument("--n-trials", type=_positive_int, default=10, action=_TuningOption,
+    g.add_argument("--n-trials", type=positive_int, default=10, action=TuningOption,
                    help="trials this worker runs (each worker sharing a study runs its own)")
-    g.add_argument("--n-jobs", type=_positive_int, default=1, action=_TuningOption,
+    g.add_argument("--n-jobs", type=positive_int, default=1, action=TuningOption,
                    help="trials this worker runs at once (threads; for many cores use several workers instead)")
-    g.add_argument("--sampler", choices=TUNING_SAMPLERS, default="tpe", action=_TuningOption,
+    g.add_argument("--sampler", choices=TUNING_SAMPLERS, default="tpe", action=TuningOption,
                    help="Optuna sampler: tpe (multivariate TPE) or random; unseeded, so that workers draw different points")
-    g.add_argument("--pruner", choices=TUNING_PRUNERS, default="median", action=_TuningOption,
+    g.add_argument("--pruner", choices=TUNING_PRUNERS, default="median", action=TuningOption,
                    help="median: stop a trial whose evaluation is below the median of the earlier trials at that step "
                    "(after --n-startup-trials trials and the first third of -n); none: never")
-    g.add_argument("--n-startup-trials", type=_nonneg_int, default=5, action=_TuningOption,
+    g.add_argument("--n-startup-trials", type=nonneg_int, default=5, action=TuningOption,
                    help="trials before TPE models the results and before the median pruner prunes")
-    g.add_argument("--storage", default=AUTO, metavar="URL", action=_TuningOption,
+    g.add_argument("--storage", default=AUTO, metavar="URL", action=TuningOption,
                    help="Optuna RDB storage URL (sqlite:///study.db, postgresql://user:password@host/db, "
                    "mysql+pymysql://...); auto = sqlite:///<out>/study.db")
-    g.add_argument("--study-name", default=AUTO, action=_TuningOption,
+    g.add_argument("--study-name", default=AUTO, action=TuningOption,
                    help="study to create or join in --storage; auto = <algo>-<env>")
-    g.add_argument("--search-space", default=AUTO, metavar="FILE", action=_TuningOption,
+    g.add_argument("--search-space", default=AUTO, metavar="FILE", action=TuningOption,
                    help="YAML search spaces (keys cbear/bear/hybrid); auto = the packaged "
                    "sb3_cbear/hyperparams/search_spaces.yml")
     p.set_defaults(tuning_given=(), given=frozenset())
 
 
-def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset: Any, file_hyperparams: dict[str, Any],
+def cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset: Any, file_hyperparams: dict[str, Any],
                   hp_source: str | None, overrides: dict[str, Any], eval_freq: int) -> int:
     """``train --optimize``: join or create the Optuna study, run this worker's trials, write the best trial's
     hyperparameters (``best_hyperparams.yml``) and the trials table (``trials.csv``) into the study folder.
@@ -74,14 +74,14 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
     study_name = args.study_name if args.study_name != AUTO else f"{args.algo}-{env_id}"
     space_path = tuning.SEARCH_SPACES_PATH if args.search_space == AUTO else args.search_space
     space = tuning.load_search_space(args.algo, space_path)
-    _check_hyperparam_keys(args.algo, algo_cls, space, space_path)
+    check_hyperparam_keys(args.algo, algo_cls, space, space_path)
     sampler = tuning.make_sampler(args.sampler, seed=None, n_startup_trials=args.n_startup_trials)
     pruner = tuning.make_pruner(args.pruner, n_startup_trials=args.n_startup_trials, n_warmup_steps=args.steps // 3)
     base = {**file_hyperparams, **overrides}
     model_kwargs: dict[str, Any] = {} if args.device == AUTO else {"device": args.device}
     # the hyperparameters (file and -params) are checked as train checks them, with one model built here
-    env = _make_env(env_id, seed=args.seed)
-    model = _build_model(args.algo, algo_cls, env, dataset, args.seed, {**base, "verbose": 0, **model_kwargs},
+    env = make_cli_env(env_id, seed=args.seed)
+    model = build_cli_model(args.algo, algo_cls, env, dataset, args.seed, {**base, "verbose": 0, **model_kwargs},
                          file_hyperparams, hp_source, overrides)
     env.close()
     # A searched setting the configuration's parts do not read (the packaged space's entropy_weight under CBEAR's
@@ -101,7 +101,7 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
     for name in (tuning.BEST_FILE, tuning.TRIALS_FILE):
         refuse_own_input(os.path.join(out_dir, name), inputs, "copy it elsewhere first, or choose another --out")
 
-    created = _make_run_dir(out_dir)
+    created = make_run_dir(out_dir)
     try:
         storage = tuning.make_storage(storage_url)
     except BaseException:
@@ -112,7 +112,7 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
     notes = {"dataset": os.path.abspath(args.dataset) if os.path.exists(args.dataset) else args.dataset}
     study = tuning.open_study(storage, study_name, sampler, pruner, attrs, notes)
     config = tuning.TuningConfig(
-        algo=args.algo, algo_cls=algo_cls, env_id=env_id, dataset=dataset, make_env=_make_env, base_hyperparams=base,
+        algo=args.algo, algo_cls=algo_cls, env_id=env_id, dataset=dataset, make_env=make_cli_env, base_hyperparams=base,
         search_space=space, search_space_path=space_path, n_timesteps=args.steps, eval_freq=eval_freq,
         eval_episodes=args.eval_episodes, seed=args.seed, model_kwargs=model_kwargs,
     )
@@ -126,7 +126,7 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
     interrupted = False
     t0 = time.time()
     # SIGTERM as Ctrl-C: the running trial is marked failed, not left running; a second signal does not cut that short
-    previous_handlers = _install_stop_handlers()
+    previous_handlers = install_stop_handlers()
     try:
         try:
             study.optimize(lambda trial: tuning.objective(trial, config), n_trials=args.n_trials, n_jobs=args.n_jobs,
@@ -134,10 +134,10 @@ def _cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset
         except KeyboardInterrupt:  # the running trial is marked failed by Optuna; the finished ones stand
             interrupted = True
             print(f"\n{PROG} train --optimize: interrupted: writing the study's results so far", file=sys.stderr)
-        with _signals_deferred() as received:  # a signal does not cut the report's files short
+        with signals_deferred() as received:  # a signal does not cut the report's files short
             code = _report_study(args, study, storage_url, out_dir, env_id, time.time() - t0, interrupted)
     finally:
-        _restore_signal_handlers(previous_handlers)
+        restore_signal_handlers(previous_handlers)
     return 130 if received and code == 0 else code
 
 
@@ -166,7 +166,7 @@ def _report_study(args: argparse.Namespace, study: Any, storage_url: str, out_di
         return 130 if interrupted else 1
     best_path = os.path.join(out_dir, tuning.BEST_FILE)
     tuning.write_atomic(best_path, tuning.best_hyperparams_text(study, best, args.algo, storage_url, args.steps))
-    _print_table(
+    print_table(
         f"best trial of {study.study_name!r}: trial {best.number}",
         [("mean return", f"{best.value:.1f}")] + [(k, f"{v:.4g}" if isinstance(v, float) else str(v))
                                                    for k, v in best.params.items()],

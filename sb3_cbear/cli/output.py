@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 
-def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
+def print_table(title: str, rows: list[tuple[str, str]]) -> None:
     try:
         from rich.console import Console
         from rich.table import Table
@@ -23,13 +23,13 @@ def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
             print(f"  {k:<{width}}  {v}")
 
 
-def _to_jsonable(value: Any) -> Any:
+def to_jsonable(value: Any) -> Any:
     import numpy as np
 
     if isinstance(value, dict):
-        return {str(k): _to_jsonable(v) for k, v in value.items()}
+        return {str(k): to_jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_to_jsonable(v) for v in value]
+        return [to_jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, (np.floating, np.integer, np.bool_)):

@@ -7,16 +7,16 @@ from __future__ import annotations
 import re
 from typing import Any, Sequence
 
-from sb3_cbear.cli.arguments import PARAMS_FLAG, CLIError, _first_line
+from sb3_cbear.cli.arguments import PARAMS_FLAG, CLIError, first_message_line
 from sb3_cbear.common.messages import short_repr, shorten
 
 # set by the command line, so a hyperparameter file may not set them (the constructor would get them twice)
 _COMMAND_LINE_KEYS = {"policy": "fixed to MlpPolicy", "env": "--env", "dataset": "--dataset", "seed": "--seed"}
 
 
-def _check_hyperparam_keys(algo: str, algo_cls: type, hyperparams: dict[str, Any], source: str | None) -> None:
+def check_hyperparam_keys(algo: str, algo_cls: type, hyperparams: dict[str, Any], source: str | None) -> None:
     """Refuse hyperparameter keys the algorithm's constructor does not take, naming the file (or ``-params``),
-    the key and the nearest valid name. The values are checked by the constructor itself (see :func:`_build_model`).
+    the key and the nearest valid name. The values are checked by the constructor itself (see :func:`build_cli_model`).
 
     :param algo: the file's section (``cbear``, ``bear``, ``hybrid``)
     :param algo_cls: the algorithm class
@@ -46,7 +46,7 @@ def _check_hyperparam_keys(algo: str, algo_cls: type, hyperparams: dict[str, Any
             raise CLIError(f"{where}{shown} is not an argument of {algo_cls.__name__}{hint}")
 
 
-def _parse_params(items: Sequence[str] | None) -> dict[str, Any]:
+def parse_params(items: Sequence[str] | None) -> dict[str, Any]:
     """``-params key:value ...`` (rl-zoo's spelling) as a mapping; each value is read by the package's one YAML
     reader (:func:`sb3_cbear.yaml_reader.load_yaml_value`), with the YAML 1.2 core schema's types, as in the
     hyperparameter files: ``3`` an int, ``1e-3`` a float, ``true`` a bool, ``[64, 64]`` a list,
@@ -69,11 +69,11 @@ def _parse_params(items: Sequence[str] | None) -> dict[str, Any]:
         try:
             params[key] = load_yaml_value(text, f"{PARAMS_FLAG}: key {shorten(key)}")
         except YAMLReadError as e:
-            raise CLIError(_first_line(e)) from None
+            raise CLIError(first_message_line(e)) from None
     return params
 
 
-def _build_model(algo: str, algo_cls: type, env: Any, dataset: Any, seed: int, kwargs: dict[str, Any],
+def build_cli_model(algo: str, algo_cls: type, env: Any, dataset: Any, seed: int, kwargs: dict[str, Any],
                  hyperparams: dict[str, Any], source: str | None, overrides: dict[str, Any] | None = None) -> Any:
     """Construct the model; a refused argument becomes a user error naming where it came from.
 
@@ -99,7 +99,7 @@ def _build_model(algo: str, algo_cls: type, env: Any, dataset: Any, seed: int, k
     except DatasetError:
         raise  # names the file and the key already
     except (TypeError, ValueError) as e:
-        message = _first_line(e)
+        message = first_message_line(e)
 
         def names(key: str) -> bool:
             return re.search(rf"\b{re.escape(key)}\b", message) is not None

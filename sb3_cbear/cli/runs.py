@@ -14,7 +14,7 @@ from sb3_cbear.cli.arguments import PROG
 from sb3_cbear.cli.files import refuse_own_input
 
 
-def _make_run_dir(path: str) -> str | None:
+def make_run_dir(path: str) -> str | None:
     """``os.makedirs(path)``, returning the top-most folder it created (None when ``path`` existed), so that a
     failed set-up removes exactly what it made and never a folder the user had.
 
@@ -28,17 +28,17 @@ def _make_run_dir(path: str) -> str | None:
 
 
 # what a train run writes: a folder holding any of them holds an earlier run
-_RUN_OUTPUTS = re.compile(r"model\.zip|results\.json|progress\.csv|learning_curve\.png|checkpoint_\d+\.zip")
+RUN_OUTPUTS = re.compile(r"model\.zip|results\.json|progress\.csv|learning_curve\.png|checkpoint_\d+\.zip")
 
 
 def _numbered_run_dir(path: str) -> str:
-    """The run folder: ``path`` unless it holds an earlier run (a file train writes, see ``_RUN_OUTPUTS``), else
+    """The run folder: ``path`` unless it holds an earlier run (a file train writes, see ``RUN_OUTPUTS``), else
     the first free ``path_1``, ``path_2``, ... (rl-zoo's numbering), so that a run never overwrites an earlier one.
     A folder with other files only (a launcher's own log, say) is used as it is.
 
     :param path: the ``--out`` folder
     """
-    if not os.path.exists(path) or (os.path.isdir(path) and not any(map(_RUN_OUTPUTS.fullmatch, os.listdir(path)))):
+    if not os.path.exists(path) or (os.path.isdir(path) and not any(map(RUN_OUTPUTS.fullmatch, os.listdir(path)))):
         return path
     base = os.path.normpath(path)
     n = 1
@@ -47,7 +47,7 @@ def _numbered_run_dir(path: str) -> str:
     return f"{base}_{n}"
 
 
-def _open_logger(out_dir: str, verbose: int, tensorboard_log: str | None) -> tuple[Any, str]:
+def open_logger(out_dir: str, verbose: int, tensorboard_log: str | None) -> tuple[Any, str]:
     """A logger writing CSV (and stdout when ``verbose``) into ``out_dir``, TensorBoard there or in
     ``<tensorboard_log>/<out_dir's name>``.
 
@@ -76,14 +76,14 @@ def _refuse_run_over_inputs(out_dir: str, inputs: Mapping[str, str | None], chec
     if not os.path.isdir(out_dir):
         return
     for name in sorted(os.listdir(out_dir)):
-        if _RUN_OUTPUTS.fullmatch(name) and (checkpoints or not name.startswith("checkpoint_")):
+        if RUN_OUTPUTS.fullmatch(name) and (checkpoints or not name.startswith("checkpoint_")):
             refuse_own_input(os.path.join(out_dir, name), inputs, "choose another --out, or drop --overwrite")
 
 
-def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False,
+def open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = False,
                      inputs: Mapping[str, str | None] | None = None, checkpoints: bool = False) -> tuple[str, str]:
     """Make the run folder (numbered when ``out_dir`` is taken, see :func:`_numbered_run_dir`) and route the
-    model's logger to it (:func:`_open_logger`). A failed set-up removes the folders it made.
+    model's logger to it (:func:`open_logger`). A failed set-up removes the folders it made.
 
     :param overwrite: ``--overwrite``: write into ``out_dir`` even when it holds an earlier run
     :param inputs: the run's input files (``-i``, the dataset), which the run must not write over
@@ -96,9 +96,9 @@ def _open_run_folder(model: Any, out_dir: str, verbose: int, overwrite: bool = F
     if numbered != out_dir:
         print(f"{out_dir} exists: this run goes to {numbered}")
         out_dir = numbered
-    created = _make_run_dir(out_dir)
+    created = make_run_dir(out_dir)
     try:
-        new_logger, tb_dir = _open_logger(out_dir, verbose, model.tensorboard_log)
+        new_logger, tb_dir = open_logger(out_dir, verbose, model.tensorboard_log)
         model.set_logger(new_logger)
     except BaseException:
         if created is not None:  # a failed set-up leaves nothing behind (a failed training run keeps its logs)
@@ -116,7 +116,7 @@ def _set_stop_signals(handler: Callable[[int, Any], None]) -> dict[int, Any]:
     """Give SIGINT and SIGTERM ``handler``, in the main thread only (elsewhere signals cannot be set). A signal the
     process ignores stays ignored: a job started in the background (``nohup``, ``cmd &``) ignores SIGINT.
 
-    :return: the handlers replaced, for :func:`_restore_signal_handlers` (empty where none was)
+    :return: the handlers replaced, for :func:`restore_signal_handlers` (empty where none was)
     """
     import signal
     import threading
@@ -131,7 +131,7 @@ def _set_stop_signals(handler: Callable[[int, Any], None]) -> dict[int, Any]:
     return previous
 
 
-def _restore_signal_handlers(previous: dict[int, Any]) -> None:
+def restore_signal_handlers(previous: dict[int, Any]) -> None:
     """Put back the handlers :func:`_set_stop_signals` replaced."""
     import signal
 
@@ -140,12 +140,12 @@ def _restore_signal_handlers(previous: dict[int, Any]) -> None:
         signal.signal(signum, signal.SIG_DFL if handler is None else handler)
 
 
-def _install_stop_handlers() -> dict[int, Any]:
+def install_stop_handlers() -> dict[int, Any]:
     """Make Ctrl-C and SIGTERM stop training once: the first raises ``KeyboardInterrupt`` (training stops, the model
     and the results are saved); a later one is noted on stderr and ignored, so that it cannot cut short the clean-up
     after the first (seeds trained together are written back into their models) or the save.
 
-    :return: the handlers to restore with :func:`_restore_signal_handlers`
+    :return: the handlers to restore with :func:`restore_signal_handlers`
     """
     stopping = False
 
@@ -161,7 +161,7 @@ def _install_stop_handlers() -> dict[int, Any]:
 
 
 @contextlib.contextmanager
-def _signals_deferred() -> Iterator[list[int]]:
+def signals_deferred() -> Iterator[list[int]]:
     """Run the block with SIGINT and SIGTERM only recorded, then put the handlers back.
 
     The final save of a run (model zip, plot, ``results.json``) follows a first Ctrl-C within seconds, and an
@@ -181,4 +181,4 @@ def _signals_deferred() -> Iterator[list[int]]:
     try:
         yield received
     finally:
-        _restore_signal_handlers(previous)
+        restore_signal_handlers(previous)

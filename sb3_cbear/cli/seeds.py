@@ -16,26 +16,26 @@ import time
 from typing import Any
 
 from sb3_cbear import provenance
-from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, CLIError, _first_line
+from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PROG, CLIError, first_message_line
 from sb3_cbear.cli.runs import (
-    _RUN_OUTPUTS,
-    _install_stop_handlers,
-    _open_logger,
-    _restore_signal_handlers,
-    _signals_deferred,
+    RUN_OUTPUTS,
+    install_stop_handlers,
+    open_logger,
+    restore_signal_handlers,
+    signals_deferred,
 )
 from sb3_cbear.cli.training_run import (
-    _finish_run,
-    _Prepared,
-    _print_hyperparameters,
-    _Run,
-    _start_run,
-    _train_one,
-    _write_json,
+    Prepared,
+    TrainingRun,
+    finish_run,
+    print_hyperparameters,
+    start_run,
+    train_one,
+    write_json,
 )
 
 
-def _check_seeds_flags(args: argparse.Namespace) -> None:
+def check_seeds_flags(args: argparse.Namespace) -> None:
     """Refuse what ``--seeds`` cannot go with: ``--seed``, ``-i`` and ``--optimize``; a seed given twice; and
     ``--sequential`` without ``--seeds``."""
     if args.seeds is None:
@@ -67,7 +67,7 @@ def _seeds_out_dir(path: str, overwrite: bool) -> str:
             return False
         if not os.path.isdir(folder):
             return True
-        return any(_SEEDS_OUTPUTS.fullmatch(name) or _RUN_OUTPUTS.fullmatch(name) for name in os.listdir(folder))
+        return any(_SEEDS_OUTPUTS.fullmatch(name) or RUN_OUTPUTS.fullmatch(name) for name in os.listdir(folder))
 
     if overwrite or not taken(path):
         return path
@@ -91,7 +91,7 @@ def _mean_std(values: list[float | None]) -> dict[str, Any]:
     }
 
 
-def _train_seeds(args: argparse.Namespace, prep: _Prepared) -> int:
+def train_cli_seeds(args: argparse.Namespace, prep: Prepared) -> int:
     """``train --seeds K1 K2 ...`` into ``<out>/seed-<k>/`` (each seed's model zip, results, logs and plot); then one
     summary table and ``<out>/seeds.json`` (each seed's results and their mean / std). Together by default
     (:func:`_train_together`), one after another with ``--sequential`` (:func:`_train_sequentially`).
@@ -127,8 +127,8 @@ def _seed_record(seed: int, results_path: str) -> dict[str, Any]:
     }
 
 
-def _train_sequentially(args: argparse.Namespace, prep: _Prepared, base: str) -> int:
-    """The single-seed run (:func:`_train_one`) once per seed, one after another. An interrupted seed ends the
+def _train_sequentially(args: argparse.Namespace, prep: Prepared, base: str) -> int:
+    """The single-seed run (:func:`train_one`) once per seed, one after another. An interrupted seed ends the
     command (exit code 130) after the summary of the seeds run so far."""
     runs: list[dict[str, Any]] = []
     code, error = 0, None
@@ -136,12 +136,12 @@ def _train_sequentially(args: argparse.Namespace, prep: _Prepared, base: str) ->
           flush=True)
     try:
         for seed in args.seeds:
-            code, results_path = _train_one(_seed_args(args, seed), prep, os.path.join(base, f"seed-{seed}"))
+            code, results_path = train_one(_seed_args(args, seed), prep, os.path.join(base, f"seed-{seed}"))
             runs.append(_seed_record(seed, results_path))
             if code != 0:
                 break
     except BaseException as e:  # a failed seed: the seeds done so far are still summarized, then the error goes on
-        error = f"{type(e).__name__}: {_first_line(e)}"
+        error = f"{type(e).__name__}: {first_message_line(e)}"
         raise
     finally:
         if runs and _write_seeds_summary(args, prep, base, runs, complete=code == 0 and error is None
@@ -158,7 +158,7 @@ def _segment_steps(args: argparse.Namespace, eval_freq: int) -> int:
     return math.gcd(*periods) if periods else args.steps
 
 
-def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int:
+def _train_together(args: argparse.Namespace, prep: Prepared, base: str) -> int:
     """The seeds as the members of one member-batched run: each seed's model, run folder, evaluations, checkpoints and
     training values (losses, Q, classifier accuracy: its ``progress.csv``) are its own, as in its ``--seed`` run; the
     members' means of the training values go to ``<out>/progress.csv``. Member k equals its ``--seed`` run within
@@ -166,24 +166,24 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
     from sb3_cbear.common.stacking import train_together
 
     seeds = list(args.seeds)
-    runs: list[_Run] = []
+    runs: list[TrainingRun] = []
     try:
         for seed in seeds:
-            runs.append(_start_run(_seed_args(args, seed), prep, os.path.join(base, f"seed-{seed}"), member=True))
+            runs.append(start_run(_seed_args(args, seed), prep, os.path.join(base, f"seed-{seed}"), member=True))
     except BaseException:
         for run in runs:
             run.env.close()
             run.eval_env.close()
         raise
-    group_logger, tb_dir = _open_logger(base, args.verbose, runs[0].model.tensorboard_log)
+    group_logger, tb_dir = open_logger(base, args.verbose, runs[0].model.tensorboard_log)
     models = [run.model for run in runs]
     segment = _segment_steps(args, prep.eval_freq)
     print(f"Training {len(seeds)} seeds together as one member-batched run ({', '.join(map(str, seeds))}) into {base}"
           f" for {args.steps} gradient steps each (dataset: {prep.dataset_label}, evaluation every {prep.eval_freq} "
           "steps)", flush=True)
-    _print_hyperparameters(prep.hyperparams, prep.overrides)
+    print_hyperparameters(prep.hyperparams, prep.overrides)
     interrupted, open_runs = False, list(runs)
-    previous_handlers = _install_stop_handlers()
+    previous_handlers = install_stop_handlers()
     t0 = time.time()
     try:
         try:
@@ -197,13 +197,13 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
         train_time = time.time() - t0
         records = []
         for seed, run in zip(seeds, runs, strict=True):
-            open_runs.remove(run)  # its envs are closed by _finish_run, whatever happens there
-            outcome = _finish_run(run, prep, train_time, t0, interrupted, together=seeds)
+            open_runs.remove(run)  # its envs are closed by finish_run, whatever happens there
+            outcome = finish_run(run, prep, train_time, t0, interrupted, together=seeds)
             # a signal during a seed's save: the seeds after it are saved without their final evaluation
             interrupted = interrupted or outcome.interrupted
             records.append(_seed_record(seed, outcome.results_path))
     finally:
-        _restore_signal_handlers(previous_handlers)
+        restore_signal_handlers(previous_handlers)
         group_logger.close()
         for run in open_runs:  # an error: the runs not finished close their envs
             run.env.close()
@@ -218,10 +218,10 @@ def _train_together(args: argparse.Namespace, prep: _Prepared, base: str) -> int
     return 0
 
 
-def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, runs: list[dict[str, Any]],
+def _write_seeds_summary(args: argparse.Namespace, prep: Prepared, base: str, runs: list[dict[str, Any]],
                          complete: bool, error: str | None, trained: str, log: str | None = None,
                          tensorboard: str | None = None) -> bool:
-    """Write ``<base>/seeds.json`` (a second signal does not cut it short: :func:`_signals_deferred`) and print the
+    """Write ``<base>/seeds.json`` (a second signal does not cut it short: :func:`signals_deferred`) and print the
     summary table of a ``--seeds`` run.
 
     :param trained: how the seeds were trained ("one after another", "together (one member-batched run)")
@@ -251,8 +251,8 @@ def _write_seeds_summary(args: argparse.Namespace, prep: _Prepared, base: str, r
         **provenance.run_record(PROG),
     }
     path = os.path.join(base, "seeds.json")
-    with _signals_deferred() as received:
-        _write_json(path, summary)
+    with signals_deferred() as received:
+        write_json(path, summary)
 
     def pm(mean: float | None, std: float | None) -> str:
         if mean is None:

@@ -12,7 +12,7 @@ from typing import Any
 from sb3_cbear.cli.arguments import EMBEDDED, PROG, CLIError
 
 
-def _make_env(env_id: str, seed: int | None = None) -> Any:
+def make_cli_env(env_id: str, seed: int | None = None) -> Any:
     """A monitored env; an unknown id or a non-continuous action space is refused (``CollectError``, the check
     ``collect`` makes too).
 
@@ -21,16 +21,16 @@ def _make_env(env_id: str, seed: int | None = None) -> Any:
     """
     from stable_baselines3.common.monitor import Monitor
 
-    from sb3_cbear.collect import _make_box_env
+    from sb3_cbear.collect import make_box_env
 
-    env = Monitor(_make_box_env(env_id))
+    env = Monitor(make_box_env(env_id))
     if seed is not None:
         env.reset(seed=seed)
         env.action_space.seed(seed)
     return env
 
 
-def _resolve_dataset(spec: str) -> str:
+def resolve_dataset(spec: str) -> str:
     if spec == EMBEDDED:
         from sb3_cbear.assets import default_dataset_path
 
@@ -38,22 +38,22 @@ def _resolve_dataset(spec: str) -> str:
     return spec
 
 
-def _load_dataset(spec: str) -> Any:
+def load_cli_dataset(spec: str) -> Any:
     from sb3_cbear.data import load_dataset
 
-    path = _resolve_dataset(spec)
+    path = resolve_dataset(spec)
     looks_like_file = path.lower().endswith((".hdf5", ".h5", ".npz", ".pkl", ".pickle", ".zip"))
     if looks_like_file and not os.path.exists(path):  # anything else may be a Minari id
         raise FileNotFoundError(f"dataset not found: {path}")
     return load_dataset(path)
 
 
-def _dataset_metadata(dataset: Any) -> dict[str, Any]:
+def dataset_metadata(dataset: Any) -> dict[str, Any]:
     md = getattr(dataset, "metadata", None)
     return dict(md) if isinstance(md, dict) else {}
 
 
-def _reference_problem(refs: tuple[float, float]) -> str | None:
+def reference_problem(refs: tuple[float, float]) -> str | None:
     """Why a ``(random, expert)`` pair cannot define a normalized score, or None when it can.
 
     :param refs: the reference returns
@@ -66,7 +66,7 @@ def _reference_problem(refs: tuple[float, float]) -> str | None:
     return None
 
 
-def _normalized(mean_return: float, dataset: Any, env_id: str | None = None) -> float | None:
+def normalized_or_none(mean_return: float, dataset: Any, env_id: str | None = None) -> float | None:
     """Normalized score of a return: the D4RL reference returns for the MuJoCo tasks, else the dataset's own
     ``random_return`` / ``expert_return`` metadata (see :func:`sb3_cbear.common.evaluation.normalized_score`).
 
@@ -78,13 +78,13 @@ def _normalized(mean_return: float, dataset: Any, env_id: str | None = None) -> 
     from sb3_cbear.common.evaluation import normalized_score, reference_returns_for
 
     refs = reference_returns_for(env_id, dataset)
-    if refs is None or _reference_problem(refs) is not None:
+    if refs is None or reference_problem(refs) is not None:
         return None
     score = normalized_score(mean_return, env_id=env_id, dataset=dataset)
     return None if score is None else float(score)
 
 
-def _env_mismatch(env_id: str, dataset: Any, spec: str, allow: bool) -> bool:
+def env_mismatch(env_id: str, dataset: Any, spec: str, allow: bool) -> bool:
     """Compare ``--env`` with the ``env_id`` the dataset was recorded on.
 
     Equal spaces do not prove the same task (HalfCheetah-v5 and Walker2d-v5 both have 17 observations and 6
@@ -97,10 +97,10 @@ def _env_mismatch(env_id: str, dataset: Any, spec: str, allow: bool) -> bool:
     :param allow: ``--allow-env-mismatch``: warn on stderr instead of refusing
     :return: True when the ids differ (and ``allow`` let it pass): the dataset's references must not be used
     """
-    recorded = _dataset_metadata(dataset).get("env_id")
+    recorded = dataset_metadata(dataset).get("env_id")
     if not recorded or str(recorded) == env_id:
         return False
-    text = f"--env {env_id} differs from the env_id {recorded} recorded in {_resolve_dataset(spec)}"
+    text = f"--env {env_id} differs from the env_id {recorded} recorded in {resolve_dataset(spec)}"
     if not allow:
         raise CLIError(f"{text}; pass --allow-env-mismatch if you mean it")
     print(f"{PROG}: warning: {text} (--allow-env-mismatch): the dataset's reference returns are not used",

@@ -17,22 +17,22 @@ from sb3_cbear.cli.arguments import (
     PARAMS_FLAG,
     CLIError,
     Command,
-    _check_device,
-    _device,
-    _eval_freq,
-    _first_line,
-    _Given,
-    _nonneg_int,
-    _positive_int,
-    _seed,
-    _threads,
+    Given,
+    check_device,
+    device_arg,
+    eval_freq_arg,
+    first_message_line,
+    nonneg_int,
+    positive_int,
+    seed_arg,
+    threads_arg,
 )
-from sb3_cbear.cli.models import _check_model_file, _detect_algo, _saved_data
-from sb3_cbear.cli.optimize import _add_tuning_arguments, _cmd_optimize
-from sb3_cbear.cli.params import _check_hyperparam_keys, _parse_params
-from sb3_cbear.cli.seeds import _check_seeds_flags, _train_seeds
-from sb3_cbear.cli.shared import _dataset_metadata, _env_mismatch, _load_dataset
-from sb3_cbear.cli.training_run import _Prepared, _train_one
+from sb3_cbear.cli.models import check_model_file, detect_algo, saved_data
+from sb3_cbear.cli.optimize import add_tuning_arguments, cmd_optimize
+from sb3_cbear.cli.params import check_hyperparam_keys, parse_params
+from sb3_cbear.cli.seeds import check_seeds_flags, train_cli_seeds
+from sb3_cbear.cli.shared import dataset_metadata, env_mismatch, load_cli_dataset
+from sb3_cbear.cli.training_run import Prepared, train_one
 
 # Default gradient-step budget of `train`: measured to finish in a few minutes on 2 CPU cores
 # (CBEAR on the embedded Pendulum dataset; see the report in the commit that set it).
@@ -47,12 +47,12 @@ def _resume_settings(args: argparse.Namespace) -> str:
         ``--hyperparams`` (the hyperparameters are the model's)
     """
     path = args.trained_agent
-    _check_model_file(path)
+    check_model_file(path)
     if args.hyperparams != AUTO:
         raise CLIError(f"-i {path}: the hyperparameters are the saved model's; change some with -params, "
                        "not --hyperparams")
-    data = _saved_data(path)
-    algo = _detect_algo(path)
+    data = saved_data(path)
+    algo = detect_algo(path)
     if algo is None:
         raise CLIError(f"-i {path}: not a saved sb3-cbear model (no CBEAR, BEAR or HybridBEAR policy in its data)")
     if "algo" in args.given and args.algo != algo:
@@ -81,7 +81,7 @@ def _check_tuning_flags(args: argparse.Namespace) -> None:
             raise CLIError(f"{flag} is not used with --optimize (the trials keep no models or logs)")
 
 
-def _prepare(args: argparse.Namespace) -> _Prepared:
+def _prepare(args: argparse.Namespace) -> Prepared:
     """Check the command line and load what every run of it shares (nothing is written yet).
 
     :raises CLIError: a refused option, hyperparameter file or key
@@ -90,19 +90,19 @@ def _prepare(args: argparse.Namespace) -> _Prepared:
 
     resumed_from = _resume_settings(args) if args.trained_agent is not None else None
     if args.device != AUTO:
-        _check_device(args.device)
+        check_device(args.device)
     if args.threads > 0:
         import torch
 
         torch.set_num_threads(args.threads)
     algo_cls = algorithm_class(args.algo)
     dataset_label = EMBEDDED + " (pendulum-medium.hdf5)" if args.dataset == EMBEDDED else args.dataset
-    dataset = _load_dataset(args.dataset)
-    md = _dataset_metadata(dataset)
+    dataset = load_cli_dataset(args.dataset)
+    md = dataset_metadata(dataset)
     env_id = args.env
     if env_id == AUTO:
         env_id = str(md.get("env_id") or DEFAULT_ENV)
-    mismatch = _env_mismatch(env_id, dataset, args.dataset, args.allow_env_mismatch)
+    mismatch = env_mismatch(env_id, dataset, args.dataset, args.allow_env_mismatch)
     hp_file = None if args.hyperparams == AUTO else args.hyperparams
     if resumed_from is not None:  # the hyperparameters are the saved model's (-params may change some)
         hyperparams, hp_source = {}, None
@@ -110,13 +110,13 @@ def _prepare(args: argparse.Namespace) -> _Prepared:
         try:
             hyperparams = load_hyperparams(env_id, args.algo, hp_file)
         except ValueError as e:  # read_hyperparams_file's refusals (not YAML, not a mapping, unknown section)
-            raise CLIError(_first_line(e)) from e
+            raise CLIError(first_message_line(e)) from e
         hp_source = hp_file or hyperparams_path(env_id)
-    _check_hyperparam_keys(args.algo, algo_cls, hyperparams, hp_source)
-    overrides = _parse_params(args.params)
-    _check_hyperparam_keys(args.algo, algo_cls, overrides, PARAMS_FLAG)
+    check_hyperparam_keys(args.algo, algo_cls, hyperparams, hp_source)
+    overrides = parse_params(args.params)
+    check_hyperparam_keys(args.algo, algo_cls, overrides, PARAMS_FLAG)
     eval_freq = args.eval_freq if args.eval_freq != AUTO else max(1, args.steps // 10)
-    return _Prepared(
+    return Prepared(
         algo_cls=algo_cls, dataset_label=dataset_label, dataset=dataset, md=md, env_id=env_id,
         score_dataset=None if mismatch else dataset, hp_file=hp_file, hp_source=hp_source,
         file_hyperparams=hyperparams, hyperparams={**hyperparams, **overrides}, overrides=overrides,
@@ -125,28 +125,28 @@ def _prepare(args: argparse.Namespace) -> _Prepared:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    _check_seeds_flags(args)
+    check_seeds_flags(args)
     _check_tuning_flags(args)
     prep = _prepare(args)
     if args.optimize:
-        return _cmd_optimize(args, prep.algo_cls, prep.env_id, prep.dataset, prep.file_hyperparams, prep.hp_source,
+        return cmd_optimize(args, prep.algo_cls, prep.env_id, prep.dataset, prep.file_hyperparams, prep.hp_source,
                              prep.overrides, prep.eval_freq)
     if args.seeds is not None:
-        return _train_seeds(args, prep)
+        return train_cli_seeds(args, prep)
     out_dir = args.out if args.out != AUTO else os.path.join("runs", f"{args.algo}-{prep.env_id}-{args.seed}")
-    return _train_one(args, prep, out_dir)[0]
+    return train_one(args, prep, out_dir)[0]
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``sb3-cbear train``."""
-    p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", action=_Given,
+    p.add_argument("--algo", choices=ALGO_NAMES, default="cbear", action=Given,
                    help="algorithm (with -i: the model's)")
     p.add_argument("--env", default=AUTO, help=f"Gymnasium env id; auto = the dataset's env_id attribute, else {DEFAULT_ENV} "
                    "(with -i: the env recorded in the model)")
     p.add_argument("--allow-env-mismatch", action="store_true", help=MISMATCH_HELP)
     p.add_argument(
         "--dataset",
-        default=EMBEDDED, action=_Given,
+        default=EMBEDDED, action=Given,
         help="D4RL-layout HDF5 / npz file or a Minari dataset id; embedded = the packaged Pendulum-v1 medium dataset "
         "(with -i: the dataset recorded in the model)",
     )
@@ -154,10 +154,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="continue training a saved model (rl-zoo's spelling): its algorithm, hyperparameters, env and "
                    "dataset come from the zip (-params, --env and --dataset replace them); -n more gradient steps are "
                    "counted on from its saved step count")
-    p.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=_positive_int, default=DEFAULT_TRAIN_STEPS,
+    p.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=positive_int, default=DEFAULT_TRAIN_STEPS,
                    help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
-    p.add_argument("--seed", type=_seed, default=0, action=_Given, help="random seed")
-    p.add_argument("--seeds", type=_seed, nargs="+", default=None, metavar="SEED",
+    p.add_argument("--seed", type=seed_arg, default=0, action=Given, help="random seed")
+    p.add_argument("--seeds", type=seed_arg, nargs="+", default=None, metavar="SEED",
                    help="train one run per SEED into <out>/seed-<SEED>/ (its model zip, results, training and "
                    "evaluation log and plot), then print a summary table and write <out>/seeds.json (each seed's final "
                    "evaluation, their mean and std); auto --out = runs/<algo>-<env>-seeds; not with --seed, -i or "
@@ -187,24 +187,24 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--tensorboard-log", default=None, metavar="DIR",
                    help="TensorBoard folder (a sub-folder per run, named as the run folder); None: the run folder itself")
-    p.add_argument("--eval-freq", type=_eval_freq, default=AUTO,
+    p.add_argument("--eval-freq", type=eval_freq_arg, default=AUTO,
                    help="evaluate every K gradient steps (0: only at the end); auto = steps // 10")
-    p.add_argument("--eval-episodes", type=_positive_int, default=10, help="episodes per evaluation")
-    p.add_argument("--save-freq", type=_nonneg_int, default=0,
+    p.add_argument("--eval-episodes", type=positive_int, default=10, help="episodes per evaluation")
+    p.add_argument("--save-freq", type=nonneg_int, default=0,
                    help="save checkpoint_<steps>.zip in the run folder every K gradient steps; 0 = only model.zip")
-    p.add_argument("--log-interval", type=_positive_int, default=1000, help="dump the logs every K gradient steps")
-    p.add_argument("--device", type=_device, default=AUTO, help="torch device: auto, cpu, cuda or cuda:N")
+    p.add_argument("--log-interval", type=positive_int, default=1000, help="dump the logs every K gradient steps")
+    p.add_argument("--device", type=device_arg, default=AUTO, help="torch device: auto, cpu, cuda or cuda:N")
     p.add_argument(
         "--threads",
-        type=_threads,
+        type=threads_arg,
         default=1,
         help="torch CPU threads; 0 = torch's default. 1 is fastest for these small networks and never "
         "oversubscribes shared cores (measured: 24 vs 1.6 gradient steps/s with 2 threads on a busy 2-core machine)",
     )
-    p.add_argument("--verbose", type=_nonneg_int, default=1, help="0: quiet, 1: log tables on stdout")
+    p.add_argument("--verbose", type=nonneg_int, default=1, help="0: quiet, 1: log tables on stdout")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false",
                    help="hide the progress bar (shown by default)")
-    _add_tuning_arguments(p)
+    add_tuning_arguments(p)
 
 
 COMMAND = Command(

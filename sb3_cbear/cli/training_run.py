@@ -1,6 +1,6 @@
 """One seed's run of ``sb3-cbear train``: the model built (or loaded), its run folder, logger and callbacks, the
 ``learn`` call, the final evaluation and what the run writes (model zip, ``results.json``, plot). A single run is
-:func:`_train_one`; ``--seeds`` (:mod:`sb3_cbear.cli.seeds`) starts and finishes one run per seed around one
+:func:`train_one`; ``--seeds`` (:mod:`sb3_cbear.cli.seeds`) starts and finishes one run per seed around one
 member-batched training.
 """
 
@@ -16,13 +16,13 @@ import time
 from typing import Any
 
 from sb3_cbear import provenance
-from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PARAMS_FLAG, PROG, CLIError, _first_line
-from sb3_cbear.cli.callbacks import _make_checkpoint_callback, _make_eval_callback, _make_ood_callback
-from sb3_cbear.cli.output import _print_table, _to_jsonable
-from sb3_cbear.cli.params import _build_model
+from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PARAMS_FLAG, PROG, CLIError, first_message_line
+from sb3_cbear.cli.callbacks import make_checkpoint_callback, make_eval_callback, make_ood_callback
+from sb3_cbear.cli.output import print_table, to_jsonable
+from sb3_cbear.cli.params import build_cli_model
 from sb3_cbear.cli.plotting import plot_learning_curve
-from sb3_cbear.cli.runs import _install_stop_handlers, _open_run_folder, _restore_signal_handlers, _signals_deferred
-from sb3_cbear.cli.shared import _make_env, _resolve_dataset
+from sb3_cbear.cli.runs import install_stop_handlers, open_run_folder, restore_signal_handlers, signals_deferred
+from sb3_cbear.cli.shared import make_cli_env, resolve_dataset
 from sb3_cbear.fileio import atomic_write_text
 
 
@@ -40,7 +40,7 @@ def _load_to_continue(path: str, algo_cls: type, env: Any, dataset: Any, kwargs:
     try:
         return algo_cls.load(path, env=env, dataset=dataset, **kwargs)
     except (TypeError, ValueError) as e:
-        message = _first_line(e)
+        message = first_message_line(e)
         key = next((k for k in overrides if re.search(rf"\b{re.escape(k)}\b", message)), None)
         if key is not None:
             raise CLIError(f"{PARAMS_FLAG}: key {key}: {message}") from e
@@ -48,7 +48,7 @@ def _load_to_continue(path: str, algo_cls: type, env: Any, dataset: Any, kwargs:
 
 
 @dataclasses.dataclass
-class _Prepared:
+class Prepared:
     """What ``train`` settles before any run: the algorithm, the dataset (loaded once), the env and the
     hyperparameters (see :func:`_prepare`)."""
 
@@ -68,8 +68,8 @@ class _Prepared:
 
 
 @dataclasses.dataclass
-class _Run:
-    """One seed's run of ``train`` under way (see :func:`_start_run`)."""
+class TrainingRun:
+    """One seed's run of ``train`` under way (see :func:`start_run`)."""
 
     args: argparse.Namespace  # the command line, with this run's seed as ``args.seed``
     model: Any
@@ -82,7 +82,7 @@ class _Run:
     callbacks: list
 
 
-def _start_run(args: argparse.Namespace, prep: _Prepared, out_dir: str, member: bool = False) -> _Run:
+def start_run(args: argparse.Namespace, prep: Prepared, out_dir: str, member: bool = False) -> TrainingRun:
     """Build (or load) the model of ``args.seed``, make its run folder (numbered when ``out_dir`` holds an earlier
     run) with its logger, and its callbacks: evaluation, OOD monitor, checkpoints.
 
@@ -90,8 +90,8 @@ def _start_run(args: argparse.Namespace, prep: _Prepared, out_dir: str, member: 
         stacked run (``train_together(..., member_loggers=)``) and a row per evaluation, and nothing goes to stdout
     """
     algo_cls, env_id, dataset, overrides = prep.algo_cls, prep.env_id, prep.dataset, prep.overrides
-    env = _make_env(env_id, seed=args.seed)
-    eval_env = _make_env(env_id, seed=args.seed + 1000)
+    env = make_cli_env(env_id, seed=args.seed)
+    eval_env = make_cli_env(env_id, seed=args.seed + 1000)
     kwargs = dict(prep.hyperparams)
     kwargs.setdefault("verbose", args.verbose)
     if args.device != AUTO:
@@ -99,7 +99,7 @@ def _start_run(args: argparse.Namespace, prep: _Prepared, out_dir: str, member: 
     if args.tensorboard_log is not None:
         kwargs["tensorboard_log"] = args.tensorboard_log
     if prep.resumed_from is None:
-        model = _build_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, prep.file_hyperparams,
+        model = build_cli_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, prep.file_hyperparams,
                              prep.hp_source, overrides)
     else:
         model = _load_to_continue(prep.resumed_from, algo_cls, env, dataset, kwargs, overrides)
@@ -108,28 +108,28 @@ def _start_run(args: argparse.Namespace, prep: _Prepared, out_dir: str, member: 
     model.train_dataset = _dataset_spec(args.dataset)
 
     # everything the user gave has been checked: only now is the run folder made
-    inputs = {"-i": prep.resumed_from, "--dataset": _resolve_dataset(args.dataset)}
-    out_dir, tb_dir = _open_run_folder(model, out_dir, 0 if member else args.verbose, args.overwrite, inputs,
+    inputs = {"-i": prep.resumed_from, "--dataset": resolve_dataset(args.dataset)}
+    out_dir, tb_dir = open_run_folder(model, out_dir, 0 if member else args.verbose, args.overwrite, inputs,
                                        checkpoints=args.save_freq > 0)
 
     history: list[dict] = []
-    eval_cb = _make_eval_callback(
+    eval_cb = make_eval_callback(
         eval_env, prep.score_dataset, env_id, prep.eval_freq, args.eval_episodes, history, args.log_interval,
         member=member,
     )
     callbacks = [eval_cb]
-    ood_cb = _make_ood_callback(prep.eval_freq) if prep.eval_freq > 0 else None
+    ood_cb = make_ood_callback(prep.eval_freq) if prep.eval_freq > 0 else None
     if ood_cb is not None:
         callbacks.insert(0, ood_cb)
     if args.save_freq > 0:
-        callbacks.append(_make_checkpoint_callback(args.save_freq, out_dir, args.verbose))
-    return _Run(args=args, model=model, env=env, eval_env=eval_env, out_dir=out_dir, tb_dir=tb_dir, history=history,
+        callbacks.append(make_checkpoint_callback(args.save_freq, out_dir, args.verbose))
+    return TrainingRun(args=args, model=model, env=env, eval_env=eval_env, out_dir=out_dir, tb_dir=tb_dir, history=history,
                 eval_cb=eval_cb, callbacks=callbacks)
 
 
 @dataclasses.dataclass
 class _Outcome:
-    """What a finished run wrote and its last evaluation (see :func:`_finish_run`)."""
+    """What a finished run wrote and its last evaluation (see :func:`finish_run`)."""
 
     model_path: str
     csv_path: str
@@ -139,13 +139,13 @@ class _Outcome:
     std: float | None
     score: float | None
     wall: float
-    interrupted: bool  # stopped by a signal: in training, or during the final save (see _signals_deferred)
+    interrupted: bool  # stopped by a signal: in training, or during the final save (see signals_deferred)
 
 
-def _finish_run(run: _Run, prep: _Prepared, train_time: float, t0: float, interrupted: bool,
+def finish_run(run: TrainingRun, prep: Prepared, train_time: float, t0: float, interrupted: bool,
                 together: list[int] | None = None) -> _Outcome:
     """The final evaluation (unless interrupted, or the last periodic one was at the last step), then the model zip,
-    the plot and ``results.json``, which a second signal does not cut short (:func:`_signals_deferred`); the run's
+    the plot and ``results.json``, which a second signal does not cut short (:func:`signals_deferred`); the run's
     envs are closed.
 
     :param interrupted: training was stopped by a signal
@@ -160,7 +160,7 @@ def _finish_run(run: _Run, prep: _Prepared, train_time: float, t0: float, interr
         last = history[-1] if history else {}
         mean, std, score = last.get("mean_reward"), last.get("std_reward"), last.get("normalized_score")
         wall = time.time() - t0
-        with _signals_deferred() as received:
+        with signals_deferred() as received:
             paths = _save_run(model, run.args, prep.algo_cls, prep.env_id, prep.md, prep.dataset_label, prep.hp_file,
                               prep.hyperparams, prep.overrides, run.tb_dir, run.out_dir, history, mean, std, score,
                               train_time, wall, interrupted, together)
@@ -170,27 +170,27 @@ def _finish_run(run: _Run, prep: _Prepared, train_time: float, t0: float, interr
     return _Outcome(*paths, mean=mean, std=std, score=score, wall=wall, interrupted=interrupted or bool(received))
 
 
-def _train_one(args: argparse.Namespace, prep: _Prepared, out_dir: str) -> tuple[int, str]:
+def train_one(args: argparse.Namespace, prep: Prepared, out_dir: str) -> tuple[int, str]:
     """One training run with ``args.seed`` into ``out_dir`` (numbered when it holds an earlier run): build (or load)
     the model, train, evaluate, write the model zip, the logs, the plot and ``results.json``, print the table.
 
     :return: the exit code (0, or 130 when interrupted) and the path of ``results.json``
     """
-    run = _start_run(args, prep, out_dir)
+    run = start_run(args, prep, out_dir)
     model = run.model
-    previous_handlers = _install_stop_handlers()
+    previous_handlers = install_stop_handlers()
     try:
         t0 = time.time()
         interrupted = _learn(model, args, prep.algo_cls, prep.env_id, prep.dataset_label, prep.eval_freq, run.out_dir,
                              run.callbacks, prep.hyperparams, prep.overrides)
-        outcome = _finish_run(run, prep, time.time() - t0, t0, interrupted)
+        outcome = finish_run(run, prep, time.time() - t0, t0, interrupted)
     finally:
-        _restore_signal_handlers(previous_handlers)
+        restore_signal_handlers(previous_handlers)
     if outcome.interrupted:
         print(f"{PROG} train: interrupted after {model.num_timesteps} of {args.steps} gradient steps; "
               f"saved {outcome.model_path} and {outcome.results_path}", file=sys.stderr)
         return 130, outcome.results_path
-    _print_table(
+    print_table(
         f"{prep.algo_cls.__name__} on {prep.env_id}",
         [
             ("dataset", str(prep.dataset_label if args.dataset == EMBEDDED else args.dataset)),
@@ -208,7 +208,7 @@ def _train_one(args: argparse.Namespace, prep: _Prepared, out_dir: str) -> tuple
     return 0, outcome.results_path
 
 
-def _print_hyperparameters(hyperparams: dict[str, Any], overrides: dict[str, Any]) -> None:
+def print_hyperparameters(hyperparams: dict[str, Any], overrides: dict[str, Any]) -> None:
     """The run's hyperparameters on one line, naming those ``-params`` set."""
     if hyperparams:
         print("Hyperparameters: " + ", ".join(f"{k}={v}" for k, v in hyperparams.items())
@@ -217,7 +217,7 @@ def _print_hyperparameters(hyperparams: dict[str, Any], overrides: dict[str, Any
 
 def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, dataset_label: str, eval_freq: int,
            out_dir: str, callbacks: list, hyperparams: dict[str, Any], overrides: dict[str, Any]) -> bool:
-    """``model.learn`` for ``train``; Ctrl-C (or SIGTERM, see :func:`_install_stop_handlers`) stops it.
+    """``model.learn`` for ``train``; Ctrl-C (or SIGTERM, see :func:`install_stop_handlers`) stops it.
 
     :return: whether it was interrupted
     """
@@ -227,7 +227,7 @@ def _learn(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str, da
             f"(dataset: {dataset_label}, seed {args.seed}, evaluation every {eval_freq} steps, run folder {out_dir})",
             flush=True,
         )
-        _print_hyperparameters(hyperparams, overrides)
+        print_hyperparameters(hyperparams, overrides)
         if args.trained_agent is not None:
             print(f"Continuing {args.trained_agent} from gradient step {model.num_timesteps}", flush=True)
         model.learn(
@@ -265,7 +265,7 @@ def _save_run(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str,
         "env": env_id,
         "dataset_env_id": md.get("env_id"),
         "dataset": dataset_label if args.dataset == EMBEDDED else args.dataset,
-        "dataset_path": _resolve_dataset(args.dataset),
+        "dataset_path": resolve_dataset(args.dataset),
         "steps": args.steps,
         "steps_done": int(model.num_timesteps),
         "interrupted": interrupted,
@@ -289,16 +289,16 @@ def _save_run(model: Any, args: argparse.Namespace, algo_cls: type, env_id: str,
         **provenance.run_record(PROG),
     }
     results_path = os.path.join(out_dir, "results.json")
-    _write_json(results_path, results)
+    write_json(results_path, results)
     return model_path, csv_path, png_path, results_path
 
 
-def _write_json(path: str, record: dict[str, Any]) -> None:
+def write_json(path: str, record: dict[str, Any]) -> None:
     """A run's results (``results.json``, ``seeds.json``) as indented JSON, written atomically: a crash or a signal
     leaves the previous file or the new one, never half of it.
 
     :param path: the file to write
-    :param record: the results (made JSON-safe by :func:`_to_jsonable`)
+    :param record: the results (made JSON-safe by :func:`to_jsonable`)
     """
-    atomic_write_text(path, json.dumps(_to_jsonable(record), indent=2))
+    atomic_write_text(path, json.dumps(to_jsonable(record), indent=2))
 
