@@ -9,7 +9,9 @@ tanh(μ(s)) five times during training. Options, as ``key=value`` pairs:
 - ``weight_decay=1.0``: decoupled (AdamW) weight decay of the actor, CBEAR's ``actor_weight_decay``;
 - ``log_std_min=-5``: a floor on log σ (default −20, SAC's);
 - ``boundary=0.01``: the atanh clamp of dataset actions at ±(1 − boundary) (default 1e-4);
-- ``mse=1``: the mean fitted by squared error in action space (``clone_loss="mse"``);
+- ``mse=1``: the mean fitted by squared error in action space, σ still by the likelihood (the constructor's former
+  ``clone_loss="mse"``, which these results ran; today's ``backbone="td3"`` fits the mean by squared error and has no
+  σ to fit);
 - ``cosine=1``: cosine learning-rate decay to 0; ``lr=1e-4``; ``steps=18300``.
 
     OMP_NUM_THREADS=1 python benchmarks/clone_decay.py --dataset hopper --option weight_decay=1.0 --seed 42
@@ -97,7 +99,7 @@ def main(argv: list[str] | None = None) -> dict:
         index = th.as_tensor(rng.integers(0, len(states), 256))
         obs, data_actions = states[index], actions[index]
         mu, log_std = actor.mean_log_std(obs)
-        if options["mse"]:  # clone_loss="mse": the mean by squared error, σ by the likelihood
+        if options["mse"]:  # the mean by squared error, σ by the likelihood (the former clone_loss="mse")
             loss = (th.tanh(mu) - data_actions).pow(2).mean(-1).mean() - squashed_log_prob(mu.detach(), log_std,
                                                                                           data_actions).mean()
         else:

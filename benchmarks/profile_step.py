@@ -13,11 +13,12 @@ What is measured (HalfCheetah shapes (17, 6), batch 256 per member, synthetic da
 * **Phases**: exclusive process time (``time.process_time``, so time the OS gives other jobs is not counted) of the step's
   pieces, by wrapping the model's own methods on the instance: sampling (``_minibatch_indices`` and the buffer's
   ``get_samples``), the critic update (``_update_critic``: TD target, forward, backward, Adam), the constraint's models
-  (CBEAR: ``_update_constraint_models``, the classifier; BEAR and HybridBEAR: the VAE update, the MMD and the
-  multiplier, ``mmd_constraint.*``), the actor's loss (CBEAR ``_actor_loss``), the actor's update (backward and
-  Adam, ``_update_actor``), the target networks (``_update_targets``), the logged statistics (``_accumulate``); "rest"
-  is the step minus those (e.g. BEAR's actor sampling and Q term). With ``policy_delay`` = d every phase is the mean
-  over d consecutive steps, so the delayed updates count once per d steps, as in training.
+  (CBEAR and HybridBEAR: ``_update_classifier``, the pairs and the classifier's step; BEAR and HybridBEAR: the VAE
+  update, the MMD and the multiplier, ``mmd_constraint.*``), the actor's loss (CBEAR: its actor objective's ``loss``),
+  the actor's update (backward and Adam, ``_update_actor``), the target networks (``_update_targets``), the logged
+  statistics (``_accumulate``); "rest" is the step minus those (e.g. BEAR's and HybridBEAR's actor sampling and Q
+  term). With a policy delay d (CBEAR's "td3" backbone: 2) every phase is the mean over d consecutive steps, so the
+  delayed updates count once per d steps, as in training.
 * **Kinds**: self CPU time of every operator in ``torch.profiler`` over the same number of steps, summed as GEMM
   (``aten::mm / addmm / bmm / baddbmm``), optimizer (``Optimizer.*``, ``_fused_adam*``, ``_foreach_*``) and
   everything else (elementwise work, copies, autograd bookkeeping, Python-side dispatch).
@@ -53,10 +54,10 @@ PHASES = ["sample", "critic", "constraint", "actor_loss", "actor_update", "targe
 WRAPPED = [
     ("sample", "", "_minibatch_indices"), ("sample", "replay_buffer", "get_samples"),
     ("critic", "", "_update_critic"),
-    ("constraint", "", "_update_constraint_models"),
+    ("constraint", "", "_update_classifier"),
     ("constraint", "mmd_constraint", "update_behavior_model"), ("constraint", "mmd_constraint", "distance"),
     ("constraint", "mmd_constraint", "update_multiplier"),
-    ("actor_loss", "", "_actor_loss"),
+    ("actor_loss", "_objective", "loss"),  # CBEAR's actor objective (cbear/objectives.py)
     ("actor_update", "", "_update_actor"),
     ("targets", "", "_update_targets"),
     ("logging", "", "_accumulate"),
@@ -156,8 +157,8 @@ def render(rows: list[dict], meta: dict) -> str:
              f"Machine: {meta['machine']}; torch {meta['torch_version']}, 1 thread.", "",
              f"Command: `{meta['command']}`", "",
              f"HalfCheetah shapes (17, 6), batch {meta['batch_size']} per member. Process ms per step (the mean over whole "
-             "policy_delay cycles). Phases by wrapping the model's methods; kinds by torch.profiler's self CPU time "
-             "(profiling adds its own overhead, so kinds sum above the phases' total); floor = FLOPs at this core's "
+             "cycles of the delayed policy update). Phases by wrapping the model's methods; kinds by torch.profiler's self "
+             "CPU time (profiling adds its own overhead, so kinds sum above the phases' total); floor = FLOPs at this core's "
              "sgemm rate for the step's own GEMM shapes; GEMMs only ÷ K = 1: the K-member step's GEMM time over the single "
              "model's whole step, the least × K = 1 reachable if all but the GEMMs were free.", "",
              "| algo | K | ms / step | " + " | ".join(PHASES) + " | GEMM | optimizer | other | GEMM share | floor | "

@@ -144,7 +144,7 @@ _PEER_RUN_KEYS = ("date", "machine", "git_commit", "git_dirty", "command", "sb3_
 
 def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: float, out: str, base_calibration: str,
                        block_seconds: float = 0.3) -> dict[str, Any]:
-    """ms per step of CBEAR variants that cost more or less than the constructor's defaults (e.g. ``policy_delay=2``).
+    """ms per step of CBEAR variants that cost more or less than the constructor's defaults (e.g. ``backbone=td3``).
 
     A variant cell trains for ``budget / ms`` steps like any other, with ``ms = paired ratio(variant / anchor) x
     calibration.json's cbear/<dataset>``, the anchor being the constructor's defaults (what :func:`calibrate` times

@@ -94,14 +94,10 @@ OURS: dict[str, tuple[str, dict]] = {
     "CBEAR(default)": ("CBEAR", {}),
     "CBEAR(neighbor)": ("CBEAR", {"pairing": "neighbor", "actor_objective": "eq7", "q_weight": 1.0}),
     "CBEAR(policy)": ("CBEAR", {"pairing": "policy", "actor_objective": "eq7", "q_weight": 1.0}),
-    # the packaged halfcheetah.yml's form (TD3+BC with the classifier's batch-normalized cloning weights), which the
-    # HalfCheetah returns cells train
-    "CBEAR(halfcheetah.yml)": ("CBEAR", {"clone_loss": "mse", "q_weight": 2.5, "q_normalization": "mean_abs",
-                                         "actor_weight_decay": 0.0, "policy_delay": 2, "actor_max_grad_norm": None,
-                                         "critic_max_grad_norm": None, "partners_in_batch": True,
-                                         "q_term_critic": "first", "target_action": "smoothed", "target_actor": True,
-                                         "fit_log_std": False, "entropy_weight": 0.0,
-                                         "filter_normalization": "batch_mean"}),
+    # the packaged halfcheetah.yml's form (the "td3" backbone: TD3+BC with the classifier's batch-normalized cloning
+    # weights), which the HalfCheetah returns cells train; its learning rate (1e-3) changes no operation of the step
+    "CBEAR(halfcheetah.yml)": ("CBEAR", {"backbone": "td3", "partners_in_batch": True, "actor_max_grad_norm": None,
+                                         "critic_max_grad_norm": None}),
 }
 VAE_ALGOS = {"BEAR", "HybridBEAR"}
 BEAR_BASELINES = ("BEAR(m=10)", "BEAR(m=4)")
@@ -188,15 +184,21 @@ def sgemm_peak_gflops(threads: int, device: str = "cpu") -> float:
                          device=device) / 1e9
 
 
+#: Steps in one cycle of the delayed policy update of each CBEAR backbone (its public ``backbone`` name): TD3's delay 2
+#: for "td3", every step for "sac" (tests/test_benchmarks_speed.py checks these against the backbones themselves).
+POLICY_DELAY = {"sac": 1, "td3": 2}
+
+
 def update_cycle(model) -> int:
-    """Steps in one cycle of the model's delayed updates (CBEAR's ``policy_delay``; 1 for the others)."""
-    return int(getattr(model, "policy_delay", 1) or 1)
+    """Steps in one cycle of the model's delayed updates (2 for CBEAR's "td3" backbone; 1 for the others)."""
+    return POLICY_DELAY.get(getattr(model, "backbone", None), 1)
 
 
 def floor_of(model, batch_size: int, threads: int, repeats: int = 7, device: str = "cpu") -> dict:
     """FLOPs of one train step and its sgemm floor (benchmarks/flops.py), averaged over one cycle of the model's
-    delayed updates: with ``policy_delay`` = d only every d-th step updates the actor, classifier and targets, so one
-    step alone would count either the cheap or the full kind (the K = 2 row of an earlier table counted a cheap one)."""
+    delayed updates: with a policy delay d (CBEAR's "td3" backbone: 2) only every d-th step updates the actor,
+    classifier and targets, so one step alone would count either the cheap or the full kind (the K = 2 row of an
+    earlier table counted a cheap one)."""
     import flops as fl
 
     cycle = update_cycle(model)

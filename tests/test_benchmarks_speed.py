@@ -93,7 +93,11 @@ def test_floor_counts_a_whole_cycle_of_delayed_updates(speed):
     torch.set_num_threads(1)
     data = speed.make_dataset(3, 1, size=300)
     on_phase, off_phase = (speed.build_ours("CBEAR(halfcheetah.yml)", data, 4) for _ in range(2))
-    assert on_phase.policy_delay == 2
+    assert speed.update_cycle(on_phase) == 2 and on_phase.backbone == "td3"
+    # speed.POLICY_DELAY names each backbone's delay by its public name: it must be the backbones' own
+    assert {name: speed.update_cycle(speed.build_ours(label, data, 4)) for name, label in
+            (("sac", "CBEAR(default)"), ("td3", "CBEAR(halfcheetah.yml)"))} == speed.POLICY_DELAY
+    assert on_phase._backbone.policy_delay == speed.POLICY_DELAY["td3"]
     off_phase.train(1, 4)  # the other phase of the delayed update: one step alone would count the other kind of step
     assert speed.floor_of(off_phase, 4, 1, 1)["flops_per_step"] == speed.floor_of(on_phase, 4, 1, 1)["flops_per_step"]
 

@@ -1,8 +1,9 @@
 """Is CBEAR's TD3+BC form the same algorithm as d3rlpy's TD3+BC, step for step? (issue 13's gap on HalfCheetah)
 
-CBEAR with ``TD3BC_FORM`` below (λ = 0, so every cloning weight is 1; no σ fit, no entropy term; TD3's smoothed target
-from a Polyak-averaged actor; Q1-only actor term divided by mean |Q|; delay 2; no clipping) should be Fujimoto & Gu's
-TD3+BC. This script checks that from identical weights on identical minibatches:
+CBEAR with ``TD3BC_FORM`` below (the "td3" backbone: TD3's smoothed target from a Polyak-averaged actor, Q1-only
+actor term divided by mean |Q| with α = 2.5, delay 2, deterministic actor cloned by squared error, no σ fit, no entropy
+term; λ = 0, so every cloning weight is 1; no clipping) should be Fujimoto & Gu's TD3+BC. This script checks that
+from identical weights on identical minibatches:
 
 1. ``--side ours`` (the package's venv): builds that CBEAR on the dataset, writes its initial actor and critic weights,
    its z-score statistics and ``--steps`` minibatches of raw dataset rows, runs those steps and writes the losses and
@@ -11,10 +12,11 @@ TD3+BC. This script checks that from identical weights on identical minibatches:
    (eps 0), copies the weights in, runs the same rows through ``algo.update`` and prints, per network, the largest
    difference of the final weights relative to their scale, and the losses side by side.
 
-The target smoothing noise is 0 on both sides (its draws cannot be matched); everything else is the algorithms'
-arithmetic. Run both with
-``python benchmarks/peers/td3bc_equivalence.py --dataset ../shared/datasets/halfcheetah-medium.hdf5``
-(the ours side then starts the peer side in ``benchmarks/.peer-venv``).
+The target smoothing noise is 0 on both sides (its draws cannot be matched: ours is set on the built model's backbone,
+TD3's σ = 0.2 being a constant of the "td3" backbone, not a constructor argument); everything else is the algorithms'
+arithmetic. Run both, from the repository root, with
+``python -m benchmarks.peers.td3bc_equivalence --dataset ../shared/datasets/halfcheetah-medium.hdf5``
+(the ours side then starts the peer side in ``benchmarks/.peer-venv``: ``python -m benchmarks.peers.make_venv``).
 """
 
 from __future__ import annotations
@@ -29,9 +31,7 @@ import numpy as np
 
 # CBEAR's keywords for TD3+BC (Fujimoto & Gu 2021): the differences left are the networks' code, not the algorithm.
 TD3BC_FORM = dict(
-    clone_loss="mse", q_weight=2.5, q_normalization="mean_abs", actor_weight_decay=0.0, policy_delay=2,
-    actor_max_grad_norm=None, critic_max_grad_norm=None, q_term_critic="first", target_action="smoothed",
-    target_actor=True, fit_log_std=False, entropy_weight=0.0, quality_weight=0.0,
+    backbone="td3", quality_weight=0.0, actor_max_grad_norm=None, critic_max_grad_norm=None,
     pairing="policy",  # λ = 0: the classifier's verdicts are unused, so skip the k-NN index it would pair from
 )
 PEER_PYTHON = Path(__file__).resolve().parents[1] / ".peer-venv" / "bin" / "python"
@@ -47,7 +47,8 @@ def ours(a: argparse.Namespace) -> None:
     th.set_num_threads(1)
     data = load_dataset(a.dataset)
     env = gym.make(str(data.metadata["env_id"]))
-    model = CBEAR("MlpPolicy", env, dataset=data, seed=a.seed, target_noise=0.0, **TD3BC_FORM)
+    model = CBEAR("MlpPolicy", env, dataset=data, seed=a.seed, **TD3BC_FORM)
+    model._backbone.target_noise = 0.0  # TD3's σ, a constant of the backbone: 0 on both sides (see the docstring)
     buffer = model.ensure_replay_buffer()
     rng = np.random.default_rng(a.seed)
     batches = [th.as_tensor(rng.integers(0, buffer.buffer_size, 256)) for _ in range(a.steps)]
@@ -65,7 +66,8 @@ def ours(a: argparse.Namespace) -> None:
 
     def step(batch, indices):
         stats = original_step(batch, indices)
-        losses.append({k: float(stats[k]) for k in ("critic_loss", "actor_loss")})
+        # the delayed steps (every second one) have no actor loss, as d3rlpy's metrics of those steps
+        losses.append({k: float(stats[k]) if k in stats else float("nan") for k in ("critic_loss", "actor_loss")})
         return stats
 
     model._train_step = step
