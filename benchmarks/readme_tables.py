@@ -106,8 +106,10 @@ def _cbear_label(variant: str, paper_form: str, dataset: str = "") -> str:
     returns = _bench_modules()[0]
     if variant == "default":
         if dataset in returns.PACKAGED_CBEAR_YAML:
+            # the YAML in the legacy short keys the table's cells were launched with (returns_legacy.py; today's
+            # spelling is returns.PACKAGED_CBEAR_YAML, the same arguments)
             return (f"**CBEAR default** (the packaged {dataset}.yml: filtered_bc with knn pairs and "
-                    f"{returns.PACKAGED_CBEAR_YAML[dataset]})")
+                    f"{returns.LEGACY_PACKAGED_CBEAR_YAML[dataset]})")
         return "**CBEAR default** (filtered_bc, knn pairs, actor weight decay 1.0)"
     if variant == returns.YAML_OFF:
         return (f"CBEAR {variant} (the constructor's defaults without {dataset}.yml: filtered_bc, knn pairs, actor "
@@ -144,7 +146,7 @@ def cbear_default_block() -> str:
         + "".join(f" On {ds} the default is the packaged `{ds}.yml` (`{v}` over the constructor's defaults); its earlier "
                   f"default cells, the constructor's defaults, are the `{returns.YAML_OFF}` rows, and a table of a budget "
                   "the new default has not run at has no difference column."
-                  for ds, v in returns.PACKAGED_CBEAR_YAML.items())
+                  for ds, v in returns.LEGACY_PACKAGED_CBEAR_YAML.items())  # as the cells were launched (see above)
     )
     groups: dict[tuple, dict[str, str]] = {}
     for r in summary:

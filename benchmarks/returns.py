@@ -27,8 +27,10 @@ budget) already has a final row is skipped, so a batch can be relaunched.
 
 Code: this file is the command line (the launcher starts ``python benchmarks/returns.py --cell JSON`` and
 ``--calibrate...`` subprocesses of it) and re-exports the names of its parts beside it: ``returns_config`` (matrix,
-result files, CSV columns), ``returns_variants`` (variant keys and the relabeling of older cells: ``FORMER_*``,
-``PACKAGED_CBEAR_YAML``, ``BEFORE_PACKAGED_YAML``, ``YAML_OFF``), ``returns_model`` (model building),
+result files, CSV columns), ``returns_variants`` (a variant is constructor keywords, checked against the
+algorithm's constructor; ``PACKAGED_CBEAR_YAML``, ``YAML_OFF``), ``returns_legacy`` (the rows already in returns.csv,
+whose variants are in the benchmark's former short keys, and their relabeling: ``FORMER_*``, ``BEFORE_PACKAGED_YAML``,
+only for those rows), ``returns_model`` (model building),
 ``returns_calibration``, ``returns_cells`` (one cell, the CSV), ``returns_launch`` (matrix, snapshot, batch) and
 ``returns_aggregate`` (summary and plots).
 
@@ -94,31 +96,39 @@ from returns_variants import (  # noqa: E402
     FORMER_DEFAULTS,
     FORMER_PACKAGED_YAML,
     LEGACY_CBEAR_DEFAULT,
+    LEGACY_PACKAGED_CBEAR_YAML,
     PACKAGED_CBEAR_YAML,
-    POLICY_VARIANT_KEYS,
     PRE_ISSUE13_SNAPSHOTS,
-    VARIANT_KEYS,
     YAML_OFF,
+    calibration_entry,
     calibration_variant,
+    canonical_variant,
     cell_key,
+    check_variant,
+    constructor_kwargs,
+    is_historical,
     merge_variant,
     row_variant,
+    todays_variant,
     variant_key,
     variant_kwargs,
+    variant_name,
 )
 from timing import interleaved_blocks, paired_ratio, train_ms_per_step  # noqa: E402
 
 __all__ = [
     "ALGOS", "BEFORE_PACKAGED_YAML", "CALIBRATION_JSON", "COLUMNS", "CORE_SEEDS", "DATASETS", "DEFAULT_BUDGET",
     "EQ7_EXACT", "FORMER_BEAR_DEFAULTS", "FORMER_CBEAR_DEFAULTS", "FORMER_DEFAULTS", "FORMER_PACKAGED_YAML", "ISSUE_STEPS",
-    "LEGACY_CBEAR_DEFAULT", "MUJOCO", "N_SEGMENTS", "N_TRIPLETS", "OOD_PROBE", "PACKAGED_CBEAR_YAML",
-    "PEER_CALIBRATION_JSON", "PEER_RUNNER", "PEER_SPEED_LABEL", "PEERS", "POLICY_VARIANT_KEYS",
-    "PRE_ISSUE13_SNAPSHOTS", "RESULTS_CSV", "SWEEP", "VARIANT_CALIBRATION_JSON", "VARIANT_KEYS", "YAML_OFF",
+    "LEGACY_CBEAR_DEFAULT", "LEGACY_PACKAGED_CBEAR_YAML", "MUJOCO", "N_SEGMENTS", "N_TRIPLETS", "OOD_PROBE",
+    "PACKAGED_CBEAR_YAML", "PEER_CALIBRATION_JSON", "PEER_RUNNER", "PEER_SPEED_LABEL", "PEERS",
+    "PRE_ISSUE13_SNAPSHOTS", "RESULTS_CSV", "SWEEP", "VARIANT_CALIBRATION_JSON", "YAML_OFF",
     "aggregate", "append_rows", "build_model", "calibrate", "calibrate_peers", "calibrate_variants",
-    "calibration_variant", "cell_key", "command_line", "cpu_hours_estimate", "dataset_path", "finish_cell",
-    "finished_keys", "interleaved_blocks", "label", "launch", "load_cells", "main", "make_snapshot", "matrix",
-    "merge_peer_calibration", "merge_variant", "paired_ratio", "plot_curves", "row_variant", "run_cell",
-    "run_peer_cell", "train_ms_per_step", "variant_key", "variant_kwargs", "worker_env", "write_summary_md",
+    "calibration_entry", "calibration_variant", "canonical_variant", "cell_key", "check_variant", "command_line",
+    "constructor_kwargs", "cpu_hours_estimate", "dataset_path", "finish_cell", "finished_keys", "interleaved_blocks",
+    "is_historical",
+    "label", "launch", "load_cells", "main", "make_snapshot", "matrix", "merge_peer_calibration", "merge_variant",
+    "paired_ratio", "plot_curves", "row_variant", "run_cell", "run_peer_cell", "todays_variant", "train_ms_per_step",
+    "variant_key", "variant_kwargs", "variant_name", "worker_env", "write_summary_md",
 ]
 
 
@@ -145,12 +155,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant-calibration", default=VARIANT_CALIBRATION_JSON)
     p.add_argument("--timed-as", default="",
                    help="use this variant's --variant-calibration entry for every cell launched (for a variant whose "
-                        "step does the same work, e.g. another lambda)")
+                        "step does the same work, e.g. another quality_weight)")
     p.add_argument("--variants", nargs="*", default=[],
-                   help="extra CBEAR cells per dataset and core seed, e.g. q_normalization=mean_abs (with --core-only "
-                        "and --algos cbear: only those, the default cells being done)")
+                   help="extra CBEAR cells per dataset and core seed, each constructor keywords KEY=VALUE[,KEY=VALUE...] "
+                        "(values true/false, null, numbers, strings; a policy keyword as policy_kwargs.NAME=VALUE), e.g. "
+                        "backbone=td3,quality_weight=0 or actor_objective=eq7,pairing=neighbor (with --core-only and "
+                        "--algos cbear: only those, the default cells being done)")
     p.add_argument("--variant-algos", nargs="+", choices=["cbear", "bear", "hybrid"], default=["cbear"],
-                   help="the algorithms the --variants cells run (default cbear), e.g. bear with test_action=mean")
+                   help="the algorithms the --variants cells run (default cbear), e.g. bear with "
+                        "policy_kwargs.test_action=mean")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--mujoco-episodes", type=int, default=5)
     p.add_argument("--classic-episodes", type=int, default=10)

@@ -13,7 +13,7 @@ import common  # noqa: E402
 from peers.protocol import PeerPool  # noqa: E402
 from returns_config import PEER_SPEED_LABEL, command_line  # noqa: E402
 from returns_model import build_model  # noqa: E402
-from returns_variants import YAML_OFF, variant_key  # noqa: E402
+from returns_variants import YAML_OFF, canonical_variant, variant_key  # noqa: E402
 from timing import interleaved_blocks, paired_ratio, train_ms_per_step  # noqa: E402
 
 
@@ -157,6 +157,7 @@ def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: f
     import torch as th
 
     th.set_num_threads(1)
+    variants = [canonical_variant("cbear", v) for v in variants]  # entries are keyed by the canonical spelling
     with open(base_calibration, encoding="utf-8") as f:
         base = json.load(f)
     old: dict[str, Any] = {}

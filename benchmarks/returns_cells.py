@@ -17,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 from returns_config import COLUMNS, N_SEGMENTS, N_TRIPLETS, OOD_PROBE, PEER_RUNNER, PEERS, dataset_path  # noqa: E402
 from returns_model import build_model  # noqa: E402
-from returns_variants import cell_key  # noqa: E402
+from returns_variants import constructor_kwargs, finished_cell_keys, kwargs_json  # noqa: E402
 
 
 def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
@@ -120,9 +120,10 @@ class _Member:
     def finish(self) -> list[dict[str, Any]]:
         import torch as th
 
+        # the model's own arguments as built (every default resolved): the row says what ran, no relabeling needed
         return finish_cell(self.spec, self.env_id, self.rows, warmup_steps=self.kwargs.get("warmup_steps", ""),
                            quality_weight=self.kwargs.get("quality_weight", ""), torch_threads=th.get_num_threads(),
-                           seeds_together=self.together)
+                           seeds_together=self.together, constructor_kwargs=kwargs_json(constructor_kwargs(self.model)))
 
 
 def finish_cell(spec: dict[str, Any], env_id: str, rows: list[dict[str, Any]], **cell_fields: Any) -> list[dict[str, Any]]:
@@ -238,5 +239,6 @@ def append_rows(path: str, rows: list[dict[str, Any]]) -> None:
 
 
 def finished_keys(path: str) -> set[tuple]:
-    return {cell_key(r) for r in common.read_csv(path) if r.get("final") == "1"}
+    """The finished cells of the CSV at ``path`` (``returns_variants.finished_cell_keys``)."""
+    return finished_cell_keys(common.read_csv(path))
 

@@ -36,8 +36,10 @@ COLUMNS = [
     "quality_weight", "eval_index", "step", "calib_time_s", "train_wall_s", "wall_s", "mean_return",
     "std_return", "normalized_score", "clf_acc_train", "clf_acc_probe", "ood_rate", "transitivity", "final",
     "n_eval_episodes", "torch_threads", "snapshot_commit", "git_commit", "git_dirty", "machine", "date",
-    "command", "run_id", "ood_distance", "seeds_together",
+    "command", "run_id", "ood_distance", "seeds_together", "constructor_kwargs",
 ]
+# constructor_kwargs: the model's fully resolved constructor arguments as built (JSON; returns_variants.constructor_kwargs),
+# in every row of ours written since variants are constructor keywords; empty in the older rows and in the peers'.
 
 
 

@@ -30,7 +30,7 @@ from returns_config import (  # noqa: E402
     cell_steps,
     command_line,
 )
-from returns_variants import calibration_variant, variant_key, variant_kwargs  # noqa: E402
+from returns_variants import calibration_entry, calibration_variant, canonical_variant, check_variant  # noqa: E402
 
 # the command-line entry the cell and calibration subprocesses run
 RETURNS_SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "returns.py")
@@ -60,9 +60,11 @@ def worker_env(snap: str) -> dict[str, str]:
 def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None,
            variants: list[str] | None = None, seeds: list[int] | None = None,
            variant_algos: Sequence[str] = ("cbear",)) -> list[tuple[str, str, str, int]]:
-    """Cells (dataset, algo, variant, seed) in launch order: the core matrix, the λ sweep, then ``variants`` (extra
-    cells of each of ``variant_algos``, CBEAR by default, e.g. ``objective=eq7,q_weight=1``, or BEAR's
-    ``test_action=mean``, on every dataset and seed). ``seeds``: the core and variant seeds (default ``CORE_SEEDS``)."""
+    """Cells (dataset, algo, variant, seed) in launch order: the core matrix, the λ sweep (``quality_weight``), then
+    ``variants`` (extra cells of each of ``variant_algos``, CBEAR by default, e.g. ``actor_objective=eq7,pairing=neighbor``,
+    or BEAR's ``policy_kwargs.test_action=mean``, on every dataset and seed), each checked against the algorithm's
+    constructor (``returns_variants.check_variant``) and named in its canonical spelling. ``seeds``: the core and
+    variant seeds (default ``CORE_SEEDS``)."""
     seeds = list(CORE_SEEDS if seeds is None else seeds)
     cells = []
     if core:
@@ -74,15 +76,16 @@ def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None
         for seed in SWEEP["seeds"]:
             for ds in SWEEP["datasets"]:
                 for lam in SWEEP["lambdas"]:
-                    cells.append((ds, "cbear", f"lambda={lam}", seed))
+                    cells.append((ds, "cbear", canonical_variant("cbear", f"quality_weight={lam}"), seed))
     for variant in variants or []:
         for algo in variant_algos:
-            variant_kwargs(algo, variant)  # fail before anything runs
+            check_variant(algo, variant)  # fail before anything runs
     for variant in variants or []:
         for algo in variant_algos:
+            named = canonical_variant(algo, variant)
             for seed in seeds:
                 for ds in DATASETS:
-                    cells.append((ds, algo, variant, seed))
+                    cells.append((ds, algo, named, seed))
     return cells
 
 
@@ -161,9 +164,10 @@ def launch(args: argparse.Namespace) -> None:
                 queue = []
                 break
             queue.pop(0)
-            # a variant timed by --calibrate-variants trains for its own calibrated step count
-            timed = variant_key(algo, args.timed_as or calibration_variant(algo, variant, ds), ds)
-            key = timed if timed in ms else f"{algo}/{ds}"
+            # a variant timed by --calibrate-variants trains for its own calibrated step count (an entry of the same
+            # arguments, whatever its spelling, the legacy short keys of an older entry included)
+            timed = args.timed_as or (calibration_variant(algo, variant, ds) if algo in ALGOS else "default")
+            key = calibration_entry([k for k in ms if "[" in k], algo, timed, ds) or f"{algo}/{ds}"
             spec = {
                 "dataset": ds, "algo": algo, "variant": variant, "seed": seeds[0], "seeds": seeds, "budget_s": budget,
                 "ms_per_step": ms[key],

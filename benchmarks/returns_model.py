@@ -8,7 +8,9 @@ from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from returns_config import dataset_path  # noqa: E402
-from returns_variants import variant_kwargs  # noqa: E402
+from returns_variants import constructor_kwargs, variant_kwargs  # noqa: E402
+
+__all__ = ["build_model", "constructor_kwargs"]
 
 
 class _CaptureWriter:
@@ -36,7 +38,10 @@ def build_model(algo: str, dataset: str, seed: int, variant: str = "default", st
     # A CBEAR variant is the constructor's defaults plus the variant; the default is the packaged YAML (see
     # PACKAGED_CBEAR_YAML). The other algorithms have no variant cells, only their YAML.
     kwargs = {} if algo == "cbear" and variant != "default" else load_hyperparams(env_id, algo)
-    kwargs.update(variant_kwargs(algo, variant))
+    given = variant_kwargs(algo, variant)
+    if "policy_kwargs" in given:  # a variant's policy keywords go beside the YAML's, not instead of them
+        given["policy_kwargs"] = {**(kwargs.get("policy_kwargs") or {}), **given["policy_kwargs"]}
+    kwargs.update(given)
     if algo == "bear":
         kwargs["warmup_steps"] = int(round(0.2 * steps))
     cls = algorithm_class(algo)

@@ -1,191 +1,380 @@
-"""returns.py's variants: "key=value,..." -> constructor keywords, and the relabeling of older cells in today's terms.
+"""returns.py's variants: a cell's variant is the algorithm's own constructor keywords, ``"KEY=VALUE[,KEY=VALUE...]"``.
 
-Constants another change may touch (a packaged YAML, a former default) are all here: ``FORMER_*``, ``EQ7_EXACT``,
-``PACKAGED_CBEAR_YAML``, ``BEFORE_PACKAGED_YAML``, ``YAML_OFF``. benchmarks/returns.py re-exports every name.
+A variant such as ``backbone=td3,partners_in_batch=true,quality_weight=0`` names constructor arguments as the
+constructor spells them, with YAML-like scalar values (``true`` / ``false``, ``null`` / ``none``, integers, floats
+such as ``1e-3`` or ``inf``, else a string); a policy keyword is ``policy_kwargs.NAME=VALUE`` (e.g.
+``policy_kwargs.test_action=mean``). Each key is checked against the algorithm's table of argument rules
+(``algorithm_class(algo).argument_checks()``) and the whole variant against its constructor (built without networks),
+so a removed or misspelled argument, a bad value or a setting the chosen parts do not read is refused before any cell
+runs. ``"default"`` is the constructor's defaults plus the packaged YAML (what a user gets); ``YAML_OFF`` the
+constructor's defaults alone. A CBEAR *variant* cell is the constructor's defaults plus the variant, never the YAML, so
+a variant means the same on every dataset.
+
+The rows already in ``returns.csv`` were written in the benchmark's former short keys (``lambda``, ``clone``, ...):
+``returns_legacy.py`` reads them, and only them (a row is historical when it has no ``constructor_kwargs``, the
+column every new row fills). benchmarks/returns.py re-exports every name.
 """
 
 from __future__ import annotations
 
+import json
+import math
+import numbers
+import os
+import sys
+from collections.abc import Iterable
 from typing import Any
 
-# What CBEAR's "default" ran in the snapshots of sb3_cbear taken before today's default, in today's variant terms.
-# Before issue 13: Appendix A.4's −Q − λ·C − β·H (actor_objective="eq7", q_weight=1). Then, during issue 13's
-# screening: classifier-filtered cloning with the paper's ε-neighbor pairs (16 kept; on MuJoCo all policy pairs).
-LEGACY_CBEAR_DEFAULT = "pairing=neighbor,max_neighbors=16,objective=eq7,q_weight=1"
-PRE_ISSUE13_SNAPSHOTS = {"ed39634", "f8c22cd", "86511a3"}
-FORMER_CBEAR_DEFAULTS = {
-    **{commit: LEGACY_CBEAR_DEFAULT for commit in PRE_ISSUE13_SNAPSHOTS},
-    **{commit: "pairing=neighbor,max_neighbors=16" for commit in ("f7b8fc8", "2ca0fe5", "4b7e1d3", "36f5b1d")},
-    # Issue 13's first default (filtered_bc, knn pairs) had no actor weight decay.
-    **{commit: "actor_wd=0" for commit in ("1d667df", "4bf1b38", "6dbde58", "2318ade", "0fa7f87")},
-}
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from returns_legacy import (  # noqa: E402
+    BEFORE_PACKAGED_YAML,
+    EQ7_EXACT,
+    FORMER_BEAR_DEFAULTS,
+    FORMER_CBEAR_DEFAULTS,
+    FORMER_DEFAULTS,
+    FORMER_PACKAGED_YAML,
+    LEGACY_CBEAR_DEFAULT,
+    LEGACY_COST_NEUTRAL_KEYS,
+    LEGACY_PACKAGED_CBEAR_YAML,
+    PRE_ISSUE13_SNAPSHOTS,
+    YAML_OFF,
+    legacy_in_todays_arguments,
+    legacy_label,
+    merge_variant,
+)
 
+__all__ = [
+    "BEFORE_PACKAGED_YAML", "COST_NEUTRAL_KEYS", "EQ7_EXACT", "FORMER_BEAR_DEFAULTS", "FORMER_CBEAR_DEFAULTS",
+    "FORMER_DEFAULTS", "FORMER_PACKAGED_YAML", "LEGACY_CBEAR_DEFAULT", "LEGACY_PACKAGED_CBEAR_YAML",
+    "NOT_VARIANT_ARGUMENTS", "PACKAGED_CBEAR_YAML", "POLICY_PREFIX", "PRE_ISSUE13_SNAPSHOTS", "YAML_OFF",
+    "calibration_entry", "calibration_variant", "canonical_variant", "cell_key", "check_variant", "constructor_kwargs",
+    "finished_cell_keys", "format_value", "is_historical", "kwargs_json", "merge_variant", "parse_value",
+    "row_variant",
+    "todays_variant", "variant_key", "variant_kwargs", "variant_name",
+]
 
-# The paper's Eq. 7 exactly (no Q term, the paper's ε-neighbor pairs): the screening cells ran it as
-# "objective=eq7,q_weight=0" on a snapshot whose pairing default was the paper's.
-EQ7_EXACT = "pairing=neighbor,max_neighbors=16,objective=eq7,q_weight=0"
-
-
-def merge_variant(base: str, variant: str) -> str:
-    """``variant``'s keys laid over ``base``'s (both "k=v,k=v"; "default" is empty), in base's key order first."""
-    merged: dict[str, str] = {}
-    for part in [*base.split(","), *([] if variant == "default" else variant.split(","))]:
-        if part and part != "default":
-            key, _, value = part.partition("=")
-            merged[key] = value
-    return ",".join(f"{k}={v}" for k, v in merged.items()) or "default"
-
-
-# BEAR's test-time action became the authors' argmax of Q over 10 policy samples in 93a4623; the BEAR cells of the
-# snapshots before it executed tanh of the mean.
-FORMER_BEAR_DEFAULTS = {commit: "test_action=mean" for commit in PRE_ISSUE13_SNAPSHOTS}
-FORMER_DEFAULTS = {"cbear": FORMER_CBEAR_DEFAULTS, "bear": FORMER_BEAR_DEFAULTS}
-
-
-# CBEAR's packaged per-env YAML where it is not empty, as a variant (tests/test_benchmarks_returns.py checks it against
-# sb3_cbear/hyperparams), and the snapshots that ran before it (when the YAML was empty). A CBEAR *variant* cell is the
-# constructor's defaults plus the variant, never the YAML (so a variant means the same on every dataset and in every
-# snapshot); the "default" cell is what a user gets: the constructor plus the packaged YAML. Hence, on such a dataset,
-# a variant cell whose settings are the YAML's is a "default" cell, and a "default" cell of an older snapshot ran the
-# constructor's defaults, "yaml=off" in today's terms.
+# CBEAR's packaged per-env YAML where it is not empty, as a variant in canonical spelling (tests/test_benchmarks_returns.py
+# checks it against sb3_cbear/hyperparams). On such a dataset, a variant cell whose settings are the YAML's is a
+# "default" cell.
 PACKAGED_CBEAR_YAML = {
-    "halfcheetah": "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2,actor_clip=none,"
-                   "pairs_in_batch=on,q_critic=first,target=smoothed,target_actor=on,fit_sigma=off,beta=0,"
-                   "critic_clip=none,filter_norm=batch_mean,lr=0.001"}
-BEFORE_PACKAGED_YAML = {"halfcheetah": frozenset({
-    "0fa7f87", "15bde1f", "1d667df", "2ca0fe5", "2f8da2e", "3db1dec", "4b7e1d3", "4bf1b38", "86511a3", "8845240",
-    "8dbb4eb", "b08d285", "ed39634", "ed90367", "f51358d", "f8c22cd", "f18291d"})}
-YAML_OFF = "yaml=off"  # the constructor's defaults on a dataset whose packaged YAML sets CBEAR values
+    "halfcheetah": "backbone=td3,partners_in_batch=true,learning_rate=0.001,critic_max_grad_norm=null,"
+                   "actor_max_grad_norm=null"}
 
-# Earlier packaged YAMLs and the snapshots that shipped each: a "default" cell of such a snapshot ran that YAML, a
-# variant in today's terms. (No default cell ran on the first three: their cells were launched as explicit variant
-# strings. Default cells of two snapshots ran the fourth, the YAML at the constructor's learning rate.)
-_FIRST_HALFCHEETAH_YAML = "clone=mse,q_weight=2.5,q_normalization=mean_abs,actor_wd=0,policy_delay=2"
-_SECOND_HALFCHEETAH_YAML = _FIRST_HALFCHEETAH_YAML + ",actor_clip=none"
-_THIRD_HALFCHEETAH_YAML = _SECOND_HALFCHEETAH_YAML + ",pairs_in_batch=on,q_critic=first"
-_FOURTH_HALFCHEETAH_YAML = (_THIRD_HALFCHEETAH_YAML + ",target=smoothed,target_actor=on,fit_sigma=off,beta=0,critic_clip=none,"
-                            "filter_norm=batch_mean")  # at the constructor's learning rate, 3e-4
-FORMER_PACKAGED_YAML = {"halfcheetah": {
-    **dict.fromkeys(("64b959a", "2d2bcf2", "0de4ee8", "998d9a6", "07c4485", "dd1cdc4", "6a39fee", "c6e273a",
-                     "1db7d34", "17a969c", "a827a3d", "d865341"), _FIRST_HALFCHEETAH_YAML),
-    **dict.fromkeys(("1ea0cf2", "b6218b7", "846dcbc", "4d836c8", "d77d96a", "d9f3622", "2db3b8b", "f39a2ac",
-                     "eff3709", "a236b96", "586b19a", "b58f5ee", "982aaca", "eed4290", "7d95b7c", "fda9d1e"),
-                    _SECOND_HALFCHEETAH_YAML),
-    **dict.fromkeys(("9b7836a", "ed0e664", "373c239", "6243f0e", "2e58020", "ffe4803", "0c1e277", "4e49047",
-                     "bc785d9", "7f422e7", "11c170d", "bff3faa", "337d239", "ddf83b6", "0df2f70", "e802cf6",
-                     "2c85044"), _THIRD_HALFCHEETAH_YAML),
-    **dict.fromkeys(("444fb79", "545fcab"), _FOURTH_HALFCHEETAH_YAML)}}
+POLICY_PREFIX = "policy_kwargs."
+# Constructor arguments that are not a cell's variant: the cell sets them (seed, device, verbosity, no logs), and
+# policy_kwargs is spelled key by key (POLICY_PREFIX)
+NOT_VARIANT_ARGUMENTS = frozenset({"seed", "device", "verbose", "tensorboard_log", "policy_kwargs"})
+# Arguments that change no operation of a train step, only its numbers (learning rates): no step cost of their own.
+COST_NEUTRAL_KEYS = frozenset({"learning_rate", "actor_learning_rate"})
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# today's vocabulary: constructor keywords
+# ------------------------------------------------------------------------------------------------------------------
+def parse_value(text: str) -> Any:
+    """A YAML-like scalar: ``true`` / ``false``, ``null`` / ``none`` (any case), an integer, a float (``1e-3``,
+    ``inf``), else the string itself."""
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("null", "none"):
+        return None
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def format_value(value: Any) -> str:
+    """The inverse of :func:`parse_value` for the values a variant holds (a float keeps its point: ``0.0``)."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def _algorithm(algo: str) -> type:
+    from sb3_cbear import algorithm_class
+
+    return algorithm_class(algo)
+
+
+def _argument_checks(cls: type) -> dict[str, Any] | None:
+    """The class's table of argument rules; None for an sb3_cbear snapshot older than the table (a worker of an old
+    snapshot: its constructor checks the arguments itself)."""
+    checks = getattr(cls, "argument_checks", None)
+    return None if checks is None else checks()
+
+
+def _policy_parameters(cls: type) -> set[str] | None:
+    import inspect
+
+    policy = getattr(cls, "policy_aliases", {}).get("MlpPolicy")
+    if policy is None:
+        return None
+    return {name for klass in policy.__mro__ if "__init__" in vars(klass)
+            for name in inspect.signature(klass.__init__).parameters} - {"self", "args", "kwargs"}
+
+
+def _as_real(check: Any, value: Any) -> Any:
+    """An integer given for a real-valued argument, as a float (``quality_weight=0`` is ``quality_weight=0.0``)."""
+    types = getattr(check, "types", ())
+    if (isinstance(value, numbers.Integral) and not isinstance(value, bool) and numbers.Real in types
+            and numbers.Integral not in types):
+        return float(value)
+    return value
+
+
+def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
+    """``"backbone=td3,quality_weight=0"`` -> ``{"backbone": "td3", "quality_weight": 0.0}``; ``"default"`` and
+    ``YAML_OFF`` -> ``{}``. Each key must be a constructor argument of ``algo``'s class (or ``policy_kwargs.NAME`` with
+    NAME a parameter of its policy) and each value pass that argument's rule.
+
+    :raises ValueError: ``unknown variant ...`` naming the key, or the rule a value breaks
+    """
+    if variant in ("default", YAML_OFF):
+        return {}
+    cls = _algorithm(algo)
+    checks = _argument_checks(cls)
+    policy_parameters = _policy_parameters(cls)
+    kwargs: dict[str, Any] = {}
+    for part in variant.split(","):
+        key, sep, text = part.partition("=")
+        key = key.strip()
+        known = checks is None or (key in checks and key not in NOT_VARIANT_ARGUMENTS)
+        if key.startswith(POLICY_PREFIX):
+            known = policy_parameters is None or key[len(POLICY_PREFIX):] in policy_parameters
+        if not sep or not key or not known:
+            names = sorted(set(checks or ()) - NOT_VARIANT_ARGUMENTS)
+            raise ValueError(
+                f"unknown variant {variant!r} for {algo}: {part!r} is not KEY=VALUE with KEY a constructor argument of "
+                f"{cls.__name__} ({', '.join(names)}) or {POLICY_PREFIX}NAME with NAME a parameter of its policy; or "
+                f"the variant is 'default' or {YAML_OFF!r}")
+        value = parse_value(text)
+        if key.startswith(POLICY_PREFIX):
+            kwargs.setdefault("policy_kwargs", {})[key[len(POLICY_PREFIX):]] = value
+            continue
+        if checks is not None:
+            value = _as_real(checks[key], value)
+            try:
+                checks[key](cls.__name__, key, value)
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"variant {variant!r} for {algo}: {error}") from None
+        kwargs[key] = value
+    return kwargs
+
+
+def check_variant(algo: str, variant: str) -> dict[str, Any]:
+    """:func:`variant_kwargs`, then the constructor itself on them (no networks built): a setting the chosen parts do
+    not read, or a combination the constructor refuses, fails here rather than in a cell. :return: the keywords"""
+    kwargs = variant_kwargs(algo, variant)
+    if kwargs:
+        cls = _algorithm(algo)
+        try:
+            cls("MlpPolicy", None, None, _init_setup_model=False, **kwargs)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"variant {variant!r} for {algo}: {error}") from None
+    return kwargs
+
+
+def _order(algo: str) -> list[str]:
+    """Argument names in the order a variant names them: the algorithm's own first (CBEAR: its parts and their
+    settings), then its base classes' (the classifier layer's, then the shared ones)."""
+    cls = _algorithm(algo)
+    names: list[str] = []
+    for klass in cls.__mro__:
+        names += [n for n in vars(klass).get("own_checks", {}) if n not in names]
+    return names
+
+
+def variant_name(algo: str, kwargs: dict[str, Any]) -> str:
+    """The canonical variant of constructor keywords (``"default"`` for none): the arguments in :func:`_order`, policy
+    keywords last, each value as :func:`format_value` writes it."""
+    order = _order(algo)
+    plain = sorted((k for k in kwargs if k != "policy_kwargs"), key=lambda k: (order.index(k) if k in order else 999, k))
+    parts = [f"{k}={format_value(kwargs[k])}" for k in plain]
+    parts += [f"{POLICY_PREFIX}{k}={format_value(v)}" for k, v in sorted((kwargs.get("policy_kwargs") or {}).items())]
+    return ",".join(parts) or "default"
+
+
+def canonical_variant(algo: str, variant: str) -> str:
+    """The variant in canonical order and spelling (``quality_weight=0,backbone=td3`` ->
+    ``backbone=td3,quality_weight=0.0``); ``"default"`` and ``YAML_OFF`` stay as they are."""
+    if variant in ("default", YAML_OFF):
+        return variant
+    return variant_name(algo, variant_kwargs(algo, variant))
+
+
+def constructor_kwargs(model: Any) -> dict[str, Any]:
+    """The fully resolved constructor arguments of a built model: every name of its class's argument table, read from
+    the model (the arguments the policy carries, ``n_critics`` and ``actor_learning_rate``, from its
+    ``policy_kwargs``), ``policy_kwargs`` included; a value JSON cannot hold (a learning-rate schedule, an activation
+    class) is left out, a torch device written as its name. An sb3_cbear older than the table: its constructors'
+    named parameters instead."""
+    import inspect
+
+    cls = type(model)
+    checks = _argument_checks(cls)
+    if checks is not None:
+        names = list(checks)
+    else:
+        names = [n for klass in reversed(cls.__mro__) if "__init__" in vars(klass)
+                 for n in inspect.signature(klass.__init__).parameters
+                 if n not in ("self", "policy", "env", "dataset", "args", "kwargs") and not n.startswith("_")]
+    policy_kwargs = dict(getattr(model, "policy_kwargs", None) or {})
+    out: dict[str, Any] = {}
+    for name in dict.fromkeys(names):
+        if hasattr(model, name):
+            value = getattr(model, name)
+        elif name in policy_kwargs:
+            value = policy_kwargs[name]
+        else:
+            continue
+        value = _jsonable(value)
+        if value is not _SKIP:
+            out[name] = value
+    return out
+
+
+_SKIP = object()
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` as JSON holds it (dicts and lists entry by entry, unholdable entries dropped), or ``_SKIP``."""
+    if isinstance(value, dict):
+        items = {str(k): _jsonable(v) for k, v in value.items()}
+        return {k: v for k, v in items.items() if v is not _SKIP}
+    if isinstance(value, list | tuple):
+        items = [_jsonable(v) for v in value]
+        return _SKIP if any(v is _SKIP for v in items) else items
+    if type(value).__name__ == "device" and type(value).__module__.startswith("torch"):
+        return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return value  # json writes Infinity / NaN (Python reads them back)
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return _SKIP
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# the calibration entry a cell is timed by
+# ------------------------------------------------------------------------------------------------------------------
+def calibration_variant(algo: str, variant: str, dataset: str) -> str:
+    """The variant whose calibration entry a cell uses: the packaged YAML's settings for a "default" CBEAR cell,
+    without the arguments that cost nothing (``COST_NEUTRAL_KEYS``: the step with them is the step without them)."""
+    if algo == "cbear" and variant == "default" and dataset in PACKAGED_CBEAR_YAML:
+        variant = PACKAGED_CBEAR_YAML[dataset]
+    if variant in ("default", YAML_OFF):
+        return variant
+    kept = {k: v for k, v in variant_kwargs(algo, variant).items() if k not in COST_NEUTRAL_KEYS}
+    return variant_name(algo, kept)
+
+
+def variant_key(algo: str, variant: str, dataset: str) -> str:
+    """The calibration entry of a variant cell: ``cbear[backbone=td3]/halfcheetah``."""
+    return f"{algo}[{variant}]/{dataset}"
+
+
+def _costly_arguments(algo: str, variant: str) -> dict[str, Any] | None:
+    """A calibration entry's variant (today's or, in an older entry, legacy) as today's arguments, without the
+    cost-neutral ones; None where neither reads it."""
+    try:
+        kwargs = variant_kwargs(algo, variant)
+    except ValueError:
+        kept = ",".join(p for p in variant.split(",") if p.partition("=")[0] not in LEGACY_COST_NEUTRAL_KEYS)
+        kwargs = legacy_in_todays_arguments(algo, kept or "default")
+    return None if kwargs is None else {k: v for k, v in kwargs.items() if k not in COST_NEUTRAL_KEYS}
+
+
+def calibration_entry(entries: Iterable[str], algo: str, variant: str, dataset: str) -> str | None:
+    """The key of ``entries`` (``calibration_variants.json``'s) that times ``variant`` on ``dataset``: its own, else
+    one whose variant, read in today's terms (an entry written in the legacy short keys too), is the same arguments;
+    None when there is none (the cell is then timed as the algorithm's anchor, ``algo/dataset``)."""
+    entries = list(entries)
+    own = variant_key(algo, variant, dataset)
+    if own in entries or variant in ("default", YAML_OFF):
+        return own if own in entries else None
+    wanted = _costly_arguments(algo, variant)
+    head, tail = f"{algo}[", f"]/{dataset}"
+    for key in entries:
+        if wanted is not None and key.startswith(head) and key.endswith(tail):
+            if _costly_arguments(algo, key[len(head):-len(tail)]) == wanted:
+                return key
+    return None
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# rows: a cell's variant as the aggregate names it
+# ------------------------------------------------------------------------------------------------------------------
+def is_historical(row: dict[str, Any]) -> bool:
+    """A row written before variants were constructor keywords: it has no ``constructor_kwargs`` (every new row of
+    ours has them); its variant is then in the legacy short keys (``returns_legacy.py``)."""
+    return not row.get("constructor_kwargs")
+
+
+def _is_packaged_yaml(algo: str, dataset: str, kwargs: dict[str, Any] | None) -> bool:
+    return (algo == "cbear" and dataset in PACKAGED_CBEAR_YAML and kwargs is not None
+            and kwargs == variant_kwargs(algo, PACKAGED_CBEAR_YAML[dataset]))
 
 
 def row_variant(row: dict[str, Any]) -> str:
-    """A row's variant in today's terms: cells of a former default are relabeled (the CSV is left as written), and
-    CBEAR cells are named after today's packaged YAML (``PACKAGED_CBEAR_YAML``)."""
-    variant = str(row["variant"])
-    algo, commit, ds = str(row.get("algo")), str(row.get("snapshot_commit", "")), str(row.get("dataset"))
-    former = FORMER_DEFAULTS.get(algo, {}).get(commit)
-    variant = variant if former is None else merge_variant(former, variant)
-    if algo == "cbear" and ds in PACKAGED_CBEAR_YAML:
-        if variant == "default" and commit in BEFORE_PACKAGED_YAML[ds]:
-            return YAML_OFF
-        if variant == "default" and commit in FORMER_PACKAGED_YAML.get(ds, {}):
-            variant = FORMER_PACKAGED_YAML[ds][commit]
-        if variant not in ("default", YAML_OFF) and variant_kwargs(algo, variant) == variant_kwargs(
-                algo, PACKAGED_CBEAR_YAML[ds]):
-            return "default"
+    """A row's variant as the aggregate names it. A new row: its variant in canonical spelling, or "default" where it
+    is the dataset's packaged CBEAR YAML. A historical row: its legacy label (``returns_legacy.legacy_label``: former
+    defaults relabeled), or "default" where that translates into today's packaged YAML."""
+    algo, ds = str(row.get("algo")), str(row.get("dataset"))
+    if not is_historical(row):
+        try:
+            variant = canonical_variant(algo, str(row["variant"]))
+        except ValueError:  # a cell of a snapshot whose constructor had other arguments: as it was launched
+            return str(row["variant"])
+        return "default" if _is_packaged_yaml(algo, ds, variant_kwargs(algo, variant)) else variant
+    variant = legacy_label(row)
+    if variant not in ("default", YAML_OFF) and _is_packaged_yaml(algo, ds, legacy_in_todays_arguments(algo, variant)):
+        return "default"
     return variant
 
 
-# Variant keys that change no operation of a train step, only its numbers (a learning rate): no step cost of their own.
-COST_NEUTRAL_KEYS = frozenset({"lr"})
-
-
-def calibration_variant(algo: str, variant: str, dataset: str) -> str:
-    """The variant whose calibration entry a cell uses: the packaged YAML's settings for a "default" CBEAR cell,
-    without the keys that cost nothing (``COST_NEUTRAL_KEYS``: the step with them is the step without them)."""
-    if algo == "cbear" and variant == "default" and dataset in PACKAGED_CBEAR_YAML:
-        variant = PACKAGED_CBEAR_YAML[dataset]
-    if variant == "default":
+def todays_variant(row: dict[str, Any]) -> str | None:
+    """A row's variant as a cell launched today would name it (:func:`canonical_variant`), a historical row's where its
+    legacy label translates exactly; None where it does not (an option since removed)."""
+    variant = row_variant(row)
+    if variant in ("default", YAML_OFF):
         return variant
-    kept = [part for part in variant.split(",") if part.partition("=")[0] not in COST_NEUTRAL_KEYS]
-    return ",".join(kept) or "default"
+    if not is_historical(row):
+        try:
+            return canonical_variant(str(row.get("algo")), variant)
+        except ValueError:
+            return None
+    kwargs = legacy_in_todays_arguments(str(row.get("algo")), variant)
+    if kwargs is None:
+        return None
+    return variant_name(str(row.get("algo")), kwargs)
 
 
 def cell_key(row: dict[str, Any]) -> tuple[str, str, str, int, float]:
     return (str(row["dataset"]), str(row["algo"]), row_variant(row), int(row["seed"]), round(float(row["budget_s"]), 3))
 
 
-def _float_or_none(value: str) -> float | None:
-    """A variant value that may switch a setting off: "none" -> None, else a float."""
-    return None if value == "none" else float(value)
-
-
-def _on_off(value: str) -> bool:
-    """A switch: "on" -> True, "off" -> False (anything else is an error, not a silent False)."""
-    if value not in ("on", "off"):
-        raise ValueError(f"expected 'on' or 'off', got {value!r}")
-    return value == "on"
-
-
-# variant "key=value[,key=value...]" of a cell -> constructor keywords and their types ("lambda" is λ, Table A3's name)
-VARIANT_KEYS: dict[str, tuple[str, Any]] = {
-    "lambda": ("quality_weight", float),
-    "beta": ("entropy_weight", float),  # β of Eq. 7
-    "objective": ("actor_objective", str),
-    "filter": ("filter_weight", str),
-    "filter_norm": ("filter_normalization", str),  # "batch_mean": cloning weights divided by their batch mean
-    "clone": ("clone_loss", str),
-    "pair_values": ("pair_values", str),
-    "q_weight": ("q_weight", float),
-    "q_normalization": ("q_normalization", str),
-    "q_critic": ("q_term_critic", str),
-    "bc_weight": ("bc_weight", float),
-    "pairing": ("pairing", str),
-    "neighbor_epsilon": ("neighbor_epsilon", float),
-    "max_neighbors": ("max_neighbors", int),
-    "actor_wd": ("actor_weight_decay", float),
-    "policy_delay": ("policy_delay", int),
-    "pairs_in_batch": ("partners_in_batch", _on_off),  # "on": the minibatch's second half is the first's partners
-    "target": ("target_action", str),  # "smoothed": TD3's target policy smoothing
-    "target_actor": ("target_actor", _on_off),  # "on": a Polyak-averaged actor for the TD target
-    "fit_sigma": ("fit_log_std", _on_off),  # "off": no likelihood fit of σ beside the mean's squared error
-    "test_action": ("test_action", str),  # a policy keyword: goes into policy_kwargs
-    "actor_clip": ("actor_max_grad_norm", _float_or_none),  # "none": no clipping
-    "critic_clip": ("critic_max_grad_norm", _float_or_none),
-    "batch": ("batch_size", int),  # minibatch rows; with pairs_in_batch=on, half of them are the other half's partners
-    "lr": ("learning_rate", float),  # every network's rate (the actor's follows it: actor_learning_rate=None)
-    "yaml": ("", str),  # "yaml=off": no keyword; names the constructor's defaults (see PACKAGED_CBEAR_YAML)
-}
-
-POLICY_VARIANT_KEYS = {"test_action"}
-# The keys a BEAR cell takes (the rest are CBEAR's; HybridBEAR, a CBEAR, takes them all). "lr" is not among them:
-# BEAR's actor has its own rate (actor_learning_rate), so one "every network's rate" would mean something else there.
-BEAR_VARIANT_KEYS = frozenset({"test_action", "batch", "actor_clip", "critic_clip"})
-
-
-def variant_kwargs(algo: str, variant: str) -> dict[str, Any]:
-    """``"objective=eq7,q_weight=1"`` -> ``{"actor_objective": "eq7", "q_weight": 1.0}``; ``"default"`` -> ``{}``."""
-    if variant == "default":
-        return {}
-    kwargs: dict[str, Any] = {}
-    for part in variant.split(","):
-        key, sep, value = part.partition("=")
-        if not sep or key not in VARIANT_KEYS:
-            raise ValueError(f"unknown variant {variant!r}: expected 'default' or KEY=VALUE[,KEY=VALUE...] with KEY in "
-                             f"{sorted(VARIANT_KEYS)}")
-        if algo == "bear" and key not in BEAR_VARIANT_KEYS:
-            raise ValueError(f"unknown variant {variant!r} for bear: its keys are {sorted(BEAR_VARIANT_KEYS)}")
-        name, cast = VARIANT_KEYS[key]
-        if key == "yaml":
-            if value != "off":
-                raise ValueError(f"unknown variant {variant!r}: 'yaml' takes only 'off' (the constructor's defaults)")
+def finished_cell_keys(rows: Iterable[dict[str, Any]]) -> set[tuple]:
+    """The keys of the finished cells of ``rows``: each under its aggregate name (:func:`cell_key`) and, where it has
+    one, under the name a cell launched today gives the same arguments (:func:`todays_variant`), so a launch does not
+    run again a historical cell it repeats (``quality_weight=0.0`` is the old ``lambda=0.0``)."""
+    keys: set[tuple] = set()
+    for r in rows:
+        if r.get("final") != "1":
             continue
-        if key in POLICY_VARIANT_KEYS:
-            kwargs.setdefault("policy_kwargs", {})[name] = cast(value)
-        else:
-            kwargs[name] = cast(value)
-    return kwargs
+        key = cell_key(r)
+        keys.add(key)
+        today = todays_variant(r)
+        if today is not None:
+            keys.add((key[0], key[1], today, key[3], key[4]))
+    return keys
 
 
-def variant_key(algo: str, variant: str, dataset: str) -> str:
-    """The calibration entry of a variant cell: ``cbear[policy_delay=2]/halfcheetah``."""
-    return f"{algo}[{variant}]/{dataset}"
+def kwargs_json(kwargs: dict[str, Any]) -> str:
+    """The ``constructor_kwargs`` column: sorted-key JSON."""
+    return json.dumps(kwargs, sort_keys=True)
+

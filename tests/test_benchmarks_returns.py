@@ -17,6 +17,7 @@ from tests.bench_modules import load_benchmark as _load
 
 returns = _load("returns")
 common = _load("common")
+legacy = _load("returns_legacy")
 
 
 def test_matrix_priority_order():
@@ -26,8 +27,9 @@ def test_matrix_priority_order():
     assert {c[2] for c in core} == {"default"}
     assert {c[0] for c in core} == set(returns.DATASETS) and {c[1] for c in core} == set(returns.ALGOS)
     assert {c[3] for c in core} == {42, 123, 456, 789, 1011}
-    assert all(c[1] == "cbear" and c[2] in ("lambda=0.0", "lambda=0.5") and c[3] in (42, 123, 456) for c in sweep)
-    assert returns.variant_kwargs("cbear", "lambda=0.5") == {"quality_weight": 0.5}
+    assert all(c[1] == "cbear" and c[2] in ("quality_weight=0.0", "quality_weight=0.5") and c[3] in (42, 123, 456)
+               for c in sweep)
+    assert returns.variant_kwargs("cbear", "quality_weight=0.5") == {"quality_weight": 0.5}
 
 
 def test_statistics():
@@ -189,11 +191,24 @@ def test_peer_cell_end_to_end(tmp_path):
 
 
 def test_variant_cells():
-    cells = returns.matrix(core=False, sweep=False, variants=["q_normalization=mean_abs"])
-    assert len(cells) == 5 * len(returns.CORE_SEEDS) and {c[2] for c in cells} == {"q_normalization=mean_abs"}
-    assert returns.variant_kwargs("cbear", "q_normalization=mean_abs") == {"q_normalization": "mean_abs"}
-    with pytest.raises(ValueError, match="unknown variant 'tau=0.1'"):
-        returns.matrix(core=False, sweep=False, variants=["tau=0.1"])
+    """A variant is constructor keywords, named in canonical order and spelling; each key and value is checked against
+    the constructor, and so is the combination (a setting the chosen parts do not read)."""
+    cells = returns.matrix(core=False, sweep=False, variants=["quality_weight=0,backbone=td3"])
+    assert len(cells) == 5 * len(returns.CORE_SEEDS) and {c[2] for c in cells} == {"backbone=td3,quality_weight=0.0"}
+    assert returns.variant_kwargs("cbear", "backbone=td3,partners_in_batch=true,quality_weight=0,"
+                                  "actor_max_grad_norm=null,tau=0.01") == {
+        "backbone": "td3", "partners_in_batch": True, "quality_weight": 0.0, "actor_max_grad_norm": None, "tau": 0.01}
+    assert returns.variant_kwargs("cbear", "neighbor_epsilon=inf,pairing=neighbor,max_neighbors=8") == {
+        "neighbor_epsilon": float("inf"), "pairing": "neighbor", "max_neighbors": 8}
+    for removed in ("clone_loss=mse", "q_normalization=mean_abs", "lambda=0.0", "seed=3", "policy_kwargs.bogus=1"):
+        with pytest.raises(ValueError, match=f"unknown variant '{removed}' for cbear"):
+            returns.matrix(core=False, sweep=False, variants=[removed])
+    with pytest.raises(ValueError, match="backbone must be one of 'sac', 'td3', got 'ddpg'"):
+        returns.variant_kwargs("cbear", "backbone=ddpg")
+    with pytest.raises(ValueError, match="max_neighbors must be an integer"):
+        returns.variant_kwargs("cbear", "max_neighbors=2.5")
+    with pytest.raises(ValueError, match="entropy_weight=0.0 is a setting of backbone='sac'"):
+        returns.matrix(core=False, sweep=False, variants=["backbone=td3,entropy_weight=0"])
 
 
 def test_interleaved_blocks_rotates_and_sizes():
@@ -216,7 +231,8 @@ def test_former_defaults_relabel_cells_in_todays_terms():
 
 
 def test_packaged_cbear_yaml_is_the_variant_the_benchmark_names():
-    """PACKAGED_CBEAR_YAML must say what sb3_cbear/hyperparams ships, and every other dataset's CBEAR YAML is empty."""
+    """PACKAGED_CBEAR_YAML must say what sb3_cbear/hyperparams ships, and every other dataset's CBEAR YAML is empty;
+    the legacy label of the cells that ran it (LEGACY_PACKAGED_CBEAR_YAML) must be the same arguments."""
     from sb3_cbear.hyperparams import load_hyperparams
 
     env_ids = {"pendulum": "Pendulum-v1", "mountaincarcontinuous": "MountainCarContinuous-v0",
@@ -224,12 +240,17 @@ def test_packaged_cbear_yaml_is_the_variant_the_benchmark_names():
     for ds, env_id in env_ids.items():
         shipped = load_hyperparams(env_id, "cbear")
         assert shipped == returns.variant_kwargs("cbear", returns.PACKAGED_CBEAR_YAML.get(ds, "default")), ds
+    assert all(returns.canonical_variant("cbear", v) == v for v in returns.PACKAGED_CBEAR_YAML.values())
+    assert set(returns.LEGACY_PACKAGED_CBEAR_YAML) == set(returns.PACKAGED_CBEAR_YAML)
+    for ds, label in returns.LEGACY_PACKAGED_CBEAR_YAML.items():
+        assert legacy.legacy_in_todays_arguments("cbear", label) == returns.variant_kwargs(
+            "cbear", returns.PACKAGED_CBEAR_YAML[ds]), ds
 
 
 def test_cells_are_named_after_todays_packaged_yaml():
     """On a dataset with a CBEAR YAML: a variant cell with the YAML's settings is a default cell, a default cell of a
     snapshot before the YAML ran the constructor's defaults ("yaml=off"); other datasets and algorithms are untouched."""
-    yaml = returns.PACKAGED_CBEAR_YAML["halfcheetah"]
+    yaml = returns.LEGACY_PACKAGED_CBEAR_YAML["halfcheetah"]  # as the historical cells were launched
     old = "15bde1f"  # a snapshot before the YAML, of the constructor default of today
     assert old in returns.BEFORE_PACKAGED_YAML["halfcheetah"] and old not in returns.FORMER_CBEAR_DEFAULTS
     cell = dict(algo="cbear", dataset="halfcheetah", snapshot_commit="abc1234")
@@ -237,6 +258,13 @@ def test_cells_are_named_after_todays_packaged_yaml():
     assert returns.row_variant({**cell, "variant": "default", "snapshot_commit": old}) == "yaml=off"
     assert returns.row_variant({**cell, "variant": "default"}) == "default"  # a snapshot with the YAML
     assert returns.row_variant({**cell, "variant": "lambda=0.0"}) == "lambda=0.0"  # variants are constructor-relative
+    # a new row (it records its constructor arguments) is named in today's vocabulary, canonically
+    new = {**cell, "constructor_kwargs": "{}"}
+    today = returns.PACKAGED_CBEAR_YAML["halfcheetah"]
+    assert returns.row_variant({**new, "variant": today}) == "default"
+    assert returns.row_variant({**new, "variant": ",".join(reversed(today.split(",")))}) == "default"
+    assert returns.row_variant({**new, "variant": "quality_weight=0"}) == "quality_weight=0.0"
+    assert returns.row_variant({**new, "dataset": "hopper", "variant": today}) == today
     # the same settings in another order or spelling are the same cell
     reordered = ",".join(reversed(yaml.split(","))).replace("q_weight=2.5", "q_weight=2.50")
     assert returns.row_variant({**cell, "variant": reordered}) == "default"
@@ -250,12 +278,20 @@ def test_cells_are_named_after_todays_packaged_yaml():
     with pytest.raises(ValueError, match="yaml"):
         returns.variant_kwargs("cbear", "yaml=on")
     # a default cell is timed as the YAML's settings (but its learning rate, which costs nothing); a variant as itself
-    assert returns.calibration_variant("cbear", "default", "halfcheetah") == yaml.replace(",lr=0.001", "")
+    timed = returns.calibration_variant("cbear", "default", "halfcheetah")
+    assert timed == "backbone=td3,partners_in_batch=true,critic_max_grad_norm=null,actor_max_grad_norm=null"
     assert returns.calibration_variant("cbear", "default", "hopper") == "default"
-    assert returns.calibration_variant("cbear", "lambda=0.0", "halfcheetah") == "lambda=0.0"
+    assert returns.calibration_variant("cbear", "quality_weight=0.0", "halfcheetah") == "quality_weight=0.0"
     # a learning rate changes no operation of the step: timed as the variant without it
-    assert returns.calibration_variant("cbear", "lambda=0.0,lr=0.001", "hopper") == "lambda=0.0"
-    assert returns.calibration_variant("cbear", "lr=0.001", "hopper") == "default"
+    assert returns.calibration_variant("cbear", "quality_weight=0,learning_rate=0.001", "hopper") == "quality_weight=0.0"
+    assert returns.calibration_variant("cbear", "learning_rate=0.001", "hopper") == "default"
+    # the entry of the same arguments times it, an older entry in the legacy short keys too
+    entries = [f"cbear[{yaml.replace(',lr=0.001', '')}]/halfcheetah", "cbear[policy_delay=2]/halfcheetah"]
+    assert returns.calibration_entry(entries, "cbear", timed, "halfcheetah") == entries[0]
+    assert returns.calibration_entry(entries, "cbear", timed, "hopper") is None
+    assert returns.calibration_entry(entries, "cbear", "backbone=td3", "halfcheetah") is None
+    assert returns.calibration_entry([f"cbear[{timed}]/halfcheetah", *entries], "cbear", timed,
+                                     "halfcheetah") == f"cbear[{timed}]/halfcheetah"
 
 
 def test_cell_log_names_fit_a_file_name_and_stay_distinct():
@@ -305,13 +341,71 @@ def test_a_cell_of_seeds_trained_together_writes_each_seed_as_its_cell(tmp_path,
     # and each seed's own logged classifier accuracy, not the members' mean
     np.testing.assert_allclose([r["clf_acc_train"] for r in together[1:]], [r["clf_acc_train"] for r in alone[1:]],
                                rtol=1e-3)
+    # every row records the model's resolved constructor arguments: CBEAR's defaults, every part setting resolved
+    import json
+
+    recorded = json.loads(rows[0]["constructor_kwargs"])
+    assert all(json.loads(r["constructor_kwargs"]) == {**recorded, "seed": r["seed"]} for r in rows)
+    assert {k: recorded[k] for k in ("backbone", "actor_objective", "pairing", "max_neighbors", "partners_in_batch",
+                                     "q_weight", "actor_weight_decay", "entropy_weight", "seed", "device")} == {
+        "backbone": "sac", "actor_objective": "filtered_bc", "pairing": "knn", "max_neighbors": 10,
+        "partners_in_batch": False, "q_weight": 0.0, "actor_weight_decay": 1.0, "entropy_weight": 0.01, "seed": 1,
+        "device": "cpu"}
+    assert recorded["policy_kwargs"]["actor_weight_decay"] == 1.0 and recorded["n_critics"] == 2
+    from sb3_cbear import CBEAR
+
+    assert set(recorded) == set(CBEAR.argument_checks())  # every argument, none left out
+    assert not returns.is_historical(rows[0]) and returns.row_variant(rows[0]) == "default"
 
 
 def test_variant_cells_of_bear():
     """--variant-algos bear: BEAR cells of a variant (its test-time rule); CBEAR's keys are refused for BEAR."""
-    cells = returns.matrix(core=False, sweep=False, variants=["test_action=mean"], variant_algos=["bear"], seeds=[7])
-    assert cells == [(ds, "bear", "test_action=mean", 7) for ds in returns.DATASETS]
-    assert returns.variant_kwargs("bear", "test_action=mean") == {"policy_kwargs": {"test_action": "mean"}}
-    with pytest.raises(ValueError, match="unknown variant 'lambda=0' for bear"):
-        returns.matrix(core=False, sweep=False, variants=["lambda=0"], variant_algos=["bear"])
-    assert {c[1] for c in returns.matrix(core=False, sweep=False, variants=["lambda=0"])} == {"cbear"}
+    variant = "policy_kwargs.test_action=mean"
+    cells = returns.matrix(core=False, sweep=False, variants=[variant], variant_algos=["bear"], seeds=[7])
+    assert cells == [(ds, "bear", variant, 7) for ds in returns.DATASETS]
+    assert returns.variant_kwargs("bear", variant) == {"policy_kwargs": {"test_action": "mean"}}
+    with pytest.raises(ValueError, match="unknown variant 'quality_weight=0' for bear"):
+        returns.matrix(core=False, sweep=False, variants=["quality_weight=0"], variant_algos=["bear"])
+    assert {c[1] for c in returns.matrix(core=False, sweep=False, variants=["quality_weight=0"])} == {"cbear"}
+    # BEAR's cells before its argmax-Q test action are that variant in today's terms
+    old = dict(algo="bear", dataset="pendulum", variant="default", snapshot_commit="86511a3", seed=1, budget_s=1,
+               final="1")
+    assert returns.todays_variant(old) == variant
+
+
+def test_historical_variants_translate_exactly_or_keep_their_label():
+    """Every variant of the rows in returns.csv is read by the legacy part only: where it translates into today's
+    arguments the constructor accepts them; the labels with a removed option translate to nothing."""
+    rows = common.read_csv(os.path.join(BENCH, "results", "returns.csv"))
+    assert rows and all(returns.is_historical(r) for r in rows)  # written before the constructor_kwargs column
+    untranslated = set()
+    for r in rows:
+        algo, label = r["algo"], returns.row_variant(r)
+        today = returns.todays_variant(r)
+        if today is None:
+            untranslated.add(label)
+        elif algo in returns.ALGOS and today not in ("default", returns.YAML_OFF):
+            returns.check_variant(algo, today)  # today's constructor builds it
+    removed = ("pair_values=", "bc_weight=", "clone=mse", "q_normalization=mean_abs")
+    assert untranslated and all(any(k in v for k in removed) for v in untranslated), untranslated
+    # the paper's forms, in today's terms
+    names = {legacy.LEGACY_CBEAR_DEFAULT: "actor_objective=eq7,q_weight=1.0,pairing=neighbor",
+             legacy.EQ7_EXACT: "actor_objective=eq7,pairing=neighbor", "actor_wd=0,lambda=0.0":
+             "quality_weight=0.0,actor_weight_decay=0.0"}
+    for label, name in names.items():
+        assert returns.variant_name("cbear", legacy.legacy_in_todays_arguments("cbear", label)) == name
+    # removed options (and mixes of the former backbones' parts) do not translate
+    for label in ("pair_values=critic", "clone=mse", "q_weight=10,q_normalization=mean_abs", "filter=binary",
+                  "target=smoothed", "pairing=neighbor,pairs_in_batch=on"):
+        assert legacy.legacy_in_todays_arguments("cbear", label) is None, label
+
+
+def test_a_launch_skips_the_historical_cells_it_repeats(tmp_path):
+    """finished_keys names a historical cell also as today's cell of the same arguments: the λ sweep's old
+    "lambda=0.0" cells are today's "quality_weight=0.0" ones; a removed option's cells are only their label."""
+    csv_path = str(tmp_path / "returns.csv")
+    returns.append_rows(csv_path, _rows("hopper", "cbear", 42, 1.0, variant="lambda=0.0"))
+    returns.append_rows(csv_path, _rows("hopper", "cbear", 42, 1.0, variant="pair_values=critic"))
+    done = returns.finished_keys(csv_path)
+    assert {k[2] for k in done} == {"lambda=0.0", "quality_weight=0.0", "pair_values=critic"}
+    assert ("hopper", "cbear", returns.matrix(core=False, seeds=[42])[0][2], 42, 10.0) in done
