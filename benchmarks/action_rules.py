@@ -15,9 +15,9 @@ normalized, and the paired difference of each rule from the first with a bootstr
 
 Run::
 
-    python benchmarks/action_rules.py                       # BEAR, Pendulum and MountainCar, 5 seeds, 300 s budget
-    python benchmarks/action_rules.py --datasets pendulum --seeds 42 123
-    python benchmarks/action_rules.py --quick --out-dir /tmp/rules   # 20 steps, 2 seeds, 2 episodes: the script works
+    python -m benchmarks.action_rules                       # BEAR, Pendulum and MountainCar, 5 seeds, 300 s budget
+    python -m benchmarks.action_rules --datasets pendulum --seeds 42 123
+    python -m benchmarks.action_rules --quick --out-dir /tmp/rules   # 20 steps, 2 seeds, 2 episodes: the script works
 
 Cost: the budget's steps once per dataset for all seeds together (BEAR, 5 seeds, 300 s: about 15 min a dataset on
 one core), plus ``len(rules)`` evaluations per seed.
@@ -36,10 +36,9 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-from returns_config import CALIBRATION_JSON, cell_steps  # noqa: E402
-from returns_model import build_model  # noqa: E402
+from . import common
+from .returns_config import CALIBRATION_JSON, cell_steps
+from .returns_model import build_model
 
 RULES = ("mean", "argmax_q", "classifier")
 COLUMNS = ["dataset", "env_id", "algo", "seed", "steps", "budget_s", "ms_per_step", "rule", "n_eval_episodes",
@@ -147,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.datasets, args.seeds, args.episodes = ["pendulum"], args.seeds[:2], 2
     commit, dirty = common.git_commit()
-    command = " ".join(shlex.quote(a) for a in ["python", "benchmarks/action_rules.py", *(argv or sys.argv[1:])])
+    command = " ".join(shlex.quote(a) for a in ["python", "-m", "benchmarks.action_rules", *(argv or sys.argv[1:])])
     os.makedirs(args.out_dir, exist_ok=True)
     csv_path = os.path.join(args.out_dir, "action_rules.csv")
     for dataset in args.datasets:

@@ -9,7 +9,7 @@ The paper's claims are checked on the paper's CBEAR, Appendix A.4's form (varian
 pre-issue-13 default); the filtered_bc default's numbers stand beside it, and its own rows ("issue 13: ...", the
 screened variants) are not paper claims.
 
-    python benchmarks/claims.py            # -> benchmarks/results/CLAIMS.md
+    python -m benchmarks.claims            # -> benchmarks/results/CLAIMS.md
 """
 
 from __future__ import annotations
@@ -22,14 +22,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-import returns as R  # noqa: E402
+from . import common
+from . import returns as R  # noqa: E402
 
 RES = common.RESULTS_DIR
-CMD_RETURNS = "python benchmarks/returns.py --launch --budget-seconds 150 && python benchmarks/returns.py --aggregate"
-CMD_SPEED = "python benchmarks/speed.py"
-CMD_SPEED_QUICK = "python benchmarks/speed.py --quick"
+CMD_RETURNS = "python -m benchmarks.returns --launch --budget-seconds 150 && python -m benchmarks.returns --aggregate"
+CMD_SPEED = "python -m benchmarks.speed"
+CMD_SPEED_QUICK = "python -m benchmarks.speed --quick"
 
 # The paper's numbers (typed from the paper, nowhere else)
 PAPER_TABLE4 = {  # Table 4, final return mean ± std: BEAR, Classification-BEAR, third column (Hybrid)
@@ -210,7 +209,7 @@ def load_inputs(budget: float | None = None) -> Inputs:
     speed = common.read_csv(os.path.join(RES, "speed.csv"))
     budget_txt = f"{budget:.0f} s" if budget is not None else "n/a"
     cmds = sorted({rs[-1].get("command", "") for rs in cells.values()} - {""})
-    cmd_ret = " ; ".join(cmds) + " && python benchmarks/returns.py --aggregate" if cmds else CMD_RETURNS
+    cmd_ret = " ; ".join(cmds) + " && python -m benchmarks.returns --aggregate" if cmds else CMD_RETURNS
     return Inputs(all_cells, cells, other_cells, summary, speed, budget_txt, cmd_ret)
 
 
@@ -338,7 +337,7 @@ def speed_row(inp: Inputs) -> dict[str, str]:
         return row("Training speed: CBEAR 3–5× faster than BEAR", "3–5×", "pending", f"pending: {CMD_SPEED_QUICK}",
                    "pending")
     return row("Training speed: CBEAR 3–5× faster than BEAR (§1.3, §3.3.3, §4.2.3)", "3–5× (≈3× on average)",
-               "; ".join(speed_ours), f"python benchmarks/returns.py --calibrate (in --launch) ; {CMD_SPEED}",
+               "; ".join(speed_ours), f"python -m benchmarks.returns --calibrate (in --launch) ; {CMD_SPEED}",
                speed_verdict(allr))
 
 
@@ -590,7 +589,7 @@ def peers_row(inp: Inputs) -> dict[str, str]:
         peer_parts.append(part)
     if n_compared == 0:
         return row(claim, paper, "no peer cells at this budget (d3rlpy runs in the peer venv: benchmarks/peers/)",
-                   "pending: python benchmarks/returns.py --launch --algos d3rlpy-cql d3rlpy-iql d3rlpy-td3bc "
+                   "pending: python -m benchmarks.returns --launch --algos d3rlpy-cql d3rlpy-iql d3rlpy-td3bc "
                    "--no-calibrate", "pending")
     ours = (f"CBEAR in the paper's form ({PAPER_FORM}); "
             f"AUC = time-averaged return over the {inp.budget_txt} calibrated budget (6 evaluations), mean ± std over "
@@ -602,9 +601,9 @@ def peers_row(inp: Inputs) -> dict[str, str]:
 # ---- issue 13 (not paper claims): the default against BC, TD3+BC and BEAR, and the screened variants --------
 def launch_cmd(algo: str, variant: str, datasets: list[str] | tuple[str, ...], at: float, seeds=None) -> str:
     if algo == "cbear":
-        cmd = f"python benchmarks/returns.py --launch --algos cbear --variants-only --variants {variant}"
+        cmd = f"python -m benchmarks.returns --launch --algos cbear --variants-only --variants {variant}"
     else:
-        cmd = f"python benchmarks/returns.py --launch --algos {algo} --core-only"
+        cmd = f"python -m benchmarks.returns --launch --algos {algo} --core-only"
     cmd += f" --no-calibrate --budget-seconds {at:.0f} --datasets {' '.join(datasets)}"
     return cmd + (f" --seeds {' '.join(str(x) for x in seeds)}" if seeds else "")
 
@@ -629,7 +628,7 @@ def issue13_pending_row(all_cells: dict, ds: str, others: tuple[str, ...], claim
     counts = ", ".join(f"{names_of[g]}: {len(seeds_at(all_cells, ds, *g, at))}" for g in need)
     return row(claim, paper, f"pending at {at:.0f} s (seeds with a final score: {counts}; 2 needed)",
                "pending: " + " ; ".join(launch_cmd(a, v, [ds], at) for a, v in missing)
-               + " && python benchmarks/returns.py --aggregate", "pending")
+               + " && python -m benchmarks.returns --aggregate", "pending")
 
 
 def issue13_default_row(all_cells: dict, ds: str) -> dict[str, str]:
@@ -665,7 +664,7 @@ def issue13_default_row(all_cells: dict, ds: str) -> dict[str, str]:
         if hi < 0:
             significantly_below.append(ISSUE13_NAMES[o])
         keys += [k for k in all_cells if k[:3] == (ds, *issue13_group(o)) and abs(k[4] - at) < 1e-6]
-    cmd = cell_cmds(all_cells, keys) + " && python benchmarks/returns.py --aggregate"
+    cmd = cell_cmds(all_cells, keys) + " && python -m benchmarks.returns --aggregate"
     if not mujoco:
         # "not worse": refuted only by a difference whose CI lies below 0, not by a lower mean within the noise
         verdict = (f"not met: the default is below {', '.join(significantly_below)} (CI excludes 0)"
@@ -709,12 +708,12 @@ def screen_row(all_cells: dict, variant: str, sc_ds: tuple[str, ...], sc_budget:
         parts.append(txt)
     run = launch_cmd("cbear", variant, list(sc_ds), sc_budget, SCREEN["seeds"])
     if n_done == len(sc_ds):
-        cmd, verdict = (cell_cmds(all_cells, keys) + " && python benchmarks/returns.py --aggregate",
+        cmd, verdict = (cell_cmds(all_cells, keys) + " && python -m benchmarks.returns --aggregate",
                         "measured (a screen: seeds per dataset as shown, not a significance test)")
     elif n_done:
         cmd, verdict = cell_cmds(all_cells, keys) + f" ; pending: {run}", "partly pending"
     else:
-        cmd, verdict = f"pending: {run} && python benchmarks/returns.py --aggregate", "pending"
+        cmd, verdict = f"pending: {run} && python -m benchmarks.returns --aggregate", "pending"
     return row(claim, paper, "; ".join(parts), cmd, verdict)
 
 
@@ -765,7 +764,7 @@ def write(path: str, budget: float | None = None) -> None:
     commit, dirty = common.git_commit()
     cells = R.load_cells(os.path.join(RES, "returns.csv"))
     lines = ["# Claims of the Classification-BEAR paper against our measurements", "",
-             "Generated by `python benchmarks/claims.py` from `benchmarks/results/` (returns.csv, returns_summary.csv, "
+             "Generated by `python -m benchmarks.claims` from `benchmarks/results/` (returns.csv, returns_summary.csv, "
              "speed.csv, data_layer.json, long_run.json); do not edit. Only the paper's numbers are typed in the script.", "",
              f"Generated {common.utc_now()} at commit {commit}{' (dirty)' if dirty else ''}; "
              f"{len(cells)} finished return cells.",

@@ -14,7 +14,7 @@ tanh(μ(s)) five times during training. Options, as ``key=value`` pairs:
   σ to fit);
 - ``cosine=1``: cosine learning-rate decay to 0; ``lr=1e-4``; ``steps=18300``.
 
-    OMP_NUM_THREADS=1 python benchmarks/clone_decay.py --dataset hopper --option weight_decay=1.0 --seed 42
+    OMP_NUM_THREADS=1 python -m benchmarks.clone_decay --dataset hopper --option weight_decay=1.0 --seed 42
 
 writes ``benchmarks/results/clone_decay/<dataset>_<options>_<seed>.json`` with the curve, the command, commit and
 machine. Datasets are the shared ones (``--data-dir``, default ``../shared/datasets``).
@@ -33,9 +33,9 @@ import h5py
 import numpy as np
 import torch as th
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchmarks import common  # noqa: E402
 from sb3_cbear.common.networks import TanhGaussianActor, squashed_log_prob, squashed_sample  # noqa: E402
+
+from . import common
 
 ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 OPTIONS = {"weight_decay": 0.0, "log_std_min": -20.0, "boundary": 1e-4, "mse": 0.0, "cosine": 0.0, "lr": 3e-4,
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
     commit, dirty = common.git_commit()
     result = {
         "benchmark": "clone_decay", "dataset": args.dataset, "options": options, "seed": args.seed, "curve": curve,
-        "episodes": args.episodes, "command": "python benchmarks/clone_decay.py " + " ".join(argv or sys.argv[1:]),
+        "episodes": args.episodes, "command": "python -m benchmarks.clone_decay " + " ".join(argv or sys.argv[1:]),
         "git_commit": commit, "git_dirty": dirty, "machine": common.machine(), "date": common.utc_now(),
         "load_average": os.getloadavg(),
     }

@@ -8,7 +8,7 @@
 - for information: ``NeighborIndex`` build time on the 100K HalfCheetah states (z-scored, ε = 0.01) and
   ``partners`` time at batch 256.
 
-Run: ``python benchmarks/data_layer.py`` (from the repository root). Writes
+Run: ``python -m benchmarks.data_layer`` (from the repository root). Writes
 ``benchmarks/results/data_layer.json``.
 """
 
@@ -24,11 +24,10 @@ import textwrap
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import common  # noqa: E402
-from timing import interleaved_blocks  # noqa: E402
+from . import common
+from .timing import interleaved_blocks
 
+ROOT = Path(__file__).resolve().parents[1]
 RESULT = ROOT / "benchmarks" / "results" / "data_layer.json"
 
 # Runs in a fresh interpreter so that nothing else held in memory blurs the peak.

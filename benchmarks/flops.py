@@ -27,7 +27,7 @@ Definitions
 
 Self-check (prints the floor ratio of a plain 3-layer MLP training step)::
 
-    python benchmarks/flops.py [--threads 1] [--batch-size 256]
+    python -m benchmarks.flops [--threads 1] [--batch-size 256]
 """
 
 from __future__ import annotations

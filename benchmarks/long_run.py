@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+# Kept: tests/test_reliability_long_run.py runs this file as a script (``python benchmarks/long_run.py``), where no
+# package is known, and imports it as benchmarks.long_run; common.py is found beside it in both.
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 

@@ -3,8 +3,8 @@ step's GEMM floor (issue 14, part 5).
 
 Run::
 
-    python benchmarks/profile_step.py             # CBEAR (default, halfcheetah.yml), BEAR, HybridBEAR at K = 1 and 5
-    python benchmarks/profile_step.py --algos "CBEAR(default)" --members 1,2,5,10 --steps 40
+    python -m benchmarks.profile_step             # CBEAR (default, halfcheetah.yml), BEAR, HybridBEAR at K = 1 and 5
+    python -m benchmarks.profile_step --algos "CBEAR(default)" --members 1,2,5,10 --steps 40
 
 Writes ``benchmarks/results/profile_step.csv`` and ``profile_step.md`` (generated; do not edit).
 
@@ -40,13 +40,9 @@ import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-for _p in (str(HERE.parent), str(HERE)):
-    if _p not in sys.path:
-        sys.path.insert(0, _p)
+from . import common, speed
 
-import common  # noqa: E402
-import speed  # noqa: E402
+HERE = Path(__file__).resolve().parent
 
 ALGOS = ["CBEAR(default)", "CBEAR(halfcheetah.yml)", "BEAR(m=10)", "HybridBEAR"]
 PHASES = ["sample", "critic", "constraint", "actor_loss", "actor_update", "targets", "logging", "rest"]
@@ -189,7 +185,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     commit, dirty = common.git_commit()
     meta = {"commit": commit, "dirty": dirty, "date": common.utc_now(), "machine": common.machine(),
-            "torch_version": torch.__version__, "command": "python " + " ".join(sys.argv), "batch_size": a.batch_size}
+            "torch_version": torch.__version__, "batch_size": a.batch_size,
+            "command": " ".join(["python", "-m", "benchmarks.profile_step", *(argv if argv is not None else sys.argv[1:])])}
     data = speed.make_dataset(*speed.DATASETS[speed.SWEEP_DATASET])
     rows = []
     for label in a.algos:

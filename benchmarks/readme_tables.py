@@ -46,10 +46,19 @@ def _num(value: str | None, digits: int = 1) -> str:
     return "—" if math.isnan(x) else f"{x:.{digits}f}"
 
 
+def _benchmarks_importable() -> None:
+    """This script also runs as a file (``python benchmarks/readme_tables.py --check``: tests/test_readme.py and the
+    docs run it so, and load it by path), where the ``benchmarks`` package it reads (returns.py, claims.py) is not on
+    ``sys.path``: the checkout's root goes there, which also makes its sb3_cbear the one imported. Under ``python -m
+    benchmarks.readme_tables`` the root is there already."""
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
+
+
 def _full_matrix_estimate() -> list[str]:
     """The CPU hours of the full matrix at issue #4's step budgets, as returns_summary.md states them."""
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import returns
+    _benchmarks_importable()
+    from benchmarks import returns
 
     return returns.cpu_hours_estimate(returns.CALIBRATION_JSON)[:1]
 
@@ -88,9 +97,8 @@ def returns_block() -> str:
 
 def _bench_modules():
     """benchmarks/returns.py and benchmarks/claims.py (the variant names, the cell reader, the bootstrap)."""
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import claims
-    import returns
+    _benchmarks_importable()
+    from benchmarks import claims, returns
 
     return returns, claims
 
@@ -290,7 +298,7 @@ def members_block() -> str:
 
 
 def cli_block() -> str:
-    sys.path.insert(0, REPO)
+    _benchmarks_importable()
     from sb3_cbear.cli import build_parser
 
     parser = build_parser()

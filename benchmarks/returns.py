@@ -25,23 +25,24 @@ finished cell appends its rows (one per evaluation, the last with ``final=1``) t
 ``benchmarks/results/returns.csv`` under a file lock; a cell whose key (dataset, algo, variant, seed,
 budget) already has a final row is skipped, so a batch can be relaunched.
 
-Code: this file is the command line (the launcher starts ``python benchmarks/returns.py --cell JSON`` and
-``--calibrate...`` subprocesses of it) and re-exports the names of its parts beside it: ``returns_config`` (matrix,
-result files, CSV columns), ``returns_variants`` (a variant is constructor keywords, checked against the
-algorithm's constructor; ``PACKAGED_CBEAR_YAML``, ``YAML_OFF``), ``returns_legacy`` (the rows already in returns.csv,
-whose variants are in the benchmark's former short keys, and their relabeling: ``FORMER_*``, ``BEFORE_PACKAGED_YAML``,
-only for those rows), ``returns_model`` (model building),
-``returns_calibration``, ``returns_cells`` (one cell, the CSV), ``returns_launch`` (matrix, snapshot, batch) and
-``returns_aggregate`` (summary and plots).
+Code: this file is the command line (the launcher starts ``python -m benchmarks.returns --cell JSON`` and
+``--calibrate...`` subprocesses of it, which import sb3_cbear from the snapshot: ``returns_launch.use_snapshot``) and
+re-exports the names of its parts beside it: ``returns_config`` (matrix, result files, CSV columns),
+``returns_variants`` (a variant is constructor keywords, checked against the algorithm's constructor;
+``PACKAGED_CBEAR_YAML``, ``YAML_OFF``), ``returns_legacy`` (the rows already in returns.csv, whose variants are in the
+benchmark's former short keys, and their relabeling: ``FORMER_*``, ``BEFORE_PACKAGED_YAML``, only for those rows),
+``returns_model`` (model building), ``returns_calibration``, ``returns_cells`` (one cell, the CSV), ``returns_launch``
+(matrix, snapshot, batch) and ``returns_aggregate`` (summary and plots). Run it from the repository root as a module
+(``python -m benchmarks.returns``): benchmarks/ is a namespace package, its parts import each other relatively.
 
 Commands::
 
-    python benchmarks/returns.py --quick                 # 2 tiny cells, ~1 min, writes /tmp/returns_quick/
-    python benchmarks/returns.py --calibrate             # only the calibration
-    python benchmarks/returns.py --launch                # calibrate, core matrix, then the lambda sweep
-    python benchmarks/returns.py --launch --budget-seconds 100 --deadline 07:30
-    python benchmarks/returns.py --aggregate             # summary CSV/MD and learning-curve PNGs
-    python benchmarks/returns.py --launch --algos d3rlpy-cql d3rlpy-iql d3rlpy-td3bc --no-calibrate
+    python -m benchmarks.returns --quick                 # 2 tiny cells, ~1 min, writes /tmp/returns_quick/
+    python -m benchmarks.returns --calibrate             # only the calibration
+    python -m benchmarks.returns --launch                # calibrate, core matrix, then the lambda sweep
+    python -m benchmarks.returns --launch --budget-seconds 100 --deadline 07:30
+    python -m benchmarks.returns --aggregate             # summary CSV/MD and learning-curve PNGs
+    python -m benchmarks.returns --launch --algos d3rlpy-cql d3rlpy-iql d3rlpy-td3bc --no-calibrate
                                                          # d3rlpy peers (peer venv, benchmarks/peers/), budgets
                                                          # anchored to the existing calibration.json
 """
@@ -54,17 +55,16 @@ import os
 import sys
 import tempfile
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 # The parts live beside this file; every name other code uses as returns.X is re-exported here.
-from returns_aggregate import aggregate, cpu_hours_estimate, label, load_cells, plot_curves, write_summary_md  # noqa: E402
-from returns_calibration import (  # noqa: E402
+from .returns_aggregate import aggregate, cpu_hours_estimate, label, load_cells, plot_curves, write_summary_md
+from .returns_calibration import (
     calibrate,
     calibrate_peers,
     calibrate_variants,
     merge_peer_calibration,
 )
-from returns_cells import append_rows, finish_cell, finished_keys, run_cell, run_peer_cell  # noqa: E402
-from returns_config import (  # noqa: E402
+from .returns_cells import append_rows, finish_cell, finished_keys, run_cell, run_peer_cell
+from .returns_config import (
     ALGOS,
     CALIBRATION_JSON,
     COLUMNS,
@@ -86,9 +86,9 @@ from returns_config import (  # noqa: E402
     command_line,
     dataset_path,
 )
-from returns_launch import launch, make_snapshot, matrix, worker_env  # noqa: E402
-from returns_model import build_model  # noqa: E402
-from returns_variants import (  # noqa: E402
+from .returns_launch import SNAPSHOT_ENV, launch, make_snapshot, matrix, use_snapshot, worker_env
+from .returns_model import build_model
+from .returns_variants import (
     BEFORE_PACKAGED_YAML,
     EQ7_EXACT,
     FORMER_BEAR_DEFAULTS,
@@ -114,21 +114,21 @@ from returns_variants import (  # noqa: E402
     variant_kwargs,
     variant_name,
 )
-from timing import interleaved_blocks, paired_ratio, train_ms_per_step  # noqa: E402
+from .timing import interleaved_blocks, paired_ratio, train_ms_per_step
 
 __all__ = [
     "ALGOS", "BEFORE_PACKAGED_YAML", "CALIBRATION_JSON", "COLUMNS", "CORE_SEEDS", "DATASETS", "DEFAULT_BUDGET",
     "EQ7_EXACT", "FORMER_BEAR_DEFAULTS", "FORMER_CBEAR_DEFAULTS", "FORMER_DEFAULTS", "FORMER_PACKAGED_YAML", "ISSUE_STEPS",
     "LEGACY_CBEAR_DEFAULT", "LEGACY_PACKAGED_CBEAR_YAML", "MUJOCO", "N_SEGMENTS", "N_TRIPLETS", "OOD_PROBE",
     "PACKAGED_CBEAR_YAML", "PEER_CALIBRATION_JSON", "PEER_RUNNER", "PEER_SPEED_LABEL", "PEERS",
-    "PRE_ISSUE13_SNAPSHOTS", "RESULTS_CSV", "SWEEP", "VARIANT_CALIBRATION_JSON", "YAML_OFF",
+    "PRE_ISSUE13_SNAPSHOTS", "RESULTS_CSV", "SNAPSHOT_ENV", "SWEEP", "VARIANT_CALIBRATION_JSON", "YAML_OFF",
     "aggregate", "append_rows", "build_model", "calibrate", "calibrate_peers", "calibrate_variants",
     "calibration_entry", "calibration_variant", "canonical_variant", "cell_key", "check_variant", "command_line",
     "constructor_kwargs", "cpu_hours_estimate", "dataset_path", "finish_cell", "finished_keys", "interleaved_blocks",
     "is_historical",
     "label", "launch", "load_cells", "main", "make_snapshot", "matrix", "merge_peer_calibration", "merge_variant",
     "paired_ratio", "plot_curves", "row_variant", "run_cell", "run_peer_cell", "todays_variant", "train_ms_per_step",
-    "variant_key", "variant_kwargs", "variant_name", "worker_env", "write_summary_md",
+    "use_snapshot", "variant_key", "variant_kwargs", "variant_name", "worker_env", "write_summary_md",
 ]
 
 
@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out-dir", default=os.path.join(tempfile.gettempdir(), "returns_quick"))
     p.add_argument("--no-aggregate", action="store_true")
     args = p.parse_args(argv)
+    use_snapshot(os.environ.get(SNAPSHOT_ENV))  # a worker of launch(): the snapshot's sb3_cbear, not the checkout's
     if args.cell:
         spec = json.loads(args.cell)
         (run_peer_cell if spec["algo"] in PEERS else run_cell)(spec)

@@ -8,13 +8,12 @@ import sys
 import time
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-from peers.protocol import PeerPool  # noqa: E402
-from returns_config import PEER_SPEED_LABEL, command_line  # noqa: E402
-from returns_model import build_model  # noqa: E402
-from returns_variants import YAML_OFF, canonical_variant, variant_key  # noqa: E402
-from timing import interleaved_blocks, paired_ratio, train_ms_per_step  # noqa: E402
+from . import common
+from .peers.protocol import PeerPool
+from .returns_config import PEER_SPEED_LABEL, command_line
+from .returns_model import build_model
+from .returns_variants import YAML_OFF, canonical_variant, variant_key
+from .timing import interleaved_blocks, paired_ratio, train_ms_per_step
 
 
 def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str,
@@ -88,7 +87,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
     """
     import torch as th
 
-    from peers.make_venv import ensure_peer_venv
+    from .peers.make_venv import ensure_peer_venv
 
     if not ensure_peer_venv(quiet=True):
         print("[peers] no peer venv: peer cells cannot run", file=sys.stderr)

@@ -8,16 +8,14 @@ import json
 import os
 import shlex
 import subprocess
-import sys
 import tempfile
 import time
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-from returns_config import COLUMNS, N_SEGMENTS, N_TRIPLETS, OOD_PROBE, PEER_RUNNER, PEERS, dataset_path  # noqa: E402
-from returns_model import build_model  # noqa: E402
-from returns_variants import constructor_kwargs, finished_cell_keys, kwargs_json  # noqa: E402
+from . import common
+from .returns_config import COLUMNS, N_SEGMENTS, N_TRIPLETS, OOD_PROBE, PEER_RUNNER, PEERS, dataset_path
+from .returns_model import build_model
+from .returns_variants import constructor_kwargs, finished_cell_keys, kwargs_json
 
 
 def run_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
@@ -152,9 +150,10 @@ def run_peer_cell(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """
     import numpy as np
 
-    from peers.make_venv import peer_python
     from sb3_cbear.common.callbacks import OODRateCallback, ood_distance, ood_rate
     from sb3_cbear.common.evaluation import normalized_score
+
+    from .peers.make_venv import peer_python
 
     t_start = time.time()
     ds, algo, variant, seed = spec["dataset"], spec["algo"], spec["variant"], int(spec["seed"])

@@ -6,8 +6,7 @@ import os
 import shlex
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
+from . import common
 
 DATASETS = ["pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"]
 MUJOCO = {"halfcheetah", "hopper", "walker2d"}
@@ -52,5 +51,5 @@ def dataset_path(name: str) -> str:
 
 
 def command_line() -> str:
-    """This process's command line as ``python benchmarks/returns.py ...`` (the provenance of a result)."""
-    return " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]])
+    """This process's command line as ``python -m benchmarks.returns ...`` (the provenance of a result)."""
+    return " ".join(shlex.quote(a) for a in ["python", "-m", "benchmarks.returns", *sys.argv[1:]])

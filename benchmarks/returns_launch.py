@@ -1,5 +1,6 @@
 """returns.py's batch (parent process): the cell matrix, the sb3_cbear snapshot, and the launcher of the cell and
-calibration subprocesses (``python benchmarks/returns.py --cell JSON`` / ``--calibrate...``)."""
+calibration subprocesses (``python -m benchmarks.returns --cell JSON`` / ``--calibrate...``, from the checkout's root,
+importing sb3_cbear from the snapshot: :func:`use_snapshot`)."""
 
 from __future__ import annotations
 
@@ -15,11 +16,10 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-from returns_aggregate import aggregate  # noqa: E402
-from returns_cells import finished_keys  # noqa: E402
-from returns_config import (  # noqa: E402
+from . import common
+from .returns_aggregate import aggregate
+from .returns_cells import finished_keys
+from .returns_config import (
     ALGOS,
     CORE_SEEDS,
     DATASETS,
@@ -30,10 +30,12 @@ from returns_config import (  # noqa: E402
     cell_steps,
     command_line,
 )
-from returns_variants import calibration_entry, calibration_variant, canonical_variant, check_variant  # noqa: E402
+from .returns_variants import calibration_entry, calibration_variant, canonical_variant, check_variant
 
-# the command-line entry the cell and calibration subprocesses run
-RETURNS_SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "returns.py")
+# the command line the cell and calibration subprocesses run, from the checkout's root (cwd=common.REPO_ROOT): this
+# checkout's benchmark code, the snapshot's sb3_cbear (SNAPSHOT_ENV)
+RETURNS_MODULE = [sys.executable, "-m", "benchmarks.returns"]
+SNAPSHOT_ENV = "SB3_CBEAR_SNAPSHOT"  # set by worker_env: the snapshot folder whose sb3_cbear a worker imports
 
 
 def make_snapshot(rev: str = "HEAD") -> tuple[str, str]:
@@ -49,12 +51,41 @@ def make_snapshot(rev: str = "HEAD") -> tuple[str, str]:
 
 
 def worker_env(snap: str) -> dict[str, str]:
+    """The environment of a worker of the snapshot ``snap``: its folder in SNAPSHOT_ENV (read by
+    :func:`use_snapshot`) and first on PYTHONPATH (where a plain interpreter of the worker's finds the snapshot's
+    sb3_cbear: ``weights_at.py``'s ``python -c``); one thread."""
     env = dict(os.environ)
+    env[SNAPSHOT_ENV] = snap
     env["PYTHONPATH"] = snap + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["OMP_NUM_THREADS"] = "1"
     env["MKL_NUM_THREADS"] = "1"
     env["MUJOCO_GL"] = env.get("MUJOCO_GL", "egl")
     return env
+
+
+def use_snapshot(snap: str | None) -> None:
+    """In a worker (``snap``: its SNAPSHOT_ENV), import sb3_cbear from the snapshot, before anything else imports it.
+
+    Kept on purpose, and the one ``sys.path`` edit of the returns benchmark: under ``python -m benchmarks.returns`` the
+    checkout's root is first on ``sys.path``, ahead of PYTHONPATH, so its own sb3_cbear would shadow the snapshot's.
+    The package is imported here with the snapshot first on the path (then taken off again); its submodules follow the
+    package's ``__path__``, so every later ``import sb3_cbear...`` is the snapshot's, however old, while ``benchmarks``
+    stays the checkout's. No-op for ``snap`` None or empty.
+
+    :raises RuntimeError: sb3_cbear was imported from elsewhere first
+    """
+    if not snap:
+        return
+    loaded = sys.modules.get("sb3_cbear")
+    if loaded is None:
+        sys.path.insert(0, snap)
+        try:
+            import sb3_cbear as loaded
+        finally:
+            sys.path.remove(snap)
+    where = os.path.dirname(os.path.realpath(str(loaded.__file__)))
+    if where != os.path.join(os.path.realpath(snap), "sb3_cbear"):
+        raise RuntimeError(f"sb3_cbear was imported from {where}, not from the snapshot {snap}")
 
 
 def matrix(core: bool = True, sweep: bool = True, algos: list[str] | None = None,
@@ -97,11 +128,11 @@ def launch(args: argparse.Namespace) -> None:
     ours = [a for a in args.algos if a in ALGOS]
     # peers are anchored to our CBEAR's calibrated ms/step, so CBEAR is calibrated whenever ours are
     if not os.path.isfile(cal_path) or (ours and not args.no_calibrate):
-        cmd = [sys.executable, RETURNS_SCRIPT, "--calibrate", "--calib-seconds", str(args.calib_seconds),
+        cmd = [*RETURNS_MODULE, "--calibrate", "--calib-seconds", str(args.calib_seconds),
                "--calibration", cal_path, "--datasets", *args.datasets,
                "--algos", *(ours if "cbear" in ours else ["cbear", *ours])]
         print(f"{common.utc_now()} calibrating: {' '.join(cmd)}", flush=True)
-        subprocess.run(cmd, env=env, check=True)
+        subprocess.run(cmd, env=env, check=True, cwd=common.REPO_ROOT)
     with open(cal_path, encoding="utf-8") as f:
         cal = json.load(f)
     ms = dict(cal["ms_per_step"])
@@ -109,11 +140,11 @@ def launch(args: argparse.Namespace) -> None:
     if peers:
         peer_path = args.peer_calibration
         if not args.no_calibrate or not os.path.isfile(peer_path):
-            cmd = [sys.executable, RETURNS_SCRIPT, "--calibrate-peers", "--calib-seconds", str(args.calib_seconds),
+            cmd = [*RETURNS_MODULE, "--calibrate-peers", "--calib-seconds", str(args.calib_seconds),
                    "--calibration", cal_path, "--peer-calibration", peer_path, "--datasets", *args.datasets,
                    "--algos", *peers]
             print(f"{common.utc_now()} calibrating peers: {' '.join(cmd)}", flush=True)
-            subprocess.run(cmd, env=env, check=True)
+            subprocess.run(cmd, env=env, check=True, cwd=common.REPO_ROOT)
         with open(peer_path, encoding="utf-8") as f:
             ms.update(json.load(f)["ms_per_step"])
     if os.path.isfile(args.variant_calibration):
@@ -176,7 +207,7 @@ def launch(args: argparse.Namespace) -> None:
                 "snapshot_commit": commit, "snapshot_dir": snap, "command": command, "run_id": run_id, "out_csv": args.out_csv,
             }
             log = open(os.path.join(logdir, cell_log_name(ds, algo, variant, "+".join(map(str, seeds)))), "w")
-            p = subprocess.Popen([sys.executable, RETURNS_SCRIPT, "--cell", json.dumps(spec)],
+            p = subprocess.Popen([*RETURNS_MODULE, "--cell", json.dumps(spec)],
                                  env=env, stdout=log, stderr=subprocess.STDOUT, cwd=common.REPO_ROOT)
             running.append((p, (ds, algo, variant, seed, spec["steps"]), time.time(), log))
             print(f"{common.utc_now()} start {ds}/{algo}/{variant}/seed {'+'.join(map(str, seeds))}: {spec['steps']} "

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import os
-import sys
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from returns_config import dataset_path  # noqa: E402
-from returns_variants import constructor_kwargs, variant_kwargs  # noqa: E402
+from .returns_config import dataset_path
+from .returns_variants import constructor_kwargs, variant_kwargs
 
 __all__ = ["build_model", "constructor_kwargs"]
 

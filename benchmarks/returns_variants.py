@@ -20,13 +20,10 @@ from __future__ import annotations
 import json
 import math
 import numbers
-import os
-import sys
 from collections.abc import Iterable
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from returns_legacy import (  # noqa: E402
+from .returns_legacy import (
     BEFORE_PACKAGED_YAML,
     EQ7_EXACT,
     FORMER_BEAR_DEFAULTS,

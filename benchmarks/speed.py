@@ -2,10 +2,10 @@
 
 Run::
 
-    python benchmarks/speed.py --quick     # < 5 min: HalfCheetah shapes, batch 256 (+ peers, memory), ours also at 64 / 1024
-    python benchmarks/speed.py             # full: batch sweep 64..4096 (HalfCheetah shapes) + the five datasets' shapes at 256
-    python benchmarks/speed.py --mmd-sweep # BEAR at N = 2..40 MMD samples per state (HalfCheetah, batch 256): what grows
-    python benchmarks/speed.py --members   # seeds in parallel: K = 1, 2, 5, 10 stacked members per step (issue 14)
+    python -m benchmarks.speed --quick     # < 5 min: HalfCheetah shapes, batch 256 (+ peers, memory), ours also at 64 / 1024
+    python -m benchmarks.speed             # full: batch sweep 64..4096 (HalfCheetah shapes) + the five datasets' shapes at 256
+    python -m benchmarks.speed --mmd-sweep # BEAR at N = 2..40 MMD samples per state (HalfCheetah, batch 256): what grows
+    python -m benchmarks.speed --members   # seeds in parallel: K = 1, 2, 5, 10 stacked members per step (issue 14)
 
 Writes ``benchmarks/results/speed.csv`` (one row per algorithm x shape x batch, with commit, dirty flag, machine,
 date, torch threads, command line and ``mode``), ``speed.png`` (ms/step against batch, log-log) and ``speed.md``
@@ -59,16 +59,13 @@ import sys
 import time
 from pathlib import Path
 
+from . import common
+from .peers.protocol import PEERS, PeerPool, peak_rss_mb, thread_env
+from .timing import interleaved_blocks, paired_ratio, quantiles, steps_for, train_ms_per_step, warm_up
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
-for _p in (str(ROOT), str(HERE)):
-    if _p not in sys.path:
-        sys.path.insert(0, _p)
-
-import common  # noqa: E402
-from peers.protocol import PEERS, PeerPool, peak_rss_mb, thread_env  # noqa: E402
-from timing import interleaved_blocks, paired_ratio, quantiles, steps_for, train_ms_per_step, warm_up  # noqa: E402
 
 DATASETS: dict[str, tuple[int, int]] = {
     "Pendulum": (3, 1),
@@ -178,7 +175,7 @@ def loglog_slope(batches: list[int], ms: list[float]) -> float | None:
 
 def sgemm_peak_gflops(threads: int, device: str = "cpu") -> float:
     """This machine's sgemm rate at its most favourable size (one 2048 x 2048 x 2048 GEMM, on ``device``), GFLOP/s."""
-    import flops as fl
+    from . import flops as fl
 
     return fl.sgemm_rate([("mm", 1, 2048, 2048, 2048, False, False)], threads=threads, repeats=3, min_block_s=0.2,
                          device=device) / 1e9
@@ -199,7 +196,7 @@ def floor_of(model, batch_size: int, threads: int, repeats: int = 7, device: str
     delayed updates: with a policy delay d (CBEAR's "td3" backbone: 2) only every d-th step updates the actor,
     classifier and targets, so one step alone would count either the cheap or the full kind (the K = 2 row of an
     earlier table counted a cheap one)."""
-    import flops as fl
+    from . import flops as fl
 
     cycle = update_cycle(model)
     prof = fl.profile_step(lambda: model.train(cycle, batch_size))
@@ -230,7 +227,7 @@ def run_memory(label: str, obs_dim: int, act_dim: int, batch_size: int, steps: i
                size: int = DATASET_SIZE, timeout: float = 900) -> dict | None:
     spec = {"algo": label, "obs_dim": obs_dim, "act_dim": act_dim, "batch_size": batch_size, "steps": steps,
             "threads": threads, "size": size}
-    r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--memory-worker", json.dumps(spec)],
+    r = subprocess.run([sys.executable, "-m", "benchmarks.speed", "--memory-worker", json.dumps(spec)],
                        capture_output=True, text=True, timeout=timeout, env=thread_env(threads), cwd=str(ROOT))
     if r.returncode != 0:
         print(f"[memory] {label} failed:\n{r.stderr[-2000:]}", file=sys.stderr)
@@ -549,8 +546,9 @@ class MembersRunner:
     (``stacked_models`` is entered here and left by :meth:`close`)."""
 
     def __init__(self, label: str, dataset, batch_size: int, count: int, device: str = "cpu"):
-        import flops as fl
         from sb3_cbear.common.stacking import stacked_models
+
+        from . import flops as fl
 
         self.batch_size = batch_size
         self.sync = fl.synchronizer(device)  # a GPU step is queued, not done, when train() returns
@@ -718,7 +716,7 @@ def main(argv=None) -> int:
     meta = {"mode": "quick" if a.quick else "full", "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
             "commit": commit, "dirty": dirty, "machine": common.machine(), "torch_version": torch.__version__,
             "torch_threads": torch.get_num_threads(),
-            "command": " ".join(["python", os.path.relpath(__file__, ROOT), *(argv if argv is not None else sys.argv[1:])])}
+            "command": " ".join(["python", "-m", "benchmarks.speed", *(argv if argv is not None else sys.argv[1:])])}
     if a.mmd_sweep:
         meta["mode"] = "mmd-sweep"
         run_mmd_sweep(a, meta)
@@ -731,7 +729,7 @@ def main(argv=None) -> int:
         return 0
     peers = []
     if not a.no_peers:
-        from peers.make_venv import ensure_peer_venv
+        from .peers.make_venv import ensure_peer_venv
 
         if ensure_peer_venv(quiet=True):
             peers = list(PEERS)

@@ -31,9 +31,9 @@ remaining runs go on, and the exit status is 1.
 
 Run::
 
-    OMP_NUM_THREADS=1 python benchmarks/unseen.py                 # full benchmark (3 envs x 2 seeds)
-    python benchmarks/unseen.py --envs Reacher-v5 --seeds 0 1 2   # a subset / more seeds
-    python benchmarks/unseen.py --quick --out-dir /tmp/unseen_q   # tiny Pendulum-v1 check of the script
+    OMP_NUM_THREADS=1 python -m benchmarks.unseen                 # full benchmark (3 envs x 2 seeds)
+    python -m benchmarks.unseen --envs Reacher-v5 --seeds 0 1 2   # a subset / more seeds
+    python -m benchmarks.unseen --quick --out-dir /tmp/unseen_q   # tiny Pendulum-v1 check of the script
 
 Cost (an ESTIMATE, not measured): about 5 min per env for SAC collection + about 2 min per seed for CBEAR
 on 1 core, i.e. roughly half an hour for the default 3 envs x 2 seeds; longer on a loaded machine.
@@ -53,8 +53,7 @@ import tempfile
 import time
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
+from . import common
 
 DEFAULT_ENVS = ("InvertedDoublePendulum-v5", "Reacher-v5", "Swimmer-v5")
 DEFAULT_SEEDS = (0, 1)
@@ -200,7 +199,7 @@ def benchmark(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
         "benchmark": "unseen datasets, default CBEAR through the CLI (issue 13)",
         "criterion": "learns iff final mean return >= dataset_episode_return_mean (behavior level); "
         "ratio = (final - random_return) / (dataset_episode_return_mean - random_return)",
-        "command": shlex.join(["python", os.path.relpath(os.path.abspath(__file__), common.REPO_ROOT)] + list(args.argv)),
+        "command": shlex.join(["python", "-m", "benchmarks.unseen", *args.argv]),
         "quick": bool(args.quick),
         "git_commit": commit + ("-dirty" if dirty else ""),
         "git_dirty": dirty,

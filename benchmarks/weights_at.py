@@ -12,8 +12,8 @@ to ``benchmarks/results/weights_at.json`` with the command, this checkout's comm
 
 Run::
 
-    python benchmarks/weights_at.py --commits f8c22cd HEAD      # BEAR Pendulum seed 42, 1550 steps (the 300 s cell)
-    python benchmarks/weights_at.py --commits HEAD --steps 20 --out /tmp/w.json   # a check of the script
+    python -m benchmarks.weights_at --commits f8c22cd HEAD      # BEAR Pendulum seed 42, 1550 steps (the 300 s cell)
+    python -m benchmarks.weights_at --commits HEAD --steps 20 --out /tmp/w.json   # a check of the script
 
 Cost: one BEAR run per commit (1550 steps: about 5 min on one core).
 """
@@ -27,9 +27,8 @@ import shlex
 import subprocess
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-from returns_launch import make_snapshot  # noqa: E402
+from . import common
+from .returns_launch import make_snapshot
 
 # Run inside the snapshot's interpreter: argv = dataset file, seed, steps. Prints one JSON line.
 _RUN = r'''
@@ -98,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"weights_at.py: no dataset {dataset_file}")
     runs = [run_at(rev, dataset_file, args.seed, args.steps) for rev in args.commits]
     commit, dirty = common.git_commit()
-    result = {"command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/weights_at.py", *(argv or sys.argv[1:])]),
+    result = {"command": " ".join(shlex.quote(a) for a in ["python", "-m", "benchmarks.weights_at", *(argv or sys.argv[1:])]),
               "git_commit": commit, "git_dirty": dirty, "machine": common.machine(), "date": common.utc_now(),
               "dataset": args.dataset, "seed": args.seed, "steps": args.steps,
               "same_weights": len({r["sha256"] for r in runs}) == 1, "runs": runs}

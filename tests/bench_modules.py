@@ -1,19 +1,22 @@
-"""Load a ``benchmarks/<name>.py`` script as a module for the benchmark tests (benchmarks/ is not a package)."""
+"""Import a benchmark script for the benchmark tests: ``benchmarks/<name>.py`` as the module ``benchmarks.<name>``.
+
+benchmarks/ is a namespace package (no ``__init__.py``) whose scripts import each other relatively and run as
+``python -m benchmarks.<name>`` from the repository root; the tests import them the same way (the root is on
+``sys.path`` under pytest's rootdir ``tests`` package).
+"""
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import os
 import sys
 
-BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BENCH = os.path.join(ROOT, "benchmarks")
 
 
 def load_benchmark(name: str):
-    """``benchmarks/<name>.py`` as module ``bench_<name>``; benchmarks/ goes on sys.path for its own imports."""
-    if BENCH not in sys.path:
-        sys.path.insert(0, BENCH)
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """``benchmarks/<name>.py`` (``"peers/protocol"``: ``benchmarks/peers/protocol.py``) as ``benchmarks.<name>``."""
+    if ROOT not in sys.path:
+        sys.path.insert(0, ROOT)
+    return importlib.import_module("benchmarks." + name.replace("/", "."))

@@ -43,7 +43,7 @@ def test_quick_run_writes_every_rule_of_every_seed(tmp_path, monkeypatch):
     assert [(r["seed"], r["rule"]) for r in rows] == [("42", "mean"), ("42", "argmax_q"), ("123", "mean"),
                                                       ("123", "argmax_q")]
     assert all(r["steps"] == "20" and r["seeds_together"] == "42 123" and r["command"].startswith(
-        "python benchmarks/action_rules.py --quick") for r in rows)
+        "python -m benchmarks.action_rules --quick") for r in rows)
     assert all(np.isfinite(float(r["mean_return"])) for r in rows)
     md = (tmp_path / "action_rules.md").read_text()
     assert rules.summary(rows) in md

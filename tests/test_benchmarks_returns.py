@@ -1,13 +1,12 @@
 """Smoke test of benchmarks/returns.py and benchmarks/common.py: matrix, statistics, resumability, aggregates.
 
-No training: the rows are synthetic (a real cell is exercised by ``python benchmarks/returns.py --quick``).
+No training: the rows are synthetic (a real cell is exercised by ``python -m benchmarks.returns --quick``).
 """
 
 from __future__ import annotations
 
 import importlib.util
 import os
-import sys
 
 import numpy as np
 import pytest
@@ -169,14 +168,13 @@ def test_issue13_default_against_bc(tmp_path, monkeypatch, default_returns, verd
     if verdict == "not met":
         assert "below BC" in row["verdict"] and "TD3+BC" not in row["verdict"].split(";")[0]
     pending = next(r for r in rows if r["claim"].startswith("issue 13: default CBEAR ≥") and "(hopper)" in r["claim"])
-    assert pending["verdict"] == "pending" and pending["command"].startswith("pending: python benchmarks/returns.py --launch")
+    assert pending["verdict"] == "pending" and pending["command"].startswith("pending: python -m benchmarks.returns --launch")
 
 
 @pytest.mark.slow
 def test_peer_cell_end_to_end(tmp_path):
     """A real d3rlpy TD3+BC cell through returns.py (needs the peer venv: python benchmarks/peers/make_venv.py)."""
-    sys.path.insert(0, BENCH)
-    from peers.make_venv import is_ready
+    from benchmarks.peers.make_venv import is_ready
 
     if not is_ready():
         pytest.skip("no peer venv (python benchmarks/peers/make_venv.py)")
@@ -305,7 +303,7 @@ def test_cell_log_names_fit_a_file_name_and_stay_distinct():
 
 
 def test_together_groups_our_seeds_and_leaves_peers_alone():
-    import returns_launch
+    from benchmarks import returns_launch
 
     cells = [("hopper", "cbear", "default", 42), ("hopper", "d3rlpy-bc", "default", 42),
              ("hopper", "cbear", "default", 123), ("walker2d", "cbear", "default", 42),
@@ -319,8 +317,7 @@ def test_together_groups_our_seeds_and_leaves_peers_alone():
 def test_a_cell_of_seeds_trained_together_writes_each_seed_as_its_cell(tmp_path, monkeypatch):
     """A real two-seed CBEAR cell (tiny data): one row set per seed, each marked with the seeds it trained with, and
     each seed's final policy that of the seed trained alone (the member-batched engine's promise, test_members.py)."""
-    import returns_cells
-    import returns_model
+    from benchmarks import returns_cells, returns_model
     from tests.algo_fixtures import pendulum_dataset
 
     data_path = str(tmp_path / "tiny.hdf5")

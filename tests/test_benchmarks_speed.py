@@ -3,24 +3,16 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
+from tests.bench_modules import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def speed():
-    if str(BENCH) not in sys.path:
-        sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location("bench_speed", BENCH / "speed.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("speed")
 
 
 def test_helpers(speed):
@@ -124,9 +116,7 @@ def test_members_sweep_writes_the_floor_bound(speed, tmp_path, monkeypatch):
 def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
     import torch
 
-    spec = importlib.util.spec_from_file_location("bench_profile_step", BENCH / "profile_step.py")
-    profile_step = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(profile_step)
+    profile_step = load_benchmark("profile_step")
     torch.set_num_threads(1)
     data = profile_step.speed.make_dataset(3, 1, size=300)
     for label, constraint in (("CBEAR(halfcheetah.yml)", "classifier"), ("BEAR(m=10)", "VAE + MMD"),

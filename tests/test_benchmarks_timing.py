@@ -59,8 +59,7 @@ def test_provenance():
 
 
 def test_peer_pool_workers_answer_the_protocol(capsys):
-    sys.path.insert(0, BENCH)
-    from peers.make_venv import is_ready
+    from benchmarks.peers.make_venv import is_ready
 
     if not is_ready():
         pytest.skip("no peer venv (python benchmarks/peers/make_venv.py)")
@@ -85,8 +84,7 @@ def test_the_worker_refuses_a_bad_command_line():
 
 
 def test_one_shot_peer_step_shares_the_workers_functions():
-    sys.path.insert(0, BENCH)
-    from peers.make_venv import is_ready, peer_python
+    from benchmarks.peers.make_venv import is_ready, peer_python
 
     if not is_ready():
         pytest.skip("no peer venv (python benchmarks/peers/make_venv.py)")

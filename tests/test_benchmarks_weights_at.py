@@ -27,4 +27,4 @@ def test_two_runs_of_one_commit_train_the_same_weights(tmp_path, monkeypatch):
     assert first["sb3_cbear"].startswith(tempfile.gettempdir())  # the snapshot's package, not a checkout's
     assert first["default_rule"] == "argmax_q" and set(first["returns"]) == {"default", "mean", "argmax_q"}
     assert first["returns"]["default"] == first["returns"]["argmax_q"] == second["returns"]["argmax_q"]
-    assert result["command"].startswith("python benchmarks/weights_at.py --commits HEAD HEAD")
+    assert result["command"].startswith("python -m benchmarks.weights_at --commits HEAD HEAD")

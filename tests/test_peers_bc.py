@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+from tests.bench_modules import load_benchmark
+
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
 PEERS_DIR = os.path.join(BENCH, "peers")
 
@@ -24,8 +26,8 @@ def _load(name: str, path: str):
     return mod
 
 
-returns = _load("bench_returns_bc", os.path.join(BENCH, "returns.py"))
-speed = _load("bench_speed_bc", os.path.join(BENCH, "speed.py"))
+returns = load_benchmark("returns")  # package modules (python -m benchmarks.X); the peer scripts below run as files
+speed = load_benchmark("speed")
 runner = _load("peer_runner_bc", os.path.join(PEERS_DIR, "d3rlpy_returns.py"))
 step = _load("peer_step_bc", os.path.join(PEERS_DIR, "d3rlpy_step.py"))
 
