@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -406,3 +407,21 @@ def test_a_launch_skips_the_historical_cells_it_repeats(tmp_path):
     done = returns.finished_keys(csv_path)
     assert {k[2] for k in done} == {"lambda=0.0", "quality_weight=0.0", "pair_values=critic"}
     assert ("hopper", "cbear", returns.matrix(core=False, seeds=[42])[0][2], 42, 10.0) in done
+
+
+def test_a_worker_imports_sb3_cbear_from_its_snapshot(tmp_path):
+    """Under ``python -m benchmarks.returns`` the checkout's root is first on sys.path: use_snapshot must still give the
+    snapshot's sb3_cbear (the worker's only sys.path edit), and refuse when another one was imported first."""
+    import subprocess
+
+    (tmp_path / "sb3_cbear").mkdir()
+    (tmp_path / "sb3_cbear" / "__init__.py").write_text("SNAPSHOT = True\n")
+    code = ("import sys; from benchmarks.returns_launch import use_snapshot; use_snapshot(sys.argv[1]); "
+            "import sb3_cbear; print(sb3_cbear.__file__, getattr(sb3_cbear, 'SNAPSHOT', False))")
+    root = os.path.dirname(BENCH)
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=root, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stdout.split() == [str(tmp_path / "sb3_cbear" / "__init__.py"), "True"], done
+    late = subprocess.run([sys.executable, "-c", "import sb3_cbear; " + code, str(tmp_path)], cwd=root,
+                          capture_output=True, text=True, timeout=120)
+    assert late.returncode != 0 and "not from the snapshot" in late.stderr
