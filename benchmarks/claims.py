@@ -94,6 +94,8 @@ TABLE_A2_PEERS = ("d3rlpy-cql", "d3rlpy-iql", "d3rlpy-td3bc")  # Table A2's peer
 # (actor_objective="eq7", q_weight=1), the form every CBEAR cell ran before issue 13 and which returns.row_variant
 # relabels them to. The package's default since issue 13 ("default", filtered_bc) is not the paper's: its numbers are
 # shown beside the paper form's, and its own rows ("issue 13: ...") are not paper claims.
+# (These labels are the legacy short keys the historical cells carry, returns_legacy.py; PAPER_FORM in today's
+# constructor keywords is actor_objective=eq7,q_weight=1.0,pairing=neighbor, the summary's todays_variant column.)
 PAPER_FORM = R.LEGACY_CBEAR_DEFAULT
 DEFAULT_LABEL = "default (filtered_bc, not the paper's)"
 # CBEAR variants screened for issue 13 at halfcheetah / hopper, 300 s, seeds 42 and 123 (rows "issue 13 screen"),

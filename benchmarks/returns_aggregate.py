@@ -19,7 +19,7 @@ from .returns_config import (
     PEERS,
     SWEEP,
 )
-from .returns_variants import cell_key
+from .returns_variants import cell_key, todays_variant
 
 
 def label(algo: str, variant: str) -> str:
@@ -104,6 +104,9 @@ def aggregate(csv_path: str, out_dir: str, budget: float | None = None) -> list[
             "ood_distance_final": nanmean(np.array([common.to_float(r.get("ood_distance")) for r in finals])),
             "train_wall_s_mean": nanmean(col("train_wall_s")),
             "snapshot_commits": " ".join(sorted({r.get("snapshot_commit", "") for r in finals})),
+            # the cell's arguments as today's constructor keywords (a historical label translated where it is exact;
+            # empty where the cell ran an option since removed): what to pass to run it again
+            "todays_variant": todays_variant(finals[0]) or "",
         })
     os.makedirs(out_dir, exist_ok=True)
     out_csv = os.path.join(out_dir, "returns_summary.csv")

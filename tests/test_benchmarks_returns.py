@@ -74,6 +74,7 @@ def test_resume_and_aggregate(tmp_path):
     # linear curve from 0 to R over the whole budget: time-averaged return R / 2
     assert by["cbear"]["auc_return_mean"] == pytest.approx(100.0)
     assert by["cbear"]["transitivity_mean"] == pytest.approx(1.0)
+    assert by["cbear"]["todays_variant"] == "default"
     for name in ("returns_summary.csv", "returns_summary.md", "returns_pendulum.png"):
         assert os.path.getsize(tmp_path / name) > 0
 
