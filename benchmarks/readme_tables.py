@@ -46,10 +46,19 @@ def _num(value: str | None, digits: int = 1) -> str:
     return "—" if math.isnan(x) else f"{x:.{digits}f}"
 
 
+def _benchmarks_importable() -> None:
+    """This script also runs as a file (``python benchmarks/readme_tables.py --check``: tests/test_readme.py and the
+    docs run it so, and load it by path), where the ``benchmarks`` package it reads (returns.py, claims.py) is not on
+    ``sys.path``: the checkout's root goes there, which also makes its sb3_cbear the one imported. Under ``python -m
+    benchmarks.readme_tables`` the root is there already."""
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
+
+
 def _full_matrix_estimate() -> list[str]:
     """The CPU hours of the full matrix at issue #4's step budgets, as returns_summary.md states them."""
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import returns
+    _benchmarks_importable()
+    from benchmarks import returns
 
     return returns.cpu_hours_estimate(returns.CALIBRATION_JSON)[:1]
 
@@ -88,9 +97,8 @@ def returns_block() -> str:
 
 def _bench_modules():
     """benchmarks/returns.py and benchmarks/claims.py (the variant names, the cell reader, the bootstrap)."""
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import claims
-    import returns
+    _benchmarks_importable()
+    from benchmarks import claims, returns
 
     return returns, claims
 
@@ -106,8 +114,10 @@ def _cbear_label(variant: str, paper_form: str, dataset: str = "") -> str:
     returns = _bench_modules()[0]
     if variant == "default":
         if dataset in returns.PACKAGED_CBEAR_YAML:
+            # the YAML in the legacy short keys the table's cells were launched with (returns_legacy.py; today's
+            # spelling is returns.PACKAGED_CBEAR_YAML, the same arguments)
             return (f"**CBEAR default** (the packaged {dataset}.yml: filtered_bc with knn pairs and "
-                    f"{returns.PACKAGED_CBEAR_YAML[dataset]})")
+                    f"{returns.LEGACY_PACKAGED_CBEAR_YAML[dataset]})")
         return "**CBEAR default** (filtered_bc, knn pairs, actor weight decay 1.0)"
     if variant == returns.YAML_OFF:
         return (f"CBEAR {variant} (the constructor's defaults without {dataset}.yml: filtered_bc, knn pairs, actor "
@@ -144,7 +154,7 @@ def cbear_default_block() -> str:
         + "".join(f" On {ds} the default is the packaged `{ds}.yml` (`{v}` over the constructor's defaults); its earlier "
                   f"default cells, the constructor's defaults, are the `{returns.YAML_OFF}` rows, and a table of a budget "
                   "the new default has not run at has no difference column."
-                  for ds, v in returns.PACKAGED_CBEAR_YAML.items())
+                  for ds, v in returns.LEGACY_PACKAGED_CBEAR_YAML.items())  # as the cells were launched (see above)
     )
     groups: dict[tuple, dict[str, str]] = {}
     for r in summary:
@@ -288,7 +298,7 @@ def members_block() -> str:
 
 
 def cli_block() -> str:
-    sys.path.insert(0, REPO)
+    _benchmarks_importable()
     from sb3_cbear.cli import build_parser
 
     parser = build_parser()

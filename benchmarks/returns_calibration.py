@@ -8,13 +8,12 @@ import sys
 import time
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-from peers.protocol import PeerPool  # noqa: E402
-from returns_config import PEER_SPEED_LABEL, command_line  # noqa: E402
-from returns_model import build_model  # noqa: E402
-from returns_variants import YAML_OFF, variant_key  # noqa: E402
-from timing import interleaved_blocks, paired_ratio, train_ms_per_step  # noqa: E402
+from . import common
+from .peers.protocol import PeerPool
+from .returns_config import PEER_SPEED_LABEL, command_line
+from .returns_model import build_model
+from .returns_variants import YAML_OFF, canonical_variant, variant_key
+from .timing import interleaved_blocks, paired_ratio, train_ms_per_step
 
 
 def calibrate(datasets: list[str], algos: list[str], seconds_each: float, out: str,
@@ -88,7 +87,7 @@ def calibrate_peers(datasets: list[str], peers: list[str], seconds_each: float, 
     """
     import torch as th
 
-    from peers.make_venv import ensure_peer_venv
+    from .peers.make_venv import ensure_peer_venv
 
     if not ensure_peer_venv(quiet=True):
         print("[peers] no peer venv: peer cells cannot run", file=sys.stderr)
@@ -144,7 +143,7 @@ _PEER_RUN_KEYS = ("date", "machine", "git_commit", "git_dirty", "command", "sb3_
 
 def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: float, out: str, base_calibration: str,
                        block_seconds: float = 0.3) -> dict[str, Any]:
-    """ms per step of CBEAR variants that cost more or less than the constructor's defaults (e.g. ``policy_delay=2``).
+    """ms per step of CBEAR variants that cost more or less than the constructor's defaults (e.g. ``backbone=td3``).
 
     A variant cell trains for ``budget / ms`` steps like any other, with ``ms = paired ratio(variant / anchor) x
     calibration.json's cbear/<dataset>``, the anchor being the constructor's defaults (what :func:`calibrate` times
@@ -157,6 +156,7 @@ def calibrate_variants(datasets: list[str], variants: list[str], seconds_each: f
     import torch as th
 
     th.set_num_threads(1)
+    variants = [canonical_variant("cbear", v) for v in variants]  # entries are keyed by the canonical spelling
     with open(base_calibration, encoding="utf-8") as f:
         base = json.load(f)
     old: dict[str, Any] = {}

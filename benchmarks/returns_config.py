@@ -6,8 +6,7 @@ import os
 import shlex
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
+from . import common
 
 DATASETS = ["pendulum", "mountaincarcontinuous", "halfcheetah", "hopper", "walker2d"]
 MUJOCO = {"halfcheetah", "hopper", "walker2d"}
@@ -36,8 +35,10 @@ COLUMNS = [
     "quality_weight", "eval_index", "step", "calib_time_s", "train_wall_s", "wall_s", "mean_return",
     "std_return", "normalized_score", "clf_acc_train", "clf_acc_probe", "ood_rate", "transitivity", "final",
     "n_eval_episodes", "torch_threads", "snapshot_commit", "git_commit", "git_dirty", "machine", "date",
-    "command", "run_id", "ood_distance", "seeds_together",
+    "command", "run_id", "ood_distance", "seeds_together", "constructor_kwargs",
 ]
+# constructor_kwargs: the model's fully resolved constructor arguments as built (JSON; returns_variants.constructor_kwargs),
+# in every row of ours written since variants are constructor keywords; empty in the older rows and in the peers'.
 
 
 
@@ -50,5 +51,5 @@ def dataset_path(name: str) -> str:
 
 
 def command_line() -> str:
-    """This process's command line as ``python benchmarks/returns.py ...`` (the provenance of a result)."""
-    return " ".join(shlex.quote(a) for a in ["python", "benchmarks/returns.py", *sys.argv[1:]])
+    """This process's command line as ``python -m benchmarks.returns ...`` (the provenance of a result)."""
+    return " ".join(shlex.quote(a) for a in ["python", "-m", "benchmarks.returns", *sys.argv[1:]])

@@ -1,24 +1,23 @@
-"""Load a ``benchmarks/<name>.py`` script as a module for the benchmark tests (benchmarks/ is not a package).
+"""Import a benchmark script for the benchmark tests: ``benchmarks/<name>.py`` as the module ``benchmarks.<name>``.
 
-Imported by the tests of this folder as ``bench_modules`` (pytest puts ``benchmarks/tests/`` on ``sys.path``: the folder
-is no package, so its modules cannot clash with ``tests.*``).
+benchmarks/ is a namespace package (no ``__init__.py``) whose scripts import each other relatively and run as
+``python -m benchmarks.<name>`` from the repository root; the tests import them the same way. Imported by the tests
+of this folder as ``bench_modules`` (pytest puts ``benchmarks/tests/`` on ``sys.path``: the folder is no package, so
+its modules cannot clash with ``tests.*``).
 """
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import os
 import sys
 
 BENCH = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # benchmarks/
-REPO = os.path.dirname(BENCH)
+REPO = ROOT = os.path.dirname(BENCH)
 
 
 def load_benchmark(name: str):
-    """``benchmarks/<name>.py`` as module ``bench_<name>``; benchmarks/ goes on sys.path for its own imports."""
-    if BENCH not in sys.path:
-        sys.path.insert(0, BENCH)
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """``benchmarks/<name>.py`` (``"peers/protocol"``: ``benchmarks/peers/protocol.py``) as ``benchmarks.<name>``."""
+    if ROOT not in sys.path:
+        sys.path.insert(0, ROOT)
+    return importlib.import_module("benchmarks." + name.replace("/", "."))

@@ -3,24 +3,16 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1]  # benchmarks/
+from bench_modules import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def speed():
-    if str(BENCH) not in sys.path:
-        sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location("bench_speed", BENCH / "speed.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("speed")
 
 
 def test_helpers(speed):
@@ -93,7 +85,11 @@ def test_floor_counts_a_whole_cycle_of_delayed_updates(speed):
     torch.set_num_threads(1)
     data = speed.make_dataset(3, 1, size=300)
     on_phase, off_phase = (speed.build_ours("CBEAR(halfcheetah.yml)", data, 4) for _ in range(2))
-    assert on_phase.policy_delay == 2
+    assert speed.update_cycle(on_phase) == 2 and on_phase.backbone == "td3"
+    # speed.POLICY_DELAY names each backbone's delay by its public name: it must be the backbones' own
+    assert {name: speed.update_cycle(speed.build_ours(label, data, 4)) for name, label in
+            (("sac", "CBEAR(default)"), ("td3", "CBEAR(halfcheetah.yml)"))} == speed.POLICY_DELAY
+    assert on_phase._backbone.policy_delay == speed.POLICY_DELAY["td3"]
     off_phase.train(1, 4)  # the other phase of the delayed update: one step alone would count the other kind of step
     assert speed.floor_of(off_phase, 4, 1, 1)["flops_per_step"] == speed.floor_of(on_phase, 4, 1, 1)["flops_per_step"]
 
@@ -120,9 +116,7 @@ def test_members_sweep_writes_the_floor_bound(speed, tmp_path, monkeypatch):
 def test_profile_step_times_every_phase_and_unwraps_the_model(tmp_path):
     import torch
 
-    spec = importlib.util.spec_from_file_location("bench_profile_step", BENCH / "profile_step.py")
-    profile_step = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(profile_step)
+    profile_step = load_benchmark("profile_step")
     torch.set_num_threads(1)
     data = profile_step.speed.make_dataset(3, 1, size=300)
     for label, constraint in (("CBEAR(halfcheetah.yml)", "classifier"), ("BEAR(m=10)", "VAE + MMD"),

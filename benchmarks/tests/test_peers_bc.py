@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from bench_modules import BENCH
+from bench_modules import BENCH, load_benchmark
 
 PEERS_DIR = os.path.join(BENCH, "peers")
 
@@ -25,8 +25,8 @@ def _load(name: str, path: str):
     return mod
 
 
-returns = _load("bench_returns_bc", os.path.join(BENCH, "returns.py"))
-speed = _load("bench_speed_bc", os.path.join(BENCH, "speed.py"))
+returns = load_benchmark("returns")  # package modules (python -m benchmarks.X); the peer scripts below run as files
+speed = load_benchmark("speed")
 runner = _load("peer_runner_bc", os.path.join(PEERS_DIR, "d3rlpy_returns.py"))
 step = _load("peer_step_bc", os.path.join(PEERS_DIR, "d3rlpy_step.py"))
 
