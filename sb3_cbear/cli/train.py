@@ -12,6 +12,7 @@ from sb3_cbear.cli.arguments import (
     ALGO_NAMES,
     AUTO,
     DEFAULT_ENV,
+    DEFAULT_TRAIN_STEPS,
     EMBEDDED,
     MISMATCH_HELP,
     PARAMS_FLAG,
@@ -33,10 +34,6 @@ from sb3_cbear.cli.params import check_hyperparam_keys, parse_params
 from sb3_cbear.cli.seeds import check_seeds_flags, train_cli_seeds
 from sb3_cbear.cli.shared import dataset_metadata, env_mismatch, load_cli_dataset
 from sb3_cbear.cli.training_run import Prepared, train_one
-
-# Default gradient-step budget of `train`: measured to finish in a few minutes on 2 CPU cores
-# (CBEAR on the embedded Pendulum dataset; see the report in the commit that set it).
-DEFAULT_TRAIN_STEPS = 5_000
 
 
 def _resume_settings(args: argparse.Namespace) -> str:

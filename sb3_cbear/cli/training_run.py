@@ -16,7 +16,7 @@ import time
 from typing import Any
 
 from sb3_cbear import provenance
-from sb3_cbear.cli.arguments import AUTO, EMBEDDED, PARAMS_FLAG, PROG, CLIError, first_message_line
+from sb3_cbear.cli.arguments import AUTO, DEFAULT_TRAIN_STEPS, EMBEDDED, PARAMS_FLAG, PROG, CLIError, first_message_line
 from sb3_cbear.cli.callbacks import make_checkpoint_callback, make_eval_callback, make_ood_callback
 from sb3_cbear.cli.output import print_table, to_jsonable
 from sb3_cbear.cli.params import build_cli_model
@@ -205,6 +205,9 @@ def train_one(args: argparse.Namespace, prep: Prepared, out_dir: str) -> tuple[i
     print(f"logs:    {outcome.csv_path} (TensorBoard: tensorboard --logdir {run.tb_dir})")
     print(f"plot:    {outcome.png_path}")
     print(f"results: {outcome.results_path}")
+    if args.steps == DEFAULT_TRAIN_STEPS and prep.resumed_from is None:
+        print(f"a short first run: train longer with -n (e.g. {PROG} train -n 20000), or go on from this model with "
+              f"{PROG} train -i {outcome.model_path} -n 20000")
     return 0, outcome.results_path
 
 
