@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +169,10 @@ def test_members_sweep_on_cuda(speed, tmp_path):
     assert [r["members"] for r in rows] == [1, 2] and all(r["device"] == "cuda" for r in rows)
     assert all(r["x_floor"] > 0 for r in rows)
     assert (tmp_path / "speed_members_cuda.md").exists() and not (tmp_path / "speed_members.md").exists()
+
+
+@pytest.mark.slow  # 20 s, and a digest is only comparable on the machine kind that wrote it (float kernels differ)
+def test_shipped_configurations_train_as_recorded():
+    digests = load_benchmark("config_digests")
+    recorded = Path(__file__).resolve().parents[1] / "results" / "config_digests.json"
+    assert digests.main(["--check", str(recorded)]) == 0
