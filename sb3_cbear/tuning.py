@@ -1,4 +1,4 @@
-"""Hyperparameter tuning with Optuna: ``sb3-cbear train --optimize`` (issue 11, part 2).
+"""Hyperparameter tuning with Optuna: ``sb3-cbear train --optimize``.
 
 After rl-baselines3-zoo's ``--optimize`` (``rl_zoo3/exp_manager.py``): one Optuna study, maximized; each trial
 samples the algorithm's search space (``sb3_cbear/hyperparams/search_spaces.yml``, or ``--search-space FILE``)

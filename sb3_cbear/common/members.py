@@ -1,4 +1,4 @@
-"""Members: K independent runs of one algorithm trained by one train step (issue 14).
+"""Members: K independent runs of one algorithm trained by one train step.
 
 A train step sees its minibatch as rows. With one model (``SINGLE``) the rows are that model's, every random draw
 comes from torch's global generator (the model's own stream, swapped in by ``OfflineAlgorithm._own_rng``) and every

@@ -69,7 +69,7 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
    ``restore_rng_state=True``, which sets the states saved in ``rng_state.json``. The model's own torch stream
    (``OfflineAlgorithm._own_rng``: what training draws from; ``model_torch`` in ``rng_state.json``) is restored by
    every load, so ``learn(N)``, ``save``, ``load``, ``learn(N, reset_num_timesteps=False)`` reproduces ``learn(2N)``
-   exactly on CPU, whatever else trained in the process in between (issue 14); ``seed=...`` restarts it.
+   exactly on CPU, whatever else trained in the process in between; ``seed=...`` restarts it.
 
 Saving (``OfflineAlgorithm.save`` → :func:`save_model`)
 -------------------------------------------------------
@@ -652,7 +652,7 @@ _BASE_ATTRIBUTES: Mapping[str, Expected] = {
     "dataset_reference_returns": _e(list, types.NoneType),
     "dataset_env_id": _e(str, types.NoneType),
     "_stats_names": _e(list),
-    # set by `sb3-cbear train` before it saves (issue 11): the env the model was trained and evaluated on, and the
+    # set by `sb3-cbear train` before it saves: the env the model was trained and evaluated on, and the
     # dataset as the command line named it (an absolute path, a Minari id or "embedded"), so that `evaluate MODEL.zip`
     # and `train -i MODEL.zip` need neither --env nor --dataset again; absent from other models' files
     "train_env_id": _e(str, types.NoneType),
@@ -707,7 +707,7 @@ def saved_attribute_types(algorithm: type[OfflineAlgorithm]) -> Mapping[str, Exp
     accepted = dict(_BASE_ATTRIBUTES)
     for klass in algorithm.__mro__:
         # Up to OfflineAlgorithm: SB3's classes above it are _BASE_ATTRIBUTES' business. Told by module, not by
-        # issubclass, so that this module never imports offline_algorithm (which imports it: no cycle, issue 12).
+        # issubclass, so that this module never imports offline_algorithm (which imports it: no cycle).
         if klass is object or str(klass.__module__).split(".")[0] == "stable_baselines3":
             break
         init = klass.__dict__.get("__init__")

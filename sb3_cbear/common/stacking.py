@@ -1,4 +1,4 @@
-"""Stacking K single models' networks and optimizers into one member-batched set, and writing them back (issue 14).
+"""Stacking K single models' networks and optimizers into one member-batched set, and writing them back.
 
 See ``common/members.py`` for what makes the members independent runs. Here: a :class:`StackedLinear` for each
 ``nn.Linear`` of the K models' networks, ensemble layers K·C wide, and one optimizer over the stacked tensors whose
