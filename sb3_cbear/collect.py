@@ -7,6 +7,11 @@ expert", §5.1) and records transitions from it: actions sampled stochastically,
 ``epsilon`` a uniform random action instead. ``policy="random"`` records uniform random actions and
 ``policy=PATH.zip`` records a saved SB3 SAC model.
 
+``dataset_kind`` picks what a SAC run's dataset is (D4RL's constructions): ``"medium"`` (the recording above),
+``"expert"`` (the same recording from the best checkpoint), ``"medium-replay"`` (every transition SAC stored in its
+replay buffer until the medium checkpoint, warm-up random actions included) or ``"medium-expert"`` (the medium
+recording followed by an expert recording of the same size, the seam an episode end).
+
 Rows are in episode order: ``terminals`` = terminated (no bootstrap), ``timeouts`` = truncated (bootstrap),
 and the last row is always marked as a timeout. Provenance goes into the dataset's metadata; an "expert"
 reference that is not above the random return (a SAC run too short to beat random play) is withheld, so that
@@ -16,6 +21,7 @@ no normalized score is computed from a reversed pair. Every input is checked bef
 
 from __future__ import annotations
 
+import inspect
 import os
 import shlex
 import sys
@@ -30,6 +36,12 @@ from sb3_cbear import provenance
 
 MEDIUM_FRACTION = 0.7  # "medium" = nearest 70% of the way from random to best (paper §5.1: 60-80% of expert)
 MEDIUM_BAND = (0.6, 0.8)  # a checkpoint outside this band is not "medium": an episode mix is used instead
+DATASET_KINDS = ("medium", "medium-replay", "medium-expert", "expert")
+# The expert recordings (kind "expert", and the expert part of "medium-expert") are seeded apart from the medium one,
+# as D4RL's expert set was collected apart from its medium set: their episodes start from other initial states and
+# draw other epsilon-random actions. With ``recording seed + episode`` as each reset's seed, the offset keeps the two
+# recordings' reset seeds apart for up to a million episodes.
+EXPERT_RECORDING_SEED_OFFSET = 1_000_000
 
 
 class CollectError(ValueError):
@@ -151,6 +163,10 @@ class BehaviorRun:
     low_step: int | None = None
     low_eval_return: float | None = None
     mix_probability: float | None = None  # probability that an episode is driven by ``model``
+    expert_model: Any = None  # the best checkpoint (``load_expert=True``)
+    # the first ``behavior_step`` transitions of SAC's replay buffer in the D4RL layout (``keep_replay=True``)
+    replay: dict[str, np.ndarray] | None = None
+    learning_starts: int | None = None  # SAC's warm-up: its first this many actions were uniform random
 
 
 def train_sac_behavior(
@@ -164,13 +180,21 @@ def train_sac_behavior(
     sac_kwargs: dict[str, Any] | None = None,
     workdir: str | None = None,
     medium_mix: bool = False,
+    keep_replay: bool = False,
+    load_expert: bool = False,
 ) -> BehaviorRun:
     """Train SAC for ``sac_steps`` env steps with checkpoints every ``eval_interval`` steps and return the
     "medium" checkpoint (evaluation return nearest 70% of the way from random to the best checkpoint).
 
     With ``medium_mix=True`` and no checkpoint within ``MEDIUM_BAND``, the run also carries the nearest
     checkpoint below the target and the per-episode probability of the one above that makes the expected
-    evaluation return hit the target (an episode mix, as the shared MountainCarContinuous set was made)."""
+    evaluation return hit the target (an episode mix, as the shared MountainCarContinuous set was made).
+
+    :param keep_replay: also return the replay buffer's transitions up to the medium checkpoint
+        (:attr:`BehaviorRun.replay`, see :func:`replay_transitions`); the buffer is made large enough to hold
+        every step of the run, which changes nothing for runs up to SB3's default size (one million steps)
+    :param load_expert: also return the best checkpoint's model (:attr:`BehaviorRun.expert_model`)
+    """
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -185,7 +209,7 @@ def train_sac_behavior(
             return train_sac_behavior(
                 env_id, sac_steps, seed=seed, eval_interval=eval_interval, eval_episodes=eval_episodes,
                 rand_return=rand_return, progress_bar=progress_bar, sac_kwargs=sac_kwargs, workdir=tmp,
-                medium_mix=medium_mix,
+                medium_mix=medium_mix, keep_replay=keep_replay, load_expert=load_expert,
             )
     ckpt_dir = workdir
     checkpoints: list[tuple[int, float, str]] = []
@@ -203,11 +227,16 @@ def train_sac_behavior(
 
     env = gym.make(env_id)
     kwargs = dict(sac_kwargs or {})
+    if keep_replay:
+        # a buffer smaller than the run would overwrite its first transitions, the start of the medium-replay data
+        default_size = inspect.signature(SAC.__init__).parameters["buffer_size"].default
+        kwargs["buffer_size"] = max(int(kwargs.get("buffer_size", default_size)), sac_steps)
     model = SAC("MlpPolicy", env, seed=seed, verbose=0, **kwargs)
     model.learn(total_timesteps=sac_steps, callback=_CheckpointEval(), progress_bar=progress_bar)
     env.close()
 
-    best_step, best_ret, _ = max(checkpoints, key=lambda c: c[1])
+    best_index = max(range(len(checkpoints)), key=lambda i: checkpoints[i][1])  # the earliest of equal bests
+    best_step, best_ret, best_path = checkpoints[best_index]
     hi, lo, p = choose_medium([(st, r) for st, r, _ in checkpoints], rand_return, medium_mix=medium_mix)
     run = BehaviorRun(
         model=SAC.load(checkpoints[hi][2], device="cpu"),
@@ -220,7 +249,54 @@ def train_sac_behavior(
     if lo is not None:
         run.low_model = SAC.load(checkpoints[lo][2], device="cpu")
         run.low_step, run.low_eval_return, run.mix_probability = int(checkpoints[lo][0]), float(checkpoints[lo][1]), p
+    if load_expert:
+        run.expert_model = SAC.load(best_path, device="cpu")
+    if keep_replay:
+        run.replay = replay_transitions(model, run.behavior_step)
+        run.learning_starts = int(model.learning_starts)
     return run
+
+
+def replay_transitions(model: Any, rows: int) -> dict[str, np.ndarray]:
+    """The first ``rows`` transitions an SB3 off-policy model (one env, Box actions) stored in its replay buffer, in
+    the D4RL layout of :func:`record`: the rows in the order they were stepped, ``terminals`` = terminated,
+    ``timeouts`` = truncated (the buffer's ``TimeLimit.truncated``), ``next_observations`` the true next
+    observations (also at episode ends, where SB3 stores the terminal observation), actions in the env's units
+    (the buffer holds them scaled to [-1, 1]). The last row is marked as a timeout unless it is terminal: the
+    data stop there, cut mid-episode or not.
+
+    :param model: a trained SB3 SAC (or another off-policy model) whose buffer has kept every row since the start
+    :param rows: how many rows, from the first; at most the number of steps the model took
+    :raises ValueError: a buffer that cannot give them (several envs, rows overwritten or never stored, timeouts
+        not kept, next observations not stored apart)
+    """
+    buffer = model.replay_buffer
+    stepped = int(model.num_timesteps)
+    if buffer.n_envs != 1:
+        raise ValueError(f"replay_transitions reads a one-env buffer, this one has {buffer.n_envs} envs")
+    if stepped > buffer.buffer_size:
+        raise ValueError(f"the replay buffer holds {buffer.buffer_size} rows, fewer than the {stepped} steps taken: "
+                         "its first rows were overwritten")
+    if not 1 <= rows <= stepped:
+        raise ValueError(f"rows must be in [1, {stepped}] (the steps taken), got {rows}")
+    if not buffer.handle_timeout_termination or buffer.optimize_memory_usage:
+        raise ValueError("the replay buffer must keep timeouts (handle_timeout_termination=True) and next "
+                         "observations apart (optimize_memory_usage=False)")
+    timeouts = buffer.timeouts[:rows, 0].astype(bool)
+    terminals = buffer.dones[:rows, 0].astype(bool) & ~timeouts  # SB3's done = terminated or truncated
+    observations, next_observations = (np.asarray(a[:rows, 0], dtype=np.float32).reshape(rows, -1)
+                                       for a in (buffer.observations, buffer.next_observations))
+    actions = model.policy.unscale_action(buffer.actions[:rows, 0])  # the very actions the env was stepped with
+    if not terminals[-1]:
+        timeouts[-1] = True
+    return {
+        "observations": observations,
+        "actions": np.asarray(actions, dtype=np.float32).reshape(rows, -1),
+        "rewards": buffer.rewards[:rows, 0].astype(np.float32),
+        "terminals": terminals,
+        "timeouts": timeouts,
+        "next_observations": next_observations,
+    }
 
 
 def choose_medium(
@@ -381,6 +457,7 @@ def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, me
             )
         )
         start = end + 1
+    kind = f" {metadata['dataset_kind']}" if metadata.get("dataset_kind", "medium") != "medium" else ""
     env = gym.make(env_id)
     desc = "; ".join(f"{k}={v}" for k, v in metadata.items() if not isinstance(v, np.ndarray))
     refs: dict[str, float] = {}
@@ -392,7 +469,7 @@ def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, me
         buffer=buffers,
         env=env,
         eval_env=env_id,
-        algorithm_name=f"sb3-cbear collect ({metadata.get('policy')}, epsilon={metadata.get('epsilon')})",
+        algorithm_name=f"sb3-cbear collect ({metadata.get('policy')}{kind}, epsilon={metadata.get('epsilon')})",
         author="sb3-cbear",
         author_email="sb3-cbear@example.invalid",
         code_permalink="https://github.com/sb3-cbear/sb3-cbear",
@@ -425,11 +502,14 @@ _Policy = Callable[[np.ndarray], np.ndarray]
 _Behavior = _Policy | None | list[tuple[float, _Policy]]
 
 
-def _default_out(env_id: str, policy: str, format: str) -> str:
-    """The output of :func:`collect` when none is given: ``<env>-<policy>.hdf5``, or a Minari id."""
+def _default_out(env_id: str, policy: str, format: str, dataset_kind: str = "medium") -> str:
+    """The output of :func:`collect` when none is given: ``<env>-<policy>.hdf5`` (``<env>-<kind>.hdf5`` for a SAC
+    run's kind other than medium), or a Minari id."""
     name = env_id.split("-")[0].lower()
     if format == "minari":
-        return f"sb3cbear/{name}-medium-v0"
+        return f"sb3cbear/{name}-{dataset_kind}-v0"
+    if dataset_kind != "medium":
+        return f"{name}-{dataset_kind}.hdf5"
     return f"{name}-{policy if policy in ('sac', 'random') else 'policy'}.hdf5"
 
 
@@ -445,7 +525,8 @@ def _sampler(model: Any) -> _Policy:
 
 def _sac_behavior(run: BehaviorRun, metadata: dict[str, Any], sac_steps: int, eval_episodes: int,
                   verbose: int) -> _Behavior:
-    """The behavior of a trained SAC run (its medium checkpoint, or the episode mix), its metadata added."""
+    """The medium behavior of a trained SAC run (its medium checkpoint, or the episode mix), the run's metadata
+    added (``behavior_*`` name the medium behavior, ``expert_*`` the best checkpoint)."""
     if run.mix_probability is not None:
         metadata.update(
             behavior="episode mix",
@@ -526,6 +607,65 @@ def _save(arrays: dict[str, np.ndarray], env_id: str, out: str, format: str, met
     return out
 
 
+def _expert_behavior(run: BehaviorRun, metadata: dict[str, Any], verbose: int) -> _Policy:
+    """The best checkpoint of a SAC run as the behavior (dataset kind ``"expert"``): ``behavior_*`` name it."""
+    metadata.update(behavior_step=run.expert_step, behavior_eval_return=run.expert_return)
+    if verbose:
+        print(f"Behavior: the best checkpoint, step {run.expert_step} (eval return {run.expert_return:.1f})")
+    return _sampler(run.expert_model)
+
+
+def _replay_rows(run: BehaviorRun, metadata: dict[str, Any], verbose: int) -> dict[str, np.ndarray]:
+    """The rows of a medium-replay set: SAC's replay buffer until the medium checkpoint, its metadata added."""
+    assert run.replay is not None, "train_sac_behavior(keep_replay=True) keeps the replay rows"
+    # the buffer's actions are SAC's own (uniform random during the warm-up, then sampled from the learning policy):
+    # no epsilon was applied
+    metadata.pop("epsilon", None)
+    rows = len(run.replay["rewards"])
+    metadata.update(behavior="SAC replay buffer until the medium checkpoint", replay_rows=rows,
+                    sac_learning_starts=run.learning_starts)
+    if verbose:
+        print(f"Medium-replay: the replay buffer's first {rows} transitions (SAC steps 1-{rows}; the first "
+              f"{min(rows, run.learning_starts or 0)} actions uniform random, SAC's warm-up)")
+    return run.replay
+
+
+def _medium_then_expert(env_id: str, medium: _Behavior, expert: _Policy, steps: int, epsilon: float, seed: int,
+                        progress_bar: bool, metadata: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The rows of a medium-expert set: ``steps`` transitions of the medium behavior, then ``steps`` of the expert
+    one, joined by :meth:`OfflineDataset.concatenate` (each recording ends with an episode end, so the seam is one).
+
+    :param medium: the medium behavior, recorded with ``seed``
+    :param expert: the best checkpoint, recorded with ``seed + EXPERT_RECORDING_SEED_OFFSET``
+    :param metadata: gains each part's row count, episode count and mean episode return, and the expert's seed
+    """
+    from sb3_cbear.data import OfflineDataset
+
+    expert_seed = seed + EXPERT_RECORDING_SEED_OFFSET
+    parts = []
+    for part, behavior, recording_seed in (("medium", medium, seed), ("expert", expert, expert_seed)):
+        arrays = record(env_id, behavior, steps, epsilon=epsilon, seed=recording_seed, progress_bar=progress_bar)
+        returns = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
+        metadata.update({f"{part}_rows": steps, f"{part}_episodes": int(len(returns)),
+                         f"{part}_episode_return_mean": float(np.mean(returns))})
+        parts.append(OfflineDataset.from_arrays(**arrays, source=f"{part} recording"))
+    metadata["expert_recording_seed"] = int(expert_seed)
+    return OfflineDataset.concatenate(parts).arrays()
+
+
+def _check_kind(dataset_kind: str, policy: str, medium_mix: bool) -> None:
+    """Refuse a dataset kind that the other inputs cannot make (before SAC trains)."""
+    if dataset_kind not in DATASET_KINDS:
+        raise CollectError(f"dataset kind must be one of {', '.join(DATASET_KINDS)}; got {dataset_kind!r}")
+    if dataset_kind != "medium" and policy != "sac":
+        raise CollectError(f"dataset kind {dataset_kind} is made from a SAC training run: it needs policy 'sac', "
+                           f"got {policy!r}")
+    if medium_mix and dataset_kind in ("medium-replay", "expert"):
+        why = ("a replay buffer has one cut-off step, a single checkpoint's" if dataset_kind == "medium-replay"
+               else "the expert set records the best checkpoint alone")
+        raise CollectError(f"medium_mix does not apply to dataset kind {dataset_kind}: {why}")
+
+
 def collect(
     env_id: str,
     policy: str = "sac",
@@ -540,32 +680,46 @@ def collect(
     eval_episodes: int = 10,
     medium_mix: bool = False,
     verbose: int = 1,
+    dataset_kind: str = "medium",
 ) -> dict[str, Any]:
     """Train (or load) a behavior policy and record an offline dataset.
 
     :param env_id: Gymnasium id (continuous actions).
     :param policy: ``"sac"`` (train SB3 SAC and record its medium checkpoint), ``"random"`` or a path to a
         saved SB3 SAC ``.zip``.
-    :param steps: number of transitions to record.
-    :param epsilon: probability of a uniform random action at each step.
+    :param steps: number of transitions to record (of each part of a medium-expert set; not used by
+        medium-replay, whose rows are the replay buffer's).
+    :param epsilon: probability of a uniform random action at each step (not used by medium-replay).
     :param out: output file (``format="d4rl"``: HDF5) or Minari dataset id (``format="minari"``,
         e.g. ``"pendulum/medium-v0"``; the namespace ``sb3cbear/`` is added when no ``/`` is given).
     :param format: ``"d4rl"`` or ``"minari"``.
-    :param seed: seed of SAC training, of recording and of the random-return estimate.
+    :param seed: seed of SAC training, of recording and of the random-return estimate (an expert recording
+        uses ``seed + EXPERT_RECORDING_SEED_OFFSET``).
     :param sac_steps: env steps of SAC training (``policy="sac"`` only).
     :param progress_bar: show progress bars.
     :param eval_interval: env steps between SAC checkpoints (default ``sac_steps // 20``).
     :param eval_episodes: evaluation episodes per SAC checkpoint (deterministic actions).
     :param medium_mix: when no checkpoint lies within 60-80% of the way from random to best (SAC learning
-        in one jump), record an episode mix of the checkpoints just above and just below 70% instead.
+        in one jump), record an episode mix of the checkpoints just above and just below 70% instead
+        (kinds medium and medium-expert).
     :param verbose: print progress lines.
+    :param dataset_kind: what a SAC run's dataset is (D4RL's constructions; other kinds than ``"medium"`` need
+        ``policy="sac"``): ``"medium"``, ``steps`` transitions recorded from the medium checkpoint;
+        ``"expert"``, the same from the best checkpoint; ``"medium-replay"``, every transition SAC stored in its
+        replay buffer until the medium checkpoint's step, in order, the warm-up's random actions included;
+        ``"medium-expert"``, the medium recording then an expert recording of as many transitions.
     :return: the metadata dict written with the dataset, with ``out`` added.
     """
     if format not in ("d4rl", "minari"):
         raise CollectError(f"format must be 'd4rl' or 'minari', got {format!r}")
+    _check_kind(dataset_kind, policy, medium_mix)
     if out is None:
-        out = _default_out(env_id, policy, format)
+        out = _default_out(env_id, policy, format, dataset_kind)
     # every input is checked before SAC trains, so a bad one costs seconds, not the training run
+    if steps < 1:
+        raise CollectError(f"steps must be >= 1, got {steps}")
+    if not 0.0 <= epsilon <= 1.0:  # NaN fails this too
+        raise CollectError(f"epsilon must be in [0, 1], got {epsilon}")
     make_box_env(env_id).close()
     _check_output(out, format)
     if policy not in ("sac", "random") and not os.path.isfile(policy):
@@ -584,10 +738,12 @@ def collect(
         date=provenance.utc_now(),
     )
     act: _Behavior
+    run: BehaviorRun | None = None
     if policy == "random":
         act = None
         metadata["behavior_eval_return"] = rand_ret  # no expert reference: expert_return is left out
     elif policy == "sac":
+        metadata["dataset_kind"] = dataset_kind
         if verbose:
             print(f"Training SAC on {env_id} for {sac_steps} env steps (random return {rand_ret:.1f})")
         run = train_sac_behavior(
@@ -599,19 +755,38 @@ def collect(
             eval_interval=eval_interval,
             eval_episodes=eval_episodes,
             medium_mix=medium_mix,
+            keep_replay=dataset_kind == "medium-replay",
+            load_expert=dataset_kind in ("expert", "medium-expert"),
         )
-        act = _sac_behavior(run, metadata, sac_steps, eval_episodes, verbose)
+        act = _sac_behavior(run, metadata, sac_steps, eval_episodes, verbose and dataset_kind != "expert")
+        if dataset_kind == "expert":
+            act = _expert_behavior(run, metadata, verbose)
     else:
         act = _saved_behavior(policy, env_id, eval_episodes, seed, metadata)
 
     _withhold_reversed_references(metadata, verbose)
-    arrays = record(env_id, act, steps, epsilon=epsilon, seed=seed, progress_bar=progress_bar)
+    if dataset_kind == "medium-replay":
+        assert run is not None
+        arrays = _replay_rows(run, metadata, verbose)
+    elif dataset_kind == "medium-expert":
+        assert run is not None
+        if verbose and run.mix_probability is None and run.behavior_step == run.expert_step:
+            print(f"Warning: the medium checkpoint (step {run.behavior_step}) is the best one: both parts are recorded "
+                  "from one policy; a longer or denser SAC run (--sac-steps, --eval-interval) separates them")
+        arrays = _medium_then_expert(env_id, act, _sampler(run.expert_model), steps, epsilon, seed, progress_bar,
+                                     metadata)
+    else:
+        recording_seed = seed + EXPERT_RECORDING_SEED_OFFSET if dataset_kind == "expert" else seed
+        if dataset_kind == "expert":
+            metadata["expert_recording_seed"] = int(recording_seed)
+        arrays = record(env_id, act, steps, epsilon=epsilon, seed=recording_seed, progress_bar=progress_bar)
     rets = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
-    _add_dataset_returns(metadata, rets, rand_ret, warn_band=policy == "sac" and bool(verbose))
+    _add_dataset_returns(metadata, rets, rand_ret,
+                         warn_band=policy == "sac" and dataset_kind != "expert" and bool(verbose))
     out = _save(arrays, env_id, out, format, metadata)
     if verbose:
         print(
-            f"Wrote {out}: {steps} transitions, {len(rets)} episodes, mean episode return "
+            f"Wrote {out}: {len(arrays['rewards'])} transitions, {len(rets)} episodes, mean episode return "
             f"{metadata['dataset_episode_return_mean']:.1f}"
         )
     metadata["out"] = out
