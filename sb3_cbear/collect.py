@@ -653,8 +653,15 @@ def _medium_then_expert(env_id: str, medium: _Behavior, expert: _Policy, steps: 
     return OfflineDataset.concatenate(parts).arrays()
 
 
-def _check_kind(dataset_kind: str, policy: str, medium_mix: bool) -> None:
-    """Refuse a dataset kind that the other inputs cannot make (before SAC trains)."""
+def check_dataset_kind(dataset_kind: str, policy: str, medium_mix: bool) -> None:
+    """Refuse a dataset kind that the other inputs cannot make (before SAC trains).
+
+    :param dataset_kind: one of :data:`DATASET_KINDS`
+    :param policy: the behavior policy (``"sac"``, ``"random"`` or a saved model's path)
+    :param medium_mix: whether an episode mix may stand for the medium checkpoint
+    :raises CollectError: an unknown kind, a kind other than medium without ``policy="sac"``, or ``medium_mix``
+        with a kind that records no medium behavior
+    """
     if dataset_kind not in DATASET_KINDS:
         raise CollectError(f"dataset kind must be one of {', '.join(DATASET_KINDS)}; got {dataset_kind!r}")
     if dataset_kind != "medium" and policy != "sac":
@@ -663,7 +670,7 @@ def _check_kind(dataset_kind: str, policy: str, medium_mix: bool) -> None:
     if medium_mix and dataset_kind in ("medium-replay", "expert"):
         why = ("a replay buffer has one cut-off step, a single checkpoint's" if dataset_kind == "medium-replay"
                else "the expert set records the best checkpoint alone")
-        raise CollectError(f"medium_mix does not apply to dataset kind {dataset_kind}: {why}")
+        raise CollectError(f"the medium episode mix does not apply to dataset kind {dataset_kind}: {why}")
 
 
 def collect(
@@ -712,7 +719,7 @@ def collect(
     """
     if format not in ("d4rl", "minari"):
         raise CollectError(f"format must be 'd4rl' or 'minari', got {format!r}")
-    _check_kind(dataset_kind, policy, medium_mix)
+    check_dataset_kind(dataset_kind, policy, medium_mix)
     if out is None:
         out = _default_out(env_id, policy, format, dataset_kind)
     # every input is checked before SAC trains, so a bad one costs seconds, not the training run
