@@ -24,10 +24,11 @@ folder is ``$SB3_CBEAR_MIXED_DATASETS``, else ``sb3-cbear/mixed-datasets`` in th
 ``python -m sb3_cbear info FILE`` shows its episode-return distribution.
 
 Cost: one SAC run per set (the two kinds of an env each train the same seeded run). A Pendulum smoke run took about
-30 ms of CPU per SAC step on one core of a 2-core machine, so expect roughly an hour for a HalfCheetah run and two for
-Hopper or Walker2d: most of a working day for all six (estimated, not measured on these envs). ``--sac-steps``, ``--steps``,
-``--eval-interval`` and ``--eval-episodes`` change the settings (a smoke run:
-``--env Pendulum-v1 --sac-steps 2000 --steps 1000``); any env not in the table above needs ``--sac-steps``.
+30 ms of CPU per SAC step on one core of a 2-core machine, so expect roughly 1 hour per HalfCheetah run, 1.75 per
+Hopper run and 2 per Walker2d run: about ten hours for all six (an estimate, not measured on these envs).
+
+``--sac-steps``, ``--steps``, ``--eval-interval`` and ``--eval-episodes`` change the settings (a smoke run:
+``--env Pendulum-v1 --sac-steps 2000 --steps 1000``); an env other than the three above needs ``--sac-steps``.
 """
 
 from __future__ import annotations
