@@ -457,7 +457,12 @@ def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, me
             )
         )
         start = end + 1
-    kind = f" {metadata['dataset_kind']}" if metadata.get("dataset_kind", "medium") != "medium" else ""
+    # the policy, a kind other than medium, and the epsilon where one was applied (medium-replay applies none)
+    settings = [str(metadata.get("policy"))]
+    if metadata.get("dataset_kind", "medium") != "medium":
+        settings.append(str(metadata["dataset_kind"]))
+    if "epsilon" in metadata:
+        settings.append(f"epsilon={metadata['epsilon']}")
     env = gym.make(env_id)
     desc = "; ".join(f"{k}={v}" for k, v in metadata.items() if not isinstance(v, np.ndarray))
     refs: dict[str, float] = {}
@@ -469,7 +474,7 @@ def _save_minari(arrays: dict[str, np.ndarray], env_id: str, dataset_id: str, me
         buffer=buffers,
         env=env,
         eval_env=env_id,
-        algorithm_name=f"sb3-cbear collect ({metadata.get('policy')}{kind}, epsilon={metadata.get('epsilon')})",
+        algorithm_name=f"sb3-cbear collect ({', '.join(settings)})",
         author="sb3-cbear",
         author_email="sb3-cbear@example.invalid",
         code_permalink="https://github.com/sb3-cbear/sb3-cbear",

@@ -211,6 +211,38 @@ def test_medium_expert_from_a_tiny_sac_run(tmp_path):
     assert checkpoints[int(ds.metadata["expert_step"])] == max(checkpoints.values())
 
 
+def test_medium_expert_with_an_episode_mix_as_medium(tmp_path, monkeypatch):
+    run = _fake_run(low_model=_Constant(0.5), low_step=5, low_eval_return=-900.0, mix_probability=0.5)
+    monkeypatch.setattr(collect_module, "random_return", lambda *a, **k: -1200.0)
+    monkeypatch.setattr(collect_module, "train_sac_behavior", lambda *a, **k: run)
+    out = str(tmp_path / "mix-expert.hdf5")
+    collect("Pendulum-v1", dataset_kind="medium-expert", steps=4 * PENDULUM_LEN, epsilon=0.0, out=out, medium_mix=True,
+            progress_bar=False, verbose=0)
+    ds = load_dataset(out)
+    medium_actions = ds.actions[: 4 * PENDULUM_LEN].reshape(4, PENDULUM_LEN)
+    assert np.all(medium_actions == medium_actions[:, :1]) and set(medium_actions[:, 0]) <= {1.0, 0.5}
+    assert np.all(ds.actions[4 * PENDULUM_LEN :] == -1.0)
+    assert ds.metadata["behavior"] == "episode mix" and int(ds.metadata["mix_low_step"]) == 5
+
+
+def test_medium_replay_as_a_minari_dataset(tmp_path, monkeypatch):
+    pytest.importorskip("minari")
+    pytest.importorskip("PIL")
+    import minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    rows = record("Pendulum-v1", None, 300, seed=0, progress_bar=False)  # stands for the replay buffer's rows
+    run = _fake_run(replay=rows, learning_starts=100, behavior_step=300)
+    monkeypatch.setattr(collect_module, "random_return", lambda *a, **k: -1200.0)
+    monkeypatch.setattr(collect_module, "train_sac_behavior", lambda *a, **k: run)
+    md = collect("Pendulum-v1", dataset_kind="medium-replay", out="pendulum-replay-test-v0", format="minari",
+                 progress_bar=False, verbose=0)
+    ds = minari.load_dataset(md["out"])
+    assert ds.total_steps == 300 and md["out"] == "sb3cbear/pendulum-replay-test-v0"
+    algorithm = ds.storage.metadata["algorithm_name"]
+    assert "medium-replay" in algorithm and "epsilon" not in algorithm
+
+
 def test_default_out_names_the_kind(tmp_path, monkeypatch, fake_sac, capsys):
     monkeypatch.chdir(tmp_path)
     code, _, err = run_main(["collect", "--dataset-kind", "expert", "--steps", "50", "--no-progress-bar"], capsys)
