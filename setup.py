@@ -45,6 +45,9 @@ setup(
         # a PostgreSQL study storage (--storage postgresql://...): SQLAlchemy 2.1 reads postgresql:// with psycopg 3,
         # SQLAlchemy 2.0 with psycopg2
         "tune-postgres": ["psycopg[binary]>=3.1", "psycopg2-binary>=2.9"],
+        # the documentation site (docs/, built by tests/test_docs.py): Sphinx with autodoc, the furo theme, MyST for
+        # the Markdown pages and sphinx-argparse for the CLI reference generated from the real parser
+        "docs": ["sphinx>=7", "furo>=2024.1", "myst-parser>=3", "sphinx-argparse>=0.5"],
     },
     entry_points={"console_scripts": ["sb3-cbear=sb3_cbear.cli:main"]},
 )
