@@ -2,11 +2,11 @@
 
 Each generated block sits between ``<!-- BEGIN GENERATED: name -->`` and ``<!-- END GENERATED: name -->``:
 
-- ``returns``: from ``benchmarks/results/returns_summary.csv`` (``python benchmarks/returns.py --aggregate``)
+- ``returns``: from ``benchmarks/results/returns_summary.csv`` (``python -m benchmarks.returns --aggregate``)
 - ``cbear_default``: CBEAR's default objective (issue 13) against its other variants and the other algorithms, per
   dataset and budget, from ``returns_summary.csv`` and the per-seed final scores of ``returns.csv``
-- ``speed``: from ``benchmarks/results/speed.csv`` (``python benchmarks/speed.py``), HalfCheetah shapes, batch 256
-- ``members``: from ``benchmarks/results/speed_members.csv`` (``python benchmarks/speed.py --members``): K seeds
+- ``speed``: from ``benchmarks/results/speed.csv`` (``python -m benchmarks.speed``), HalfCheetah shapes, batch 256
+- ``members``: from ``benchmarks/results/speed_members.csv`` (``python -m benchmarks.speed --members``): K seeds
   trained together as one member-batched run (issue 14)
 - ``cli``: ``sb3-cbear train --help`` as argparse prints it
 
@@ -66,10 +66,10 @@ def _full_matrix_estimate() -> list[str]:
 def returns_block() -> str:
     rows = _rows("returns_summary.csv")
     if not rows:
-        return "No returns results committed yet: run `python benchmarks/returns.py --launch`, then `--aggregate`."
+        return "No returns results committed yet: run `python -m benchmarks.returns --launch`, then `--aggregate`."
     lines = [
-        "Generated from `benchmarks/results/returns_summary.csv` (`python benchmarks/returns.py --aggregate`; cells run by "
-        "`python benchmarks/returns.py --launch`, each row of `returns.csv` names its commit, machine and command). "
+        "Generated from `benchmarks/results/returns_summary.csv` (`python -m benchmarks.returns --aggregate`; cells run by "
+        "`python -m benchmarks.returns --launch`, each row of `returns.csv` names its commit, machine and command). "
         "Equal *calibrated compute time* per cell, so BEAR gets far fewer gradient steps than CBEAR (d3rlpy's CQL / IQL / "
         "TD3+BC rows: peer cells, `benchmarks/peers/d3rlpy_returns.py`); AUC: the return averaged over the calibrated "
         "training time (the paper's AUC@time, Table A2); score: D4RL-normalized "
@@ -107,7 +107,7 @@ def _bench_modules():
 CBEAR_DEFAULT_OTHERS = ("d3rlpy-bc", "d3rlpy-td3bc", "bear", "hybrid", "d3rlpy-iql", "d3rlpy-cql")
 # a peer's former default shown after today's (BEAR's cells before its argmax-Q test action: returns.FORMER_BEAR_DEFAULTS)
 OTHERS_BEFORE_TODAY = {"bear": ("test_action=mean",)}
-CMD_AGGREGATE = "python benchmarks/returns.py --aggregate"
+CMD_AGGREGATE = "python -m benchmarks.returns --aggregate"
 
 
 def _cbear_label(variant: str, paper_form: str, dataset: str = "") -> str:
@@ -220,7 +220,7 @@ def cbear_default_block() -> str:
     if not tables:
         ran = sorted({k[0] for k in cells if k[1:3] == ("cbear", "default")})
         todo = (f"pending: `{CMD_AGGREGATE}` (returns.csv has default CBEAR cells on {', '.join(ran)})" if ran else
-                "pending: `python benchmarks/returns.py --launch --algos cbear --variants-only --variants default "
+                "pending: `python -m benchmarks.returns --launch --algos cbear --variants-only --variants default "
                 f"--no-calibrate --budget-seconds 300`, then `{CMD_AGGREGATE}`")
         return head + "\n\nNo default (filtered_bc) CBEAR rows in returns_summary.csv yet: " + todo + "."
     if stale:
@@ -245,7 +245,7 @@ def speed_block() -> str:
     # HalfCheetah by name: Walker2d has the same (17, 6) shapes and its own rows in a full run
     rows = [r for r in _rows("speed.csv") if r.get("dataset") == "HalfCheetah" and r.get("batch_size") == "256"]
     if not rows:
-        return "No speed results committed yet: run `python benchmarks/speed.py --quick`."
+        return "No speed results committed yet: run `python -m benchmarks.speed --quick`."
     rows = _newest_run(rows)
     head = rows[0]
     lines = [
@@ -270,7 +270,7 @@ def speed_block() -> str:
 def members_block() -> str:
     rows = _rows("speed_members.csv")
     if not rows:
-        return "No members sweep committed yet: run `python benchmarks/speed.py --members`."
+        return "No members sweep committed yet: run `python -m benchmarks.speed --members`."
     rows = _newest_run(rows)
     head = rows[0]
     lines = [
