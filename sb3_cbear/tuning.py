@@ -348,7 +348,7 @@ def objective(trial: optuna.Trial, config: TuningConfig) -> float:
 
     sampled = suggest(trial, config.search_space, config.n_timesteps)
     hyperparams = {**config.base_hyperparams, **sampled}
-    trial.set_user_attr("hyperparams", _plain(hyperparams))
+    trial.set_user_attr("hyperparams", plain(hyperparams))
     trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
     env = config.make_env(config.env_id, config.seed)
     eval_env = config.make_env(config.env_id, config.seed + 1000)
@@ -380,12 +380,12 @@ def objective(trial: optuna.Trial, config: TuningConfig) -> float:
         eval_env.close()
 
 
-def _plain(value: Any) -> Any:
+def plain(value: Any) -> Any:
     """A JSON/YAML-safe copy (tuples as lists, numpy scalars as Python numbers)."""
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [plain(v) for v in value]
     if hasattr(value, "item") and callable(value.item):
         try:
             return value.item()
@@ -412,28 +412,70 @@ def quiet_interrupts() -> None:
             handler.addFilter(_InterruptWithoutTraceback())
 
 
+#: the study attributes a worker must share with the study it joins, with the option that sets each (for messages)
+STUDY_SETTINGS = {
+    "algo": "--algo",
+    "env_id": "--env",
+    "n_timesteps": "-n",
+    "eval_episodes": "--eval-episodes",
+    "dataset_sha256": "--dataset",
+    "hyperparams": "the hyperparameters (file and -params)",
+}
+
+
+def dataset_fingerprint(dataset: Any) -> str:
+    """A SHA-256 of a dataset's arrays (shapes, dtypes and bytes), so that workers on machines where the file has
+    another path still compare as the same data, and a study refuses a worker given other data.
+
+    :param dataset: an :class:`~sb3_cbear.data.OfflineDataset`
+    """
+    import hashlib
+
+    import numpy as np
+
+    digest = hashlib.sha256()
+    for key, array in sorted(dataset.arrays().items()):
+        array = np.ascontiguousarray(array)
+        digest.update(f"{key}:{array.shape}:{array.dtype};".encode())
+        digest.update(memoryview(array).cast("B"))
+    return digest.hexdigest()
+
+
+def _setting_difference(key: str, recorded: Any, value: Any) -> str:
+    """How the study's setting ``key`` and this worker's differ, naming the option (and, for the hyperparameters,
+    the first key that differs)."""
+    option = STUDY_SETTINGS.get(key, key)
+    if key == "hyperparams" and isinstance(recorded, dict) and isinstance(value, dict):
+        name = next(k for k in sorted({*recorded, *value}) if recorded.get(k, "unset") != value.get(k, "unset"))
+        return (f"{option}: {shorten(name)} is {short_repr(recorded.get(name, 'unset'))} in the study, "
+                f"{short_repr(value.get(name, 'unset'))} in this run")
+    if key == "dataset_sha256":
+        return f"{option}: the study's trials ran on other data (SHA-256 {str(recorded)[:12]}..., this run's {value[:12]}...)"
+    return f"{key} ({option}) {short_repr(recorded)} in the study, {short_repr(value)} in this run"
+
+
 def open_study(storage: optuna.storages.RDBStorage, study_name: str, sampler: optuna.samplers.BaseSampler,
                pruner: optuna.pruners.BasePruner, attrs: dict[str, Any], notes: dict[str, Any] | None = None
                ) -> optuna.Study:
-    """Create the study, or load it when another worker made it already. ``attrs`` (algorithm, env, budget) are
-    recorded on a new study and compared with those of a loaded one: a worker cannot add its trials to a study
-    of another algorithm, env or budget (their returns do not compare). ``notes`` (the dataset: its path differs
-    from machine to machine) are recorded by the first worker and not compared.
+    """Create the study, or load it when another worker made it already. ``attrs`` (algorithm, env, budget,
+    evaluation episodes, the dataset's fingerprint, the hyperparameters under the search space: the settings of
+    :data:`STUDY_SETTINGS`) are recorded on a new study and compared with those of a loaded one: a worker cannot add
+    its trials to a study whose trials ran with other settings (their returns do not compare). ``notes`` (the
+    dataset's path: it differs from machine to machine) are recorded by the first worker and not compared.
 
-    :raises TuningError: naming ``--study-name``
+    :raises TuningError: naming ``--study-name`` and the setting that differs
     """
     study = optuna.create_study(storage=storage, study_name=study_name, sampler=sampler, pruner=pruner,
                                 direction="maximize", load_if_exists=True)
     recorded = study.user_attrs
-    for key, value in (notes or {}).items():
-        if key not in recorded:
-            study.set_user_attr(key, value)
     for key, value in attrs.items():
+        # a study made before a setting was recorded gets it from its first worker that records it
+        if key in recorded and recorded[key] != value:
+            raise TuningError(f"--study-name {study_name}: the study in this storage has "
+                              f"{_setting_difference(key, recorded[key], value)}; use another --study-name")
+    for key, value in {**(notes or {}), **attrs}.items():
         if key not in recorded:
             study.set_user_attr(key, value)
-        elif recorded[key] != value:
-            raise TuningError(f"--study-name {study_name}: the study in this storage has {key} {recorded[key]!r}, "
-                              f"this run {value!r}; use another --study-name")
     return study
 
 
@@ -456,7 +498,7 @@ def best_hyperparams_text(study: optuna.Study, trial: optuna.trial.FrozenTrial, 
         f"# train with it: sb3-cbear train --algo {algo} --env {study.user_attrs.get('env_id', 'ENV')} --dataset "
         f"{study.user_attrs.get('dataset', 'DATASET')} -n {n_timesteps} --hyperparams {BEST_FILE}\n"
     )
-    return header + yaml.safe_dump({algo: _plain(hyperparams)}, sort_keys=False, default_flow_style=False)
+    return header + yaml.safe_dump({algo: plain(hyperparams)}, sort_keys=False, default_flow_style=False)
 
 
 def write_atomic(path: str, text: str) -> None:

@@ -15,6 +15,7 @@ import re
 from typing import Any, Callable
 
 from sb3_cbear import ALGORITHMS
+from sb3_cbear.common.messages import short_repr
 
 PROG = "sb3-cbear"
 ALGO_NAMES = tuple(ALGORITHMS)  # the --algo choices: cbear, bear, hybrid
@@ -25,6 +26,10 @@ DEBUG_HELP = "print the full traceback of any error"
 MISMATCH_HELP = (
     "run even though --env differs from the env_id recorded in the dataset (refused otherwise); the dataset's "
     "reference returns are then not used for the normalized score"
+)
+MODEL_MISMATCH_HELP = (
+    "run even though --env differs from the env the model was trained on (recorded in the zip by train, else in "
+    "results.json next to it; refused otherwise)"
 )
 PARAMS_FLAG = "-params"  # rl-zoo's spelling of the hyperparameter overrides (train)
 NUMBER_PATTERN = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
@@ -156,20 +161,34 @@ def device_arg(text: str) -> str:
     return text
 
 
-def check_device(device: str) -> None:
+def check_device(device: str, where: str = "--device") -> None:
     """Refuse a CUDA device this machine lacks: SB3 would silently train on the CPU instead.
 
     :param device: a value :func:`device_arg` accepted
+    :param where: what gave it, for the message: ``--device``, or a hyperparameter file's or ``-params``' key
     """
     if not device.startswith("cuda"):
         return
     import torch
 
     if not torch.cuda.is_available():
-        raise CLIError(f"--device {device}: CUDA is not available here (torch {torch.__version__}); use cpu or auto")
+        raise CLIError(f"{where} {device}: CUDA is not available here (torch {torch.__version__}); use cpu or auto")
     index = int(device.partition(":")[2] or 0)
     if index >= torch.cuda.device_count():
-        raise CLIError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+        raise CLIError(f"{where} {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+
+
+def check_device_setting(value: object, where: str) -> None:
+    """A ``device`` set in a hyperparameter file or with ``-params``: the same rules as ``--device`` (its spelling,
+    then :func:`check_device`), so that ``device: cuda`` on a machine without CUDA is refused rather than trained on
+    the CPU after a warning.
+
+    :param value: the value read from YAML
+    :param where: the file and key (``FILE: key cbear.device``) or ``-params: key device``
+    """
+    if not isinstance(value, str) or not _DEVICE.fullmatch(value):
+        raise CLIError(f"{where}: expected auto, cpu, cuda or cuda:N, got {short_repr(value)}")
+    check_device(value, f"{where}:")
 
 
 class Given(argparse._StoreAction):

@@ -11,6 +11,7 @@ from typing import Any
 from sb3_cbear.cli.arguments import (
     ALGO_NAMES,
     AUTO,
+    MODEL_MISMATCH_HELP,
     CLIError,
     Command,
     check_device,
@@ -20,7 +21,7 @@ from sb3_cbear.cli.arguments import (
     seed_arg,
 )
 from sb3_cbear.cli.files import refuse_own_input
-from sb3_cbear.cli.models import check_model_file, detect_algo, load_cli_model, recorded_env
+from sb3_cbear.cli.models import check_model_file, detect_algo, load_cli_model, model_env_mismatch, recorded_env
 
 
 def _enjoy_env(env_id: str, video_dir: str | None, max_episode_steps: int | None, prefix: str) -> Any:
@@ -30,9 +31,6 @@ def _enjoy_env(env_id: str, video_dir: str | None, max_episode_steps: int | None
     """
     import gymnasium as gym
 
-    from sb3_cbear.collect import make_box_env
-
-    make_box_env(env_id).close()  # an unknown id or discrete actions: the one-line CollectError
     kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     if video_dir is None:
         return gym.make(env_id, **kwargs)
@@ -78,6 +76,30 @@ def _check_video_folder(folder: str, prefix: str, overwrite: bool, model: str) -
                        "to replace them, or choose another folder")
 
 
+def _load_for_env(args: argparse.Namespace, env_id: str, device: str) -> tuple[Any, str]:
+    """Load the model and check it against ``--env`` before the env that runs it is made (``--record-video`` would
+    make its folder): the id, the spaces, then the env the model was trained on.
+
+    :return: the model and its algorithm's name
+    :raises CLIError: an unknown env, other spaces, or another env than the model's without --allow-env-mismatch
+    """
+    from sb3_cbear.collect import make_box_env
+    from sb3_cbear.common.evaluation import check_env_spaces
+
+    probe = make_box_env(env_id)  # an unknown id or discrete actions: the one-line CollectError
+    try:
+        model, algo = load_cli_model(args.model, args.algo, None, device)
+        try:
+            check_env_spaces(model, probe)
+        except ValueError as e:
+            raise CLIError(f"--env {env_id}: {first_message_line(e)}") from e
+    finally:
+        probe.close()
+    # after the id and the spaces (those errors say more), before any episode
+    model_env_mismatch(env_id, args.model, args.allow_env_mismatch)
+    return model, algo
+
+
 def cmd_enjoy(args: argparse.Namespace) -> int:
     check_model_file(args.model)
     if args.deterministic and args.stochastic:
@@ -99,15 +121,9 @@ def cmd_enjoy(args: argparse.Namespace) -> int:
     prefix = f"{algo}-{env_id.replace('/', '-')}"
     if args.record_video is not None:
         _check_video_folder(args.record_video, prefix, args.overwrite, args.model)
+    model, algo = _load_for_env(args, env_id, device)
     env = _enjoy_env(env_id, args.record_video, args.max_episode_steps, prefix)
     try:
-        model, algo = load_cli_model(args.model, args.algo, None, device)
-        from sb3_cbear.common.evaluation import check_env_spaces
-
-        try:
-            check_env_spaces(model, env)
-        except ValueError as e:
-            raise CLIError(f"--env {env_id}: {first_message_line(e)}") from e
         deterministic = not args.stochastic
         print(f"{type(model).__name__} ({args.model}) on {env_id}, {args.episodes} episode(s), "
               f"{'deterministic' if deterministic else 'stochastic'} actions", flush=True)
@@ -139,6 +155,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="saved model (.zip)")
     p.add_argument("--env", default=AUTO, help="Gymnasium env id; auto = the env recorded in the zip by train, else "
                    "the env of results.json next to the model")
+    p.add_argument("--allow-env-mismatch", action="store_true", help=MODEL_MISMATCH_HELP)
     p.add_argument("-n", "--n-episodes", dest="episodes", type=positive_int, default=5, help="episodes to run")
     p.add_argument("--record-video", default=None, metavar="DIR",
                    help="write <DIR>/<algo>-<env>-episode-<k>.mp4 for every episode (default: no video); a folder "

@@ -5,8 +5,16 @@ from __future__ import annotations
 import argparse
 import time
 
-from sb3_cbear.cli.arguments import ALGO_NAMES, AUTO, MISMATCH_HELP, Command, check_device, device_arg, positive_int, seed_arg
-from sb3_cbear.cli.models import check_model_file, load_cli_model, recorded_env
+from sb3_cbear.cli.arguments import (
+    ALGO_NAMES,
+    AUTO,
+    Command,
+    check_device,
+    device_arg,
+    positive_int,
+    seed_arg,
+)
+from sb3_cbear.cli.models import check_model_file, load_cli_model, model_env_mismatch, recorded_env
 from sb3_cbear.cli.output import print_table
 from sb3_cbear.cli.shared import env_mismatch, load_cli_dataset, make_cli_env, normalized_or_none
 
@@ -23,6 +31,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             dataset = None
     env = make_cli_env(env_id, seed=args.seed)
     model, algo = load_cli_model(args.model, args.algo, env, device)
+    # after the env's id and spaces were checked (an unknown id, other spaces: those errors say more)
+    model_env_mismatch(env_id, args.model, args.allow_env_mismatch)
     from sb3_cbear import evaluate_policy
 
     t0 = time.time()
@@ -50,7 +60,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes")
     p.add_argument("--algo", choices=ALGO_NAMES + (AUTO,), default=AUTO, help="algorithm of the model; auto = detect")
     p.add_argument("--dataset", default=None, help="dataset whose reference returns give a normalized score (default: none)")
-    p.add_argument("--allow-env-mismatch", action="store_true", help=MISMATCH_HELP)
+    p.add_argument("--allow-env-mismatch", action="store_true",
+                   help="run even though --env differs from the env the model was trained on (recorded in the zip, "
+                   "else in results.json next to it) or from the env_id recorded in --dataset (refused otherwise); the "
+                   "dataset's reference returns are then not used for the normalized score")
     p.add_argument("--seed", type=seed_arg, default=0, help="seed of the evaluation env")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
     p.add_argument("--device", type=device_arg, default=AUTO, help="torch device: auto (= cpu), cpu, cuda or cuda:N")

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from typing import Any
 
 from sb3_cbear import ALGORITHMS, algorithm_class
-from sb3_cbear.cli.arguments import AUTO, CLIError, first_message_line
+from sb3_cbear.cli.arguments import AUTO, PROG, CLIError, first_message_line
 
 
 def saved_data(path: str) -> dict[str, Any]:
@@ -69,19 +70,50 @@ def load_cli_model(path: str, algo: str, env: Any, device: str) -> tuple[Any, st
     raise CLIError(f"cannot load {path} as {'/'.join(order)} ({'; '.join(errors)[:300]})")
 
 
-def recorded_env(model_path: str) -> str:
-    """The env of a saved model: the one ``train`` recorded in the zip, else the ``env`` of ``results.json`` next to
-    it (a model saved before the zip recorded it).
-
-    :raises CLIError: neither says
-    """
+def trained_env(model_path: str) -> str | None:
+    """The env a saved model was trained on: the one ``train`` recorded in the zip, else the ``env`` of
+    ``results.json`` next to it (a model saved before the zip recorded it); None when neither says."""
     recorded = saved_data(model_path).get("train_env_id")
     if isinstance(recorded, str) and recorded:
         return recorded
     results = os.path.join(os.path.dirname(os.path.abspath(model_path)), "results.json")
     try:
         with open(results, encoding="utf-8") as f:
-            return str(json.load(f)["env"])
+            env = json.load(f)["env"]
     except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return env if isinstance(env, str) and env else None
+
+
+def recorded_env(model_path: str) -> str:
+    """The env of a saved model (see :func:`trained_env`).
+
+    :raises CLIError: neither the zip nor a ``results.json`` next to it says
+    """
+    env = trained_env(model_path)
+    if env is None:
         raise CLIError("cannot tell the environment of this model (the zip records none and no results.json is next "
-                       "to it): pass --env ID") from None
+                       "to it): pass --env ID")
+    return env
+
+
+def model_env_mismatch(env_id: str, model_path: str, allow: bool) -> bool:
+    """Compare ``--env`` with the env the model was trained on (:func:`trained_env`).
+
+    Equal spaces do not prove the same task (a HalfCheetah-v5 policy runs on Walker2d-v5: both have 17 observations
+    and 6 actions), and its returns there mean nothing.
+
+    :param env_id: the ``--env`` value
+    :param model_path: the model zip
+    :param allow: ``--allow-env-mismatch``: warn on stderr instead of refusing
+    :return: True when they differ (and ``allow`` let it pass); False when they agree or the model records no env
+    :raises CLIError: they differ and ``allow`` is False
+    """
+    recorded = trained_env(model_path)
+    if recorded is None or recorded == env_id:
+        return False
+    text = f"--env {env_id} differs from the env {recorded} the model {model_path} was trained on"
+    if not allow:
+        raise CLIError(f"{text}; pass --allow-env-mismatch if you mean it")
+    print(f"{PROG}: warning: {text} (--allow-env-mismatch)", file=sys.stderr)
+    return True

@@ -101,16 +101,18 @@ def cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset:
     for name in (tuning.BEST_FILE, tuning.TRIALS_FILE):
         refuse_own_input(os.path.join(out_dir, name), inputs, "copy it elsewhere first, or choose another --out")
 
+    # what every trial of the study must share (its returns do not compare otherwise): a worker that differs is refused
+    attrs = {"algo": args.algo, "env_id": env_id, "n_timesteps": args.steps, "eval_episodes": args.eval_episodes,
+             "dataset_sha256": tuning.dataset_fingerprint(dataset), "hyperparams": tuning.plain(base)}
+    notes = {"dataset": os.path.abspath(args.dataset) if os.path.exists(args.dataset) else args.dataset}
     created = make_run_dir(out_dir)
     try:
         storage = tuning.make_storage(storage_url)
+        study = tuning.open_study(storage, study_name, sampler, pruner, attrs, notes)
     except BaseException:
-        if created is not None:
+        if created is not None:  # refused: the folder this run made goes (a study folder it joined stays)
             shutil.rmtree(created, ignore_errors=True)
         raise
-    attrs = {"algo": args.algo, "env_id": env_id, "n_timesteps": args.steps}
-    notes = {"dataset": os.path.abspath(args.dataset) if os.path.exists(args.dataset) else args.dataset}
-    study = tuning.open_study(storage, study_name, sampler, pruner, attrs, notes)
     config = tuning.TuningConfig(
         algo=args.algo, algo_cls=algo_cls, env_id=env_id, dataset=dataset, make_env=make_cli_env, base_hyperparams=base,
         search_space=space, search_space_path=space_path, n_timesteps=args.steps, eval_freq=eval_freq,

@@ -20,6 +20,7 @@ from sb3_cbear.cli.arguments import (
     Command,
     Given,
     check_device,
+    check_device_setting,
     device_arg,
     eval_freq_arg,
     first_message_line,
@@ -37,7 +38,8 @@ from sb3_cbear.cli.training_run import Prepared, train_one
 
 
 def _resume_settings(args: argparse.Namespace) -> str:
-    """``train -i MODEL.zip``: take the algorithm, the env and the dataset the zip records, unless typed.
+    """``train -i MODEL.zip``: take the algorithm, the env, the dataset and the seed the zip records, unless typed
+    (a typed ``--seed`` restarts the model's random stream from it, see :func:`sb3_cbear.cli.training_run.start_run`).
 
     :return: the model's path
     :raises CLIError: not a model, another algorithm than ``--algo``, no dataset recorded and none given, or
@@ -55,6 +57,10 @@ def _resume_settings(args: argparse.Namespace) -> str:
     if "algo" in args.given and args.algo != algo:
         raise CLIError(f"-i {path}: a {algo} model cannot be continued as --algo {args.algo}")
     args.algo = algo
+    if "seed" not in args.given:  # the run goes on with the model's own random stream: record the model's seed
+        saved_seed = data.get("seed")
+        if isinstance(saved_seed, int) and not isinstance(saved_seed, bool) and 0 <= saved_seed < 2**32:
+            args.seed = saved_seed
     if args.env == AUTO and isinstance(data.get("train_env_id"), str):
         args.env = data["train_env_id"]
     if "dataset" not in args.given:
@@ -112,6 +118,11 @@ def _prepare(args: argparse.Namespace) -> Prepared:
     check_hyperparam_keys(args.algo, algo_cls, hyperparams, hp_source)
     overrides = parse_params(args.params)
     check_hyperparam_keys(args.algo, algo_cls, overrides, PARAMS_FLAG)
+    if args.device == AUTO:  # a typed --device replaces the file's and -params' device
+        if "device" in overrides:
+            check_device_setting(overrides["device"], f"{PARAMS_FLAG}: key device")
+        elif "device" in hyperparams:
+            check_device_setting(hyperparams["device"], f"{hp_source}: key {args.algo}.device")
     eval_freq = args.eval_freq if args.eval_freq != AUTO else max(1, args.steps // 10)
     return Prepared(
         algo_cls=algo_cls, dataset_label=dataset_label, dataset=dataset, md=md, env_id=env_id,
@@ -153,7 +164,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    "counted on from its saved step count")
     p.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=positive_int, default=DEFAULT_TRAIN_STEPS,
                    help="gradient steps (-n and --n-timesteps: rl-zoo's spelling)")
-    p.add_argument("--seed", type=seed_arg, default=0, action=Given, help="random seed")
+    p.add_argument("--seed", type=seed_arg, default=0, action=Given,
+                   help="random seed (with -i: the model's; a --seed given restarts the model's random stream from it, "
+                   "without it the saved stream goes on, as an uninterrupted run would)")
     p.add_argument("--seeds", type=seed_arg, nargs="+", default=None, metavar="SEED",
                    help="train one run per SEED into <out>/seed-<SEED>/ (its model zip, results, training and "
                    "evaluation log and plot), then print a summary table and write <out>/seeds.json (each seed's final "

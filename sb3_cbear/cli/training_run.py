@@ -102,6 +102,8 @@ def start_run(args: argparse.Namespace, prep: Prepared, out_dir: str, member: bo
         model = build_cli_model(args.algo, algo_cls, env, dataset, args.seed, kwargs, prep.file_hyperparams,
                              prep.hp_source, overrides)
     else:
+        if "seed" in args.given:  # reseeds the model's own stream (load's seed=...); else the saved stream goes on
+            kwargs["seed"] = args.seed
         model = _load_to_continue(prep.resumed_from, algo_cls, env, dataset, kwargs, overrides)
     # recorded in the zip (and the checkpoints): `evaluate MODEL.zip` and `train -i MODEL.zip` need no --env, --dataset
     model.train_env_id = env_id
