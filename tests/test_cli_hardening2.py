@@ -6,7 +6,8 @@ study folder is made), or works as documented:
 - ``train -i MODEL --seed S`` restarts the model's random stream from S (without ``--seed`` the saved one goes on) and
   records the seed it ran with;
 - ``device: cuda`` in a hyperparameter file or ``-params`` is refused as ``--device cuda`` is;
-- a worker joining an Optuna study with other ``-params``, ``--eval-episodes`` or data is refused.
+- a worker joining an Optuna study with other ``-params``, ``--eval-episodes`` or data is refused;
+- ``train -i MODEL -params ...`` refuses what the constructor refuses, and a setting the model's parts do not read.
 """
 
 from __future__ import annotations
@@ -40,6 +41,14 @@ def model_file(data_file, tmp_path_factory) -> str:
     """A tiny CBEAR model trained with --seed 3 on Pendulum-v1."""
     out = tmp_path_factory.mktemp("model") / "run"
     _train(["--dataset", data_file, "--out", out, "--seed", "3", *TINY, *SMALL])
+    return str(out / "model.zip")
+
+
+@pytest.fixture(scope="module")
+def td3_model_file(data_file, tmp_path_factory) -> str:
+    """A tiny CBEAR model on the "td3" backbone, which reads no entropy_weight."""
+    out = tmp_path_factory.mktemp("td3") / "run"
+    _train(["--dataset", data_file, "--out", out, *TINY, *SMALL, "backbone:td3"])
     return str(out / "model.zip")
 
 
@@ -188,3 +197,55 @@ def test_study_refuses_a_worker_with_other_settings(data_file, tmp_path, capsys)
         line = one_line(err)
         assert "--study-name one" in line and named in line, line
         assert not out.exists()  # the folder this worker would have made is not left behind
+
+
+# --------------------------------------------------------------------------------------- train -i -params
+@pytest.mark.parametrize(
+    ("params", "expected"),
+    [
+        (["gamma:1.5"], ["-params: key gamma", "1.5"]),
+        (["batch_size:0"], ["-params: key batch_size"]),
+        (["quality_weight:.nan"], ["-params: key quality_weight", "nan"]),
+        (["device:tpu"], ["-params: key device", "tpu"]),
+        (["clone_loss:bogus"], ["-params: key clone_loss"]),
+        (["tau:[1, 2]"], ["-params: key tau"]),
+    ],
+)
+def test_resume_params_refused_before_the_run_folder(params, expected, model_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = run_main(["train", "-i", model_file, "--out", out, *TINY, "-params", *params], capsys)
+    assert code == 2, err
+    line = one_line(err)
+    for part in expected:
+        assert part in line, line
+    assert not out.exists()
+
+
+def test_resume_refuses_a_setting_the_models_parts_do_not_read(td3_model_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = run_main(["train", "-i", td3_model_file, "--out", out, *TINY, "-params", "entropy_weight:0.1"],
+                            capsys)
+    assert code == 2, err
+    line = one_line(err)
+    assert "-params: key entropy_weight" in line and "backbone='sac'" in line, line
+    assert not out.exists()
+    # a setting it reads is taken
+    code, _, err = run_main(["train", "-i", td3_model_file, "--out", out, *TINY, "-params", "quality_weight:0.5"],
+                            capsys)
+    assert code == 0, err
+
+
+def test_load_checks_settings_the_parts_do_not_read_and_custom_objects(td3_model_file):
+    from sb3_cbear import CBEAR
+
+    with pytest.raises(ValueError, match="entropy_weight"):
+        CBEAR.load(td3_model_file, entropy_weight=0.1)
+    with pytest.raises(ValueError, match="gamma"):
+        CBEAR.load(td3_model_file, custom_objects={"gamma": 5.0})
+    with pytest.raises(ValueError, match="batch_size"):
+        CBEAR.load(td3_model_file, custom_objects={"batch_size": 0})
+    with pytest.raises(ValueError, match="entropy_weight"):
+        CBEAR.load(td3_model_file, custom_objects={"entropy_weight": 0.1})
+    with pytest.raises(ValueError, match="device"):
+        CBEAR.load(td3_model_file, device="tpu")
+    assert CBEAR.load(td3_model_file, custom_objects={"gamma": 0.5}).gamma == 0.5

@@ -45,7 +45,8 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
    arguments, and what they ask to allocate, against :data:`MAX_UNPICKLED_ALLOCATION_BYTES`; spaces, policies,
    optimizers and activation modules may be referred to but never called, as calling them would build whatever the
    arguments ask), accepts no numpy object or structured dtype, and never sets attributes of a class or function.
-   ``custom_objects={"key": value}`` supplies a value without reading the file's (and without these checks).
+   ``custom_objects={"key": value}`` supplies a value without reading the file's (and without these checks; a
+   constructor argument's value must still pass the constructor's own rule, as a value given to ``load`` must).
    ``trust_pickle=True`` restores SB3's behavior (every entry through ``cloudpickle.loads``): only for a file you
    saved yourself or fully trust.
 4. **Which algorithm.** The policy class is read first: a zip of another sb3_cbear algorithm, or of
@@ -59,7 +60,9 @@ Every refusal is a :class:`CorruptModelFileError` (a ``ValueError``) naming the 
    over the checkpoint's (``learning_rate`` for the critic, the classifier and the VAE, ``actor_learning_rate`` or
    ``learning_rate`` for the actor, BEAR's ``alpha_learning_rate``), see :func:`keep_optimizer_settings`. An argument
    that only acts when the networks are built (:data:`FIXED_AT_BUILD`: ``n_critics`` ...) and disagrees with the saved
-   model is a ``ValueError`` naming the argument and both values.
+   model is a ``ValueError`` naming the argument and both values. Each value (and each of ``custom_objects``) must pass
+   the constructor's rule (``argument_checks()``), and a setting the model's parts do not read (``entropy_weight`` on
+   CBEAR's ``"td3"`` backbone, see ``settings_not_read()``) is refused, as the constructor refuses it.
 6. **Normalization.** A model saved without a dataset holds identity statistics; given a dataset at load, the
    dataset's freshly fitted statistics are the model's (policy and buffer alike), not the file's identity ones. A
    model that was fitted keeps its own statistics.
@@ -794,7 +797,8 @@ def json_to_data_safe(
 
     :param json_string: the ``data`` entry
     :param source: the zip's path, for error messages
-    :param custom_objects: entries to replace without reading them (and without checking them)
+    :param custom_objects: entries to replace without reading them (a constructor argument's value is checked by
+        the constructor's rule: a ``ValueError`` / ``TypeError`` naming it)
     :param trust_pickle: unpickle every serialized entry with cloudpickle (SB3's behavior)
     :param algorithm: the algorithm loading the file: its policy class is checked first, then every key and value
         against :func:`saved_attribute_types`; None reads any key (no algorithm to check against)
@@ -803,6 +807,7 @@ def json_to_data_safe(
     if custom_objects is not None and not isinstance(custom_objects, dict):
         raise ValueError("custom_objects argument must be a dict or None")
     custom_objects = custom_objects or {}
+    _check_custom_objects(algorithm, custom_objects)
     try:
         json_dict = json.loads(json_string)
     except (ValueError, RecursionError) as exc:
@@ -847,6 +852,19 @@ def json_to_data_safe(
             _check_saved_value(algorithm, key, value, source)
         data[key] = value
     return data
+
+
+def _check_custom_objects(algorithm: type[OfflineAlgorithm] | None, custom_objects: Mapping[str, Any]) -> None:
+    """A constructor argument supplied in ``custom_objects`` replaces the file's value unread, but is held to the
+    constructor's rule all the same (``custom_objects={"gamma": 5}`` is refused as ``CBEAR(gamma=5)`` is).
+
+    :param algorithm: the algorithm loading the file (None: no rules to check against)
+    :raises ValueError: a value out of range (``TypeError``: of the wrong type), naming the key
+    """
+    checks = algorithm.argument_checks() if algorithm is not None else {}
+    for key, value in custom_objects.items():
+        if key in checks:
+            checks[key](f"{algorithm.__name__}.load(custom_objects=...)", key, value)
 
 
 def _check_saved_value(algorithm: type[OfflineAlgorithm], key: str, value: Any, source: str) -> None:
@@ -1303,7 +1321,8 @@ def load_model(
     :param path: the zip
     :param env: the env to attach (its spaces must equal the saved ones)
     :param device: where the model goes: "cpu", "cuda" or "auto"
-    :param custom_objects: ``data`` entries to supply instead of the file's (not read, not checked)
+    :param custom_objects: ``data`` entries to supply instead of the file's (not read; a constructor argument's value
+        is checked by the constructor's rule)
     :param print_system_info: print the saved and current system info
     :param force_reset: as in SB3 (no effect offline)
     :param trust_pickle: unpickle every ``data`` entry with cloudpickle, as SB3 does: only for trusted files
@@ -1329,6 +1348,7 @@ def load_model(
     if print_system_info:
         print("== CURRENT SYSTEM INFO ==")
         get_system_info()
+    cls.argument_checks()["device"](f"{cls.__name__}.load", "device", device)  # torch's own error names no argument
     device = get_device(device)
     with _process_rng_untouched(), ModelArchive.open(path) as archive:
         source = archive.source
@@ -1379,8 +1399,26 @@ def load_model(
         except Exception as exc:  # noqa: BLE001 - a fuzzed but readable zip can fail anywhere in the rebuild
             raise CorruptModelFileError(
                 f"{source}: the saved data do not fit {cls.__name__} ({type(exc).__name__}: {exc})") from exc
+    _refuse_settings_not_read(model, {**(custom_objects or {}), **kwargs}, source)
     _restore_generators(model, saved_rng, kwargs.get("seed"), rng_state, source)
     return model
+
+
+def _refuse_settings_not_read(model: OfflineAlgorithm, given: Mapping[str, Any], source: str) -> None:
+    """Refuse a setting given to ``load`` (or in ``custom_objects``) that the loaded model's parts do not read
+    (CBEAR's ``entropy_weight`` on the ``"td3"`` backbone): the constructor refuses it, and at load it would only set
+    an attribute nothing reads.
+
+    :param model: the loaded model (an algorithm without parts has no ``settings_not_read``)
+    :param given: the names and values given to ``load``
+    :raises ValueError: naming the setting and the parts that would read it
+    """
+    unread = getattr(model, "settings_not_read", dict)()
+    for name, value in given.items():
+        if name in unread and value is not None:
+            raise ValueError(
+                f"{type(model).__name__}.load: {name}={_short_repr(value)} is a setting of {unread[name]}, which the "
+                f"model in {source} does not use; leave it out (or None)")
 
 
 def _restore_generators(model: OfflineAlgorithm, saved: dict[str, Any], seed: int | None,
