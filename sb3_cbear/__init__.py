@@ -18,12 +18,16 @@ _EXPORTS: dict[str, str] = {
     "CBEAR": "sb3_cbear.cbear",
     "DatasetError": "sb3_cbear.data",
     "DivergenceError": "sb3_cbear.common.offline_algorithm",
+    "FQE": "sb3_cbear.ope",
+    "FQEDivergenceError": "sb3_cbear.ope",
     "HybridBEAR": "sb3_cbear.hybrid",
     "OfflineAlgorithm": "sb3_cbear.common.offline_algorithm",
     "OfflineDataset": "sb3_cbear.data",
+    "OffPolicyEvalCallback": "sb3_cbear.common.callbacks",
     "evaluate_policy": "sb3_cbear.common.evaluation",
     "load_dataset": "sb3_cbear.data",
     "normalized_score": "sb3_cbear.common.evaluation",
+    "split_episodes": "sb3_cbear.ope",
     "train_seeds": "sb3_cbear.common.seeds",
 }
 
@@ -36,6 +40,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see the real names
     # (``X as X``: an explicit re-export, as ``__all__`` is computed and linters cannot read it)
     from sb3_cbear.bear import BEAR as BEAR
     from sb3_cbear.cbear import CBEAR as CBEAR
+    from sb3_cbear.common.callbacks import OffPolicyEvalCallback as OffPolicyEvalCallback
     from sb3_cbear.common.evaluation import evaluate_policy as evaluate_policy
     from sb3_cbear.common.evaluation import normalized_score as normalized_score
     from sb3_cbear.common.offline_algorithm import DivergenceError as DivergenceError
@@ -45,6 +50,9 @@ if TYPE_CHECKING:  # static analysers and IDEs see the real names
     from sb3_cbear.data import OfflineDataset as OfflineDataset
     from sb3_cbear.data import load_dataset as load_dataset
     from sb3_cbear.hybrid import HybridBEAR as HybridBEAR
+    from sb3_cbear.ope import FQE as FQE
+    from sb3_cbear.ope import FQEDivergenceError as FQEDivergenceError
+    from sb3_cbear.ope import split_episodes as split_episodes
 
 
 def __getattr__(name: str) -> Any:

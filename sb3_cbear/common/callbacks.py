@@ -616,3 +616,143 @@ class OfflineEvalCallback(EvalCallback):
         score = model_normalized_score(self.model, mean_reward, self.eval_env)
         self.history.append({"step": int(self.num_timesteps), "mean_reward": mean_reward, "normalized_score": score})
         return score
+
+
+# --------------------------------------------------------------------------------------------------
+# Off-policy evaluation, without an env
+# --------------------------------------------------------------------------------------------------
+
+#: the offline estimators :class:`OffPolicyEvalCallback` computes, each with whether a higher value is better
+OFFLINE_METRICS: dict[str, bool] = {"fqe": True, "td_error": False, "initial_state_value": True, "average_value": True}
+
+
+class OffPolicyEvalCallback(_MonitorCallback):
+    """``OfflineEvalCallback``'s env-free sibling: every ``eval_freq`` gradient steps, off-policy estimates of the model's
+    deterministic policy from the dataset (:mod:`sb3_cbear.ope`), logged as ``offline/<metric>``, and, like
+    ``EvalCallback``, the best model so far saved as ``best_model.zip`` by one of them.
+
+    Metrics (``metrics``; all four by default):
+
+    - ``"fqe"``: a fresh :class:`~sb3_cbear.ope.FQE` fitted ``fqe_steps`` gradient steps on the current policy, its
+      estimate logged as ``offline/fqe``; where the dataset has reference returns, also ``offline/fqe_normalized``
+      (:meth:`~sb3_cbear.ope.FQE.normalized_estimate`). ``offline/fqe_diverged`` is 1 when the fit diverged (then
+      ``offline/fqe`` is NaN and a warning says so), else 0;
+    - ``"td_error"``, ``"initial_state_value"``, ``"average_value"``: the model's own critic
+      (:func:`~sb3_cbear.ope.td_error` ...), seconds where FQE takes a fit.
+
+    The FQE fit is the cost: ``fqe_steps`` steps of its own networks at each evaluation, so ``eval_freq`` is best a
+    few thousand gradient steps or more. The estimators draw nothing from the training run's random streams (FQE's
+    randomness is its own, seeded with ``seed``), so the callback does not change training.
+
+    :param dataset: the data to evaluate on (None: the model's own dataset, read at training start)
+    :param eval_freq: evaluate every ``eval_freq`` gradient steps
+    :param metrics: which estimators, from ``"fqe"``, ``"td_error"``, ``"initial_state_value"``, ``"average_value"``
+    :param best_metric: the metric that chooses the best model (higher is better, lower for ``"td_error"``); one of
+        ``metrics``
+    :param best_model_save_path: a folder to save ``best_model.zip`` in at each new best (None: not saved)
+    :param callback_on_new_best: a callback run at each new best, as ``EvalCallback``'s
+    :param fqe_steps: FQE gradient steps per evaluation
+    :param fqe_kwargs: further :class:`~sb3_cbear.ope.FQE` arguments (``net_arch``, ``learning_rate`` ...)
+    :param held_out_fraction: report on the held-out episodes of :func:`~sb3_cbear.ope.split_episodes` only (None:
+        the whole dataset)
+    :param split_seed: the seed of that split
+    :param seed: the seed of FQE's networks and minibatches
+    :param verbose: 1: print each evaluation's values, and each new best
+    """
+
+    def __init__(
+        self,
+        dataset: Any = None,
+        eval_freq: int = 10_000,
+        metrics: tuple[str, ...] | list[str] = tuple(OFFLINE_METRICS),
+        best_metric: str = "fqe",
+        best_model_save_path: str | None = None,
+        callback_on_new_best: BaseCallback | None = None,
+        fqe_steps: int = 3000,
+        fqe_kwargs: dict[str, Any] | None = None,
+        held_out_fraction: float | None = None,
+        split_seed: int = 0,
+        seed: int = 0,
+        verbose: int = 0,
+    ):
+        super().__init__(eval_freq=eval_freq, seed=seed, verbose=verbose)
+        metrics = tuple(metrics)
+        unknown = [name for name in metrics if name not in OFFLINE_METRICS]
+        if unknown or not metrics:
+            raise ValueError(f"metrics must be a non-empty subset of {list(OFFLINE_METRICS)}, got {list(metrics)}")
+        if best_metric not in metrics:
+            raise ValueError(f"best_metric must be one of the metrics {list(metrics)}, got {best_metric!r}")
+        _check_at_least("fqe_steps", fqe_steps, 1)
+        self.dataset = dataset
+        self.metrics = metrics
+        self.best_metric = best_metric
+        self.key = f"offline/{best_metric}"
+        self.higher_is_better = OFFLINE_METRICS[best_metric]
+        self.best_model_save_path = best_model_save_path
+        self.callback_on_new_best = callback_on_new_best
+        self.fqe_steps = int(fqe_steps)
+        self.fqe_kwargs = dict(fqe_kwargs or {})
+        self.held_out_fraction = held_out_fraction
+        self.split_seed = int(split_seed)
+        #: the best value of ``best_metric`` so far, and the gradient step it was measured at
+        self.best_value: float | None = None
+        self.best_step: int | None = None
+        #: the FQE of the latest evaluation (its per-state values, its Bellman error ...)
+        self.last_fqe: Any = None
+
+    def _init_callback(self) -> None:
+        if self.best_model_save_path is not None:
+            os.makedirs(self.best_model_save_path, exist_ok=True)
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.init_callback(self.model)
+
+    def _on_training_start(self) -> None:
+        if self.dataset is None:
+            _ensure_buffer(self.model)  # loads the model's dataset if it was given as a path
+            self.dataset = getattr(self.model, "dataset", None)
+
+    def _compute_all(self) -> dict[str, float]:
+        from sb3_cbear import ope  # the estimators build on this module's layer, not the other way round
+
+        split = dict(held_out_fraction=self.held_out_fraction, split_seed=self.split_seed)
+        values: dict[str, float] = {}
+        if "fqe" in self.metrics:
+            values.update(self._fqe_values(ope, split))
+        for name in self.metrics:
+            if name != "fqe":
+                values[f"offline/{name}"] = float(getattr(ope, name)(self.model, self.dataset, **split))
+        return values
+
+    def _fqe_values(self, ope: Any, split: dict[str, Any]) -> dict[str, float]:
+        import warnings
+
+        kwargs = dict(seed=self.seed, **split, **self.fqe_kwargs)
+        self.last_fqe = fqe = ope.FQE(self.model, self.dataset, **kwargs)
+        try:
+            estimate = fqe.fit(self.fqe_steps).estimate()
+        except ope.FQEDivergenceError as error:
+            warnings.warn(f"step {self.num_timesteps}: {error}; offline/fqe is logged as NaN", stacklevel=2)
+            return {"offline/fqe": float("nan"), "offline/fqe_diverged": 1.0}
+        values = {"offline/fqe": estimate, "offline/fqe_diverged": 0.0}
+        normalized = fqe.normalized_estimate()
+        if normalized is not None:
+            values["offline/fqe_normalized"] = normalized
+        return values
+
+    def evaluate(self) -> float:
+        """Compute, log and record the metrics now, and keep the model if ``best_metric`` improved; returns
+        ``best_metric``'s value (NaN where FQE diverged, which never counts as a best)."""
+        value = super().evaluate()
+        improved = self.best_value is None or (value > self.best_value if self.higher_is_better else value < self.best_value)
+        if np.isfinite(value) and improved:
+            self.best_value, self.best_step = value, int(self.num_timesteps)
+            if self.verbose >= 1:
+                print(f"new best {self.key}={value:.4f} at step {self.num_timesteps}")
+            if self.best_model_save_path is not None:
+                self.model.save(os.path.join(self.best_model_save_path, "best_model"))
+            if self.callback_on_new_best is not None:
+                self.callback_on_new_best.on_step()
+        return value
+
+
+__all__ += ["OFFLINE_METRICS", "OffPolicyEvalCallback"]
