@@ -18,9 +18,10 @@ same seed sees the same episodes. Without a fraction the estimators report on th
 Spaces and units. FQE's Q-networks read observations z-scored with the statistics of the rows they fit on (their own,
 not the model's: any model, normalized or not, gets the same inputs) and actions scaled to [-1, 1] with the model's
 action bounds (the units the package's networks use everywhere). Rewards are divided by the return bound
-c = max|r| / (1 − γ) while fitting, so that the networks regress values in [-1, 1] whatever the reward scale (Adam's
-steps are of the parameters' scale, not the targets'); every value this module returns is multiplied back, in the
-dataset's reward units. The cheap estimators use the model's critic in the model's own spaces.
+c = max|r| / (1 − γ) while fitting, so that the networks regress values in [-1, 1] whatever the reward scale (an
+Adam step moves a weight by about the learning rate, whatever the targets' scale, so targets in the hundreds would take
+thousands of steps just to be reached); every value this module returns is multiplied back, in the dataset's reward
+units. The cheap estimators use the model's critic in the model's own spaces.
 
 Timeouts bootstrap and terminals do not, as in the algorithms' own TD target (``d = terminal and not timeout``).
 
@@ -28,9 +29,16 @@ Timeouts bootstrap and terminals do not, as in the algorithms' own TD target (``
 built, in batches of the policy's torch forward (of ``predict`` for a policy that is not one of this package's):
 an FQE step is then two small forwards and a backward, with no call into the policy.
 
-Divergence. No discounted return can exceed c = max|r| / (1 − γ) in magnitude; an FQE whose values pass
-``divergence_factor``·c (10 by default), or become NaN, has diverged: :class:`FQEDivergenceError` is raised (by
-:meth:`FQE.fit` at its checks and by :meth:`FQE.estimate`) rather than a meaningless number returned.
+Divergence. Every discounted return of the dataset's rewards lies in [min r, max r] / (1 − γ); widened to hold 0 (where
+an unfitted Q starts, so that a fit still on its way is not mistaken for a broken one), that is the range R of the
+values FQE can legitimately give. An FQE whose estimate leaves R by more than ``divergence_margin`` times its width
+(one half by default), or whose values become NaN, has diverged: :meth:`FQE.estimate` raises
+:class:`FQEDivergenceError` rather than return a meaningless number. :meth:`FQE.fit` stops with the same error, at its
+checks, when the loss is NaN or the values run away (a batch mean beyond ten widths of R): a fit on its way may
+overshoot R for a while and come back (measured: batch means at 1.5 times the value on a small MDP fitted with Adam
+1e-3, which then converged), so only the estimate is held to the close margin. (Measured: on the embedded Pendulum data,
+whose rewards are all ≤ 0, an FQE with a rate too low for its target's pace estimated +1049 for one policy, a value
+no return of these rewards can have; a bound of several times max|r| / (1 − γ) would have passed it.)
 """
 
 from __future__ import annotations
@@ -66,11 +74,14 @@ __all__ = [
 DEFAULT_EVAL_BATCH = 4096
 #: states on which a policy's deterministic action is computed twice, to refuse a policy that does not repeat itself
 _REPEATABILITY_PROBE = 16
+#: widths of the range of legitimate values beyond which a fit's batch means are a runaway (see the module docstring)
+_RUNAWAY_WIDTHS = 10.0
 
 
 class FQEDivergenceError(RuntimeError):
     """FQE's values became NaN or left the range any discounted return of the dataset's rewards can have (by the
-    estimator's ``divergence_factor``): the estimate would be meaningless, so none is returned."""
+    estimator's ``divergence_margin``; see the module docstring): the estimate would be meaningless, so none is
+    returned."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -447,6 +458,15 @@ class FQE:
     The estimate (:meth:`estimate`) is the mean of Q(s₀, π(s₀)) over the episode-initial states, an estimate of the
     expected discounted return E[Σ_t γ^t r_t] from the dataset's start distribution (Le et al. 2019, Eq. 4.2).
 
+    The defaults are chosen for a few thousand steps. Each Bellman backup reaches one step further into the future,
+    and the target moves on a time scale of about 1/τ steps, so a fit of N steps sees roughly N·τ backups; with
+    γ = 0.99 values are made over about a hundred steps. Measured on the embedded Pendulum dataset, four CBEAR
+    policies (1, 100, 400, 3000 gradient steps), 3000 FQE steps each: with the algorithms' τ = 0.005 and Adam 1e-4,
+    every estimate stayed near −170 whatever the policy (Spearman ρ with the true returns 0.2); τ = 0.05 with Adam
+    3e-4 ranked them in order (ρ = 1.0), as did a copy every 50 steps (``target_update_interval=50``); τ = 0.05 with
+    Adam 1e-4 let one estimate run to +1049 (ρ = 0.4). A long fit (30 000 steps, τ = 0.005, 64-wide networks) gives
+    the same order but for the two nearly untrained policies, whose true returns are within noise of each other.
+
     Randomness is the estimator's own: its networks are built from ``seed`` inside a forked torch RNG and its
     minibatches are drawn from a generator seeded with ``seed``, so fitting an FQE leaves the process's (and a
     training model's) random streams where they were, and the same arguments give the same estimate.
@@ -456,15 +476,16 @@ class FQE:
     :param gamma: the discount (None: the model's ``gamma``, else 0.99)
     :param n_critics: Q-networks in the ensemble
     :param net_arch: their hidden widths ([256, 256], d3rlpy's default encoder)
-    :param learning_rate: Adam's rate (1e-4, d3rlpy's FQE default)
+    :param learning_rate: Adam's rate (d3rlpy's FQE: 1e-4; see above for 3e-4)
     :param batch_size: transitions per gradient step
-    :param tau: the target's Polyak rate, used unless ``target_update_interval`` is given
+    :param tau: the target's Polyak rate, used unless ``target_update_interval`` is given (see above for 0.05)
     :param target_update_interval: copy the ensemble into the target every this many steps instead (d3rlpy: 100)
     :param held_out_fraction: fit on the train side of :func:`split_episodes` and estimate on the held-out episodes'
         initial states (None: fit and estimate on the whole dataset)
     :param split_seed: the seed of that split
     :param seed: the seed of the networks and the minibatches
-    :param divergence_factor: values beyond this many return bounds c count as divergence
+    :param divergence_margin: values farther outside the range of legitimate values than this many times its width
+        count as divergence (see the module docstring)
     :param check_interval: gradient steps between the divergence checks of :meth:`fit` (each one a host sync)
     :param device: where to fit (None: the model's device)
     :raises SpaceMismatchError: the dataset's widths are not the model's
@@ -480,14 +501,14 @@ class FQE:
         gamma: float | None = None,
         n_critics: int = 2,
         net_arch: list[int] | tuple[int, ...] = (256, 256),
-        learning_rate: float = 1e-4,
+        learning_rate: float = 3e-4,
         batch_size: int = 256,
-        tau: float = 0.005,
+        tau: float = 0.05,
         target_update_interval: int | None = None,
         held_out_fraction: float | None = None,
         split_seed: int = 0,
         seed: int = 0,
-        divergence_factor: float = 10.0,
+        divergence_margin: float = 0.5,
         check_interval: int = 250,
         device: th.device | str | None = None,
     ) -> None:
@@ -502,7 +523,7 @@ class FQE:
         self.tau = _positive_real(owner, "tau", tau, upper=1.0)
         self.target_update_interval = (None if target_update_interval is None
                                        else _positive_int(owner, "target_update_interval", target_update_interval))
-        self.divergence_factor = _positive_real(owner, "divergence_factor", divergence_factor)
+        self.divergence_margin = _positive_real(owner, "divergence_margin", divergence_margin)
         self.check_interval = _positive_int(owner, "check_interval", check_interval)
         self.seed = int(seed)
         self.held_out_fraction, self.split_seed = held_out_fraction, split_seed
@@ -521,6 +542,16 @@ class FQE:
         largest_reward = float(np.abs(rewards).max()) if len(rewards) else 0.0
         #: c = max|r| / (1 − γ): no discounted return of these rewards is larger in magnitude
         self.return_bound = (largest_reward if largest_reward > 0.0 else 1.0) / (1.0 - self.gamma)
+        #: the range of legitimate values: every discounted return of these rewards, and 0 (see the module docstring)
+        self.value_range = (min(0.0, float(rewards.min(initial=0.0))) / (1.0 - self.gamma),
+                            max(0.0, float(rewards.max(initial=0.0))) / (1.0 - self.gamma))
+        width = max(self.value_range[1] - self.value_range[0], self.return_bound)
+        #: an estimate outside these bounds is divergence
+        self.divergence_bounds = (self.value_range[0] - self.divergence_margin * width,
+                                  self.value_range[1] + self.divergence_margin * width)
+        #: batch means of the values outside these bounds during a fit are a runaway (see the module docstring)
+        self.runaway_bounds = (self.value_range[0] - _RUNAWAY_WIDTHS * width,
+                               self.value_range[1] + _RUNAWAY_WIDTHS * width)
         self.obs_mean, self.obs_std = _mean_std(data.observations[fit_rows])
 
         def tensor(array: np.ndarray) -> th.Tensor:
@@ -541,7 +572,8 @@ class FQE:
             th.manual_seed(self.seed)
             self.q = QEnsemble(data.observation_dim, data.action_dim, self.n_critics, list(self.net_arch)).to(self.device)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
-        self.optimizer = th.optim.Adam(self.q.parameters(), lr=self.learning_rate)
+        # The fused kernel updates every tensor in one call (as the package's own optimizers do); same arithmetic.
+        self.optimizer = th.optim.Adam(self.q.parameters(), lr=self.learning_rate, fused=True)
         self._generator = th.Generator(device=self.device).manual_seed(self.seed)
         self._params, self._target_params = list(self.q.parameters()), list(self.q_target.parameters())
         #: gradient steps fitted so far
@@ -561,12 +593,15 @@ class FQE:
         :param n_steps: gradient steps, an integer >= 1
         :return: ``self``, so that ``FQE(model, dataset).fit(3000).estimate()`` reads as one line
         :raises FQEDivergenceError: at a check (every ``check_interval`` steps, and at the end), the loss is NaN or the
-            batch's values passed ``divergence_factor`` return bounds
+            batch's values left ``divergence_bounds``
         """
         n_steps = _positive_int("FQE.fit", "n_steps", n_steps)
         n_rows = self._obs.shape[0]
         loss_sum = th.zeros((), device=self.device)
-        largest_value = th.zeros((), device=self.device)
+        # The lowest and highest batch mean of the values since the last check (on the device: no host sync per step).
+        # Means, not single values: a fit on its way overshoots at a few state-actions, while a runaway takes its mean
+        # along.
+        extremes = th.zeros(2, device=self.device)
         steps_since_check = 0
         self.q.train()
         with th.enable_grad():  # FQE may be fitted inside a caller's no_grad (a callback's evaluation)
@@ -583,14 +618,16 @@ class FQE:
                 self.n_steps_fitted += 1
                 self._update_target()
                 loss_sum += loss.detach()
-                largest_value = th.maximum(largest_value, q.detach().abs().max())
+                batch_mean = q.detach().mean()
+                extremes = th.stack([th.minimum(extremes[0], batch_mean), th.maximum(extremes[1], batch_mean)])
                 steps_since_check += 1
                 if steps_since_check == self.check_interval:
-                    self._check_fit(loss_sum / steps_since_check, largest_value)
+                    self._check_fit(loss_sum / steps_since_check, extremes)
                     loss_sum.zero_()
+                    extremes.zero_()
                     steps_since_check = 0
         if steps_since_check:
-            self._check_fit(loss_sum / steps_since_check, largest_value)
+            self._check_fit(loss_sum / steps_since_check, extremes)
         self.q.eval()
         return self
 
@@ -600,23 +637,23 @@ class FQE:
         elif self.n_steps_fitted % self.target_update_interval == 0:
             self.q_target.load_state_dict(self.q.state_dict())
 
-    def _check_fit(self, mean_loss: th.Tensor, largest_value: th.Tensor) -> None:
+    def _check_fit(self, mean_loss: th.Tensor, extremes: th.Tensor) -> None:
         self.last_loss = float(mean_loss)
-        largest = float(largest_value) * self.return_bound
-        if not math.isfinite(self.last_loss) or not math.isfinite(largest) or largest > self._divergence_limit:
-            self._diverged(f"at gradient step {self.n_steps_fitted} its values reached {largest:.4g} "
-                           f"(mean TD loss {self.last_loss:.4g})")
+        low, high = (float(value) * self.return_bound for value in extremes.cpu())
+        if not math.isfinite(self.last_loss):
+            self._diverged(f"at gradient step {self.n_steps_fitted} its TD loss is {self.last_loss}")
+        if not _within(low, high, self.runaway_bounds):
+            self._diverged(f"at gradient step {self.n_steps_fitted} the batch means of its values reached "
+                           f"[{low:.4g}, {high:.4g}] (mean TD loss {self.last_loss:.4g})", self.runaway_bounds)
 
-    @property
-    def _divergence_limit(self) -> float:
-        return self.divergence_factor * self.return_bound
-
-    def _diverged(self, what: str) -> None:
+    def _diverged(self, what: str, bounds: tuple[float, float] | None = None) -> None:
         self.diverged = True
+        low, high = self.value_range
+        outside = "" if bounds is None else f", outside [{bounds[0]:.4g}, {bounds[1]:.4g}]"
         raise FQEDivergenceError(
-            f"FQE diverged: {what}, beyond {self.divergence_factor:g} × {self.return_bound:.4g}, the largest discounted "
-            f"return the dataset's rewards allow (max|r| / (1 − γ), γ = {self.gamma:g}). Lower learning_rate, "
-            f"fit fewer steps or use a larger tau / target_update_interval"
+            f"FQE diverged: {what}{outside}; the dataset's rewards give discounted returns in [{low:.4g}, {high:.4g}] "
+            f"(γ = {self.gamma:g}). Lower learning_rate, or fit with a slower target (smaller tau, larger "
+            f"target_update_interval)"
         )
 
     # ------------------------------------------------------------------ estimates
@@ -634,10 +671,8 @@ class FQE:
         self.q.train(was_training)
         values = (np.concatenate(parts, axis=1) if parts else np.zeros((self.n_critics, 0))) * self.return_bound
         finite = np.isfinite(values)
-        if not finite.all() or (values.size and np.abs(values).max() > self._divergence_limit):
-            largest = float(np.abs(values[finite]).max()) if finite.any() else float("nan")
-            nonfinite = "" if finite.all() else f"{int((~finite).sum())} values NaN or infinite, "
-            self._diverged(f"{nonfinite}its values reached {largest:.4g}")
+        if not finite.all():
+            self._diverged(f"{int((~finite).sum())} of its {values.size} values are NaN or infinite")
         return values
 
     def estimate(self, per_state: bool = False, per_critic: bool = False) -> float | np.ndarray:
@@ -649,10 +684,13 @@ class FQE:
         :param per_critic: with ``per_state``, each critic's value, ``(n_critics, n_initial_states)`` (the ensemble's
             disagreement); alone, each critic's mean, ``(n_critics,)``
         :return: the estimate, in the dataset's reward units
-        :raises FQEDivergenceError: a value is NaN or beyond ``divergence_factor`` return bounds
+        :raises FQEDivergenceError: a value is NaN, or the estimate is outside ``divergence_bounds``
         :raises RuntimeError: before :meth:`fit`
         """
         values = self._values(self._initial_obs, self._initial_actions)
+        estimate = float(values.mean())
+        if not _within(estimate, estimate, self.divergence_bounds):
+            self._diverged(f"its estimate is {estimate:.4g}", self.divergence_bounds)
         if per_critic:
             return values if per_state else values.mean(1)
         mean_over_critics = values.mean(0)
@@ -704,6 +742,11 @@ class FQE:
     def __repr__(self) -> str:
         return (f"FQE(model={type(self.model).__name__}, dataset={self.dataset.source!r}, gamma={self.gamma:g}, "
                 f"n_steps_fitted={self.n_steps_fitted})")
+
+
+def _within(low: float, high: float, bounds: tuple[float, float]) -> bool:
+    """Whether [low, high] is finite and inside ``bounds``."""
+    return math.isfinite(low) and math.isfinite(high) and bounds[0] <= low and high <= bounds[1]
 
 
 def _mean_std(observations: np.ndarray, min_std: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
