@@ -52,8 +52,8 @@ ESTIMATORS = ("fqe", "td_error", "initial_state_value", "average_value")
 LOWER_IS_BETTER = {"td_error"}
 DEFAULTS = dict(datasets=["pendulum"], algos=["cbear", "bear"], seeds=[0, 1], checkpoints=[1, 500, 2000, 5000, 10000],
                 eval_episodes=10, fqe_steps=3000)
-QUICK = dict(datasets=["pendulum"], algos=["cbear"], seeds=[0], checkpoints=[1, 30, 100], eval_episodes=2,
-             fqe_steps=100, net_arch=[16, 16], fqe_net_arch=[16, 16])
+QUICK = dict(datasets=["pendulum"], algos=["cbear"], seeds=[0], checkpoints=[1, 30, 100], eval_episodes=1,
+             fqe_steps=100, net_arch=[16, 16], fqe_net_arch=[16, 16], max_episodes=20)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -68,6 +68,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--net-arch", nargs="+", type=int, help="the policies' hidden widths (default: the algorithms')")
     parser.add_argument("--fqe-net-arch", nargs="+", type=int, help="FQE's hidden widths (default: FQE's)")
     parser.add_argument("--estimators", nargs="+", choices=ESTIMATORS, default=list(ESTIMATORS))
+    parser.add_argument("--max-episodes", type=int, help="keep only the first episodes of each dataset (default: all)")
     parser.add_argument("--quick", action="store_true", help="a tiny pool (checks the script, measures nothing)")
     parser.add_argument("--out-dir", default=common.RESULTS_DIR)
     args = parser.parse_args(argv)
@@ -89,6 +90,16 @@ def dataset_path(name: str) -> str:
     if os.path.isfile(name):
         return name
     return common.dataset_file(name)
+
+
+def first_episodes(dataset: Any, n_episodes: int) -> Any:
+    """The dataset's first ``n_episodes`` episodes, with its metadata."""
+    from sb3_cbear import OfflineDataset
+
+    end = int(dataset.episode_starts()[n_episodes])
+    columns = {key: value[:end] for key, value in dataset.arrays().items()}
+    return OfflineDataset.from_arrays(**columns, metadata=dict(dataset.metadata),
+                                      source=f"{dataset.source} (first {n_episodes} episodes)")
 
 
 def train_pool(dataset: Any, args: argparse.Namespace, folder: str) -> list[dict[str, Any]]:
@@ -194,6 +205,8 @@ def benchmark_dataset(name: str, args: argparse.Namespace) -> dict[str, Any]:
     from sb3_cbear.data.scores import reference_returns_for
 
     dataset = load_dataset(dataset_path(name))
+    if args.max_episodes and args.max_episodes < len(dataset.episode_starts()):
+        dataset = first_episodes(dataset, args.max_episodes)
     if not dataset.env_id:
         raise ValueError(f"{name}: the dataset records no env_id, so its policies' true returns cannot be measured")
     references = reference_returns_for(dataset.env_id, dataset)
@@ -271,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         torch=common.provenance.package_version("torch"), load_average_start=list(common.load_average()),
         quick=bool(args.quick),
         settings={key: getattr(args, key) for key in ("algos", "seeds", "checkpoints", "eval_episodes", "fqe_steps",
-                                                      "net_arch", "fqe_net_arch", "estimators")},
+                                                      "net_arch", "fqe_net_arch", "estimators", "max_episodes")},
         results=[benchmark_dataset(name, args) for name in args.datasets],
     )
     report.update(date_end=common.utc_now(), load_average_end=list(common.load_average()))

@@ -165,7 +165,7 @@ def test_fqe_leaves_the_model_and_the_random_streams_alone_and_repeats_itself(al
 
 @pytest.mark.parametrize("algo", ALGOS, ids=ALGO_IDS)
 def test_precomputed_actions_are_the_ones_predict_executes(algo):
-    """BEAR's "argmax_q" and CBEAR's "classifier" draw candidates per call: the action of each state alone."""
+    """BEAR's "argmax_q" (its default) draws candidates per call: the action of each state alone, batched."""
     model = make_model(algo)
     model.learn(10)
     obs = model.dataset.observations[:12]
@@ -175,11 +175,13 @@ def test_precomputed_actions_are_the_ones_predict_executes(algo):
     np.testing.assert_allclose(actions, scale_actions(one_by_one.astype(np.float32), low, high), atol=1e-6)
 
 
-def test_classifier_test_action_is_computed_state_by_state():
-    model = make_model(CBEAR, policy_kwargs=dict(test_action="classifier", n_test_samples=4))
+@pytest.mark.parametrize("rule", ["classifier", "argmax_q"])
+def test_candidate_rules_are_the_single_state_actions(rule):
+    model = make_model(CBEAR, policy_kwargs=dict(test_action=rule, n_test_samples=4))
+    model.learn(10)
     policy = DeterministicPolicy(model, model.action_space)
-    assert policy.per_state
-    obs = model.dataset.observations[:5]
+    assert policy.draws_candidates
+    obs = model.dataset.observations[:40]
     expected = np.concatenate([model.predict(row[None], deterministic=True)[0] for row in obs]) / 2.0
     np.testing.assert_allclose(policy(obs), expected, atol=1e-6)
 
