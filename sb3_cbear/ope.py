@@ -31,14 +31,14 @@ an FQE step is then two small forwards and a backward, with no call into the pol
 
 Divergence. Every discounted return of the dataset's rewards lies in [min r, max r] / (1 − γ); widened to hold 0 (where
 an unfitted Q starts, so that a fit still on its way is not mistaken for a broken one), that is the range R of the
-values FQE can legitimately give. An FQE whose estimate leaves R by more than ``divergence_margin`` times its width
-(one half by default), or whose values become NaN, has diverged: :meth:`FQE.estimate` raises
-:class:`FQEDivergenceError` rather than return a meaningless number. :meth:`FQE.fit` stops with the same error, at its
-checks, when the loss is NaN or the values run away (a batch mean beyond ten widths of R): a fit on its way may
-overshoot R for a while and come back (measured: batch means at 1.5 times the value on a small MDP fitted with Adam
-1e-3, which then converged), so only the estimate is held to the close margin. (Measured: on the embedded Pendulum data,
-whose rewards are all ≤ 0, an FQE with a rate too low for its target's pace estimated +1049 for one policy, a value
-no return of these rewards can have; a bound of several times max|r| / (1 − γ) would have passed it.)
+values FQE can legitimately give. Values that leave R by more than ``divergence_margin`` times its width (one half by
+default), or become NaN, are divergence: :meth:`FQE.estimate` raises :class:`FQEDivergenceError` rather than return a
+meaningless number, and :meth:`FQE.fit` stops with the same error at its checks (every ``check_interval`` steps) when
+the mean value of a minibatch (a mean, as single values of a fit on its way overshoot at a few state-actions) or the
+loss went there. Measured: on the embedded Pendulum data, whose rewards are all ≤ 0, an FQE with Adam 1e-4 and
+τ = 0.05 estimated +1049 for one policy, a value no return of these rewards can have, which a bound of several times
+max|r| / (1 − γ) would have passed; with FQE's defaults the minibatch means of the four policies of the ranking test
+stayed inside R itself.
 """
 
 from __future__ import annotations
@@ -76,8 +76,6 @@ __all__ = [
 DEFAULT_EVAL_BATCH = 4096
 #: states on which a policy's deterministic action is computed twice, to refuse a policy that does not repeat itself
 _REPEATABILITY_PROBE = 16
-#: widths of the range of legitimate values beyond which a fit's batch means are a runaway (see the module docstring)
-_RUNAWAY_WIDTHS = 10.0
 
 
 class FQEDivergenceError(RuntimeError):
@@ -566,12 +564,9 @@ class FQE:
         self.value_range = (min(0.0, float(rewards.min(initial=0.0))) / (1.0 - self.gamma),
                             max(0.0, float(rewards.max(initial=0.0))) / (1.0 - self.gamma))
         width = max(self.value_range[1] - self.value_range[0], self.return_bound)
-        #: an estimate outside these bounds is divergence
+        #: an estimate, or a minibatch's mean value during a fit, outside these bounds is divergence
         self.divergence_bounds = (self.value_range[0] - self.divergence_margin * width,
                                   self.value_range[1] + self.divergence_margin * width)
-        #: batch means of the values outside these bounds during a fit are a runaway (see the module docstring)
-        self.runaway_bounds = (self.value_range[0] - _RUNAWAY_WIDTHS * width,
-                               self.value_range[1] + _RUNAWAY_WIDTHS * width)
         self.obs_mean, self.obs_std = _mean_std(data.observations[fit_rows])
 
         def tensor(array: np.ndarray) -> th.Tensor:
@@ -619,8 +614,6 @@ class FQE:
         n_rows = self._obs.shape[0]
         loss_sum = th.zeros((), device=self.device)
         # The lowest and highest batch mean of the values since the last check (on the device: no host sync per step).
-        # Means, not single values: a fit on its way overshoots at a few state-actions, while a runaway takes its mean
-        # along.
         extremes = th.zeros(2, device=self.device)
         steps_since_check = 0
         self.q.train()
@@ -662,9 +655,9 @@ class FQE:
         low, high = (float(value) * self.return_bound for value in extremes.cpu())
         if not math.isfinite(self.last_loss):
             self._diverged(f"at gradient step {self.n_steps_fitted} its TD loss is {self.last_loss}")
-        if not _within(low, high, self.runaway_bounds):
+        if not _within(low, high, self.divergence_bounds):
             self._diverged(f"at gradient step {self.n_steps_fitted} the batch means of its values reached "
-                           f"[{low:.4g}, {high:.4g}] (mean TD loss {self.last_loss:.4g})", self.runaway_bounds)
+                           f"[{low:.4g}, {high:.4g}] (mean TD loss {self.last_loss:.4g})", self.divergence_bounds)
 
     def _diverged(self, what: str, bounds: tuple[float, float] | None = None) -> None:
         self.diverged = True

@@ -48,18 +48,20 @@ class NoisyPolicy(ConstantPolicy):
         return actions + np.random.default_rng().uniform(-0.5, 0.5, actions.shape).astype(np.float32), None
 
 
-def clock_dataset(n_episodes: int, length: int, terminal: bool, reward: float = -1.0) -> OfflineDataset:
+def clock_dataset(n_episodes: int, length: int, terminal: bool, reward: float = -1.0, wrap: bool = True
+                  ) -> OfflineDataset:
     """Episodes of ``length`` steps with the reward ``reward`` at every step; the observation is (t / length, noise), so
     the time left is observable. Each episode ends in a terminal (``terminal=True``) or a timeout; after a timeout the
-    clock goes round (the next observation's t is 0, a state of the data: FQE bootstraps there, and a state it never
-    fitted would be an extrapolation).
+    clock goes round (the next observation's t is 0, a state of the data: FQE bootstraps there; with ``wrap=False`` it
+    is t = length, a state FQE never fits, so that it bootstraps from its own extrapolation).
 
     With γ, the value at the start is r·(1 − γ^length)/(1 − γ) when the end is terminal, r/(1 − γ) when it is a
     timeout (the episode is cut, the MDP goes on), whatever the policy does."""
     rng = np.random.default_rng(0)
     t = np.tile(np.arange(length), n_episodes)
     obs = np.stack([t / length, rng.normal(size=t.size)], axis=1).astype(np.float32)
-    next_obs = np.stack([(t + 1) % length / length, rng.normal(size=t.size)], axis=1).astype(np.float32)
+    next_t = (t + 1) % length if wrap else t + 1
+    next_obs = np.stack([next_t / length, rng.normal(size=t.size)], axis=1).astype(np.float32)
     ends = t == length - 1
     return OfflineDataset.from_arrays(
         obs, rng.uniform(-1, 1, (t.size, 1)).astype(np.float32), np.full(t.size, reward, np.float32),
@@ -324,7 +326,6 @@ def test_fqe_divergence_is_reported_not_returned():
     with th.no_grad():  # values of 1000 return bounds: far outside what the rewards allow
         fqe.q.layers[-1].bias.fill_(1000.0)
     assert fqe.value_range == pytest.approx((-10.0, 0.0)) and fqe.divergence_bounds == pytest.approx((-15.0, 5.0))
-    assert fqe.runaway_bounds == pytest.approx((-110.0, 100.0))
     with pytest.raises(FQEDivergenceError, match=r"outside \[-15, 5\]"):
         fqe.estimate()
     assert fqe.diverged
@@ -338,6 +339,17 @@ def test_fqe_fit_stops_at_the_first_check_past_the_limit():
     with pytest.raises(FQEDivergenceError, match="at gradient step 4 the batch means of its values reached"):
         fqe.fit(100)
     assert fqe.n_steps_fitted == 4 and fqe.diverged
+
+
+def test_fqe_bootstrapping_from_its_own_extrapolation_at_a_high_rate_is_stopped():
+    """A real divergence, not a planted one: the timeouts' next states lie outside the fitted ones, and Adam 1e-3 with
+    τ = 0.05 feeds the extrapolation back into the targets (measured: minibatch means at -15 after 250 steps, -119
+    after 1500; the value is -10)."""
+    data = clock_dataset(n_episodes=200, length=5, terminal=False, wrap=False)
+    fqe = FQE(clock_policy(data), data, gamma=0.9, net_arch=[64, 64], learning_rate=1e-3, seed=0)
+    with pytest.raises(FQEDivergenceError, match="the batch means of its values reached"):
+        fqe.fit(3000)
+    assert fqe.diverged and fqe.n_steps_fitted < 3000
 
 
 def test_fqe_nan_values_are_divergence():
