@@ -26,9 +26,11 @@ Run::
     python -m benchmarks.ope --datasets pendulum hopper halfcheetah          # shared datasets beside the checkout
     python -m benchmarks.ope --quick --out-dir /tmp/ope_quick                # a tiny pool: checks the script only
 
-Cost (an ESTIMATE, not measured): per dataset, training (the largest checkpoint's gradient steps per algorithm and
-seed) plus 20 × (an FQE fit of ``--fqe-steps`` steps, about 25 s for 3000 steps of FQE's default 256-wide networks on
-one core, plus the evaluation episodes): about 20 min for Pendulum on one core, more for the MuJoCo datasets.
+Cost (an ESTIMATE from parts measured alone, not a run of the benchmark): per dataset, training (10 000 gradient steps
+per algorithm and seed: tens of minutes in all on one core at the algorithms' default widths) plus, per policy, an FQE
+fit (3000 steps of FQE's default 256-wide networks: about 25 s on one core) and the evaluation episodes; BEAR's
+candidate rule costs about 9 s more per estimator that acts on all 100 000 rows. About an hour for Pendulum on one
+core; more for the MuJoCo datasets. Only the quick mode has been run.
 """
 
 from __future__ import annotations
