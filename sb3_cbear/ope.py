@@ -561,8 +561,8 @@ class FQE:
         #: c = max|r| / (1 − γ): no discounted return of these rewards is larger in magnitude
         self.return_bound = (largest_reward if largest_reward > 0.0 else 1.0) / (1.0 - self.gamma)
         #: the range of legitimate values: every discounted return of these rewards, and 0 (see the module docstring)
-        self.value_range = (min(0.0, float(rewards.min(initial=0.0))) / (1.0 - self.gamma),
-                            max(0.0, float(rewards.max(initial=0.0))) / (1.0 - self.gamma))
+        self.value_range = (float(rewards.min(initial=0.0)) / (1.0 - self.gamma),
+                            float(rewards.max(initial=0.0)) / (1.0 - self.gamma))
         width = max(self.value_range[1] - self.value_range[0], self.return_bound)
         #: an estimate, or a minibatch's mean value during a fit, outside these bounds is divergence
         self.divergence_bounds = (self.value_range[0] - self.divergence_margin * width,
