@@ -31,14 +31,14 @@ an FQE step is then two small forwards and a backward, with no call into the pol
 
 Divergence. Every discounted return of the dataset's rewards lies in [min r, max r] / (1 − γ); widened to hold 0 (where
 an unfitted Q starts, so that a fit still on its way is not mistaken for a broken one), that is the range R of the
-values FQE can legitimately give. An FQE whose estimate leaves R by more than ``divergence_margin`` times its width
-(one half by default), or whose values become NaN, has diverged: :meth:`FQE.estimate` raises
-:class:`FQEDivergenceError` rather than return a meaningless number. :meth:`FQE.fit` stops with the same error, at its
-checks, when the loss is NaN or the values run away (a batch mean beyond ten widths of R): a fit on its way may
-overshoot R for a while and come back (measured: batch means at 1.5 times the value on a small MDP fitted with Adam
-1e-3, which then converged), so only the estimate is held to the close margin. (Measured: on the embedded Pendulum data,
-whose rewards are all ≤ 0, an FQE with a rate too low for its target's pace estimated +1049 for one policy, a value
-no return of these rewards can have; a bound of several times max|r| / (1 − γ) would have passed it.)
+values FQE can legitimately give. Values that leave R by more than ``divergence_margin`` times its width (one half by
+default), or become NaN, are divergence: :meth:`FQE.estimate` raises :class:`FQEDivergenceError` rather than return a
+meaningless number, and :meth:`FQE.fit` stops with the same error at its checks (every ``check_interval`` steps) when
+the mean value of a minibatch (a mean, as single values of a fit on its way overshoot at a few state-actions) or the
+loss went there. Measured: on the embedded Pendulum data, whose rewards are all ≤ 0, an FQE with Adam 1e-4 and
+τ = 0.05 estimated +1049 for one policy, a value no return of these rewards can have, which a bound of several times
+max|r| / (1 − γ) would have passed; with FQE's defaults the minibatch means of the four policies of the ranking test
+stayed inside R itself.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_cbear.common.messages import short_repr
-from sb3_cbear.common.networks import QEnsemble
+from sb3_cbear.common.networks import QEnsemble, squashed_sample
 from sb3_cbear.common.policies import OfflinePolicy
 from sb3_cbear.common.utils import soft_update
 from sb3_cbear.data import OfflineDataset, load_dataset, scale_actions
@@ -63,7 +63,9 @@ from sb3_cbear.data.scores import normalize_return, reference_returns_for
 
 __all__ = [
     "FQE",
+    "DeterministicPolicy",
     "FQEDivergenceError",
+    "ModelCritic",
     "average_value",
     "initial_state_value",
     "split_episodes",
@@ -74,8 +76,6 @@ __all__ = [
 DEFAULT_EVAL_BATCH = 4096
 #: states on which a policy's deterministic action is computed twice, to refuse a policy that does not repeat itself
 _REPEATABILITY_PROBE = 16
-#: widths of the range of legitimate values beyond which a fit's batch means are a runaway (see the module docstring)
-_RUNAWAY_WIDTHS = 10.0
 
 
 class FQEDivergenceError(RuntimeError):
@@ -246,9 +246,13 @@ class DeterministicPolicy:
     """The model's deterministic action, as [-1, 1]-scaled actions for arrays of raw observations.
 
     - A policy of this package (CBEAR, BEAR, HybridBEAR): its ``test_time_action`` on observations z-scored with its
-      own statistics, in batches of ``batch_size`` rows. Its "argmax_q" and "classifier" rules draw their candidates
-      from a generator seeded afresh on every call, so a candidate's draw depends on the state's place in the batch:
-      for them each state is computed alone, exactly the action ``predict`` gives it (slower, and exact).
+      own statistics, in batches of ``batch_size`` rows. Its "argmax_q" and "classifier" rules (BEAR's default) draw
+      ``n_test_samples`` candidates from a generator seeded afresh on every call, so that a candidate's noise depends
+      on the state's place in the batch, and an env's single-state ``predict`` gives every state the same noise, the
+      first draws of that generator. That is the policy evaluated here, for all states at once: those first draws for
+      every state, the candidates tanh(μ(s) + σ(s)·ε_i) and the policy's own scores of them (``_candidate_scores``,
+      the one definition of each rule); equal to one ``predict`` per state up to float rounding, at the cost of one
+      batched call instead of one call per state (measured: 45 s for BEAR's 100 000 rows state by state, one core).
     - Anything else with ``predict(observations, deterministic=True)`` (an SB3 model or policy): ``predict`` on
       batches of ``batch_size`` rows; its env-unit actions are scaled to [-1, 1] with the action bounds.
 
@@ -274,25 +278,39 @@ class DeterministicPolicy:
                     f"predict(observations, deterministic=True) (a CBEAR, BEAR or HybridBEAR model, an SB3 model or "
                     f"policy); {type(model).__name__} has no predict"
                 )
-        self.per_state = self.package_policy and getattr(self.policy, "test_action", "mean") != "mean"
+        #: the deterministic rule draws candidate actions (BEAR's "argmax_q", CBEAR's "classifier")
+        self.draws_candidates = self.package_policy and getattr(self.policy, "test_action", "mean") != "mean"
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         """:param observations: ``(N, obs_dim)`` raw observations :return: ``(N, act_dim)`` float32 in [-1, 1]"""
         if len(observations) == 0:
             return np.zeros((0, len(self.low)), np.float32)
         if self.package_policy:
-            chunk = 1 if self.per_state else self.batch_size
             with _evaluating(self.policy):
-                parts = [self._package_action(observations[start : start + chunk])
-                         for start in range(0, len(observations), chunk)]
+                parts = [self._package_action(observations[start : start + self.batch_size])
+                         for start in range(0, len(observations), self.batch_size)]
             return np.concatenate(parts).astype(np.float32)
         parts = [self._predicted_action(observations[start : start + self.batch_size])
                  for start in range(0, len(observations), self.batch_size)]
         return scale_actions(np.concatenate(parts).astype(np.float32), self.low, self.high).copy()
 
     def _package_action(self, observations: np.ndarray) -> np.ndarray:
-        obs = th.as_tensor(observations, dtype=th.float32, device=self.device)
-        return self.policy.test_time_action(self.policy.normalize_observation(obs)).cpu().numpy()
+        obs = self.policy.normalize_observation(th.as_tensor(observations, dtype=th.float32, device=self.device))
+        if self.draws_candidates:
+            return self._best_candidate(obs).cpu().numpy()
+        return self.policy.test_time_action(obs).cpu().numpy()
+
+    def _best_candidate(self, obs: th.Tensor) -> th.Tensor:
+        """``test_time_action`` of a candidate rule as a single-state call computes it, for a batch of states."""
+        policy = self.policy
+        n_candidates, action_dim = policy.n_test_samples, len(self.low)
+        # What ``actor.sample`` draws in ``test_time_action`` for one state: (1, N, A) normals from a fresh generator.
+        generator = th.Generator(device=obs.device).manual_seed(0)
+        noise = th.randn((1, n_candidates, action_dim), device=obs.device, dtype=obs.dtype, generator=generator)
+        mean, log_std = policy.actor.mean_log_std(obs)
+        candidates, _, _ = squashed_sample(mean.unsqueeze(1), log_std.unsqueeze(1), noise)  # (B, N, A)
+        best = policy._candidate_scores(obs, candidates).view(len(obs), n_candidates).argmax(dim=1)
+        return candidates[th.arange(len(obs), device=obs.device), best]
 
     def _predicted_action(self, observations: np.ndarray) -> np.ndarray:
         try:
@@ -543,15 +561,12 @@ class FQE:
         #: c = max|r| / (1 − γ): no discounted return of these rewards is larger in magnitude
         self.return_bound = (largest_reward if largest_reward > 0.0 else 1.0) / (1.0 - self.gamma)
         #: the range of legitimate values: every discounted return of these rewards, and 0 (see the module docstring)
-        self.value_range = (min(0.0, float(rewards.min(initial=0.0))) / (1.0 - self.gamma),
-                            max(0.0, float(rewards.max(initial=0.0))) / (1.0 - self.gamma))
+        self.value_range = (float(rewards.min(initial=0.0)) / (1.0 - self.gamma),
+                            float(rewards.max(initial=0.0)) / (1.0 - self.gamma))
         width = max(self.value_range[1] - self.value_range[0], self.return_bound)
-        #: an estimate outside these bounds is divergence
+        #: an estimate, or a minibatch's mean value during a fit, outside these bounds is divergence
         self.divergence_bounds = (self.value_range[0] - self.divergence_margin * width,
                                   self.value_range[1] + self.divergence_margin * width)
-        #: batch means of the values outside these bounds during a fit are a runaway (see the module docstring)
-        self.runaway_bounds = (self.value_range[0] - _RUNAWAY_WIDTHS * width,
-                               self.value_range[1] + _RUNAWAY_WIDTHS * width)
         self.obs_mean, self.obs_std = _mean_std(data.observations[fit_rows])
 
         def tensor(array: np.ndarray) -> th.Tensor:
@@ -599,8 +614,6 @@ class FQE:
         n_rows = self._obs.shape[0]
         loss_sum = th.zeros((), device=self.device)
         # The lowest and highest batch mean of the values since the last check (on the device: no host sync per step).
-        # Means, not single values: a fit on its way overshoots at a few state-actions, while a runaway takes its mean
-        # along.
         extremes = th.zeros(2, device=self.device)
         steps_since_check = 0
         self.q.train()
@@ -642,9 +655,9 @@ class FQE:
         low, high = (float(value) * self.return_bound for value in extremes.cpu())
         if not math.isfinite(self.last_loss):
             self._diverged(f"at gradient step {self.n_steps_fitted} its TD loss is {self.last_loss}")
-        if not _within(low, high, self.runaway_bounds):
+        if not _within(low, high, self.divergence_bounds):
             self._diverged(f"at gradient step {self.n_steps_fitted} the batch means of its values reached "
-                           f"[{low:.4g}, {high:.4g}] (mean TD loss {self.last_loss:.4g})", self.runaway_bounds)
+                           f"[{low:.4g}, {high:.4g}] (mean TD loss {self.last_loss:.4g})", self.divergence_bounds)
 
     def _diverged(self, what: str, bounds: tuple[float, float] | None = None) -> None:
         self.diverged = True
