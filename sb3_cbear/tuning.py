@@ -118,6 +118,18 @@ def load_search_space(algo: str, path: str | None = None) -> dict[str, dict[str,
     return {str(name): _check_distribution(f"{path}: key {algo}.{shorten(str(name))}", spec) for name, spec in space.items()}
 
 
+def _range(spec: dict[str, Any], n_timesteps: int) -> tuple[Any, Any]:
+    """The bounds an int or float entry is sampled between (``scale: n_timesteps`` applied, int bounds rounded
+    inwards)."""
+    low, high = spec["low"], spec["high"]
+    if spec["scale"] == "n_timesteps":
+        low, high = low * n_timesteps, high * n_timesteps
+    if spec["type"] == "int":
+        low, high = int(math.ceil(low)), int(math.floor(high))
+        return low, max(low, high)
+    return float(low), float(high)
+
+
 def suggest(trial: optuna.Trial, space: dict[str, dict[str, Any]], n_timesteps: int) -> dict[str, Any]:
     """Sample one value of each entry of ``space`` (checked by :func:`load_search_space`).
 
@@ -132,17 +144,45 @@ def suggest(trial: optuna.Trial, space: dict[str, dict[str, Any]], n_timesteps: 
         if kind == "categorical":
             params[name] = trial.suggest_categorical(name, spec["choices"])
             continue
-        low, high = spec["low"], spec["high"]
-        if spec["scale"] == "n_timesteps":
-            low, high = low * n_timesteps, high * n_timesteps
+        low, high = _range(spec, n_timesteps)
         if kind == "int":
-            low, high = int(math.ceil(low)), int(math.floor(high))
-            high = max(low, high)
             step = int(spec["step"]) if spec["step"] else 1
             params[name] = trial.suggest_int(name, low, high, step=max(1, step), log=spec["log"])
         else:
-            params[name] = trial.suggest_float(name, float(low), float(high), step=spec["step"], log=spec["log"])
+            params[name] = trial.suggest_float(name, low, high, step=spec["step"], log=spec["log"])
     return params
+
+
+def check_space_values(space: dict[str, dict[str, Any]], algo_cls: type, algo: str, path: str,
+                       n_timesteps: int) -> None:
+    """Refuse a search space that can sample a value the constructor refuses, before any trial: each range's bounds
+    and each categorical choice go through the constructor's rule (``argument_checks()``; its ranges are intervals,
+    so a range whose two bounds pass samples only values that pass). Otherwise the first trial to draw
+    ``gamma: 1.03`` from ``{low: 0.5, high: 1.5}`` would end the study.
+
+    :param space: from :func:`load_search_space`
+    :param algo_cls: the algorithm class
+    :param algo: its section name, for the messages
+    :param path: the search-space file, for the messages
+    :param n_timesteps: the trial budget (``scale: n_timesteps`` bounds)
+    :raises TuningError: naming the file, the key, the bound or choice and the constructor's rule
+    """
+    checks = algo_cls.argument_checks()
+    for name, spec in space.items():
+        check = checks.get(name)
+        if check is None:
+            continue
+        if spec["type"] == "categorical":
+            values = [("choice", choice) for choice in spec["choices"]]
+        else:
+            values = list(zip(("low", "high"), _range(spec, n_timesteps), strict=True))
+        for what, value in values:
+            try:
+                check(algo_cls.__name__, name, value)
+            except (TypeError, ValueError) as e:
+                message = str(e).strip().splitlines()[0]
+                raise TuningError(f"{path}: key {algo}.{shorten(name)}: {what} {short_repr(value)} is refused: "
+                                  f"{message}") from None
 
 
 # ------------------------------------------------------------------------------ sampler, pruner, storage
@@ -220,10 +260,48 @@ def check_storage_url(url: str) -> None:
         name = getattr(e, "name", None) or str(e)
         hint = _DRIVER_HINTS.get(str(name), f"pip install {name}")
         raise TuningError(f"--storage {shown_url(url)}: the database driver {name} is not installed ({hint})") from None
-    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
-        folder = os.path.dirname(os.path.abspath(parsed.database))
-        if not os.path.isdir(folder):
-            raise TuningError(f"--storage {url}: folder {folder} does not exist")
+    if parsed.get_backend_name() == "sqlite":
+        _check_sqlite_file(url, parsed.database)
+
+
+_SQLITE_HEADER = b"SQLite format 3\x00"  # the first 16 bytes of every SQLite database file
+
+
+def _check_sqlite_file(url: str, database: str | None) -> None:
+    """An SQLite ``--storage`` must be a file that is a database, or none yet (an empty file becomes one).
+
+    :param url: the ``--storage`` URL, for the messages
+    :param database: its database part (None, ``""`` or ``:memory:`` for an in-memory database)
+    :raises TuningError: an in-memory database (lost when the worker exits, and no other worker can join it: the
+        heartbeat thread's own connection would not even see its tables), a missing folder, or a file that is not an
+        SQLite database (an HDF5 dataset, say), before anything is made
+    """
+    if database in (None, "", ":memory:") or str(database).startswith("file::memory:"):
+        raise TuningError(f"--storage {url}: an in-memory database is lost when this worker exits and no other "
+                          "worker can join it; give a file, e.g. sqlite:///study.db")
+    folder = os.path.dirname(os.path.abspath(database))
+    if not os.path.isdir(folder):
+        raise TuningError(f"--storage {url}: folder {folder} does not exist")
+    if os.path.isdir(database):
+        raise TuningError(f"--storage {url}: {database} is a folder; give a database file, e.g. sqlite:///"
+                          f"{os.path.join(database, STUDY_FILE)}")
+    try:
+        with open(database, "rb") as f:
+            head = f.read(len(_SQLITE_HEADER))
+    except FileNotFoundError:
+        return  # made by the first worker
+    except OSError as e:
+        raise TuningError(f"--storage {url}: cannot read {database} ({e.strerror or e})") from None
+    if head and head != _SQLITE_HEADER:
+        raise TuningError(f"--storage {url}: {database} is not an SQLite database (it is left as it is); give a new "
+                          "file or a study database")
+
+
+def _detail(error: Exception) -> str:
+    """The first line of a database error's driver message (SQLAlchemy's own adds the statement and a link)."""
+    orig = getattr(error, "orig", None)
+    text = str(orig if orig is not None else error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
 
 
 def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
@@ -236,7 +314,7 @@ def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
     staying "running" for ever.
     """
     from sqlalchemy.engine import make_url
-    from sqlalchemy.exc import IntegrityError, OperationalError
+    from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
 
     check_storage_url(url)
     sqlite = make_url(url).get_backend_name() == "sqlite"
@@ -254,9 +332,10 @@ def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
             time.sleep(0.5 + attempt)
         except OperationalError as e:
             if attempt == retries - 1 or not sqlite:
-                detail = str(e.orig).strip().splitlines()[0] if e.orig is not None else type(e).__name__
-                raise TuningError(f"--storage {shown_url(url)}: cannot open the database ({detail})") from None
+                raise TuningError(f"--storage {shown_url(url)}: cannot open the database ({_detail(e)})") from None
             time.sleep(0.5 + attempt)
+        except DatabaseError as e:  # not a database of Optuna's (a file of another kind): never retried
+            raise TuningError(f"--storage {shown_url(url)}: cannot use the database ({_detail(e)})") from None
     raise AssertionError("unreachable")
 
 
@@ -396,11 +475,13 @@ def plain(value: Any) -> Any:
 
 # ------------------------------------------------------------------------------------------- a study
 class _InterruptWithoutTraceback(logging.Filter):
-    """Optuna logs a trial stopped by Ctrl-C (or SIGTERM) as failed, with the KeyboardInterrupt's traceback: keep the
-    line, drop the traceback (Ctrl-C is not an error of the package)."""
+    """Optuna logs a trial stopped by Ctrl-C (or SIGTERM) as failed, with the KeyboardInterrupt's traceback, and so a
+    trial that ended the study on the user's error (a :class:`TuningError`, which the CLI reports as one line): keep
+    the line, drop the traceback (neither is an error of the package)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if record.exc_info and record.exc_info[0] is KeyboardInterrupt:
+        if record.exc_info and record.exc_info[0] is not None and issubclass(record.exc_info[0],
+                                                                             (KeyboardInterrupt, TuningError)):
             record.exc_info, record.exc_text = None, None
         return True
 

@@ -249,3 +249,124 @@ def test_load_checks_settings_the_parts_do_not_read_and_custom_objects(td3_model
     with pytest.raises(ValueError, match="device"):
         CBEAR.load(td3_model_file, device="tpu")
     assert CBEAR.load(td3_model_file, custom_objects={"gamma": 0.5}).gamma == 0.5
+
+
+# --------------------------------------------------------------------- the user's mistakes, not internal errors
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        ("policy_kwargs:{net_arch: [-5]}", ["policy_kwargs['net_arch']", "[-5]"]),
+        ("policy_kwargs:{net_arch: {pi: [4]}}", ["policy_kwargs['net_arch']"]),
+        ("policy_kwargs:[]", ["policy_kwargs must be a dict"]),
+        ("policy_kwargs:{activation_fn: relu}", ["policy_kwargs['activation_fn']", "not an argument of CBEARPolicy"]),
+        ("policy_kwargs:{test_action: foo}", ["policy_kwargs['test_action']", "foo"]),
+        ("policy_kwargs:{optimizer_class: Adam}", ["policy_kwargs['optimizer_class']", "Optimizer class"]),
+        ("policy_kwargs:{net_arch: [100000, 100000]}", ["-params: key policy_kwargs", "GB", "50%"]),
+        ("batch_size:99999999999999999999999", ["-params: key batch_size", "GB", "50%"]),
+        ("n_critics:100000000", ["-params: key n_critics", "GB", "50%"]),
+    ],
+)
+def test_malformed_or_oversized_params_are_one_line(value, expected, data_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = run_main(["train", "--dataset", data_file, "--out", out, *TINY, "-params", value], capsys)
+    assert code == 2, err
+    line = one_line(err)
+    for part in expected:
+        assert part in line, line
+    assert not out.exists()
+
+
+def test_memory_cap_is_a_share_of_the_machines_memory(monkeypatch):
+    """The cap is MAX_MEMORY_FRACTION of the machine's memory, refused before anything is allocated (a 4096-wide net
+    fits 128 GB, not 1 GB)."""
+    import gymnasium as gym
+
+    from sb3_cbear import CBEAR
+    from sb3_cbear.common import validation
+
+    env = gym.make("Pendulum-v1")
+    wide = {"net_arch": [4096, 4096], "classifier_net_arch": [16]}
+    monkeypatch.setattr(validation, "machine_memory_bytes", lambda: 10**9)
+    with pytest.raises(ValueError, match=r"policy_kwargs.*GB.*50% of this machine's 1 GB"):
+        CBEAR("MlpPolicy", env, policy_kwargs=wide)
+    with pytest.raises(ValueError, match=r"batch_size=10000000 .*GB"):
+        CBEAR("MlpPolicy", env, batch_size=10**7, policy_kwargs={"net_arch": [16], "classifier_net_arch": [16]})
+    parameter_bytes, _ = validation.network_memory(3, 1, wide, 256)
+    assert 0.5e9 < parameter_bytes < 128e9 * validation.MAX_MEMORY_FRACTION
+    monkeypatch.setattr(validation, "machine_memory_bytes", lambda: 128 * 10**9)
+    CBEAR("MlpPolicy", env, policy_kwargs=wide)  # 128 GB: about 0.8 GB of parameters pass
+
+
+def _optimize(data_file, out, *extra) -> list:
+    return ["train", "--optimize", "--dataset", data_file, "-n", "4", "--eval-freq", "0", "--eval-episodes", "1",
+            "--verbose", "0", "--no-progress-bar", "--n-trials", "1", "--out", out, *SMALL, *extra]
+
+
+def test_storage_that_is_no_study_database_is_refused(data_file, tmp_path, capsys):
+    out = tmp_path / "study"
+    code, _, err = run_main(_optimize(data_file, out, "--storage", "sqlite://"), capsys)
+    assert code == 2 and "in-memory" in one_line(err) and "--storage" in one_line(err)
+    assert not out.exists()
+
+    copy = tmp_path / "data.hdf5"  # a dataset given as the study's database is read, never written
+    shutil.copy(data_file, copy)
+    before = copy.read_bytes()
+    code, _, err = run_main(_optimize(data_file, out, "--storage", f"sqlite:///{copy}"), capsys)
+    assert code == 2 and "not an SQLite database" in one_line(err)
+    assert copy.read_bytes() == before and not out.exists()
+
+    code, _, err = run_main(_optimize(data_file, out, "--storage", f"sqlite:///{tmp_path}"), capsys)
+    assert code == 2 and "is a folder" in one_line(err)
+
+    broken = tmp_path / "broken.db"  # an SQLite header over garbage: SQLite's own refusal, one line too
+    broken.write_bytes(b"SQLite format 3\x00" + bytes(range(256)) * 64)
+    before = broken.read_bytes()
+    code, _, err = run_main(_optimize(data_file, out, "--storage", f"sqlite:///{broken}"), capsys)
+    assert code == 2 and "--storage" in one_line(err), err
+    assert broken.read_bytes() == before and not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("space", "expected"),
+    [
+        ("cbear: {gamma: {type: float, low: 0.5, high: 1.5}}", ["cbear.gamma", "high 1.5", "gamma must be"]),
+        ("cbear: {batch_size: {type: categorical, choices: [16, 0]}}", ["cbear.batch_size", "choice 0"]),
+        ("cbear: {tau: {type: float, low: -1, high: 0.5}}", ["cbear.tau", "low -1"]),
+    ],
+)
+def test_search_space_outside_the_constructors_rules_is_refused(space, expected, data_file, tmp_path, capsys):
+    path = tmp_path / "space.yml"
+    path.write_text(space + "\n")
+    out = tmp_path / "study"
+    code, _, err = run_main(_optimize(data_file, out, "--search-space", path), capsys)
+    assert code == 2, err
+    line = one_line(err)
+    for part in ["space.yml", *expected]:
+        assert part in line, line
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def nan_model_file(model_file, tmp_path_factory) -> str:
+    import torch as th
+
+    from sb3_cbear import CBEAR
+
+    model = CBEAR.load(model_file)
+    with th.no_grad():
+        next(model.policy.actor.parameters()).fill_(float("nan"))
+    path = str(tmp_path_factory.mktemp("nan") / "model.zip")
+    model.save(path)
+    return path
+
+
+@pytest.mark.parametrize("command", [["evaluate", "--episodes", "1"], ["enjoy", "-n", "1"], ["export", "--out", "A"],
+                                     ["train", "--out", "A", *TINY, "-i"]])
+def test_model_with_nan_weights_is_one_line(command, nan_model_file, tmp_path, capsys):
+    name, *options = [str(tmp_path / "out") if a == "A" else a for a in command]
+    args = [name, *options, nan_model_file] if name == "train" else [name, nan_model_file, *options]
+    code, _, err = run_main(args, capsys)
+    assert code == 2, err
+    line = one_line(err)
+    assert "NaN or infinite" in line and "policy.pth" in line, line
+    assert not (tmp_path / "out").exists()

@@ -75,6 +75,7 @@ def cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset:
     space_path = tuning.SEARCH_SPACES_PATH if args.search_space == AUTO else args.search_space
     space = tuning.load_search_space(args.algo, space_path)
     check_hyperparam_keys(args.algo, algo_cls, space, space_path)
+    tuning.check_space_values(space, algo_cls, args.algo, space_path, args.steps)
     sampler = tuning.make_sampler(args.sampler, seed=None, n_startup_trials=args.n_startup_trials)
     pruner = tuning.make_pruner(args.pruner, n_startup_trials=args.n_startup_trials, n_warmup_steps=args.steps // 3)
     base = {**file_hyperparams, **overrides}

@@ -38,6 +38,8 @@ from sb3_cbear.common.validation import (
     OFFLINE_CHECKS,
     Check,
     check_arguments,
+    check_network_memory,
+    check_policy_kwargs,
     check_spaces,
     check_total_timesteps,
     warn_if_device_unavailable,
@@ -153,6 +155,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             # not SB3's bare assert or its "use MultiInputPolicy" (a policy this package does not have).
             env = maybe_make_env(env, verbose)
             check_spaces(owner, env.observation_space, env.action_space, "the env")
+        policy_class = self.policy_aliases.get(policy) if isinstance(policy, str) else policy
+        if isinstance(policy_class, type):  # (an unknown policy name is SB3's error)
+            check_policy_kwargs(owner, policy_class, policy_kwargs or {})
         policy_kwargs = dict(policy_kwargs or {})
         # Network-shape arguments belong to the policy (saved with it, needed to rebuild it at load).
         policy_kwargs.setdefault("n_critics", n_critics)
@@ -203,6 +208,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     # model and data
     # ----------------------------------------------------------------------------------------------------------
     def _setup_model(self) -> None:
+        # before anything is allocated, here and when a saved model is loaded (its batch_size may come from load)
+        check_network_memory(type(self).__name__, int(np.prod(self.observation_space.shape)),
+                             int(np.prod(self.action_space.shape)), self._policy_arguments(), self.batch_size,
+                             self.n_target_samples)
         if self.device.type == "cpu":
             configure_cpu_allocator()
         self._setup_lr_schedule()

@@ -1283,6 +1283,20 @@ def _check_saved_networks(model: OfflineAlgorithm, archive: ModelArchive) -> tup
     return state_dicts, variables
 
 
+def _refuse_non_finite_weights(policy_state: Any, source: str) -> None:
+    """A policy whose saved weights hold NaN or infinite values acts NaN (or fails inside torch's distributions, an
+    export's check, ...): refuse it at load, naming the tensor, instead of anywhere downstream.
+
+    :param policy_state: the ``policy.pth`` state dict (its structure was checked: its tensors fit the policy)
+    :raises CorruptModelFileError: naming the zip, the entry and the first such tensor
+    """
+    for name, tensor in (policy_state or {}).items():
+        if isinstance(tensor, th.Tensor) and tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
+            raise CorruptModelFileError(
+                f"{source}: entry '{POLICY_ENTRY}', tensor '{name}' holds NaN or infinite values: the saved networks "
+                "cannot act (was the model saved after its training diverged?)")
+
+
 def _set_variables(model: OfflineAlgorithm, variables: Any, names: list[str], source: str) -> None:
     """Put ``pytorch_variables.pth``'s tensors in place: exactly the model's ``names`` (BEAR's ``log_alpha``), each of
     its shape (SB3 would set any attribute path the file names, to a tensor of any shape)."""
@@ -1385,6 +1399,7 @@ def load_model(
             model._setup_model()
             model.seed = seed
             params = {name: archive.tensors(f"{name}.pth", device) for name in state_dicts}
+            _refuse_non_finite_weights(params.get("policy"), source)
             variables = archive.tensors(VARIABLES_ENTRY, device)
             # A model saved before it ever saw a dataset holds identity statistics; a dataset given now has just been
             # fitted, and those statistics are the model's from now on (the buffer is built from the policy's).

@@ -143,6 +143,167 @@ def check_one_of(name: str, value: Any, options: tuple[str, ...]) -> None:
         raise ValueError(f"{name} must be {listed}, got {short_repr(value)}")
 
 
+def _layer_widths(x: Any) -> bool:
+    return all(isinstance(w, numbers.Integral) and not isinstance(w, bool) and w >= 1 for w in x)
+
+
+def layer_widths(optional: bool = False) -> Check:
+    """A list of hidden-layer widths, each an integer >= 1 (``[]``: no hidden layer)."""
+    return Check(_layer_widths, "a list of layer widths (integers >= 1)", (list, tuple), optional)
+
+
+def _net_arch(x: Any) -> bool:
+    if isinstance(x, dict):
+        return set(x) == {"pi", "qf"} and all(isinstance(v, (list, tuple)) and _layer_widths(v) for v in x.values())
+    return _layer_widths(x)
+
+
+#: the rules of the policies' keyword arguments (``policy_kwargs``), checked before any network is built: a width of
+#: -5 or a string where a class belongs would otherwise fail inside torch, naming neither policy_kwargs nor the key
+POLICY_CHECKS: dict[str, Check] = {
+    "actor_learning_rate": learning_rate(optional=True),
+    "actor_weight_decay": real(0.0),
+    "net_arch": Check(_net_arch, "a list of layer widths (integers >= 1) or {'pi': [...], 'qf': [...]}",
+                      (list, tuple, dict), optional=True),
+    "n_critics": integer(1),
+    "classifier_net_arch": layer_widths(optional=True),
+    "use_actor_target": flag(),
+    "vae_net_arch": layer_widths(optional=True),
+    "vae_latent_dim": integer(1, optional=True),
+    "test_action": choice("mean", "argmax_q", "classifier"),
+    "n_test_samples": integer(1),
+    "optimizer_class": Check(lambda x: issubclass(x, th.optim.Optimizer), "a torch.optim.Optimizer class", (type,)),
+    "optimizer_kwargs": Check(lambda x: all(isinstance(k, str) for k in x), "a dict of keyword arguments", (dict,),
+                              optional=True),
+    "normalize_images": flag(),
+}
+
+
+def policy_arguments(policy_class: type) -> set[str]:
+    """The keyword arguments ``policy_class`` takes: its ``__init__``'s, and its bases' while an ``__init__`` passes
+    ``**kwargs`` on (BEAR's policy sets one default and hands the rest to ``OfflinePolicy``)."""
+    import inspect
+
+    names: set[str] = set()
+    for klass in policy_class.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(klass.__init__).parameters.values()
+        names |= {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+        if not any(p.kind is p.VAR_KEYWORD for p in parameters):
+            break
+    return names - {"self", "observation_space", "action_space", "lr_schedule"}
+
+
+def check_policy_kwargs(owner: str, policy_class: type, policy_kwargs: Mapping[str, Any]) -> None:
+    """Refuse ``policy_kwargs`` the policy does not take or whose values it cannot build networks from, naming
+    ``policy_kwargs`` and the key: ``CBEAR: policy_kwargs['net_arch'] must be a list of layer widths ...``.
+
+    :param policy_class: the algorithm's policy class
+    :param policy_kwargs: the user's ``policy_kwargs``
+    :raises TypeError: an argument the policy does not take, or a value of the wrong type
+    :raises ValueError: a value out of range
+    """
+    takes = policy_arguments(policy_class)
+    for key, value in policy_kwargs.items():
+        if key not in takes:
+            raise TypeError(f"{owner}: policy_kwargs[{short_repr(key)}]: not an argument of {policy_class.__name__} "
+                            f"(it takes {', '.join(sorted(takes))})")
+        if key in POLICY_CHECKS:
+            POLICY_CHECKS[key](owner, f"policy_kwargs[{key!r}]", value)
+
+
+#: the share of the machine's memory one model's networks, or one minibatch's activations, may need; more is refused
+#: before anything is allocated (``net_arch: [100000, 100000]`` asks for some 40 GB per network)
+MAX_MEMORY_FRACTION = 0.5
+_FLOAT_BYTES = 4
+# a trained parameter holds its weight, its gradient and Adam's two moments; a target network's only its weight
+_TRAINED_PARAMETER_BYTES = 4 * _FLOAT_BYTES
+# each layer's output is kept for the backward pass, and so is its gradient
+_ACTIVATION_BYTES = 2 * _FLOAT_BYTES
+
+
+_WIDTH_KEYS = ("net_arch", "classifier_net_arch", "vae_net_arch")
+
+
+def machine_memory_bytes() -> int | None:
+    """The machine's physical memory (``SC_PHYS_PAGES`` × ``SC_PAGE_SIZE``), or None where the OS does not say."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _mlp_size(in_dim: int, hidden: Any, out_dim: int) -> tuple[int, int]:
+    """The parameters and the output units (summed over layers) of an MLP ``in_dim -> hidden... -> out_dim``."""
+    widths = [in_dim, *[int(w) for w in hidden], out_dim]
+    parameters = sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:], strict=True))
+    return parameters, sum(widths[1:])
+
+
+def network_memory(obs_dim: int, action_dim: int, policy_kwargs: Mapping[str, Any], batch_size: int,
+                   n_target_samples: int = 1) -> tuple[int, int]:
+    """An estimate, from below, of the memory a model needs: its networks' parameters (the actor, the critic ensemble
+    and its target, the classifier and the VAE where ``policy_kwargs`` gives their widths) and one minibatch's
+    activations through all of them.
+
+    :param obs_dim: the observation width
+    :param action_dim: the action width
+    :param policy_kwargs: the policy's keyword arguments (``net_arch``, ``n_critics``, ...; checked)
+    :param batch_size: rows per minibatch
+    :param n_target_samples: actions sampled per next state for the TD target (they multiply the rows)
+    :return: the parameter bytes and the activation bytes
+    """
+    net_arch = policy_kwargs.get("net_arch") or [256, 256]
+    pi_arch, qf_arch = (net_arch["pi"], net_arch["qf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
+    n_critics = int(policy_kwargs.get("n_critics", 2))
+    actor, actor_units = _mlp_size(obs_dim, pi_arch, 2 * action_dim)
+    critic, critic_units = _mlp_size(obs_dim + action_dim, qf_arch, 1)
+    trained, units = actor + n_critics * critic, actor_units + n_critics * critic_units
+    for key, in_dim, out_dim in (("classifier_net_arch", obs_dim + 2 * action_dim, 1),
+                                 ("vae_net_arch", obs_dim + action_dim, action_dim)):
+        if policy_kwargs.get(key) is not None:
+            size, size_units = _mlp_size(in_dim, policy_kwargs[key], out_dim)
+            trained, units = trained + size, units + size_units
+    parameter_bytes = _TRAINED_PARAMETER_BYTES * trained + _FLOAT_BYTES * n_critics * critic  # + the critics' target
+    activation_bytes = _ACTIVATION_BYTES * int(batch_size) * max(1, int(n_target_samples)) * units
+    return parameter_bytes, activation_bytes
+
+
+def check_network_memory(owner: str, obs_dim: int, action_dim: int, policy_kwargs: Mapping[str, Any],
+                         batch_size: int, n_target_samples: int = 1) -> None:
+    """Refuse networks, or a minibatch, that would need more than :data:`MAX_MEMORY_FRACTION` of the machine's memory
+    (estimated by :func:`network_memory`), before anything is allocated: the allocation would fail after minutes of
+    swapping, or the kernel would kill the process.
+
+    :raises ValueError: naming ``policy_kwargs`` / ``n_critics`` or ``batch_size``, the estimate and the limit
+    """
+    total = machine_memory_bytes()
+    if total is None:
+        return
+    limit = MAX_MEMORY_FRACTION * total
+    parameter_bytes, activation_bytes = network_memory(obs_dim, action_dim, policy_kwargs, batch_size,
+                                                       n_target_samples)
+
+    def gb(n: float) -> str:
+        return f"{n / 1e9:.3g} GB"
+
+    if parameter_bytes > limit:
+        widths = ", ".join(f"{key}={short_repr(policy_kwargs[key])}" for key in _WIDTH_KEYS
+                           if policy_kwargs.get(key) is not None) or "net_arch=[256, 256]"
+        raise ValueError(
+            f"{owner}: the networks of policy_kwargs ({widths}) and n_critics={policy_kwargs.get('n_critics', 2)} "
+            f"would need about {gb(parameter_bytes)} for their parameters (weights, gradients, Adam's moments), more "
+            f"than {MAX_MEMORY_FRACTION:.0%} of this machine's {gb(total)} of memory; use narrower layers or fewer critics")
+    if activation_bytes > limit:
+        raise ValueError(
+            f"{owner}: batch_size={short_repr(batch_size)} (with n_target_samples={n_target_samples}) would need about "
+            f"{gb(activation_bytes)} for one minibatch's activations, more than {MAX_MEMORY_FRACTION:.0%} of this "
+            f"machine's {gb(total)} of memory; use a smaller batch_size")
+
+
 def check_arguments(owner: str, checks: Mapping[str, Check], values: Mapping[str, Any]) -> None:
     """Apply every check whose argument is in ``values`` (arguments without a check pass untouched)."""
     for name, check in checks.items():
