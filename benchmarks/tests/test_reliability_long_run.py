@@ -72,7 +72,9 @@ def test_long_run_script_fails_on_a_leak(tmp_path: Path, monkeypatch: pytest.Mon
     leaked_mb = 20 * leak_bytes / 2**20  # the steps 21..40
     assert status == 1 and result["passed"] is False
     assert result["growth"] > 0.05
-    assert result["rss_mb_peak_after_reference"] - result["rss_mb_reference"] >= 0.9 * leaked_mb, result["samples"]
+    # At least half the leak shows in the peak: the test runs in a pytest-xdist worker that holds other tests' memory,
+    # some of which the allocator may hand back while the leak grows (at 0.9 it failed once in a full parallel run).
+    assert result["rss_mb_peak_after_reference"] - result["rss_mb_reference"] >= 0.5 * leaked_mb, result["samples"]
 
 
 @pytest.mark.slow
