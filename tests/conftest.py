@@ -15,9 +15,17 @@ the default run; the tests that are slow by design carry ``@pytest.mark.slow`` i
 from __future__ import annotations
 
 import os
+import signal
 import warnings
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before torch is imported: the workers and the subprocesses inherit it
+
+# Ctrl-C as a terminal delivers it, whatever started the run: a shell starts a background job (`cmd &`) with SIGINT
+# ignored, every process it execs inherits that, and the package rightly leaves an ignored SIGINT ignored, so the
+# tests of Ctrl-C (in-process and in the commands they start) would test nothing there. Python's own handler here;
+# the commands the tests exec then start with the default disposition.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 import pytest  # noqa: E402
 import torch as th  # noqa: E402
