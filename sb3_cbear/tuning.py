@@ -304,28 +304,122 @@ def _detail(error: Exception) -> str:
     return text.splitlines()[0] if text else type(error).__name__
 
 
+#: seconds a database server (any ``--storage`` but SQLite) may take to accept a worker's connection; one that accepts
+#: the TCP connection and never answers would otherwise block the worker for ever
+CONNECT_TIMEOUT_S = 10
+#: seconds the opening of such a storage may take once connected (Optuna creates or checks its tables)
+OPEN_TIMEOUT_S = 60
+# the connect-timeout argument of each SQLAlchemy driver (``make_url(url).get_dialect().driver``) that has one: the
+# driver then ends its own attempt, and a reconnect later in the run (the heartbeat's, after a server restart) is
+# bounded too
+_CONNECT_TIMEOUT_ARGUMENTS = {
+    "psycopg": "connect_timeout", "psycopg2": "connect_timeout", "pg8000": "timeout",  # PostgreSQL
+    "pymysql": "connect_timeout", "mysqldb": "connect_timeout", "mysqlconnector": "connection_timeout",  # MySQL
+    "mariadbconnector": "connect_timeout",
+    "pyodbc": "timeout", "pymssql": "login_timeout",  # SQL Server
+    "oracledb": "tcp_connect_timeout", "cx_oracle": "tcp_connect_timeout",  # Oracle
+}
+# another driver of these databases: libpq's and MySQL's own name of the setting, which their drivers pass on
+_CONNECT_TIMEOUT_BY_DATABASE = {"postgresql": "connect_timeout", "mysql": "connect_timeout", "mariadb": "connect_timeout"}
+
+
+def storage_engine_kwargs(url: str) -> dict[str, Any]:
+    """The SQLAlchemy engine arguments of a storage: SQLite waits up to 60 s for a lock (two processes write one
+    file); a database server gets :data:`CONNECT_TIMEOUT_S` through its driver's connect-timeout argument.
+
+    :param url: a URL :func:`check_storage_url` accepted
+    """
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite":
+        return {"connect_args": {"timeout": 60}}
+    argument = (_CONNECT_TIMEOUT_ARGUMENTS.get(parsed.get_dialect().driver)
+                or _CONNECT_TIMEOUT_BY_DATABASE.get(parsed.get_backend_name()))
+    return {"connect_args": {argument: CONNECT_TIMEOUT_S}} if argument else {}
+
+
+def run_within(seconds: float, task: Callable[[], Any], url: str, what: str) -> Any:
+    """``task()``, given up after ``seconds`` with a :class:`TuningError` naming ``--storage``: it runs in a daemon
+    thread, which a server that never answers leaves blocked until the process exits (a driver's own timeout, where
+    it has one, ends it sooner).
+
+    :param what: what the server did not do in time, for the message ("accept the connection")
+    """
+    import threading
+
+    outcome: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            outcome["value"] = task()
+        except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
+            outcome["error"] = e
+
+    thread = threading.Thread(target=run, name="storage", daemon=True)
+    thread.start()
+    thread.join(seconds)
+    if thread.is_alive():
+        raise TuningError(f"--storage {shown_url(url)}: the database did not {what} within {seconds:g} s")
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
+
+
+def _connect_once(url: str, engine_kwargs: dict[str, Any]) -> None:
+    """Open and close one connection to ``url``: whether the server answers at all (any dialect, any driver)."""
+    from sqlalchemy import create_engine
+
+    engine = create_engine(url, **engine_kwargs)
+    try:
+        with engine.connect():
+            pass
+    finally:
+        engine.dispose()
+
+
+def _rdb_storage(url: str, kwargs: dict[str, Any]) -> optuna.storages.RDBStorage:
+    with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4 and 5
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        return optuna.storages.RDBStorage(url, **kwargs)
+
+
+def open_storage(url: str, kwargs: dict[str, Any]) -> optuna.storages.RDBStorage:
+    """``RDBStorage(url, **kwargs)``; for a database server, only once it has accepted a connection within
+    :data:`CONNECT_TIMEOUT_S` (whatever its driver's own timeouts: PyMySQL's bounds the TCP connect, not the server's
+    greeting), and given up after :data:`OPEN_TIMEOUT_S` more.
+
+    :raises TuningError: the server did not answer in time
+    """
+    from sqlalchemy.engine import make_url
+
+    if make_url(url).get_backend_name() == "sqlite":
+        return _rdb_storage(url, kwargs)
+    run_within(CONNECT_TIMEOUT_S + 1, lambda: _connect_once(url, kwargs.get("engine_kwargs", {})), url,
+               "accept the connection")
+    return run_within(OPEN_TIMEOUT_S, lambda: _rdb_storage(url, kwargs), url, "open the study's tables")
+
+
 def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
     """An Optuna RDB storage on ``url``; a missing driver or a database that cannot be reached is a
     :class:`TuningError` naming ``--storage``. Workers starting together may race to create the tables: an
     integrity error (the other's tables appeared), or with SQLite an operational error (locked), is retried a few times.
 
-    SQLite waits up to 60 s for a lock (two processes write one file). Every storage gets a heartbeat, so that a
-    trial of a worker that died (killed, a machine lost) is marked failed by the next worker's next trial instead of
-    staying "running" for ever.
+    A database server must accept the connection within :data:`CONNECT_TIMEOUT_S` seconds (:func:`open_storage`) and
+    the storage must be open within :data:`OPEN_TIMEOUT_S` more; SQLite waits
+    up to 60 s for a lock (two processes write one file). Every storage gets a heartbeat, so that a trial of a worker
+    that died (killed, a machine lost) is marked failed by the next worker's next trial instead of staying "running"
+    for ever.
     """
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
 
     check_storage_url(url)
     sqlite = make_url(url).get_backend_name() == "sqlite"
-    kwargs: dict[str, Any] = {"heartbeat_interval": 60, "grace_period": 180}
-    if sqlite:
-        kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
+    kwargs: dict[str, Any] = {"heartbeat_interval": 60, "grace_period": 180, "engine_kwargs": storage_engine_kwargs(url)}
     for attempt in range(retries):
         try:
-            with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4 and 5
-                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                return optuna.storages.RDBStorage(url, **kwargs)
+            return open_storage(url, kwargs)
         except IntegrityError:  # two workers creating the tables at once: one wins, the other retries and finds them
             if attempt == retries - 1:
                 raise
