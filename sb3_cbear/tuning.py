@@ -20,6 +20,7 @@ import importlib.util
 import logging
 import math
 import os
+import re
 import socket
 import time
 import warnings
@@ -214,14 +215,41 @@ def make_pruner(name: str, n_startup_trials: int = 5, n_warmup_steps: int = 0) -
     raise TuningError(f"--pruner: expected one of {', '.join(PRUNERS)}, got {name!r}")
 
 
+# user:password@ in anything that looks like a URL (scheme://...), for text SQLAlchemy cannot parse
+_CREDENTIALS = re.compile(r"(://[^:/@\s]*):[^@\s]*@")
+
+
 def shown_url(url: str) -> str:
-    """``url`` with its password masked (``postgresql://user:***@host/db``), for messages and files."""
+    """``url`` with its password masked (``postgresql://user:***@host/db``), for messages and files; a text SQLAlchemy
+    cannot parse as a URL is masked the same way wherever it looks like one."""
     try:
         from sqlalchemy.engine import make_url
 
         return make_url(url).render_as_string(hide_password=True)
-    except Exception:  # not a URL: shown as given (it holds no parsable password)
-        return url
+    except Exception:  # not a URL SQLAlchemy reads
+        return _CREDENTIALS.sub(r"\1:***@", url)
+
+
+def without_password(text: str, url: str) -> str:
+    """``text`` (a driver's error message, say) with the password of ``url`` masked wherever it appears, as typed or
+    URL-encoded: a storage URL's password never reaches an output or a file the package writes.
+
+    :param text: the text to show
+    :param url: the ``--storage`` URL
+    """
+    from urllib.parse import quote, quote_plus
+
+    from sqlalchemy.engine import make_url
+
+    try:
+        password = make_url(url).password
+    except Exception:  # not a URL SQLAlchemy reads: mask what looks like credentials
+        return _CREDENTIALS.sub(r"\1:***@", text)
+    if password:
+        for form in sorted({str(password), quote(str(password), safe=""), quote_plus(str(password))}, key=len,
+                           reverse=True):
+            text = text.replace(form, "***")
+    return text
 
 
 _DEFAULT_DRIVERS = {"postgresql": "psycopg", "mysql": "MySQLdb"}  # what a URL without "+driver" loads
@@ -240,7 +268,7 @@ def check_storage_url(url: str) -> None:
     try:
         parsed = make_url(url)
     except (ArgumentError, ValueError):
-        raise TuningError(f"--storage {url}: not a database URL (expected e.g. sqlite:///study.db or "
+        raise TuningError(f"--storage {shown_url(url)}: not a database URL (expected e.g. sqlite:///study.db or "
                           "postgresql://user:password@host:5432/db)") from None
     try:
         dialect = parsed.get_dialect()
@@ -264,6 +292,14 @@ def check_storage_url(url: str) -> None:
         _check_sqlite_file(url, parsed.database)
 
 
+def _has_credentials(url: str) -> bool:
+    """Whether ``url`` names a user, a password or a host."""
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    return bool(parsed.username or parsed.password or parsed.host)
+
+
 _SQLITE_HEADER = b"SQLite format 3\x00"  # the first 16 bytes of every SQLite database file
 
 
@@ -276,14 +312,17 @@ def _check_sqlite_file(url: str, database: str | None) -> None:
         heartbeat thread's own connection would not even see its tables), a missing folder, or a file that is not an
         SQLite database (an HDF5 dataset, say), before anything is made
     """
+    if _has_credentials(url):
+        raise TuningError(f"--storage {shown_url(url)}: an SQLite URL takes no user, password or host (SQLite has "
+                          "none); give sqlite:///relative/path.db or sqlite:////absolute/path.db")
     if database in (None, "", ":memory:") or str(database).startswith("file::memory:"):
-        raise TuningError(f"--storage {url}: an in-memory database is lost when this worker exits and no other "
+        raise TuningError(f"--storage {shown_url(url)}: an in-memory database is lost when this worker exits and no other "
                           "worker can join it; give a file, e.g. sqlite:///study.db")
     folder = os.path.dirname(os.path.abspath(database))
     if not os.path.isdir(folder):
-        raise TuningError(f"--storage {url}: folder {folder} does not exist")
+        raise TuningError(f"--storage {shown_url(url)}: folder {folder} does not exist")
     if os.path.isdir(database):
-        raise TuningError(f"--storage {url}: {database} is a folder; give a database file, e.g. sqlite:///"
+        raise TuningError(f"--storage {shown_url(url)}: {database} is a folder; give a database file, e.g. sqlite:///"
                           f"{os.path.join(database, STUDY_FILE)}")
     try:
         with open(database, "rb") as f:
@@ -291,17 +330,18 @@ def _check_sqlite_file(url: str, database: str | None) -> None:
     except FileNotFoundError:
         return  # made by the first worker
     except OSError as e:
-        raise TuningError(f"--storage {url}: cannot read {database} ({e.strerror or e})") from None
+        raise TuningError(f"--storage {shown_url(url)}: cannot read {database} ({e.strerror or e})") from None
     if head and head != _SQLITE_HEADER:
-        raise TuningError(f"--storage {url}: {database} is not an SQLite database (it is left as it is); give a new "
-                          "file or a study database")
+        raise TuningError(f"--storage {shown_url(url)}: {database} is not an SQLite database (it is left as it is); "
+                          "give a new file or a study database")
 
 
-def _detail(error: Exception) -> str:
-    """The first line of a database error's driver message (SQLAlchemy's own adds the statement and a link)."""
+def _detail(error: Exception, url: str) -> str:
+    """The first line of a database error's driver message (SQLAlchemy's own adds the statement and a link), without
+    the storage's password (a driver may echo its connection arguments)."""
     orig = getattr(error, "orig", None)
     text = str(orig if orig is not None else error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
+    return without_password(text.splitlines()[0], url) if text else type(error).__name__
 
 
 #: seconds a database server (any ``--storage`` but SQLite) may take to accept a worker's connection; one that accepts
@@ -412,7 +452,7 @@ def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
     for ever.
     """
     from sqlalchemy.engine import make_url
-    from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
+    from sqlalchemy.exc import ArgumentError, DatabaseError, IntegrityError, OperationalError
 
     check_storage_url(url)
     sqlite = make_url(url).get_backend_name() == "sqlite"
@@ -426,10 +466,12 @@ def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
             time.sleep(0.5 + attempt)
         except OperationalError as e:
             if attempt == retries - 1 or not sqlite:
-                raise TuningError(f"--storage {shown_url(url)}: cannot open the database ({_detail(e)})") from None
+                raise TuningError(f"--storage {shown_url(url)}: cannot open the database ({_detail(e, url)})") from None
             time.sleep(0.5 + attempt)
         except DatabaseError as e:  # not a database of Optuna's (a file of another kind): never retried
-            raise TuningError(f"--storage {shown_url(url)}: cannot use the database ({_detail(e)})") from None
+            raise TuningError(f"--storage {shown_url(url)}: cannot use the database ({_detail(e, url)})") from None
+        except ArgumentError as e:  # a URL its dialect refuses (SQLAlchemy's message masks the password)
+            raise TuningError(f"--storage {shown_url(url)}: {without_password(str(e).splitlines()[0], url)}") from None
     raise AssertionError("unreachable")
 
 

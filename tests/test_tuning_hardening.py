@@ -15,6 +15,7 @@ import threading
 import time
 import types
 
+import optuna
 import pytest
 
 from tests.cli_helpers import one_line, run_main, write_tiny_pendulum
@@ -161,3 +162,77 @@ def test_a_server_is_given_up_when_the_driver_has_no_timeout(monkeypatch):
                                   "connection within 1.5 s")
     assert time.monotonic() - t0 < 5
     release.set()
+
+
+# ------------------------------------------------------------------------------------- the storage's password
+def _register_password_sqlite() -> None:
+    """``pwdb://user:password@host//path.db``: SQLite behind a URL with credentials, as a server's would have (SQLite
+    itself refuses them), so that a whole study runs with a password in its --storage."""
+    from sqlalchemy.dialects import registry
+    from sqlalchemy.dialects.sqlite.pysqlite import SQLiteDialect_pysqlite
+
+    class PasswordSQLite(SQLiteDialect_pysqlite):
+        supports_statement_cache = True
+
+        def create_connect_args(self, url):
+            from sqlalchemy.engine import URL
+
+            return super().create_connect_args(URL.create("sqlite", database=url.database))
+
+    sys.modules[__name__].PasswordSQLite = PasswordSQLite
+    registry.register("pwdb", __name__, "PasswordSQLite")
+
+
+def _files_holding(root, secret: str) -> list[str]:
+    from urllib.parse import quote
+
+    found = []
+    for folder, _, names in os.walk(root):
+        for name in names:
+            with open(os.path.join(folder, name), "rb") as f:
+                blob = f.read()
+            if secret.encode() in blob or quote(secret, safe="").encode() in blob:
+                found.append(os.path.join(folder, name))
+    return found
+
+
+def test_the_storage_password_is_in_no_output_or_file(data_file, tmp_path, capsys):
+    _register_password_sqlite()
+    url = f"pwdb://optuna:{PASSWORD}@localhost/{tmp_path / 'db' / 'study.db'}"
+    (tmp_path / "db").mkdir()
+    outs, printed = tmp_path / "runs", []
+    worker = ["train", "--optimize", "--dataset", data_file, "-n", "10", "--eval-freq", "5", "--eval-episodes", "1",
+              *SMALL, "--n-trials", "2", "--storage", url, "--study-name", "secret", "--pruner", "none"]
+    code, stdout, err = run_main(worker + ["--out", outs / "first", "--verbose", "1"], capsys)
+    printed.append(stdout + err)
+    assert code == 0, err
+    assert "optuna:***@localhost" in stdout  # the storage is named, masked
+    trials = optuna.load_study(study_name="secret", storage=f"sqlite:///{tmp_path / 'db' / 'study.db'}").trials
+    assert [t.state for t in trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    # a worker refused by the study, and errors raised with --debug
+    code, stdout, err = run_main(worker + ["--out", outs / "second", "--eval-episodes", "2", "--debug"], capsys)
+    printed.append(stdout + err)
+    assert code == 2 and "--eval-episodes" in err
+    for bad in (url.replace("pwdb://", "nosuchdb://"), url.replace("pwdb://", "postgres ql://"),
+                url.replace("pwdb://", "sqlite://")):
+        code, stdout, err = run_main(worker + ["--out", outs / "third", "--storage", bad, "--debug"], capsys)
+        printed.append(stdout + err)
+        assert code == 2 and "--storage" in err, err
+    assert not any(PASSWORD in text for text in printed), [t for t in printed if PASSWORD in t]
+    assert _files_holding(tmp_path, PASSWORD) == []
+    assert os.path.isfile(outs / "first" / "best_hyperparams.yml") and os.path.isfile(outs / "first" / "trials.csv")
+
+
+def test_a_driver_echoing_its_arguments_is_masked(monkeypatch):
+    """A driver whose error message echoes the connection arguments (password included) is shown without it."""
+    from sb3_cbear import tuning
+
+    _register_hang_driver()
+
+    def echo(*args, **kwargs):
+        raise HANG_DBAPI.OperationalError(f"could not connect with {kwargs}")
+
+    monkeypatch.setattr(HANG_DBAPI, "connect", echo)
+    with pytest.raises(tuning.TuningError) as refused:
+        tuning.make_storage(f"postgresql+hangtest://u:{PASSWORD}@127.0.0.1:1/db")
+    assert PASSWORD not in str(refused.value) and "'password': '***'" in str(refused.value), refused.value
