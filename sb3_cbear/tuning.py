@@ -22,6 +22,7 @@ import math
 import os
 import re
 import socket
+import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -476,6 +477,30 @@ def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
 
 
 # ------------------------------------------------------------------------------------------- a trial
+class StopRequest:
+    """Set by the command's signal handler (Ctrl-C, SIGTERM): every running trial stops at its next gradient step and is
+    marked failed, with the signal in its ``stopped`` user attribute. The signal's ``KeyboardInterrupt`` reaches only
+    the main thread; the trials that ``--n-jobs`` runs in other threads would otherwise train to the end while the
+    worker waits for them."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signal_name: str | None = None
+
+    def set(self, signum: int) -> None:
+        """Ask every trial to stop. :param signum: the signal received"""
+        import signal
+
+        try:
+            self.signal_name = signal.Signals(signum).name
+        except ValueError:
+            self.signal_name = f"signal {signum}"
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+
 @dataclass
 class TuningConfig:
     """What every trial of one worker shares.
@@ -493,6 +518,7 @@ class TuningConfig:
     :param eval_episodes: episodes per evaluation
     :param seed: seed of every trial's model (the trials differ in their hyperparameters only) and of its env
     :param model_kwargs: constructor settings that are not hyperparameters (device)
+    :param stop: set when the worker is told to stop (see :class:`StopRequest`)
     """
 
     algo: str
@@ -508,14 +534,17 @@ class TuningConfig:
     eval_episodes: int
     seed: int = 0
     model_kwargs: dict[str, Any] = field(default_factory=dict)
+    stop: StopRequest = field(default_factory=StopRequest)
 
 
 class TrialEvalCallback(BaseCallback):
     """Evaluate every ``eval_freq`` gradient steps, report the mean return to the trial and stop training when
     the pruner says so (rl-zoo's ``TrialEvalCallback``, with the package's offline evaluation)."""
 
-    def __init__(self, trial: optuna.Trial, eval_env: Any, eval_freq: int, n_eval_episodes: int):
+    def __init__(self, trial: optuna.Trial, eval_env: Any, eval_freq: int, n_eval_episodes: int,
+                 stop: StopRequest | None = None):
         super().__init__()
+        self.stop = stop
         self.trial = trial
         self.eval_env = eval_env
         self.eval_freq = eval_freq
@@ -534,6 +563,8 @@ class TrialEvalCallback(BaseCallback):
         return float(mean)
 
     def _on_step(self) -> bool:
+        if self.stop is not None and self.stop.is_set():  # a trial of another thread than the signal's
+            raise KeyboardInterrupt
         if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
             self.evaluate()
             if self.trial.should_prune():
@@ -558,9 +589,22 @@ def objective(trial: optuna.Trial, config: TuningConfig) -> float:
 
     :raises optuna.TrialPruned: the pruner stopped it, or its training diverged
     :raises TuningError: the constructor refused a sampled value (the search space is wrong)
+    :raises KeyboardInterrupt: the worker was told to stop (:class:`StopRequest`); the trial's ``stopped`` attribute
+        names the signal
     """
+    try:
+        return _run_trial(trial, config)
+    except KeyboardInterrupt:  # Optuna marks the trial failed; say why
+        trial.set_user_attr("stopped", config.stop.signal_name or "SIGINT")
+        raise
+
+
+def _run_trial(trial: optuna.Trial, config: TuningConfig) -> float:
+    """:func:`objective`'s work: sample, build, train, evaluate."""
     from sb3_cbear.common.offline_algorithm import DivergenceError
 
+    if config.stop.is_set():  # started as the worker was told to stop
+        raise KeyboardInterrupt
     sampled = suggest(trial, config.search_space, config.n_timesteps)
     hyperparams = {**config.base_hyperparams, **sampled}
     trial.set_user_attr("hyperparams", plain(hyperparams))
@@ -577,7 +621,7 @@ def objective(trial: optuna.Trial, config: TuningConfig) -> float:
                 raise error from e
             raise
         model.set_logger(Logger(folder=None, output_formats=[]))  # no log folder per trial
-        callback = TrialEvalCallback(trial, eval_env, config.eval_freq, config.eval_episodes)
+        callback = TrialEvalCallback(trial, eval_env, config.eval_freq, config.eval_episodes, config.stop)
         try:
             model.learn(total_timesteps=config.n_timesteps, callback=callback, progress_bar=False)
         except DivergenceError as e:

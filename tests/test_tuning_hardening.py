@@ -9,7 +9,9 @@ it waits for the server's first byte for ``connect_timeout`` seconds when given 
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -236,3 +238,43 @@ def test_a_driver_echoing_its_arguments_is_masked(monkeypatch):
     with pytest.raises(tuning.TuningError) as refused:
         tuning.make_storage(f"postgresql+hangtest://u:{PASSWORD}@127.0.0.1:1/db")
     assert PASSWORD not in str(refused.value) and "'password': '***'" in str(refused.value), refused.value
+
+
+# ------------------------------------------------------------------------------------- SIGTERM with --n-jobs
+@pytest.mark.timeout(240)
+def test_sigterm_stops_the_trials_of_every_thread(data_file, tmp_path):
+    """SIGTERM with --n-jobs 2: both running trials stop within seconds (they would train a million steps) and are
+    marked failed with the signal named, none left running; exit code 130, no traceback, the report is written."""
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1",
+               PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "sb3_cbear", "train", "--optimize", "--dataset", data_file, "-n", "1000000",
+           "--eval-freq", "100000", "--eval-episodes", "1", *QUIET, *SMALL, "--n-trials", "2", "--n-jobs", "2",
+           "--storage", storage, "--study-name", "stopped", "--out", str(tmp_path / "out")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 120
+        running = 0
+        while time.monotonic() < deadline and proc.poll() is None and running < 2:
+            time.sleep(0.5)
+            try:
+                trials = optuna.load_study(study_name="stopped", storage=storage).trials
+            except (KeyError, ValueError, optuna.exceptions.OptunaError):  # not made yet
+                continue
+            running = sum(t.state == optuna.trial.TrialState.RUNNING for t in trials)
+        assert running == 2, proc.poll()
+        time.sleep(2)  # into both trials' gradient steps
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+        stopped_after = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert stopped_after < 15, stopped_after
+    assert "Traceback" not in stderr and "interrupted" in stderr, stderr[-3000:]
+    trials = optuna.load_study(study_name="stopped", storage=storage).trials
+    assert [t.state for t in trials] == [optuna.trial.TrialState.FAIL] * 2
+    assert [t.user_attrs.get("stopped") for t in trials] == ["SIGTERM"] * 2
+    assert os.path.isfile(tmp_path / "out" / "trials.csv")

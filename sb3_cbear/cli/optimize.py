@@ -128,8 +128,9 @@ def cmd_optimize(args: argparse.Namespace, algo_cls: type, env_id: str, dataset:
           f"search space {space_path} ({', '.join(space)})", flush=True)
     interrupted = False
     t0 = time.time()
-    # SIGTERM as Ctrl-C: the running trial is marked failed, not left running; a second signal does not cut that short
-    previous_handlers = install_stop_handlers()
+    # SIGTERM as Ctrl-C: the running trials (every thread's) stop at their next gradient step and are marked failed, not
+    # left running; a second signal does not cut that short
+    previous_handlers = install_stop_handlers(on_stop=config.stop.set)
     try:
         try:
             study.optimize(lambda trial: tuning.objective(trial, config), n_trials=args.n_trials, n_jobs=args.n_jobs,

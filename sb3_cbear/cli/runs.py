@@ -140,11 +140,13 @@ def restore_signal_handlers(previous: dict[int, Any]) -> None:
         signal.signal(signum, signal.SIG_DFL if handler is None else handler)
 
 
-def install_stop_handlers() -> dict[int, Any]:
+def install_stop_handlers(on_stop: Callable[[int], None] | None = None) -> dict[int, Any]:
     """Make Ctrl-C and SIGTERM stop training once: the first raises ``KeyboardInterrupt`` (training stops, the model
     and the results are saved); a later one is noted on stderr and ignored, so that it cannot cut short the clean-up
     after the first (seeds trained together are written back into their models) or the save.
 
+    :param on_stop: called with the first signal's number before ``KeyboardInterrupt`` is raised (in the main thread
+        only): the tuner tells the trials running in other threads to stop
     :return: the handlers to restore with :func:`restore_signal_handlers`
     """
     stopping = False
@@ -155,6 +157,8 @@ def install_stop_handlers() -> dict[int, Any]:
             os.write(2, _SAVING_NOTE.encode())
             return
         stopping = True
+        if on_stop is not None:
+            on_stop(signum)
         raise KeyboardInterrupt
 
     return _set_stop_signals(stop_once)
