@@ -20,7 +20,9 @@ import importlib.util
 import logging
 import math
 import os
+import re
 import socket
+import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -214,14 +216,41 @@ def make_pruner(name: str, n_startup_trials: int = 5, n_warmup_steps: int = 0) -
     raise TuningError(f"--pruner: expected one of {', '.join(PRUNERS)}, got {name!r}")
 
 
+# user:password@ in anything that looks like a URL (scheme://...), for text SQLAlchemy cannot parse
+_CREDENTIALS = re.compile(r"(://[^:/@\s]*):[^@\s]*@")
+
+
 def shown_url(url: str) -> str:
-    """``url`` with its password masked (``postgresql://user:***@host/db``), for messages and files."""
+    """``url`` with its password masked (``postgresql://user:***@host/db``), for messages and files; a text SQLAlchemy
+    cannot parse as a URL is masked the same way wherever it looks like one."""
     try:
         from sqlalchemy.engine import make_url
 
         return make_url(url).render_as_string(hide_password=True)
-    except Exception:  # not a URL: shown as given (it holds no parsable password)
-        return url
+    except Exception:  # not a URL SQLAlchemy reads
+        return _CREDENTIALS.sub(r"\1:***@", url)
+
+
+def without_password(text: str, url: str) -> str:
+    """``text`` (a driver's error message, say) with the password of ``url`` masked wherever it appears, as typed or
+    URL-encoded: a storage URL's password never reaches an output or a file the package writes.
+
+    :param text: the text to show
+    :param url: the ``--storage`` URL
+    """
+    from urllib.parse import quote, quote_plus
+
+    from sqlalchemy.engine import make_url
+
+    try:
+        password = make_url(url).password
+    except Exception:  # not a URL SQLAlchemy reads: mask what looks like credentials
+        return _CREDENTIALS.sub(r"\1:***@", text)
+    if password:
+        for form in sorted({str(password), quote(str(password), safe=""), quote_plus(str(password))}, key=len,
+                           reverse=True):
+            text = text.replace(form, "***")
+    return text
 
 
 _DEFAULT_DRIVERS = {"postgresql": "psycopg", "mysql": "MySQLdb"}  # what a URL without "+driver" loads
@@ -240,7 +269,7 @@ def check_storage_url(url: str) -> None:
     try:
         parsed = make_url(url)
     except (ArgumentError, ValueError):
-        raise TuningError(f"--storage {url}: not a database URL (expected e.g. sqlite:///study.db or "
+        raise TuningError(f"--storage {shown_url(url)}: not a database URL (expected e.g. sqlite:///study.db or "
                           "postgresql://user:password@host:5432/db)") from None
     try:
         dialect = parsed.get_dialect()
@@ -264,6 +293,14 @@ def check_storage_url(url: str) -> None:
         _check_sqlite_file(url, parsed.database)
 
 
+def _has_credentials(url: str) -> bool:
+    """Whether ``url`` names a user, a password or a host."""
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    return bool(parsed.username or parsed.password or parsed.host)
+
+
 _SQLITE_HEADER = b"SQLite format 3\x00"  # the first 16 bytes of every SQLite database file
 
 
@@ -276,14 +313,17 @@ def _check_sqlite_file(url: str, database: str | None) -> None:
         heartbeat thread's own connection would not even see its tables), a missing folder, or a file that is not an
         SQLite database (an HDF5 dataset, say), before anything is made
     """
+    if _has_credentials(url):
+        raise TuningError(f"--storage {shown_url(url)}: an SQLite URL takes no user, password or host (SQLite has "
+                          "none); give sqlite:///relative/path.db or sqlite:////absolute/path.db")
     if database in (None, "", ":memory:") or str(database).startswith("file::memory:"):
-        raise TuningError(f"--storage {url}: an in-memory database is lost when this worker exits and no other "
+        raise TuningError(f"--storage {shown_url(url)}: an in-memory database is lost when this worker exits and no other "
                           "worker can join it; give a file, e.g. sqlite:///study.db")
     folder = os.path.dirname(os.path.abspath(database))
     if not os.path.isdir(folder):
-        raise TuningError(f"--storage {url}: folder {folder} does not exist")
+        raise TuningError(f"--storage {shown_url(url)}: folder {folder} does not exist")
     if os.path.isdir(database):
-        raise TuningError(f"--storage {url}: {database} is a folder; give a database file, e.g. sqlite:///"
+        raise TuningError(f"--storage {shown_url(url)}: {database} is a folder; give a database file, e.g. sqlite:///"
                           f"{os.path.join(database, STUDY_FILE)}")
     try:
         with open(database, "rb") as f:
@@ -291,17 +331,114 @@ def _check_sqlite_file(url: str, database: str | None) -> None:
     except FileNotFoundError:
         return  # made by the first worker
     except OSError as e:
-        raise TuningError(f"--storage {url}: cannot read {database} ({e.strerror or e})") from None
+        raise TuningError(f"--storage {shown_url(url)}: cannot read {database} ({e.strerror or e})") from None
     if head and head != _SQLITE_HEADER:
-        raise TuningError(f"--storage {url}: {database} is not an SQLite database (it is left as it is); give a new "
-                          "file or a study database")
+        raise TuningError(f"--storage {shown_url(url)}: {database} is not an SQLite database (it is left as it is); "
+                          "give a new file or a study database")
 
 
-def _detail(error: Exception) -> str:
-    """The first line of a database error's driver message (SQLAlchemy's own adds the statement and a link)."""
+def _detail(error: Exception, url: str) -> str:
+    """The first line of a database error's driver message (SQLAlchemy's own adds the statement and a link), without
+    the storage's password (a driver may echo its connection arguments)."""
     orig = getattr(error, "orig", None)
     text = str(orig if orig is not None else error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
+    return without_password(text.splitlines()[0], url) if text else type(error).__name__
+
+
+#: seconds a database server (any ``--storage`` but SQLite) may take to accept a worker's connection; one that accepts
+#: the TCP connection and never answers would otherwise block the worker for ever
+CONNECT_TIMEOUT_S = 10
+#: seconds the opening of such a storage may take once connected (Optuna creates or checks its tables)
+OPEN_TIMEOUT_S = 60
+# the connect-timeout argument of each SQLAlchemy driver (``make_url(url).get_dialect().driver``) that has one: the
+# driver then ends its own attempt, and a reconnect later in the run (the heartbeat's, after a server restart) is
+# bounded too
+_CONNECT_TIMEOUT_ARGUMENTS = {
+    "psycopg": "connect_timeout", "psycopg2": "connect_timeout", "pg8000": "timeout",  # PostgreSQL
+    "pymysql": "connect_timeout", "mysqldb": "connect_timeout", "mysqlconnector": "connection_timeout",  # MySQL
+    "mariadbconnector": "connect_timeout",
+    "pyodbc": "timeout", "pymssql": "login_timeout",  # SQL Server
+    "oracledb": "tcp_connect_timeout", "cx_oracle": "tcp_connect_timeout",  # Oracle
+}
+# another driver of these databases: libpq's and MySQL's own name of the setting, which their drivers pass on
+_CONNECT_TIMEOUT_BY_DATABASE = {"postgresql": "connect_timeout", "mysql": "connect_timeout", "mariadb": "connect_timeout"}
+
+
+def storage_engine_kwargs(url: str) -> dict[str, Any]:
+    """The SQLAlchemy engine arguments of a storage: SQLite waits up to 60 s for a lock (two processes write one
+    file); a database server gets :data:`CONNECT_TIMEOUT_S` through its driver's connect-timeout argument.
+
+    :param url: a URL :func:`check_storage_url` accepted
+    """
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite":
+        return {"connect_args": {"timeout": 60}}
+    argument = (_CONNECT_TIMEOUT_ARGUMENTS.get(parsed.get_dialect().driver)
+                or _CONNECT_TIMEOUT_BY_DATABASE.get(parsed.get_backend_name()))
+    return {"connect_args": {argument: CONNECT_TIMEOUT_S}} if argument else {}
+
+
+def run_within(seconds: float, task: Callable[[], Any], url: str, what: str) -> Any:
+    """``task()``, given up after ``seconds`` with a :class:`TuningError` naming ``--storage``: it runs in a daemon
+    thread, which a server that never answers leaves blocked until the process exits (a driver's own timeout, where
+    it has one, ends it sooner).
+
+    :param what: what the server did not do in time, for the message ("accept the connection")
+    """
+    import threading
+
+    outcome: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            outcome["value"] = task()
+        except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
+            outcome["error"] = e
+
+    thread = threading.Thread(target=run, name="storage", daemon=True)
+    thread.start()
+    thread.join(seconds)
+    if thread.is_alive():
+        raise TuningError(f"--storage {shown_url(url)}: the database did not {what} within {seconds:g} s")
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
+
+
+def _connect_once(url: str, engine_kwargs: dict[str, Any]) -> None:
+    """Open and close one connection to ``url``: whether the server answers at all (any dialect, any driver)."""
+    from sqlalchemy import create_engine
+
+    engine = create_engine(url, **engine_kwargs)
+    try:
+        with engine.connect():
+            pass
+    finally:
+        engine.dispose()
+
+
+def _rdb_storage(url: str, kwargs: dict[str, Any]) -> optuna.storages.RDBStorage:
+    with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4 and 5
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        return optuna.storages.RDBStorage(url, **kwargs)
+
+
+def open_storage(url: str, kwargs: dict[str, Any]) -> optuna.storages.RDBStorage:
+    """``RDBStorage(url, **kwargs)``; for a database server, only once it has accepted a connection within
+    :data:`CONNECT_TIMEOUT_S` (whatever its driver's own timeouts: PyMySQL's bounds the TCP connect, not the server's
+    greeting), and given up after :data:`OPEN_TIMEOUT_S` more.
+
+    :raises TuningError: the server did not answer in time
+    """
+    from sqlalchemy.engine import make_url
+
+    if make_url(url).get_backend_name() == "sqlite":
+        return _rdb_storage(url, kwargs)
+    run_within(CONNECT_TIMEOUT_S + 1, lambda: _connect_once(url, kwargs.get("engine_kwargs", {})), url,
+               "accept the connection")
+    return run_within(OPEN_TIMEOUT_S, lambda: _rdb_storage(url, kwargs), url, "open the study's tables")
 
 
 def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
@@ -309,37 +446,61 @@ def make_storage(url: str, retries: int = 5) -> optuna.storages.RDBStorage:
     :class:`TuningError` naming ``--storage``. Workers starting together may race to create the tables: an
     integrity error (the other's tables appeared), or with SQLite an operational error (locked), is retried a few times.
 
-    SQLite waits up to 60 s for a lock (two processes write one file). Every storage gets a heartbeat, so that a
-    trial of a worker that died (killed, a machine lost) is marked failed by the next worker's next trial instead of
-    staying "running" for ever.
+    A database server must accept the connection within :data:`CONNECT_TIMEOUT_S` seconds (:func:`open_storage`) and
+    the storage must be open within :data:`OPEN_TIMEOUT_S` more; SQLite waits
+    up to 60 s for a lock (two processes write one file). Every storage gets a heartbeat, so that a trial of a worker
+    that died (killed, a machine lost) is marked failed by the next worker's next trial instead of staying "running"
+    for ever.
     """
     from sqlalchemy.engine import make_url
-    from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
+    from sqlalchemy.exc import ArgumentError, DatabaseError, IntegrityError, OperationalError
 
     check_storage_url(url)
     sqlite = make_url(url).get_backend_name() == "sqlite"
-    kwargs: dict[str, Any] = {"heartbeat_interval": 60, "grace_period": 180}
-    if sqlite:
-        kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
+    kwargs: dict[str, Any] = {"heartbeat_interval": 60, "grace_period": 180, "engine_kwargs": storage_engine_kwargs(url)}
     for attempt in range(retries):
         try:
-            with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4 and 5
-                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                return optuna.storages.RDBStorage(url, **kwargs)
+            return open_storage(url, kwargs)
         except IntegrityError:  # two workers creating the tables at once: one wins, the other retries and finds them
             if attempt == retries - 1:
                 raise
             time.sleep(0.5 + attempt)
         except OperationalError as e:
             if attempt == retries - 1 or not sqlite:
-                raise TuningError(f"--storage {shown_url(url)}: cannot open the database ({_detail(e)})") from None
+                raise TuningError(f"--storage {shown_url(url)}: cannot open the database ({_detail(e, url)})") from None
             time.sleep(0.5 + attempt)
         except DatabaseError as e:  # not a database of Optuna's (a file of another kind): never retried
-            raise TuningError(f"--storage {shown_url(url)}: cannot use the database ({_detail(e)})") from None
+            raise TuningError(f"--storage {shown_url(url)}: cannot use the database ({_detail(e, url)})") from None
+        except ArgumentError as e:  # a URL its dialect refuses (SQLAlchemy's message masks the password)
+            raise TuningError(f"--storage {shown_url(url)}: {without_password(str(e).splitlines()[0], url)}") from None
     raise AssertionError("unreachable")
 
 
 # ------------------------------------------------------------------------------------------- a trial
+class StopRequest:
+    """Set by the command's signal handler (Ctrl-C, SIGTERM): every running trial stops at its next gradient step and is
+    marked failed, with the signal in its ``stopped`` user attribute. The signal's ``KeyboardInterrupt`` reaches only
+    the main thread; the trials that ``--n-jobs`` runs in other threads would otherwise train to the end while the
+    worker waits for them."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signal_name: str | None = None
+
+    def set(self, signum: int) -> None:
+        """Ask every trial to stop. :param signum: the signal received"""
+        import signal
+
+        try:
+            self.signal_name = signal.Signals(signum).name
+        except ValueError:
+            self.signal_name = f"signal {signum}"
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+
 @dataclass
 class TuningConfig:
     """What every trial of one worker shares.
@@ -357,6 +518,7 @@ class TuningConfig:
     :param eval_episodes: episodes per evaluation
     :param seed: seed of every trial's model (the trials differ in their hyperparameters only) and of its env
     :param model_kwargs: constructor settings that are not hyperparameters (device)
+    :param stop: set when the worker is told to stop (see :class:`StopRequest`)
     """
 
     algo: str
@@ -372,14 +534,17 @@ class TuningConfig:
     eval_episodes: int
     seed: int = 0
     model_kwargs: dict[str, Any] = field(default_factory=dict)
+    stop: StopRequest = field(default_factory=StopRequest)
 
 
 class TrialEvalCallback(BaseCallback):
     """Evaluate every ``eval_freq`` gradient steps, report the mean return to the trial and stop training when
     the pruner says so (rl-zoo's ``TrialEvalCallback``, with the package's offline evaluation)."""
 
-    def __init__(self, trial: optuna.Trial, eval_env: Any, eval_freq: int, n_eval_episodes: int):
+    def __init__(self, trial: optuna.Trial, eval_env: Any, eval_freq: int, n_eval_episodes: int,
+                 stop: StopRequest | None = None):
         super().__init__()
+        self.stop = stop
         self.trial = trial
         self.eval_env = eval_env
         self.eval_freq = eval_freq
@@ -398,6 +563,8 @@ class TrialEvalCallback(BaseCallback):
         return float(mean)
 
     def _on_step(self) -> bool:
+        if self.stop is not None and self.stop.is_set():  # a trial of another thread than the signal's
+            raise KeyboardInterrupt
         if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
             self.evaluate()
             if self.trial.should_prune():
@@ -422,9 +589,22 @@ def objective(trial: optuna.Trial, config: TuningConfig) -> float:
 
     :raises optuna.TrialPruned: the pruner stopped it, or its training diverged
     :raises TuningError: the constructor refused a sampled value (the search space is wrong)
+    :raises KeyboardInterrupt: the worker was told to stop (:class:`StopRequest`); the trial's ``stopped`` attribute
+        names the signal
     """
+    try:
+        return _run_trial(trial, config)
+    except KeyboardInterrupt:  # Optuna marks the trial failed; say why
+        trial.set_user_attr("stopped", config.stop.signal_name or "SIGINT")
+        raise
+
+
+def _run_trial(trial: optuna.Trial, config: TuningConfig) -> float:
+    """:func:`objective`'s work: sample, build, train, evaluate."""
     from sb3_cbear.common.offline_algorithm import DivergenceError
 
+    if config.stop.is_set():  # started as the worker was told to stop
+        raise KeyboardInterrupt
     sampled = suggest(trial, config.search_space, config.n_timesteps)
     hyperparams = {**config.base_hyperparams, **sampled}
     trial.set_user_attr("hyperparams", plain(hyperparams))
@@ -441,7 +621,7 @@ def objective(trial: optuna.Trial, config: TuningConfig) -> float:
                 raise error from e
             raise
         model.set_logger(Logger(folder=None, output_formats=[]))  # no log folder per trial
-        callback = TrialEvalCallback(trial, eval_env, config.eval_freq, config.eval_episodes)
+        callback = TrialEvalCallback(trial, eval_env, config.eval_freq, config.eval_episodes, config.stop)
         try:
             model.learn(total_timesteps=config.n_timesteps, callback=callback, progress_bar=False)
         except DivergenceError as e:
